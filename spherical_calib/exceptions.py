@@ -1,0 +1,45 @@
+"""The one exception type for bad input.
+
+Every problem with what a user hands us (a file, a row, an image, a joint value) is raised as
+:class:`InputError`, which carries where the problem is. The command line maps it to a single
+line on stderr and exit status 2; library users can catch it and read its fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class InputError(Exception):
+    """Bad input, with the context needed to find and fix it.
+
+    Attributes:
+        message: What is wrong, in one sentence.
+        file: The file concerned, if any.
+        row: The 1-based data row (header excluded) concerned, if any.
+        image: The image concerned, if any.
+    """
+
+    message: str
+    file: str | None = None
+    row: int | None = None
+    image: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = []
+        if self.file is not None:
+            where.append(str(self.file))
+        if self.row is not None:
+            where.append(f"row {self.row}")
+        if self.image is not None:
+            where.append(f"image {self.image}")
+        prefix = ", ".join(where)
+        return f"{prefix}: {self.message}" if prefix else self.message
+
+
+class ConvergenceError(RuntimeError):
+    """A numerical solve (loop closure, inverse kinematics, optimisation) did not converge."""

@@ -1,0 +1,222 @@
+"""Pose observations: the ``observations.csv`` format of SPEC §2.1.
+
+    q1,q5,tx,ty,tz,qw,qx,qy,qz[,sigma_t,sigma_r][,image][,cov_00,...,cov_55][,extra...]
+
+The optional full pose covariance is stored in 21 extra columns ``cov_ij`` (i <= j, upper
+triangle, row-major) over the perturbation vector [tx, ty, tz, rx, ry, rz] with the SPEC's noise
+convention: ``t_meas = t + n_t`` and ``R_meas = Exp(n_r) R``, both in the camera frame {C}.
+Units m^2, m*rad, rad^2. Extra columns are kept verbatim.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from spherical_calib.exceptions import InputError
+from spherical_calib.kinematics.lie import make_pose, matrix_to_quat, quat_to_matrix
+
+REQUIRED_COLUMNS = ("q1", "q5", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
+SIGMA_COLUMNS = ("sigma_t", "sigma_r")
+COV_INDEX = tuple((i, j) for i in range(6) for j in range(i, 6))
+COV_COLUMNS = tuple(f"cov_{i}{j}" for i, j in COV_INDEX)
+QUATERNION_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class Observations:
+    """A set of pose observations of the target by the camera.
+
+    Attributes:
+        q: Actuated joint readings (q1, q5) in rad. Shape (N, 2).
+        T_cam_target: Measured poses of the target frame {T} in the camera frame {C}, metres.
+            Shape (N, 4, 4).
+        sigma_t: Per-row isotropic translation noise std in m, NaN where absent. Shape (N,).
+        sigma_r: Per-row isotropic rotation noise std in rad, NaN where absent. Shape (N,).
+        covariance: Per-row full 6x6 covariance over [t (3), r (3)] in {C} (see module doc),
+            or None when the file has none. Shape (N, 6, 6).
+        image: Source image per row (relative to the data set), or None.
+        extra: Other columns, kept verbatim: name -> N strings.
+        source: The file the observations came from, for messages.
+    """
+
+    q: np.ndarray
+    T_cam_target: np.ndarray
+    sigma_t: np.ndarray
+    sigma_r: np.ndarray
+    covariance: np.ndarray | None = None
+    image: tuple[str, ...] | None = None
+    extra: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    def __len__(self) -> int:
+        return int(self.q.shape[0])
+
+    def subset(self, rows: Sequence[int] | np.ndarray) -> Observations:
+        """The observations at the given row indices (0-based), in that order."""
+        rows = np.asarray(rows, dtype=int)
+        return Observations(
+            q=self.q[rows],
+            T_cam_target=self.T_cam_target[rows],
+            sigma_t=self.sigma_t[rows],
+            sigma_r=self.sigma_r[rows],
+            covariance=None if self.covariance is None else self.covariance[rows],
+            image=None if self.image is None else tuple(self.image[i] for i in rows),
+            extra={k: tuple(v[i] for i in rows) for k, v in self.extra.items()},
+            source=self.source,
+        )
+
+    @staticmethod
+    def from_arrays(
+        q: np.ndarray,
+        T_cam_target: np.ndarray,
+        sigma_t: float | np.ndarray = math.nan,
+        sigma_r: float | np.ndarray = math.nan,
+        covariance: np.ndarray | None = None,
+        image: Sequence[str] | None = None,
+    ) -> Observations:
+        """Build from arrays (q (N, 2) rad, T_cam_target (N, 4, 4) m), broadcasting sigmas."""
+        q = np.asarray(q, dtype=float).reshape(-1, 2)
+        n = q.shape[0]
+        return Observations(
+            q=q,
+            T_cam_target=np.asarray(T_cam_target, dtype=float).reshape(n, 4, 4),
+            sigma_t=np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,)).copy(),
+            sigma_r=np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,)).copy(),
+            covariance=None if covariance is None else np.asarray(covariance, float).reshape(n, 6, 6),
+            image=None if image is None else tuple(image),
+        )
+
+
+def _parse_float(text: str, path: str, row: int, column: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(f"column {column!r} is not a number: {text!r}", path, row) from None
+    if not math.isfinite(value):
+        raise InputError(f"column {column!r} is not finite: {text!r}", path, row)
+    return value
+
+
+def read_observations(path: str | os.PathLike) -> Observations:
+    """Read and validate an ``observations.csv`` (SPEC §2.1).
+
+    Raises:
+        InputError: a missing or unreadable file, a wrong header, an empty file, a short row, a
+            non-number, NaN/inf, a non-unit quaternion, or a non-positive sigma, naming the
+            file, the 1-based data row and the column.
+    """
+    path = str(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read file ({exc})", path) from None
+    rows = [r for r in rows if any(cell.strip() for cell in r)]
+    if not rows:
+        raise InputError("file is empty (expected a header q1,q5,tx,ty,tz,qw,qx,qy,qz)", path)
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise InputError(
+            f"header lacks column(s) {', '.join(missing)}; expected q1,q5,tx,ty,tz,qw,qx,qy,qz",
+            path,
+        )
+    if len(set(header)) != len(header):
+        raise InputError("header repeats a column name", path)
+    data = rows[1:]
+    if not data:
+        raise InputError("file has a header but no observations", path)
+    col = {name: i for i, name in enumerate(header)}
+    has_cov = all(c in col for c in COV_COLUMNS)
+    numeric = list(REQUIRED_COLUMNS) + [c for c in SIGMA_COLUMNS if c in col]
+    numeric += list(COV_COLUMNS) if has_cov else []
+    n = len(data)
+    values = {c: np.empty(n) for c in numeric}
+    for r, cells in enumerate(data, start=1):
+        if len(cells) != len(header):
+            raise InputError(
+                f"has {len(cells)} fields, the header has {len(header)}", path, r
+            )
+        for c in numeric:
+            text = cells[col[c]].strip()
+            if c in SIGMA_COLUMNS and text == "":
+                values[c][r - 1] = math.nan
+                continue
+            v = _parse_float(text, path, r, c)
+            if c in SIGMA_COLUMNS and v <= 0:
+                raise InputError(f"column {c!r} must be positive, got {v}", path, r)
+            values[c][r - 1] = v
+    quat = np.stack([values[c] for c in ("qw", "qx", "qy", "qz")], -1)
+    norm = np.linalg.norm(quat, axis=-1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_TOLERANCE)
+    if bad.size:
+        r = int(bad[0]) + 1
+        raise InputError(f"quaternion (qw,qx,qy,qz) is not unit length (norm {norm[r-1]:.9g})", path, r)
+    quat /= norm[:, None]
+    t = np.stack([values[c] for c in ("tx", "ty", "tz")], -1)
+    covariance = None
+    if has_cov:
+        covariance = np.empty((n, 6, 6))
+        for (i, j), c in zip(COV_INDEX, COV_COLUMNS, strict=True):
+            covariance[:, i, j] = covariance[:, j, i] = values[c]
+        eig = np.linalg.eigvalsh(covariance)
+        bad = np.flatnonzero(eig[:, 0] <= 0)
+        if bad.size:
+            raise InputError("pose covariance (cov_ij) is not positive definite", path, int(bad[0]) + 1)
+    known = set(REQUIRED_COLUMNS) | set(SIGMA_COLUMNS) | {"image"} | (set(COV_COLUMNS) if has_cov else set())
+    extra = {h: tuple(cells[col[h]] for cells in data) for h in header if h not in known}
+    nan = np.full(n, math.nan)
+    return Observations(
+        q=np.stack([values["q1"], values["q5"]], -1),
+        T_cam_target=make_pose(quat_to_matrix(quat), t),
+        sigma_t=values.get("sigma_t", nan),
+        sigma_r=values.get("sigma_r", nan.copy()),
+        covariance=covariance,
+        image=tuple(cells[col["image"]] for cells in data) if "image" in col else None,
+        extra=extra,
+        source=path,
+    )
+
+
+def write_observations(obs: Observations, path: str | os.PathLike) -> None:
+    """Write observations as SPEC §2.1 CSV (atomically: no partial file on failure)."""
+    path = Path(path)
+    header = list(REQUIRED_COLUMNS)
+    has_sigma = bool(np.any(np.isfinite(obs.sigma_t)) or np.any(np.isfinite(obs.sigma_r)))
+    if has_sigma:
+        header += list(SIGMA_COLUMNS)
+    if obs.image is not None:
+        header.append("image")
+    if obs.covariance is not None:
+        header += list(COV_COLUMNS)
+    header += list(obs.extra)
+    quat = matrix_to_quat(obs.T_cam_target[:, :3, :3])
+    t = obs.T_cam_target[:, :3, 3]
+
+    def fmt(v: float) -> str:
+        return "" if not math.isfinite(v) else repr(float(v))
+
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for k in range(len(obs)):
+            row = [fmt(obs.q[k, 0]), fmt(obs.q[k, 1]), *map(fmt, t[k]), *map(fmt, quat[k])]
+            if has_sigma:
+                row += [fmt(obs.sigma_t[k]), fmt(obs.sigma_r[k])]
+            if obs.image is not None:
+                row.append(obs.image[k])
+            if obs.covariance is not None:
+                row += [fmt(obs.covariance[k, i, j]) for i, j in COV_INDEX]
+            row += [obs.extra[h][k] for h in obs.extra]
+            w.writerow(row)
+    os.replace(tmp, path)
