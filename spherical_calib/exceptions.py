@@ -43,3 +43,19 @@ class InputError(Exception):
 
 class ConvergenceError(RuntimeError):
     """A numerical solve (loop closure, inverse kinematics, optimisation) did not converge."""
+
+
+class KinematicsError(ValueError):
+    """A joint configuration or direction the mechanism cannot take.
+
+    Attributes:
+        kind: One of ``"unreachable"`` (the loop cannot be assembled / the direction is not on
+            the assembly branch), ``"singular"`` (at or too near a singularity),
+            ``"out_of_limits"`` (outside the geometry's joint limits) or ``"no_convergence"``.
+        indices: Flat indices (into the batch) of the offending poses, in increasing order.
+    """
+
+    def __init__(self, kind: str, message: str, indices=()) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.indices = tuple(int(i) for i in indices)

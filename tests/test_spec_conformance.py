@@ -28,15 +28,7 @@ import numpy as np
 import oracle
 import pytest
 
-import spherical_calib
-
-if not hasattr(spherical_calib, "platform_pose") or not hasattr(spherical_calib, "sensitivity"):
-    pytest.skip(
-        "spherical_calib.platform_pose / sensitivity (SPEC §4) not available yet",
-        allow_module_level=True,
-    )
-
-from spherical_calib import platform_pose, sensitivity  # noqa: E402
+from spherical_calib import platform_pose, sensitivity
 
 DEG = math.pi / 180.0
 WORKSPACE = 45.0 * DEG

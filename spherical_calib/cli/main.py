@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from spherical_calib.exceptions import ConvergenceError, InputError
 
 #: Modules that register subcommands, in the order they appear in ``--help``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("kinematics_commands",)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -89,7 +89,9 @@ class Observations:
             T_cam_target=np.asarray(T_cam_target, dtype=float).reshape(n, 4, 4),
             sigma_t=np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,)).copy(),
             sigma_r=np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,)).copy(),
-            covariance=None if covariance is None else np.asarray(covariance, float).reshape(n, 6, 6),
+            covariance=None
+            if covariance is None
+            else np.asarray(covariance, float).reshape(n, 6, 6),
             image=None if image is None else tuple(image),
         )
 
@@ -143,9 +145,7 @@ def read_observations(path: str | os.PathLike) -> Observations:
     values = {c: np.empty(n) for c in numeric}
     for r, cells in enumerate(data, start=1):
         if len(cells) != len(header):
-            raise InputError(
-                f"has {len(cells)} fields, the header has {len(header)}", path, r
-            )
+            raise InputError(f"has {len(cells)} fields, the header has {len(header)}", path, r)
         for c in numeric:
             text = cells[col[c]].strip()
             if c in SIGMA_COLUMNS and text == "":
@@ -160,7 +160,9 @@ def read_observations(path: str | os.PathLike) -> Observations:
     bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_TOLERANCE)
     if bad.size:
         r = int(bad[0]) + 1
-        raise InputError(f"quaternion (qw,qx,qy,qz) is not unit length (norm {norm[r-1]:.9g})", path, r)
+        raise InputError(
+            f"quaternion (qw,qx,qy,qz) is not unit length (norm {norm[r - 1]:.9g})", path, r
+        )
     quat /= norm[:, None]
     t = np.stack([values[c] for c in ("tx", "ty", "tz")], -1)
     covariance = None
@@ -171,8 +173,15 @@ def read_observations(path: str | os.PathLike) -> Observations:
         eig = np.linalg.eigvalsh(covariance)
         bad = np.flatnonzero(eig[:, 0] <= 0)
         if bad.size:
-            raise InputError("pose covariance (cov_ij) is not positive definite", path, int(bad[0]) + 1)
-    known = set(REQUIRED_COLUMNS) | set(SIGMA_COLUMNS) | {"image"} | (set(COV_COLUMNS) if has_cov else set())
+            raise InputError(
+                "pose covariance (cov_ij) is not positive definite", path, int(bad[0]) + 1
+            )
+    known = (
+        set(REQUIRED_COLUMNS)
+        | set(SIGMA_COLUMNS)
+        | {"image"}
+        | (set(COV_COLUMNS) if has_cov else set())
+    )
     extra = {h: tuple(cells[col[h]] for cells in data) for h in header if h not in known}
     nan = np.full(n, math.nan)
     return Observations(

@@ -12,6 +12,13 @@ import numpy as np
 _EPS = 1e-9
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis, broadcast (a lean np.cross for small vectors)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrices [v]x, (..., 3) -> (..., 3, 3), so that skew(a) @ b = a x b."""
     v = np.asarray(v, dtype=float)

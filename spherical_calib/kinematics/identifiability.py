@@ -1,0 +1,210 @@
+"""Identifiability of the 26 unknowns from a set of poses (errors, T_cam_base, T_M_target).
+
+The stacked Jacobian of the observation residual (see :mod:`.observation`) with respect to
+all 26 unknowns, with rows whitened by the measurement noise, is the square root of the Fisher
+information: ``F = A^T A``. Its inverse is the Cramér–Rao bound on the estimates.
+
+For the singular values and the condition number the columns are scaled to their units: a
+length counts in millimetres and an angle in milliradians (``LENGTH_SCALE_M``,
+``ANGLE_SCALE_RAD``), so a singular value s means the weakest combination is determined to
+about 1/s mm-or-mrad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, Geometry
+from spherical_calib.kinematics.observation import POSE_TANGENT, residual_jacobians
+from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
+
+LENGTH_SCALE_M = 1e-3
+ANGLE_SCALE_RAD = 1e-3
+#: Relative singular value below which a direction counts as unobservable.
+UNOBSERVABLE_RCOND = 1e-9
+#: Singular values (scaled) below which a direction counts as weak: sigma > 1 mm or 1 mrad.
+WEAK_SINGULAR_VALUE = 1.0
+
+UNKNOWN_NAMES: tuple[str, ...] = (
+    PARAMETER_NAMES
+    + tuple(f"T_cam_base.{c}" for c in POSE_TANGENT)
+    + tuple(f"T_M_target.{c}" for c in POSE_TANGENT)
+)
+UNKNOWN_IS_LENGTH = np.concatenate([IS_LENGTH, [True] * 3 + [False] * 3, [True] * 3 + [False] * 3])
+
+
+def unknown_scales() -> np.ndarray:
+    """Unit scale of each of the 26 unknowns (m or rad). Shape (26,)."""
+    return np.where(UNKNOWN_IS_LENGTH, LENGTH_SCALE_M, ANGLE_SCALE_RAD)
+
+
+def whitening(sigma_t, sigma_r, covariance=None, n: int = 1) -> np.ndarray:
+    """Whitening matrices L^{-1} (n, 6, 6) with L L^T the residual covariance over [t; r]."""
+    if covariance is not None:
+        L = np.linalg.cholesky(np.asarray(covariance, dtype=float).reshape(-1, 6, 6))
+        return np.linalg.inv(L)
+    st = np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,))
+    sr = np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,))
+    W = np.zeros((n, 6, 6))
+    idx = np.arange(3)
+    W[:, idx, idx] = 1.0 / st[:, None]
+    W[:, idx + 3, idx + 3] = 1.0 / sr[:, None]
+    return W
+
+
+def stacked_jacobian(q, T_cam_base, T_M_target, errors=None, geometry: Geometry | None = None):
+    """Un-whitened stacked Jacobian of the residuals w.r.t. the 26 unknowns. Shape (N, 6, 26)."""
+    T_base_M, J = pose_and_sensitivity(np.asarray(q, dtype=float).reshape(-1, 2), errors, geometry)
+    D_err, D_cb, D_mt = residual_jacobians(T_cam_base, T_base_M, T_M_target, J)
+    return np.concatenate([D_err, D_cb, D_mt], axis=-1)
+
+
+@dataclass(frozen=True)
+class Combination:
+    """A weak direction of the unknowns: a right singular vector, named.
+
+    Attributes:
+        singular_value: Scaled singular value (1/s ~ its std in mm or mrad).
+        terms: (name, coefficient) with |coefficient| >= 0.15, largest first.
+    """
+
+    singular_value: float
+    terms: tuple[tuple[str, float], ...]
+
+    def __str__(self) -> str:
+        inner = " ".join(f"{c:+.2f}*{n}" for n, c in self.terms)
+        return f"s={self.singular_value:.3g}: {inner}"
+
+
+@dataclass(frozen=True)
+class IdentifiabilityReport:
+    """Identifiability of the unknowns from a set of poses.
+
+    Attributes:
+        names: Names of the unknowns (the 14 errors, then the pose tangents). Shape (P,).
+        singular_values: Of the whitened, unit-scaled Jacobian, descending. Shape (P,).
+        condition_number: max / min scaled singular value (inf where rank deficient).
+        rank: Numerical rank (relative threshold :data:`UNOBSERVABLE_RCOND`).
+        weakest: The weakest directions (unobservable first), named.
+        crb_covariance: Cramér–Rao bound (pseudo-inverse of the Fisher information) in SI
+            units over ``names``. Shape (P, P).
+        crb_sigma: Its square-rooted diagonal (m or rad). Shape (P,).
+        correlations: The strongest correlations (name_a, name_b, rho), |rho| descending.
+        n_poses: Number of poses.
+    """
+
+    names: tuple[str, ...]
+    singular_values: np.ndarray
+    condition_number: float
+    rank: int
+    weakest: tuple[Combination, ...]
+    crb_covariance: np.ndarray
+    crb_sigma: np.ndarray
+    correlations: tuple[tuple[str, str, float], ...]
+    n_poses: int
+
+    @property
+    def unobservable(self) -> tuple[Combination, ...]:
+        """Directions the data cannot determine at all."""
+        return self.weakest[: len(self.names) - self.rank]
+
+    def unobservable_parameters(self) -> list[str]:
+        """Names taking part in the unobservable directions (largest coefficients)."""
+        out: list[str] = []
+        for comb in self.unobservable:
+            for name, _ in comb.terms:
+                if name not in out:
+                    out.append(name)
+        return out
+
+    def table(self) -> str:
+        """A readable multi-line summary."""
+        lines = [
+            f"Identifiability over {self.n_poses} poses ({len(self.names)} unknowns; "
+            f"lengths in mm, angles in mrad)",
+            f"  rank {self.rank}/{len(self.names)}, condition number {self.condition_number:.3g}",
+            "  singular values: " + " ".join(f"{s:.3g}" for s in self.singular_values),
+            "  weakest combinations:",
+        ]
+        lines += [f"    {c}" for c in self.weakest]
+        lines.append("  Cramér–Rao sigma of the errors:")
+        for name, s, is_len in zip(self.names[:14], self.crb_sigma[:14], IS_LENGTH, strict=True):
+            val = f"{s * 1e6:10.2f} µm" if is_len else f"{np.degrees(s) * 1e3:10.3f} mdeg"
+            lines.append(f"    {name:<8} {val}")
+        lines.append("  strongest correlations:")
+        lines += [f"    {a:<16} {b:<16} {r:+.3f}" for a, b, r in self.correlations]
+        return "\n".join(lines)
+
+
+def identifiability(
+    q,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    errors=None,
+    geometry: Geometry | None = None,
+    sigma_t: float | np.ndarray = 20e-6,
+    sigma_r: float | np.ndarray = 1e-4,
+    covariance: np.ndarray | None = None,
+    free: np.ndarray | None = None,
+    n_weakest: int = 4,
+    n_correlations: int = 8,
+) -> IdentifiabilityReport:
+    """Identifiability analysis of the observation model at the given poses.
+
+    Args:
+        q: Actuated joints, rad. Shape (N, 2).
+        T_cam_base: T_C_0, (4, 4). T_M_target: T_M_T, (4, 4).
+        errors: Errors at which to linearise (None: nominal).
+        geometry: Nominal geometry.
+        sigma_t: Translation noise std, m (scalar or (N,)). sigma_r: rotation noise, rad.
+        covariance: Optional per-pose 6x6 covariance over [t; r] (N, 6, 6), overrides sigmas.
+        free: Optional boolean mask (26,) of the unknowns that are estimated; the others are
+            taken as known (e.g. parameters held fixed).
+        n_weakest: How many weak directions to name. n_correlations: how many pairs.
+
+    Returns:
+        An :class:`IdentifiabilityReport`.
+    """
+    q = np.asarray(q, dtype=float).reshape(-1, 2)
+    n = q.shape[0]
+    A = stacked_jacobian(q, T_cam_base, T_M_target, errors, geometry)
+    A = whitening(sigma_t, sigma_r, covariance, n) @ A
+    A = A.reshape(-1, A.shape[-1])
+    names = np.array(UNKNOWN_NAMES)
+    scales = unknown_scales()
+    if free is not None:
+        free = np.asarray(free, dtype=bool)
+        A, names, scales = A[:, free], names[free], scales[free]
+    _, s, Vt = np.linalg.svd(A * scales, full_matrices=False)
+    tol = UNOBSERVABLE_RCOND * s[0] if s.size else 0.0
+    rank = int(np.sum(s > tol))
+    cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
+    weak = []
+    for k in range(len(s) - 1, max(len(s) - 1 - max(n_weakest, len(s) - rank), -1), -1):
+        v = Vt[k] / np.max(np.abs(Vt[k])) * np.max(np.abs(Vt[k]))
+        order = np.argsort(-np.abs(v))
+        terms = tuple((str(names[i]), float(v[i])) for i in order if abs(v[i]) >= 0.15)
+        weak.append(Combination(float(s[k]), terms))
+    # CRB in SI units: (A^T A)^+ = S (As^T As)^+ S with As = A S.
+    inv_s = np.where(s > tol, 1.0 / np.where(s > tol, s, 1.0), 0.0)
+    cov = (Vt.T * inv_s**2) @ Vt
+    cov = scales[:, None] * cov * scales[None, :]
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = cov / np.outer(sig, sig)
+    iu = np.triu_indices(len(names), 1)
+    pairs = np.argsort(-np.abs(np.nan_to_num(rho[iu])))[:n_correlations]
+    corr = tuple((str(names[iu[0][p]]), str(names[iu[1][p]]), float(rho[iu][p])) for p in pairs)
+    return IdentifiabilityReport(
+        names=tuple(str(x) for x in names),
+        singular_values=s,
+        condition_number=cond,
+        rank=rank,
+        weakest=tuple(weak),
+        crb_covariance=cov,
+        crb_sigma=sig,
+        correlations=corr,
+        n_poses=n,
+    )
