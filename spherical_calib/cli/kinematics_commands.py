@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
 from spherical_calib.kinematics import identifiability, load_geometry
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 

@@ -148,6 +148,7 @@ def identifiability(
     sigma_r: float | np.ndarray = 1e-4,
     covariance: np.ndarray | None = None,
     free: np.ndarray | None = None,
+    prior_sigma: np.ndarray | None = None,
     n_weakest: int = 4,
     n_correlations: int = 8,
 ) -> IdentifiabilityReport:
@@ -162,6 +163,7 @@ def identifiability(
         covariance: Optional per-pose 6x6 covariance over [t; r] (N, 6, 6), overrides sigmas.
         free: Optional boolean mask (26,) of the unknowns that are estimated; the others are
             taken as known (e.g. parameters held fixed).
+        prior_sigma: Optional Gaussian prior std per unknown (26,), inf where none (m, rad).
         n_weakest: How many weak directions to name. n_correlations: how many pairs.
 
     Returns:
@@ -172,6 +174,12 @@ def identifiability(
     A = stacked_jacobian(q, T_cam_base, T_M_target, errors, geometry)
     A = whitening(sigma_t, sigma_r, covariance, n) @ A
     A = A.reshape(-1, A.shape[-1])
+    if prior_sigma is not None:
+        ps = np.asarray(prior_sigma, dtype=float)
+        rows = np.flatnonzero(np.isfinite(ps))
+        P = np.zeros((rows.size, A.shape[-1]))
+        P[np.arange(rows.size), rows] = 1.0 / ps[rows]
+        A = np.concatenate([A, P], axis=0)
     names = np.array(UNKNOWN_NAMES)
     scales = unknown_scales()
     if free is not None:
