@@ -1,7 +1,8 @@
 """Speed of platform_pose and sensitivity: batched numpy against a per-pose Python loop.
 
 Target (issue 2): at most 5 µs per pose for each on 10,000 poses (50 ms), on a 2-core machine.
-Run: ``python benchmarks/kinematics.py [--poses N]``. Prints a table; asserts nothing.
+Run: ``python benchmarks/kinematics.py [--poses N] [--repeat R]``. Prints a table (best of R
+batched calls, so that a noisy machine shows its quiet-time speed); asserts nothing.
 """
 
 from __future__ import annotations
@@ -47,4 +48,6 @@ def main(n_poses: int = 10_000, n_loop: int = 500, repeat: int = 5) -> dict[str,
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--poses", type=int, default=10_000)
-    main(ap.parse_args().poses)
+    ap.add_argument("--repeat", type=int, default=5, help="batched calls to time (best is kept)")
+    args = ap.parse_args()
+    main(args.poses, repeat=args.repeat)

@@ -8,6 +8,13 @@ the analytic Jacobian from the joint twists. Everything is batched over poses.
 
 Twists are written translation first, ``[v; w]`` (6,), in the base frame {0}: a left
 perturbation ``exp([v; w]^) T``.
+
+Internal layout (for speed; the public functions take and return the usual pose-major
+``(..., 4, 4)`` / ``(..., 6)`` arrays): the solver works on a flat batch of N poses stored
+*component-major*, a vector per pose as a (3, N) array and a stack of them as (k, 3, N), so that
+every arithmetic operation runs over contiguous length-N rows. (numpy's stacked small matmuls
+and broadcasts over a trailing axis of length 3 cost several times more per pose.) The 4x4
+frames are assembled once, at the end, and only where they are asked for.
 """
 
 from __future__ import annotations
@@ -67,27 +74,95 @@ class Chain:
         return self.frames[..., 2, :, :]
 
 
-def _joint_values(table: Geometry, q: np.ndarray, passive: np.ndarray):
-    """theta, d (each (..., 5)) from the actuated and passive joint values."""
-    theta = np.empty(q.shape[:-1] + (5,))
-    d = np.empty_like(theta)
-    theta[..., 0] = q[..., 0] + table.theta_offset[0]
-    theta[..., 4] = q[..., 1] + table.theta_offset[4]
-    theta[..., 1:4] = passive[..., 0:3]
-    d[..., 0], d[..., 4] = table.d[0], table.d[4]
-    d[..., 1:4] = passive[..., 3:6]
-    return theta, d
+@dataclass(frozen=True)
+class _FrameVectors:
+    """Columns of the D-H frames 0..5 in {0}, component-major (see the module docstring).
+
+    Attributes:
+        x, y, z: Axes of frames 0..5 (unit vectors). Shape (6, 3, N).
+        p: Origins of frames 0..5, m. Shape (6, 3, N).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    p: np.ndarray
+
+    @staticmethod
+    def from_homogeneous(frames: np.ndarray) -> _FrameVectors:
+        """From 4x4 frames (..., 6, 4, 4), the batch flattened (a copy)."""
+        f = np.asarray(frames, dtype=float).reshape(-1, 6, 4, 4)
+        return _FrameVectors(
+            *(np.ascontiguousarray(f[:, :, :3, k].transpose(1, 2, 0)) for k in range(4))
+        )
+
+    def homogeneous(self, index=slice(None)) -> np.ndarray:
+        """The frames ``index`` (an int or a slice of 0..5) as 4x4 poses, (N, 4, 4) or
+        (N, k, 4, 4)."""
+        cols = [np.moveaxis(v[index], -1, 0) for v in (self.x, self.y, self.z, self.p)]
+        T = np.empty(cols[0].shape[:-1] + (4, 4))
+        for k, col in enumerate(cols):
+            T[..., :3, k] = col
+        T[..., 3, :3] = 0.0
+        T[..., 3, 3] = 1.0
+        return T
+
+    def rotation(self, i: int) -> np.ndarray:
+        """Rotation of frame i in {0}, (N, 3, 3)."""
+        return np.stack([self.x[i], self.y[i], self.z[i]], axis=-1).transpose(1, 0, 2)
+
+    def take(self, index: np.ndarray) -> _FrameVectors:
+        """The same frames at a subset of the poses (an index into N, or a slice)."""
+        return _FrameVectors(*(v[..., index] for v in (self.x, self.y, self.z, self.p)))
+
+
+def _frame_vectors(table: Geometry, cs1: tuple, cs5: tuple, passive: np.ndarray) -> _FrameVectors:
+    """Prefix products A_0 = I, A_i = H_1 ... H_i (i = 1..5) as frame columns, component-major.
+
+    Instead of 4x4 products, each step applies ``H = Rz(theta) Tz(d) Tx(a) Rx(alpha)`` to the
+    columns of the parent frame (x, y, z, p):
+
+        x' = c x + s y,   y_r = c y - s x             (Rz(theta); z unchanged)
+        p' = p + d z + a x'                           (Tz(d) Tx(a), in the rotated frame)
+        y' = ca y_r + sa z,   z' = ca z - sa y_r      (Rx(alpha))
+
+    Args:
+        table: The actual D-H table (nominal + errors).
+        cs1, cs5: (cos, sin) of theta_1 and theta_5, each (N,) (fixed during Newton).
+        passive: (theta2, theta3, theta4, d2, d3, d4), rad and m. Shape (6, N).
+    """
+    n = passive.shape[-1]
+    x, y, z, p = (np.empty((6, 3, n)) for _ in range(4))
+    x[0], y[0], z[0], p[0] = np.eye(3)[:, 0:1], np.eye(3)[:, 1:2], np.eye(3)[:, 2:3], 0.0
+    cos_sin = [cs1, *((np.cos(t), np.sin(t)) for t in passive[0:3]), cs5]
+    d = [table.d[0], passive[3], passive[4], passive[5], table.d[4]]
+    for i in range(5):
+        c, s = cos_sin[i]
+        ca, sa = np.cos(table.alpha[i]), np.sin(table.alpha[i])
+        x[i + 1] = c * x[i] + s * y[i]
+        y_r = c * y[i] - s * x[i]
+        y[i + 1] = ca * y_r + sa * z[i]
+        z[i + 1] = ca * z[i] - sa * y_r
+        p[i + 1] = p[i] + d[i] * z[i] + table.a[i] * x[i + 1]
+    return _FrameVectors(x, y, z, p)
+
+
+def _actuated_cos_sin(table: Geometry, q: np.ndarray):
+    """(cos, sin) of theta_1 and theta_5 for q (N, 2): two tuples of (N,) arrays."""
+    t1 = q[:, 0] + table.theta_offset[0]
+    t5 = q[:, 1] + table.theta_offset[4]
+    return (np.cos(t1), np.sin(t1)), (np.cos(t5), np.sin(t5))
 
 
 def _frames(table: Geometry, q: np.ndarray, passive: np.ndarray) -> np.ndarray:
     """Prefix products A_0 = I, A_i = H_1 ... H_i for i = 1..5. Shape (..., 6, 4, 4)."""
-    theta, d = _joint_values(table, q, passive)
-    H = dh_matrices(theta, d, table.a, table.alpha)
-    A = np.empty(q.shape[:-1] + (6, 4, 4))
-    A[..., 0, :, :] = np.eye(4)
-    for i in range(5):
-        A[..., i + 1, :, :] = A[..., i, :, :] @ H[..., i, :, :]
-    return A
+    q = np.asarray(q, dtype=float)
+    passive = np.asarray(passive, dtype=float)
+    batch = np.broadcast_shapes(q.shape[:-1], passive.shape[:-1])
+    qf = np.broadcast_to(q, batch + (2,)).reshape(-1, 2)
+    pf = np.broadcast_to(passive, batch + (6,)).reshape(-1, 6)
+    vectors = _frame_vectors(table, *_actuated_cos_sin(table, qf), np.ascontiguousarray(pf.T))
+    return vectors.homogeneous().reshape(batch + (6, 4, 4))
 
 
 def joint_twists(frames: np.ndarray) -> dict[str, np.ndarray]:
@@ -142,9 +217,109 @@ def solve_passive_system(frames: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return np.concatenate([x_theta, x_d], axis=-2)
 
 
-def _loop_residual(frames: np.ndarray) -> np.ndarray:
-    P = frames[..., 5, :, :]
-    return np.concatenate([P[..., :3, 3], so3_log(P[..., :3, :3])], axis=-1)
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the leading component axis of (3, ...) arrays, broadcast -> (...)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the leading component axis of (3, ...) arrays, broadcast."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def _passive_inverse(frames: _FrameVectors, rows) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the inverse of S_passive (see :func:`solve_passive_system`), component-major.
+
+    With S_passive = [[A, Z], [Z, 0]] (rows [v; w], columns (theta2..4, d2..4)),
+
+        S_passive^-1 = [[0, Z^-1], [Z^-1, -K]],   K = Z^-1 A Z^-1,
+
+    so ``x_theta = Z^-1 r_w`` and ``x_d = Z^-1 r_v - K r_w``.
+
+    Args:
+        frames: The frames at the poses (N of them).
+        rows: Which rows (0, 1, 2 for joints 2, 3, 4) of Z^-1 and K to return (a slice).
+
+    Returns:
+        (Zinv, K), each (3, r, N): ``Zinv[:, i, n]`` is row i of Z^-1 at pose n (component
+        first, so that ``_dot(Zinv, b[:, None])`` is Z^-1 b for b (3, N)).
+    """
+    z, p = frames.z[1:4], frames.p[1:4]  # axes and origins of the passive joints 2, 3, 4
+    # Z^-1 = adj(Z) / det(Z), Z = [z1 z2 z3]: its rows are z2 x z3, z3 x z1, z1 x z2 over det.
+    adj = np.stack([_cross(z[1], z[2]), _cross(z[2], z[0]), _cross(z[0], z[1])], axis=1)
+    Zinv = adj / _dot(z[0], adj[:, 0])
+    moment = np.stack([_cross(p[j], z[j]) for j in range(3)], axis=1)  # A's columns p_j x z_j
+    # (Z^-1 A)[i, j] = Zinv_i . (p_j x z_j), then K[i] = sum_j (Z^-1 A)[i, j] Zinv_j.
+    ZA = _dot(Zinv[:, rows, None], moment[:, None, :])  # (r, 3, N)
+    K = np.sum(ZA[None] * Zinv[:, None], axis=2)
+    return Zinv[:, rows], K
+
+
+def _loop_residual(frames: _FrameVectors) -> np.ndarray:
+    """Loop residual [p; log R] of frame 5 (which should be frame 0), m and rad. Shape (6, N)."""
+    return np.concatenate([frames.p[5], so3_log(frames.rotation(5)).T])
+
+
+def _spherical_guess_cm(table: Geometry, cs1: tuple, cs5: tuple, branch: float | None):
+    """:func:`_spherical_guess` for a flat batch, component-major: passive (6, N), ...
+
+    The rotations of frames 1, 2, 3 and of frame 4's first column are written out by columns
+    (see :func:`_frame_vectors`); the geometry is explained in :func:`_spherical_guess`.
+    """
+    al = table.alpha
+    ca, sa = np.cos(al), np.sin(al)
+    (c1, s1), (c5, s5) = cs1, cs5
+    zero = np.zeros_like(c1)
+    # Frame 1 in {0}: R01 = Rz(theta1) Rx(alpha1).
+    x1 = np.array([c1, s1, zero])
+    y1 = np.array([-s1 * ca[0], c1 * ca[0], np.full_like(c1, sa[0])])
+    z1 = np.array([s1 * sa[0], -c1 * sa[0], np.full_like(c1, ca[0])])
+    # z3 = R04 Rx(-alpha4) e_z with R04 = R5^T, R5 = Rz(theta5) Rx(alpha5): independent of theta4.
+    z3 = np.array(
+        [s5 * sa[3], c5 * ca[4] * sa[3] + sa[4] * ca[3], ca[4] * ca[3] - c5 * sa[4] * sa[3]]
+    )
+    g = _dot(z1, z3)
+    n = _cross(z1, z3)
+    nn = _dot(n, n)
+    c2, c3 = ca[1], ca[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cone1 = (c2 - g * c3) / nn
+        cone3 = (c3 - g * c2) / nn
+        rem = 1.0 - (cone1 * cone1 + cone3 * cone3 + 2 * cone1 * cone3 * g)
+        cc = np.sqrt(np.maximum(rem, 0.0) / nn)
+    if branch is None:
+        # Branch of the home configuration, from the given home passive angles.
+        home_passive = np.concatenate([table.home_passive, np.zeros(3)])[:, None]
+        home = _frame_vectors(table, *_actuated_cos_sin(table, np.zeros((1, 2))), home_passive)
+        n_home = _cross(home.z[1], home.z[3])
+        branch = 1.0 if float(_dot(home.z[2], n_home)[0]) >= 0 else -1.0
+    with np.errstate(invalid="ignore"):
+        z2 = cone1 * z1 + cone3 * z3 + (branch * cc) * n
+    bad_singular = nn < SINGULARITY_SINE**2
+    bad_assembly = (rem < -1e-12) & ~bad_singular
+    # theta2 from z2 in frame 1: R01^T z2 = Rz(theta2) (0, -sin a2, cos a2).
+    s_2 = np.sign(sa[1]) or 1.0
+    th2 = np.arctan2(s_2 * _dot(x1, z2), -s_2 * _dot(y1, z2))
+    # Frame 2: R02 = R01 Rz(theta2) Rx(alpha2); then theta3 from z3 in frame 2, likewise.
+    c, s = np.cos(th2), np.sin(th2)
+    x2 = c * x1 + s * y1
+    y_r = c * y1 - s * x1
+    y2, z2 = ca[1] * y_r + sa[1] * z1, ca[1] * z1 - sa[1] * y_r
+    s_3 = np.sign(sa[2]) or 1.0
+    th3 = np.arctan2(s_3 * _dot(x2, z3), -s_3 * _dot(y2, z3))
+    # Frame 3 (x, y only): R03 = R02 Rz(theta3) Rx(alpha3).
+    c, s = np.cos(th3), np.sin(th3)
+    x3 = c * x2 + s * y2
+    y3 = ca[2] * (c * y2 - s * x2) + sa[2] * z2
+    # Rz(theta4) Rx(alpha4) = R03^T R04; its first column is R03^T (R04 e_x), and
+    # R04 e_x = R5^T e_x = the first row of R5.
+    r = np.array([c5, -s5 * ca[4], s5 * sa[4]])
+    th4 = np.arctan2(_dot(y3, r), _dot(x3, r))
+    passive = np.zeros((6, c1.size))
+    passive[0:3] = _wrap_near(np.array([th2, th3, th4]), table.home_passive[:, None])
+    return passive, branch, bad_assembly, bad_singular
 
 
 def _spherical_guess(table: Geometry, q: np.ndarray, branch: float | None):
@@ -155,48 +330,17 @@ def _spherical_guess(table: Geometry, q: np.ndarray, branch: float | None):
     use the branch of the home configuration). Returns (passive (..., 6), branch, mask of poses
     that cannot be assembled, mask of singular poses).
     """
-    al = table.alpha
-    t1 = q[..., 0] + table.theta_offset[0]
-    t5 = q[..., 1] + table.theta_offset[4]
-    R01 = dh_matrices(t1, 0.0, 0.0, al[0])[..., :3, :3]
-    R5 = dh_matrices(t5, 0.0, 0.0, al[4])[..., :3, :3]  # frame 5 (= 0) in frame 4
-    R04 = np.swapaxes(R5, -1, -2)
-    z1 = R01[..., :, 2]
-    # z3 = R04 Rx(-alpha4) e_z, independent of theta4.
-    z3 = np.einsum("...ij,j->...i", R04, np.array([0.0, np.sin(al[3]), np.cos(al[3])]))
-    g = np.sum(z1 * z3, axis=-1)
-    n = cross(z1, z3)
-    nn = np.sum(n * n, axis=-1)
-    c2, c3 = np.cos(al[1]), np.cos(al[2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ca = (c2 - g * c3) / nn
-        cb = (c3 - g * c2) / nn
-        rem = 1.0 - (ca * ca + cb * cb + 2 * ca * cb * g)
-        cc = np.sqrt(np.maximum(rem, 0.0) / nn)
-    if branch is None:
-        # Branch of the home configuration, from the given home passive angles.
-        home = _frames(table, np.zeros(2), np.concatenate([table.home_passive, np.zeros(3)]))
-        n_home = cross(home[1, :3, 2], home[3, :3, 2])
-        branch = 1.0 if float(np.dot(home[2, :3, 2], n_home)) >= 0 else -1.0
-    with np.errstate(invalid="ignore"):
-        z2 = ca[..., None] * z1 + cb[..., None] * z3 + (branch * cc)[..., None] * n
-    bad_singular = nn < SINGULARITY_SINE**2
-    bad_assembly = (rem < -1e-12) & ~bad_singular
-    # theta2 from z2 in frame 1: R01^T z2 = Rz(theta2) (0, -sin a2, cos a2).
-    w = np.einsum("...ji,...j->...i", R01, z2)
-    s2 = np.sign(np.sin(al[1])) or 1.0
-    th2 = np.arctan2(s2 * w[..., 0], -s2 * w[..., 1])
-    R02 = R01 @ dh_matrices(th2, 0.0, 0.0, al[1])[..., :3, :3]
-    w = np.einsum("...ji,...j->...i", R02, z3)
-    s3 = np.sign(np.sin(al[2])) or 1.0
-    th3 = np.arctan2(s3 * w[..., 0], -s3 * w[..., 1])
-    R03 = R02 @ dh_matrices(th3, 0.0, 0.0, al[2])[..., :3, :3]
-    # Rz(theta4) Rx(alpha4) = R03^T R04.
-    M = np.swapaxes(R03, -1, -2) @ R04 @ dh_matrices(0.0, 0.0, 0.0, -al[3])[:3, :3]
-    th4 = np.arctan2(M[..., 1, 0], M[..., 0, 0])
-    passive = np.stack([th2, th3, th4] + [np.zeros_like(th2)] * 3, axis=-1)
-    passive[..., 0:3] = _wrap_near(passive[..., 0:3], table.home_passive)
-    return passive, branch, bad_assembly, bad_singular
+    q = np.asarray(q, dtype=float)
+    batch = q.shape[:-1]
+    passive, branch, bad_assembly, bad_singular = _spherical_guess_cm(
+        table, *_actuated_cos_sin(table, q.reshape(-1, 2)), branch
+    )
+    return (
+        np.ascontiguousarray(passive.T).reshape(batch + (6,)),
+        branch,
+        bad_assembly.reshape(batch),
+        bad_singular.reshape(batch),
+    )
 
 
 def _wrap_near(angles: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -204,22 +348,19 @@ def _wrap_near(angles: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return reference + (angles - reference + np.pi) % (2 * np.pi) - np.pi
 
 
-def solve_loop(q, errors=None, geometry: Geometry | None = None) -> Chain:
-    """Solve the loop closure for a batch of actuated joint values.
+@dataclass(frozen=True)
+class _Solution:
+    """What :func:`_solve` finds for a flat batch of N poses (component-major)."""
 
-    Args:
-        q: Actuated joints (q1, q5), rad. Shape (..., 2).
-        errors: The 14 errors (vector in SPEC order, mapping, ErrorParameters or None).
-        geometry: Nominal geometry (default: the SPEC's built-in device).
+    batch: tuple
+    frames: _FrameVectors
+    passive: np.ndarray  # (6, N)
+    residual: np.ndarray  # (6, N)
+    iterations: int
 
-    Returns:
-        The solved :class:`Chain`.
 
-    Raises:
-        KinematicsError: ``unreachable`` where the loop cannot be assembled, ``singular`` at or
-            near a singular configuration, ``no_convergence`` if Newton fails to reach
-            :data:`LOOP_TOLERANCE`; ``indices`` names the poses (flat batch indices).
-    """
+def _solve(q, errors, geometry: Geometry | None) -> _Solution:
+    """The loop solve behind :func:`solve_loop` (same arguments and errors raised)."""
     geometry = Geometry.nominal() if geometry is None else geometry
     table = geometry.with_errors(ErrorParameters.coerce(errors))
     q = np.asarray(q, dtype=float)
@@ -227,7 +368,8 @@ def solve_loop(q, errors=None, geometry: Geometry | None = None) -> Chain:
         raise ValueError(f"q must have shape (..., 2), got {q.shape}")
     batch = q.shape[:-1]
     qf = q.reshape(-1, 2)
-    passive, _, bad_assembly, bad_singular = _spherical_guess(table, qf, None)
+    cs1, cs5 = _actuated_cos_sin(table, qf)
+    passive, _, bad_assembly, bad_singular = _spherical_guess_cm(table, cs1, cs5, None)
     if np.any(bad_singular):
         idx = np.flatnonzero(bad_singular)
         raise KinematicsError(
@@ -247,19 +389,23 @@ def solve_loop(q, errors=None, geometry: Geometry | None = None) -> Chain:
         )
     it = 0
     for it in range(1, MAX_NEWTON_ITERATIONS + 1):  # noqa: B007 (it is reported)
-        frames = _frames(table, qf, passive)
+        frames = _frame_vectors(table, cs1, cs5, passive)
         r = _loop_residual(frames)
-        err = np.max(np.abs(r), axis=-1)
+        err = np.max(np.abs(r), axis=0)
         active = err > LOOP_TOLERANCE
         if not np.any(active):
             break
         # Newton with the twist matrix S as Jacobian: it differs from d residual / d passive
         # by O(residual) terms (w x p, J_l^-1), so convergence stays quadratic.
-        passive[active] -= solve_passive_system(frames[active], r[active][..., None])[..., 0]
+        # x = S_passive^-1 r in closed form (see _passive_inverse); only unconverged poses move.
+        idx = slice(None) if np.all(active) else np.flatnonzero(active)
+        Zinv, K = _passive_inverse(frames.take(idx), slice(None))
+        r_v, r_w = r[:3, None, idx], r[3:, None, idx]
+        passive[:, idx] -= np.concatenate([_dot(Zinv, r_w), _dot(Zinv, r_v) - _dot(K, r_w)])
     else:
-        frames = _frames(table, qf, passive)
+        frames = _frame_vectors(table, cs1, cs5, passive)
         r = _loop_residual(frames)
-        idx = np.flatnonzero(np.max(np.abs(r), axis=-1) > LOOP_TOLERANCE)
+        idx = np.flatnonzero(np.max(np.abs(r), axis=0) > LOOP_TOLERANCE)
         if idx.size:
             raise KinematicsError(
                 "no_convergence",
@@ -269,13 +415,33 @@ def solve_loop(q, errors=None, geometry: Geometry | None = None) -> Chain:
                 idx,
             )
     # Continuity with the home branch: passive angles within pi of the home values.
-    passive[:, 0:3] = _wrap_near(passive[:, 0:3], geometry.home_passive)
+    passive[0:3] = _wrap_near(passive[0:3], geometry.home_passive[:, None])
+    return _Solution(batch, frames, passive, r, it)
+
+
+def solve_loop(q, errors=None, geometry: Geometry | None = None) -> Chain:
+    """Solve the loop closure for a batch of actuated joint values.
+
+    Args:
+        q: Actuated joints (q1, q5), rad. Shape (..., 2).
+        errors: The 14 errors (vector in SPEC order, mapping, ErrorParameters or None).
+        geometry: Nominal geometry (default: the SPEC's built-in device).
+
+    Returns:
+        The solved :class:`Chain`.
+
+    Raises:
+        KinematicsError: ``unreachable`` where the loop cannot be assembled, ``singular`` at or
+            near a singular configuration, ``no_convergence`` if Newton fails to reach
+            :data:`LOOP_TOLERANCE`; ``indices`` names the poses (flat batch indices).
+    """
+    sol = _solve(q, errors, geometry)
     return Chain(
-        q=q,
-        passive=passive.reshape(batch + (6,)),
-        frames=frames.reshape(batch + (6, 4, 4)),
-        residual=r.reshape(batch + (6,)),
-        iterations=it,
+        q=np.asarray(q, dtype=float),
+        passive=np.ascontiguousarray(sol.passive.T).reshape(sol.batch + (6,)),
+        frames=sol.frames.homogeneous().reshape(sol.batch + (6, 4, 4)),
+        residual=np.ascontiguousarray(sol.residual.T).reshape(sol.batch + (6,)),
+        iterations=sol.iterations,
     )
 
 
@@ -290,7 +456,8 @@ def platform_pose(q, errors=None, geometry: Geometry | None = None) -> np.ndarra
     Returns:
         Homogeneous transforms, metres. Shape (..., 4, 4).
     """
-    return solve_loop(q, errors, geometry).T_base_M
+    sol = _solve(q, errors, geometry)
+    return sol.frames.homogeneous(2).reshape(sol.batch + (4, 4))
 
 
 def passive_joints(q, errors=None, geometry: Geometry | None = None) -> np.ndarray:
