@@ -44,6 +44,7 @@ def solve_factor_graph(
     robust_kernel: str = "none",
     max_iterations: int = 100,
     initial_errors: np.ndarray | None = None,
+    initial_poses: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> CalibrationResult:
     """Levenberg–Marquardt on the factor graph of a prepared problem.
 
@@ -52,6 +53,7 @@ def solve_factor_graph(
         robust_kernel: ``"none"``, ``"huber"`` or ``"cauchy"`` (see :mod:`factors.noise`).
         max_iterations: LM iteration cap.
         initial_errors: Start for the 14 errors (default: nominal, zero).
+        initial_poses: Start (T_cam_base, T_M_target) (default: the problem's closed form).
 
     Returns:
         The :class:`CalibrationResult` (``method="factor-graph"``).
@@ -67,12 +69,13 @@ def solve_factor_graph(
         graph.add(pose_factor(batch, k, noise))
     pidx = np.flatnonzero(np.isfinite(problem.prior_sigma[problem.free]))
     if pidx.size:
-        graph.add(parameter_prior(pidx, np.zeros(pidx.size),
-                                  problem.prior_sigma[problem.free][pidx], problem.n_free))  # fmt: skip
+        sigmas = problem.prior_sigma[problem.free][pidx]
+        graph.add(parameter_prior(pidx, np.zeros(pidx.size), sigmas, problem.n_free))
     values = gtsam.Values()
     values.insert(keys.ERRORS, e0[problem.free])
-    values.insert(keys.CAM_BASE, gtsam.Pose3(problem.T_cam_base0))
-    values.insert(keys.M_TARGET, gtsam.Pose3(problem.T_M_target0))
+    X0, Y0 = initial_poses or (problem.T_cam_base0, problem.T_M_target0)
+    values.insert(keys.CAM_BASE, gtsam.Pose3(X0))
+    values.insert(keys.M_TARGET, gtsam.Pose3(Y0))
 
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
@@ -119,6 +122,7 @@ def solve_factor_graph(
         fixed=problem.fixed_names,
         priors=problem.priors,
         robust=robust_kernel,
+        geometry=problem.geometry,
         info={
             "n_observations": len(obs),
             "noise": problem.noise_source,

@@ -8,6 +8,7 @@ determine (named, with the remedies ``--fix`` and ``--prior-sigma``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -78,6 +79,16 @@ class Problem:
     def priors(self) -> dict[str, float]:
         return {n: float(s) for n, s in zip(PARAMETER_NAMES, self.prior_sigma, strict=True)
                 if math.isfinite(s)}  # fmt: skip
+
+    def subset(self, rows) -> Problem:
+        """The same problem on some rows only (0-based indices)."""
+        rows = np.asarray(rows, dtype=int)
+        return dataclasses.replace(
+            self,
+            observations=self.observations.subset(rows),
+            whiten=self.whiten[rows],
+            covariances=self.covariances[rows],
+        )
 
     def full_errors(self, free_params: np.ndarray) -> np.ndarray:
         """The 14-vector from the free parameters."""

@@ -7,7 +7,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, ErrorParameters
+from spherical_calib.kinematics.geometry import (
+    IS_LENGTH,
+    PARAMETER_NAMES,
+    ErrorParameters,
+    Geometry,
+)
 from spherical_calib.kinematics.identifiability import UNKNOWN_NAMES
 
 RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -78,6 +83,7 @@ class CalibrationResult:
         priors: Name -> prior sigma of the parameters with Gaussian priors.
         robust: Robust kernel used.
         info: Anything else worth keeping (timings, settings, noise assumptions).
+        geometry: The nominal geometry the errors are relative to.
     """
 
     method: str
@@ -96,6 +102,12 @@ class CalibrationResult:
     priors: dict[str, float] = field(default_factory=dict)
     robust: str = "none"
     info: dict = field(default_factory=dict)
+    geometry: Geometry = field(default_factory=Geometry.nominal)
+
+    @property
+    def calibrated_geometry(self) -> Geometry:
+        """The actual D-H table: nominal geometry plus the estimated errors."""
+        return self.geometry.with_errors(self.errors)
 
     @property
     def sigma(self) -> np.ndarray:
@@ -147,4 +159,6 @@ class CalibrationResult:
             "robust": self.robust,
             "fixed": list(self.fixed),
             "info": self.info,
+            "nominal_geometry": self.geometry.to_toml_dict(),
+            "calibrated_geometry": self.calibrated_geometry.to_toml_dict(),
         }

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from spherical_calib.exceptions import ConvergenceError, InputError
 
 #: Modules that register subcommands, in the order they appear in ``--help``.
-COMMAND_MODULES: tuple[str, ...] = ("kinematics_commands",)
+COMMAND_MODULES: tuple[str, ...] = ("calibrate_commands", "kinematics_commands")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +33,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(f"spherical_calib.cli.{name}").register(sub)
+    # -v / -q also after the subcommand; SUPPRESS keeps the top-level value when absent.
+    for p in sub.choices.values():
+        g = p.add_mutually_exclusive_group()
+        g.add_argument(
+            "-v",
+            "--verbose",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="print more detail",
+        )
+        g.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                       help="print only errors")  # fmt: skip
     return parser
 
 

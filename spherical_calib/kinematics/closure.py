@@ -366,6 +366,8 @@ def _solve(q, errors, geometry: Geometry | None) -> _Solution:
     q = np.asarray(q, dtype=float)
     if q.shape[-1:] != (2,):
         raise ValueError(f"q must have shape (..., 2), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("q has non-finite entries")
     batch = q.shape[:-1]
     qf = q.reshape(-1, 2)
     cs1, cs5 = _actuated_cos_sin(table, qf)

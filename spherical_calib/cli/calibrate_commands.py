@@ -1,0 +1,121 @@
+"""``spherical-calib calibrate``: estimate the errors from observations (or a DATASET)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from spherical_calib.exceptions import InputError
+from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+
+
+def parse_prior_sigma(text: str | None) -> dict[str, float]:
+    """'dd1=1e-4,dd5=2e-4' -> {name: sigma}; a bare number applies to all 14 (m or rad)."""
+    if not text:
+        return {}
+    out: dict[str, float] = {}
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        name, sep, value = part.partition("=")
+        if not sep:
+            name, value = "", name
+        try:
+            sigma = float(value)
+        except ValueError:
+            raise InputError(f"--prior-sigma: {part!r} is not NAME=SIGMA or SIGMA") from None
+        for n in [name.strip()] if name.strip() else PARAMETER_NAMES:
+            out[n] = sigma
+    return out
+
+
+def add_calibration_options(p: argparse.ArgumentParser) -> None:
+    """The options calibrate and demo share."""
+    g = p.add_argument_group("estimation")
+    g.add_argument(
+        "--method",
+        choices=("factor-graph", "first-order"),
+        default="factor-graph",
+        help="estimator (default factor-graph)",
+    )
+    g.add_argument(
+        "--sigma-t",
+        type=float,
+        metavar="M",
+        help="translation noise std in m where rows give none (default 2e-5)",
+    )
+    g.add_argument(
+        "--sigma-r",
+        type=float,
+        metavar="RAD",
+        help="rotation noise std in rad where rows give none (default 1e-4)",
+    )
+    g.add_argument(
+        "--robust",
+        choices=("none", "huber", "cauchy"),
+        default="none",
+        help="robust kernel (default none)",
+    )
+    g.add_argument(
+        "--prior-sigma",
+        metavar="NAME=S,...",
+        help="Gaussian priors (mean 0) in m or rad, e.g. dd1=1e-4,dd5=1e-4; "
+        "a bare number applies to all 14",
+    )
+    g.add_argument(
+        "--fix",
+        metavar="NAMES",
+        default="",
+        help="errors held at zero, comma separated, e.g. dd1,dd5",
+    )
+    g.add_argument("--geometry", metavar="TOML", help="nominal geometry (default built-in)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="estimate the 14 errors, T_cam_base and T_M_target",
+        description="Calibrate from an observations.csv (SPEC §2.1) or a DATASET folder.",
+    )
+    p.add_argument("input", metavar="OBSERVATIONS.csv|DATASET")
+    add_calibration_options(p)
+    p.add_argument("-o", "--output", metavar="result.json", default="result.json",
+                   help="where to write the result (default ./result.json)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the result JSON instead of a table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from spherical_calib.calibration import calibrate
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.io.result_json import write_json
+    from spherical_calib.kinematics.geometry import load_geometry
+    from spherical_calib.report.text import result_summary
+
+    source = Path(args.input)
+    if source.is_dir():
+        csv = source / "observations.csv"
+        if not csv.exists():
+            raise InputError(
+                "DATASET has no observations.csv; run 'spherical-calib detect' first", str(source)
+            )
+        source = csv
+    obs = read_observations(source)
+    geometry = load_geometry(args.geometry) if args.geometry else None
+    result = calibrate(
+        obs, args.method, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+        robust=args.robust, prior_sigma=parse_prior_sigma(args.prior_sigma),
+        fix=[n for n in args.fix.split(",") if n.strip()],
+    )  # fmt: skip
+    data = result.to_json_dict()
+    data["input"] = os.fspath(source)
+    write_json(data, args.output)
+    if args.json:
+        print(json.dumps(data, indent=2))
+    elif not args.quiet:
+        print(result_summary(result, images=obs.image))
+        print(f"\nwrote {args.output}")
+    return 0

@@ -1,0 +1,100 @@
+"""Simulated devices and pose observations (numpy): the truth behind tests, demo and studies.
+
+Noise follows SPEC §2.1: t_meas = t + n_t, R_meas = Exp(n_r) R, n ~ N(0, sigma^2 I), camera
+frame. Gross outliers replace a row's pose error by one of millimetre and degree size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spherical_calib.io.observations import Observations
+from spherical_calib.kinematics.closure import platform_pose
+from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geometry
+from spherical_calib.kinematics.lie import make_pose, so3_exp
+from spherical_calib.kinematics.observation import predict
+from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
+
+
+@dataclass(frozen=True)
+class Device:
+    """A simulated device and scene: the truth.
+
+    Attributes:
+        errors: True errors. geometry: nominal geometry.
+        T_cam_base: True T_C_0 (4, 4). T_M_target: true T_M_T (4, 4).
+    """
+
+    errors: ErrorParameters
+    T_cam_base: np.ndarray = field(default_factory=default_T_cam_base)
+    T_M_target: np.ndarray = field(default_factory=default_T_M_target)
+    geometry: Geometry = field(default_factory=Geometry.nominal)
+
+    def T_cam_target(self, q: np.ndarray) -> np.ndarray:
+        """Noise-free T_C_T at joints q (..., 2) -> (..., 4, 4)."""
+        return predict(
+            self.T_cam_base, platform_pose(q, self.errors, self.geometry), self.T_M_target
+        )
+
+
+def random_errors(rng: np.random.Generator, length_m: float = 3e-4, angle_deg: float = 0.3):
+    """Realistic manufacturing errors: normal with std length_m / angle_deg (SPEC order)."""
+    scale = np.where(IS_LENGTH, length_m, np.radians(angle_deg))
+    return ErrorParameters(rng.normal(0.0, 1.0, 14) * scale)
+
+
+def random_device(rng: np.random.Generator, length_m: float = 3e-4, angle_deg: float = 0.3,
+                  scene_jitter: float = 0.0) -> Device:  # fmt: skip
+    """A device with random errors in the default scene (optionally jittered by
+    ``scene_jitter`` rad / 10 x scene_jitter m... small random changes of both poses)."""
+    X, Y = default_T_cam_base(), default_T_M_target()
+    if scene_jitter:
+        X = X @ make_pose(
+            so3_exp(rng.normal(0, scene_jitter, 3)), rng.normal(0, scene_jitter * 1e-2, 3)
+        )
+        Y = Y @ make_pose(
+            so3_exp(rng.normal(0, scene_jitter, 3)), rng.normal(0, scene_jitter * 1e-2, 3)
+        )
+    return Device(random_errors(rng, length_m, angle_deg), X, Y)
+
+
+def add_pose_noise(T: np.ndarray, sigma_t, sigma_r, rng: np.random.Generator) -> np.ndarray:
+    """Noisy copies of poses (N, 4, 4): t + n_t, Exp(n_r) R (camera frame, SPEC §2.1)."""
+    n = len(T)
+    st = np.broadcast_to(np.asarray(sigma_t, float), (n,))[:, None]
+    sr = np.broadcast_to(np.asarray(sigma_r, float), (n,))[:, None]
+    nt = rng.normal(size=(n, 3)) * st
+    nr = rng.normal(size=(n, 3)) * sr
+    return make_pose(so3_exp(nr) @ T[:, :3, :3], T[:, :3, 3] + nt)
+
+
+def add_outliers(T: np.ndarray, rows, rng: np.random.Generator, size_m: float = 2e-3,
+                 size_deg: float = 1.0) -> np.ndarray:  # fmt: skip
+    """Replace the given rows by gross errors: a few mm and about a degree, random directions."""
+    T = T.copy()
+    for k in np.asarray(rows, dtype=int):
+        dt = rng.normal(size=3)
+        dr = rng.normal(size=3)
+        dt *= size_m * rng.uniform(0.5, 1.5) / np.linalg.norm(dt)
+        dr *= np.radians(size_deg) * rng.uniform(0.5, 1.5) / np.linalg.norm(dr)
+        T[k] = make_pose(so3_exp(dr) @ T[k, :3, :3], T[k, :3, 3] + dt)
+    return T
+
+
+def simulate_observations(
+    device: Device,
+    q: np.ndarray,
+    sigma_t: float,
+    sigma_r: float,
+    rng: np.random.Generator,
+    n_outliers: int = 0,
+) -> tuple[Observations, np.ndarray]:
+    """Noisy pose observations of a device; returns (observations, outlier rows)."""
+    T = add_pose_noise(device.T_cam_target(q), sigma_t, sigma_r, rng)
+    rows = (
+        np.sort(rng.choice(len(q), n_outliers, replace=False)) if n_outliers else np.zeros(0, int)
+    )
+    T = add_outliers(T, rows, rng)
+    return Observations.from_arrays(q, T, sigma_t, sigma_r), rows
