@@ -16,6 +16,7 @@ With a robust kernel the solve is done in two stages:
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import numpy as np
 
@@ -24,7 +25,13 @@ from spherical_calib.calibration.graph import solve_factor_graph
 from spherical_calib.calibration.problem import Problem
 from spherical_calib.calibration.result import CalibrationResult
 
-SOLVERS = {"factor-graph": solve_factor_graph, "first-order": solve_first_order}
+#: Methods by name; "first-order-plain" is the literal update de = J dlambda (slow, see
+#: :mod:`.first_order`), kept for comparison studies.
+SOLVERS = {
+    "factor-graph": solve_factor_graph,
+    "first-order": solve_first_order,
+    "first-order-plain": partial(solve_first_order, update="plain"),
+}
 
 
 def solve(
