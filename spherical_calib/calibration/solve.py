@@ -34,6 +34,32 @@ SOLVERS = {
 }
 
 
+def identifiability_summary(report) -> dict:
+    """JSON-ready summary of an :class:`IdentifiabilityReport`."""
+    return {
+        "names": list(report.names),
+        "singular_values": report.singular_values.tolist(),
+        "scaling": "lengths in mm, angles in mrad; rows whitened by the noise",
+        "condition_number": report.condition_number,
+        "rank": report.rank,
+        "weakest": [{"singular_value": c.singular_value, "terms": [list(t) for t in c.terms]}
+                    for c in report.weakest],
+        "crb_sigma": report.crb_sigma.tolist(),
+        "correlations": [list(c) for c in report.correlations],
+    }  # fmt: skip
+
+
+def _with_context(problem: Problem, result: CalibrationResult) -> CalibrationResult:
+    obs = problem.observations
+    rows = {"q1": obs.q[:, 0].tolist(), "q5": obs.q[:, 1].tolist()}
+    if obs.image is not None:
+        rows["image"] = list(obs.image)
+    info = dict(
+        result.info, rows=rows, identifiability=identifiability_summary(problem.identifiability)
+    )
+    return dataclasses.replace(result, info=info)
+
+
 def solve(
     problem: Problem,
     method: str = "factor-graph",
@@ -45,7 +71,7 @@ def solve(
     solver = SOLVERS[method]
     first = solver(problem, robust_kernel=robust_kernel, max_iterations=max_iterations)
     if robust_kernel == "none" or not refit_inliers or not first.outliers:
-        return first
+        return _with_context(problem, first)
     inliers = np.setdiff1d(np.arange(len(problem.observations)), first.outliers)
     refit = solver(
         problem.subset(inliers),
@@ -62,14 +88,17 @@ def solve(
                       "converged": first.converged},
         refit="Gaussian refit on the rows not named outliers",
     )  # fmt: skip
-    return dataclasses.replace(
-        refit,
-        converged=first.converged and refit.converged,
-        iterations=first.iterations + refit.iterations,
-        residuals_before=first.residuals_before,
-        residuals_after=after,
-        outliers=first.outliers,
-        cost_initial=first.cost_initial,
-        robust=robust_kernel,
-        info=info,
+    return _with_context(
+        problem,
+        dataclasses.replace(
+            refit,
+            converged=first.converged and refit.converged,
+            iterations=first.iterations + refit.iterations,
+            residuals_before=first.residuals_before,
+            residuals_after=after,
+            outliers=first.outliers,
+            cost_initial=first.cost_initial,
+            robust=robust_kernel,
+            info=info,
+        ),
     )
