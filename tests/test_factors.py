@@ -5,7 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from conftest import random_errors
+from conftest import analytic_jacobian, numerical_jacobian, random_errors
 
 import spherical_calib as sc
 from factors import keys
@@ -15,32 +15,6 @@ from factors.pose_factor import PoseBatch, parameter_prior, pose_factor, pose_re
 from spherical_calib.calibration.model import FiveBarModel
 from spherical_calib.kinematics.observation import predict
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
-
-
-def numerical_jacobian(factor, values: gtsam.Values, h: float = 1e-6) -> np.ndarray:
-    """Central differences of the unwhitened error, retracting each variable (as gtsam does)."""
-    cols = []
-    for key in factor.keys():
-        is_pose = values.exists(key) and key in (keys.CAM_BASE, keys.M_TARGET)
-        dim = 6 if is_pose else values.atVector(key).size
-        for i in range(dim):
-            d = np.zeros(dim)
-            d[i] = h
-            plus, minus = gtsam.Values(values), gtsam.Values(values)
-            if is_pose:
-                plus.update(key, values.atPose3(key).retract(d))
-                minus.update(key, values.atPose3(key).retract(-d))
-            else:
-                plus.update(key, values.atVector(key) + d)
-                minus.update(key, values.atVector(key) - d)
-            cols.append((factor.unwhitenedError(plus) - factor.unwhitenedError(minus)) / (2 * h))
-    return np.array(cols).T
-
-
-def analytic_jacobian(factor, values) -> np.ndarray:
-    """The factor's own (unwhitened) Jacobian, stacked over its keys."""
-    A, _ = factor.linearize(values).jacobian()
-    return A
 
 
 @pytest.mark.parametrize("perturbation", [0.2, 1e-7], ids=["random point", "near identity"])
