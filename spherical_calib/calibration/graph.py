@@ -31,7 +31,59 @@ log = logging.getLogger(__name__)
 FROM_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 
 
-def _embed_covariance(problem: Problem, cov_free: np.ndarray) -> np.ndarray:
+def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int):
+    """Levenberg–Marquardt with the package's tolerances.
+
+    Returns:
+        (estimate, iterations, initial cost, final cost, converged).
+    """
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setErrorTol(0.0)
+    params.iterationHook = lambda it, before, after: log.debug(
+        "  LM iteration %d: cost %.6g -> %.6g", it, before, after
+    )
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    cost_initial = graph.error(values)
+    est = optimizer.optimize()
+    iterations = int(optimizer.iterations())
+    return est, iterations, float(cost_initial), float(graph.error(est)), iterations < max_iterations
+
+
+def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int):
+    """Marginal covariance of (errors, T_cam_base, T_M_target), poses in [dt; dr] order."""
+    cov = (
+        gtsam.Marginals(graph, est)
+        .jointMarginalCovariance(gtsam.KeyVector([keys.ERRORS, keys.CAM_BASE, keys.M_TARGET]))
+        .fullMatrix()
+    )
+    order = np.concatenate([np.arange(n_free), n_free + FROM_GTSAM, n_free + 6 + FROM_GTSAM])
+    return cov[np.ix_(order, order)]
+
+
+def add_parameter_priors(graph: gtsam.NonlinearFactorGraph, problem: Problem) -> None:
+    """Gaussian priors (mean 0) on the free parameters that have a prior sigma."""
+    pidx = np.flatnonzero(np.isfinite(problem.prior_sigma[problem.free]))
+    if pidx.size:
+        sigmas = problem.prior_sigma[problem.free][pidx]
+        graph.add(parameter_prior(pidx, np.zeros(pidx.size), sigmas, problem.n_free))
+
+
+def initial_values(problem: Problem, initial_errors=None, initial_poses=None) -> gtsam.Values:
+    """Values holding the free errors (default nominal) and the two poses."""
+    e0 = np.zeros(14) if initial_errors is None else np.asarray(initial_errors, float)
+    e0 = np.where(problem.free, e0, problem.fixed_values)
+    X0, Y0 = initial_poses or (problem.T_cam_base0, problem.T_M_target0)
+    values = gtsam.Values()
+    values.insert(keys.ERRORS, e0[problem.free])
+    values.insert(keys.CAM_BASE, gtsam.Pose3(X0))
+    values.insert(keys.M_TARGET, gtsam.Pose3(Y0))
+    return values
+
+
+def embed_covariance(problem: Problem, cov_free: np.ndarray) -> np.ndarray:
     """26x26 covariance with zero rows/columns for the fixed parameters."""
     idx = np.concatenate([np.flatnonzero(problem.free), np.arange(14, 26)])
     out = np.zeros((26, 26))
@@ -60,71 +112,44 @@ def solve_factor_graph(
     """
     t0 = time.perf_counter()
     obs = problem.observations
-    e0 = np.zeros(14) if initial_errors is None else np.asarray(initial_errors, float)
-    e0 = np.where(problem.free, e0, problem.fixed_values)
     batch = PoseBatch(problem.model, obs.q, obs.T_cam_target)
     graph = gtsam.NonlinearFactorGraph()
     for k in range(len(obs)):
         noise = robust(gaussian(covariance=problem.covariances[k]), robust_kernel)
         graph.add(pose_factor(batch, k, noise))
-    pidx = np.flatnonzero(np.isfinite(problem.prior_sigma[problem.free]))
-    if pidx.size:
-        sigmas = problem.prior_sigma[problem.free][pidx]
-        graph.add(parameter_prior(pidx, np.zeros(pidx.size), sigmas, problem.n_free))
-    values = gtsam.Values()
-    values.insert(keys.ERRORS, e0[problem.free])
-    X0, Y0 = initial_poses or (problem.T_cam_base0, problem.T_M_target0)
-    values.insert(keys.CAM_BASE, gtsam.Pose3(X0))
-    values.insert(keys.M_TARGET, gtsam.Pose3(Y0))
-
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setErrorTol(0.0)
-    params.iterationHook = lambda it, before, after: log.debug(
-        "  LM iteration %d: cost %.6g -> %.6g", it, before, after
-    )
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    cost_initial = graph.error(values)
-    est = optimizer.optimize()
-    iterations = int(optimizer.iterations())
-    cost_final = graph.error(est)
+    add_parameter_priors(graph, problem)
+    values = initial_values(problem, initial_errors, initial_poses)
+    est, iterations, cost_initial, cost_final, converged = run_lm(graph, values, max_iterations)
     t_solve = time.perf_counter()
-
-    marginals = gtsam.Marginals(graph, est)
-    cov = marginals.jointMarginalCovariance(
-        gtsam.KeyVector([keys.ERRORS, keys.CAM_BASE, keys.M_TARGET])
-    ).fullMatrix()
     P = problem.n_free
-    order = np.concatenate([np.arange(P), P + FROM_GTSAM, P + 6 + FROM_GTSAM])
-    cov = cov[np.ix_(order, order)]
+    cov = joint_covariance(graph, est, P)
     errors = problem.full_errors(est.atVector(keys.ERRORS))
     X, Y = est.atPose3(keys.CAM_BASE).matrix(), est.atPose3(keys.M_TARGET).matrix()
-    before = problem.residuals(problem.fixed_values * ~problem.free, problem.T_cam_base0,
-                               problem.T_M_target0)  # fmt: skip
+    before = problem.residuals(
+        problem.fixed_values * ~problem.free, problem.T_cam_base0, problem.T_M_target0
+    )
     after = problem.residuals(errors, X, Y)
     outliers = tuple(int(i) for i in np.flatnonzero(after.mahalanobis2 > OUTLIER_CHI2))
-    converged = iterations < max_iterations
     return CalibrationResult(
         method="factor-graph",
         converged=converged,
         iterations=iterations,
         errors=ErrorParameters(errors),
-        covariance=_embed_covariance(problem, cov),
+        covariance=embed_covariance(problem, cov),
         T_cam_base=X,
         T_M_target=Y,
         residuals_before=before,
         residuals_after=after,
         outliers=outliers,
-        cost_initial=float(cost_initial),
-        cost_final=float(cost_final),
+        cost_initial=cost_initial,
+        cost_final=cost_final,
         fixed=problem.fixed_names,
         priors=problem.priors,
         robust=robust_kernel,
         geometry=problem.geometry,
         info={
             "n_observations": len(obs),
+            "level": "pose",
             "noise": problem.noise_source,
             "outlier_threshold_chi2_6": OUTLIER_CHI2,
             "batch_evaluations": batch.evaluations,
