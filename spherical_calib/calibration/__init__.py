@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
+
+import numpy as np
 
 from spherical_calib.calibration.first_order import solve_first_order
 from spherical_calib.calibration.graph import solve_factor_graph
@@ -66,12 +69,65 @@ def calibrate(
                  refit_inliers=refit_inliers)  # fmt: skip
 
 
+LEVELS = ("corner", "pose")
+
+
+def calibrate_dataset(
+    dataset: str | os.PathLike,
+    method: str = "factor-graph",
+    *,
+    level: str = "corner",
+    geometry: Geometry | None = None,
+    sigma_px: float | None = None,
+    refine_intrinsics: bool = False,
+    robust: str = "none",
+    prior_sigma: Mapping[str, float] | None = None,
+    fix: Sequence[str] = (),
+    max_iterations: int = 100,
+) -> CalibrationResult:
+    """Calibrate from a detected DATASET (``observations.csv`` and ``detections.json``).
+
+    ``level="corner"`` (default, factor graph only) fits the detected corners with the fixed
+    camera of the data set (see :mod:`.corners`); ``level="pose"`` fits the PnP poses with their
+    full covariances. The first-order method works on poses. The pose-level solve always runs
+    first, as the corner level's start.
+    """
+    from pathlib import Path
+
+    from spherical_calib.calibration.corners import read_corner_data, solve_corner_level
+    from spherical_calib.exceptions import InputError
+
+    if level not in LEVELS:
+        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    root = Path(dataset)
+    obs = read_observations(root / "observations.csv")
+    problem = prepare(obs, geometry, fix=fix, prior_sigma=prior_sigma)
+    pose = solve(problem, "factor-graph" if level == "corner" else method, robust_kernel=robust,
+                 max_iterations=max_iterations)  # fmt: skip
+    if level == "pose" or method == "first-order":
+        return pose
+    corners = read_corner_data(root, obs)
+    result = solve_corner_level(problem, corners, pose, sigma_px, robust, max_iterations,
+                                refine_intrinsics)  # fmt: skip
+    if robust != "none" and result.outliers:
+        keep = np.setdiff1d(np.arange(len(obs)), result.outliers)
+        refit = solve_corner_level(problem.subset(keep), corners.subset(keep), result, sigma_px,
+                                   "none", max_iterations, refine_intrinsics)  # fmt: skip
+        after = problem.residuals(refit.errors.vector, refit.T_cam_base, refit.T_M_target)
+        result = dataclasses.replace(refit, outliers=result.outliers, residuals_after=after,
+                                     robust=robust, residuals_before=result.residuals_before)  # fmt: skip
+    return result
+
+
 __all__ = [
     "METHODS",
     "CalibrationResult",
     "Problem",
     "Residuals",
     "calibrate",
+    "calibrate_dataset",
     "prepare",
     "solve_factor_graph",
     "solve",
