@@ -49,7 +49,13 @@ def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iteratio
     cost_initial = graph.error(values)
     est = optimizer.optimize()
     iterations = int(optimizer.iterations())
-    return est, iterations, float(cost_initial), float(graph.error(est)), iterations < max_iterations
+    return (
+        est,
+        iterations,
+        float(cost_initial),
+        float(graph.error(est)),
+        iterations < max_iterations,
+    )
 
 
 def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int):
