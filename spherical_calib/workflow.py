@@ -119,3 +119,160 @@ def simulate_dataset(
     write_json(truth_dict(device, q, written.images, T, camera, target, render_dict),
                Path(outdir) / TRUTH_FILE)  # fmt: skip
     return SimulatedDataset(Path(outdir), device, q, T, written.images)
+
+
+def measurement_summary(detected) -> dict:
+    """The report's measurement-system summary from a detection result."""
+    ok = [d for d in detected.detections if d.ok]
+    rms = [float(d.rms_px) for d in ok]
+    return {
+        "corner_rms_px": float(np.median(rms)) if rms else None,
+        "n_images": len(detected.detections),
+        "n_used": len(ok),
+        "rejected": [{"image": im, "reason": why} for im, why in detected.rejected],
+        "reprojection_rms_px": rms,
+    }
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """Everything the demo produced.
+
+    Attributes:
+        outdir: Output folder. device: the truth.
+        factor_graph, first_order: the two calibrations (CalibrationResult).
+        validation, validation_first_order: held-out validation of each (ValidationResult).
+        result_path, report_path: written files. seconds: wall time per stage.
+    """
+
+    outdir: Path
+    device: Device
+    factor_graph: object
+    first_order: object
+    validation: object
+    validation_first_order: object
+    measurement: dict
+    result_path: Path
+    report_path: Path | None
+    seconds: dict
+
+
+def run_demo(
+    outdir: str | Path = "demo_output",
+    *,
+    seed: int = 0,
+    grid: int = 8,
+    n_holdout: int = 16,
+    range_deg: float = 40.0,
+    progress: bool = True,
+    workers: int = 2,
+    log=print,
+) -> DemoResult:
+    """The whole job on a simulated device: simulate, detect, calibrate (both methods),
+    validate on held-out poses, write result.json and the HTML report.
+
+    Args:
+        outdir: Where to write (``dataset/``, ``holdout/``, ``result.json``, ``report.html``).
+        seed: Seeds the device's errors and all noise.
+        grid: grid x grid calibration poses over +-range_deg. n_holdout: random held-out poses.
+        progress: Progress bars. workers: processes for rendering and detection.
+        log: Where stage messages go (``print`` by default; a no-op to silence).
+    """
+    import time
+
+    from spherical_calib.calibration import calibrate_dataset
+    from spherical_calib.validation import validate
+    from spherical_calib.vision.pipeline import detect_dataset
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = default_device(seed)
+    rng = np.random.default_rng([seed, 2])
+    lim = np.radians(range_deg)
+    q_hold = rng.uniform(-lim, lim, (n_holdout, 2))
+    t = {}
+    t0 = time.perf_counter()
+    log(f"[1/5] simulating a device with random errors: {grid * grid} calibration and "
+        f"{n_holdout} held-out pictures")  # fmt: skip
+    simulate_dataset(out / "dataset", device=device, grid=grid, range_deg=range_deg, seed=seed,
+                     progress=progress, workers=workers)  # fmt: skip
+    simulate_dataset(out / "holdout", device=device, q=q_hold, seed=seed + 1000,
+                     progress=progress, workers=workers)  # fmt: skip
+    t["simulate"] = time.perf_counter() - t0
+    log("[2/5] detecting the ChArUco board and solving PnP")
+    t0 = time.perf_counter()
+    detected = detect_dataset(out / "dataset", workers=workers, progress=progress)
+    held = detect_dataset(out / "holdout", workers=workers, progress=progress)
+    t["detect"] = time.perf_counter() - t0
+    log("[3/5] calibrating: factor graph (corner level) and first-order method (pose level)")
+    t0 = time.perf_counter()
+    fg = calibrate_dataset(out / "dataset", "factor-graph", level="corner")
+    fo = calibrate_dataset(out / "dataset", "first-order", level="pose")
+    t["calibrate"] = time.perf_counter() - t0
+    log(f"[4/5] validating on {held.n_ok} held-out poses")
+    t0 = time.perf_counter()
+    val = validate(fg, held.observations)
+    val_fo = validate(fo, held.observations)
+    t["validate"] = time.perf_counter() - t0
+    log("[5/5] writing result.json and report.html")
+    t0 = time.perf_counter()
+    measurement = measurement_summary(detected)
+    data = fg.to_json_dict()
+    data["comparison"] = {"first-order": fo.to_json_dict()}
+    data["validation"] = val.to_json_dict()
+    data["validation_first_order"] = val_fo.to_json_dict()
+    data["measurement"] = measurement
+    data["truth"] = {
+        "error_parameters": dict(zip(PARAMETER_NAMES, device.errors.vector.tolist(), strict=True)),
+        "T_cam_base": {"matrix": device.T_cam_base.tolist()},
+        "T_M_target": {"matrix": device.T_M_target.tolist()},
+    }
+    result_path = out / "result.json"
+    write_json(data, result_path)
+    report_path = None
+    try:
+        from spherical_calib.report.html import write_report
+    except ImportError:  # pragma: no cover - the report module ships with the package
+        write_report = None
+    if write_report is not None:
+        report_path = out / "report.html"
+        write_report(data, report_path)
+    t["report"] = time.perf_counter() - t0
+    return DemoResult(out, device, fg, fo, val, val_fo, measurement, result_path, report_path, t)
+
+
+def demo_table(demo: DemoResult) -> str:
+    """The demo's closing table: truth, both estimates, residuals, pointing before/after."""
+    from spherical_calib.report.text import parameter_table
+
+    fg, fo = demo.factor_graph, demo.first_order
+    lines = [
+        parameter_table(
+            [
+                ("true", demo.device.errors.vector, None),
+                ("factor graph ± sigma", fg.errors.vector, fg.sigma),
+                ("first-order", fo.errors.vector, None),
+            ]
+        ),  # fmt: skip
+        "",
+    ]
+    z = (fg.errors.vector - demo.device.errors.vector) / fg.sigma
+    lines.append(f"factor graph within {np.max(np.abs(z)):.2f} sigma of the truth "
+                 f"(NEES/14 = {np.mean(z**2):.2f})")  # fmt: skip
+    v = demo.validation.to_json_dict()
+    b, a = fg.residuals_before, fg.residuals_after
+    lines += [
+        "",
+        f"{'':<34}{'before':>12}{'after':>12}",
+        f"{'pose residual RMS, position (µm)':<34}{b.rms_position_um():12.2f}"
+        f"{a.rms_position_um():12.2f}",
+        f"{'pose residual RMS, rotation (arcsec)':<34}{b.rms_rotation_arcsec():12.1f}"
+        f"{a.rms_rotation_arcsec():12.1f}",
+        f"{'held-out position RMS (µm)':<34}{v['position_rms_um']['before']:12.2f}"
+        f"{v['position_rms_um']['after']:12.2f}",
+        f"{'held-out pointing RMS (arcmin)':<34}{v['pointing_rms_arcmin']['before']:12.3f}"
+        f"{v['pointing_rms_arcmin']['after']:12.3f}",
+        f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
+        f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
+    ]
+    return "\n".join(lines)

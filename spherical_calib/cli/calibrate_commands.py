@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 from spherical_calib.exceptions import InputError
@@ -82,6 +83,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("input", metavar="OBSERVATIONS.csv|DATASET")
     add_calibration_options(p)
+    g = p.add_argument_group("DATASET input (pictures)")
+    g.add_argument(
+        "--level",
+        choices=("corner", "pose"),
+        default="corner",
+        help="fit the detected corners (default) or the PnP poses with their "
+        "covariances; the first-order method always works on poses",
+    )
+    g.add_argument(
+        "--sigma-px",
+        type=float,
+        metavar="PX",
+        help="corner noise std in px (default: pooled from the PnP residuals)",
+    )
+    g.add_argument(
+        "--refine-intrinsics",
+        action="store_true",
+        help="also estimate the camera intrinsics (weak priors around camera.json)",
+    )
+    g.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
     p.add_argument("-o", "--output", metavar="result.json", default="result.json",
                    help="where to write the result (default ./result.json)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the result JSON instead of a table")
@@ -96,20 +117,32 @@ def run(args: argparse.Namespace) -> int:
     from spherical_calib.report.text import result_summary
 
     source = Path(args.input)
-    if source.is_dir():
-        csv = source / "observations.csv"
-        if not csv.exists():
-            raise InputError(
-                "DATASET has no observations.csv; run 'spherical-calib detect' first", str(source)
-            )
-        source = csv
-    obs = read_observations(source)
     geometry = load_geometry(args.geometry) if args.geometry else None
-    result = calibrate(
-        obs, args.method, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
-        robust=args.robust, prior_sigma=parse_prior_sigma(args.prior_sigma),
-        fix=[n for n in args.fix.split(",") if n.strip()],
-    )  # fmt: skip
+    fix = [n for n in args.fix.split(",") if n.strip()]
+    priors = parse_prior_sigma(args.prior_sigma)
+    if source.is_dir():
+        from spherical_calib.calibration import calibrate_dataset
+
+        if not (source / "observations.csv").exists() or not (source / "detections.json").exists():
+            from spherical_calib.vision.pipeline import detect_dataset
+
+            if not args.quiet:
+                print(f"no detections in {source} yet: detecting first", file=sys.stderr)
+            detected = detect_dataset(source, workers=args.workers, progress=sys.stderr.isatty())
+            if not args.quiet:
+                print(detected.summary(), file=sys.stderr)
+        result = calibrate_dataset(
+            source, args.method, level=args.level, geometry=geometry, sigma_px=args.sigma_px,
+            refine_intrinsics=args.refine_intrinsics, robust=args.robust, prior_sigma=priors,
+            fix=fix,
+        )  # fmt: skip
+        obs = read_observations(source / "observations.csv")
+    else:
+        obs = read_observations(source)
+        result = calibrate(
+            obs, args.method, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+            robust=args.robust, prior_sigma=priors, fix=fix,
+        )  # fmt: skip
     data = result.to_json_dict()
     data["input"] = os.fspath(source)
     write_json(data, args.output)

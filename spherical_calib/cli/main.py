@@ -17,7 +17,12 @@ from collections.abc import Sequence
 from spherical_calib.exceptions import ConvergenceError, InputError
 
 #: Modules that register subcommands, in the order they appear in ``--help``.
-COMMAND_MODULES: tuple[str, ...] = ("calibrate_commands", "kinematics_commands")
+COMMAND_MODULES: tuple[str, ...] = (
+    "workflow_commands",
+    "calibrate_commands",
+    "model_commands",
+    "kinematics_commands",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

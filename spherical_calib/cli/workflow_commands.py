@@ -1,0 +1,79 @@
+"""``spherical-calib simulate`` and ``spherical-calib demo``: whole jobs on simulated devices."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="render a synthetic device's pictures: a DATASET plus truth.json",
+        description="Draw a device with random errors (or seed it), render ChArUco pictures over "
+        "a grid of the workspace and write a DATASET (joints.csv, camera.json, target.json, "
+        "images/) with truth.json.",
+    )
+    p.add_argument("outdir", metavar="OUTDIR")
+    p.add_argument("--seed", type=int, default=0, help="seeds the errors and the noise")
+    p.add_argument("--grid", type=int, default=8, metavar="N", help="N x N poses (default 8)")
+    p.add_argument("--range-deg", type=float, default=40.0, help="grid half range (default 40)")
+    p.add_argument("--error-mm", type=float, default=0.3, help="std of the length errors, mm")
+    p.add_argument("--error-deg", type=float, default=0.3, help="std of the angle errors, deg")
+    p.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+    p.set_defaults(func=run_simulate)
+
+    p = sub.add_parser(
+        "demo",
+        help="the whole job on a built-in simulated device",
+        description="Simulate a device, render and detect its pictures, calibrate with the factor "
+        "graph (corner level) and the first-order method, validate on held-out poses, and write "
+        "result.json and report.html.",
+    )
+    p.add_argument("outdir", metavar="OUTDIR", nargs="?", default="demo_output",
+                   help="output folder (default ./demo_output)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--grid", type=int, default=8, metavar="N", help="N x N poses (default 8)")
+    p.add_argument("--holdout", type=int, default=16, help="held-out poses (default 16)")
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=run_demo)
+
+
+def _progress(args) -> bool:
+    return not getattr(args, "quiet", False) and sys.stderr.isatty()
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from spherical_calib.exceptions import InputError
+    from spherical_calib.workflow import default_device, simulate_dataset
+
+    if args.grid < 2:
+        raise InputError("--grid must be at least 2")
+    device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
+    sim = simulate_dataset(
+        args.outdir, device=device, grid=args.grid, range_deg=args.range_deg, seed=args.seed,
+        progress=_progress(args), workers=args.workers,
+    )  # fmt: skip
+    if not args.quiet:
+        print(f"wrote {len(sim.images)} pictures, joints.csv, camera.json, target.json and "
+              f"truth.json to {sim.root}")  # fmt: skip
+        print(f"next: spherical-calib detect {sim.root} && spherical-calib calibrate {sim.root}")
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from spherical_calib.workflow import demo_table, run_demo
+
+    t0 = time.perf_counter()
+    log = (lambda *a: None) if args.quiet else print
+    demo = run_demo(args.outdir, seed=args.seed, grid=args.grid, n_holdout=args.holdout,
+                    progress=_progress(args), workers=args.workers, log=log)  # fmt: skip
+    if not args.quiet:
+        print()
+        print(demo_table(demo))
+        print(
+            f"\nwrote {demo.result_path}" + (f" and {demo.report_path}" if demo.report_path else "")
+        )
+        print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
