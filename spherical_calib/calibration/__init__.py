@@ -104,9 +104,10 @@ def calibrate_dataset(
     root = Path(dataset)
     obs = read_observations(root / "observations.csv")
     problem = prepare(obs, geometry, fix=fix, prior_sigma=prior_sigma)
-    pose = solve(problem, "factor-graph" if level == "corner" else method, robust_kernel=robust,
+    pose_only = level == "pose" or method == "first-order"
+    pose = solve(problem, method if pose_only else "factor-graph", robust_kernel=robust,
                  max_iterations=max_iterations)  # fmt: skip
-    if level == "pose" or method == "first-order":
+    if pose_only:
         return pose
     corners = read_corner_data(root, obs)
     result = solve_corner_level(problem, corners, pose, sigma_px, robust, max_iterations,

@@ -1,0 +1,90 @@
+"""simulate -> detect -> calibrate DATASET, and the demo, at small sizes (issues 4 and 5)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from spherical_calib.calibration import calibrate_dataset
+from spherical_calib.cli.main import main
+from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+from spherical_calib.workflow import TRUTH_FILE, demo_table, run_demo, simulate_dataset
+
+
+def _truth(root) -> np.ndarray:
+    data = json.loads((root / TRUTH_FILE).read_text())
+    return np.array([data["error_parameters"][n] for n in PARAMETER_NAMES])
+
+
+@pytest.fixture(scope="module")
+def detected(tmp_path_factory):
+    """A 5 x 5 grid of rendered pictures, one of them broken, detected."""
+    from spherical_calib.vision.pipeline import detect_dataset
+
+    root = tmp_path_factory.mktemp("pipeline") / "ds"
+    sim = simulate_dataset(root, grid=5, seed=4, progress=False)
+    (root / sim.images[7]).write_bytes(b"this is not a PNG")
+    result = detect_dataset(root, progress=False)
+    return root, result
+
+
+def test_broken_picture_is_skipped_with_its_reason(detected):
+    root, result = detected
+    assert result.n_ok == 24
+    (image, reason), = result.rejected
+    assert image.endswith("0007.png") and reason
+    data = json.loads((root / "detections.json").read_text())
+    assert [p["status"] for p in data["pictures"]].count("rejected") == 1
+
+
+@pytest.mark.parametrize("level", ["corner", "pose"])
+def test_dataset_calibration_lands_within_sigmas_of_truth(detected, level):
+    root, _ = detected
+    res = calibrate_dataset(root, level=level)
+    assert res.converged and res.info["level"] == level
+    z = (res.errors.vector - _truth(root)) / res.sigma
+    assert np.max(np.abs(z)) < 4.0, dict(zip(PARAMETER_NAMES, z.round(2), strict=True))
+
+
+def test_first_order_on_a_dataset(detected):
+    root, _ = detected
+    res = calibrate_dataset(root, "first-order")
+    z = (res.errors.vector - _truth(root)) / res.sigma
+    assert res.method == "first-order" and np.max(np.abs(z)) < 4.0
+
+
+def test_cli_simulate_then_calibrate_dataset(tmp_path, capsys):
+    root = tmp_path / "sim"
+    assert main(["simulate", str(root), "--grid", "4", "--seed", "2", "-q"]) == 0
+    assert (root / "truth.json").exists() and (root / "joints.csv").exists()
+    out = tmp_path / "result.json"
+    assert main(["calibrate", str(root), "-o", str(out)]) == 0  # detects first
+    assert (root / "observations.csv").exists() and (root / "detections.json").exists()
+    data = json.loads(out.read_text())
+    assert data["info"]["level"] == "corner"
+    est = np.array([data["error_parameters"][n]["value"] for n in PARAMETER_NAMES])
+    sig = np.array([data["error_parameters"][n]["sigma"] for n in PARAMETER_NAMES])
+    assert np.max(np.abs(est - _truth(root)) / sig) < 4.0
+    assert "dtheta1" in capsys.readouterr().out
+
+
+def test_cli_calibrate_empty_dataset_is_bad_input(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["calibrate", str(tmp_path / "empty"), "-o", str(tmp_path / "r.json")]) == 2
+    assert "empty" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_demo_small(tmp_path):
+    demo = run_demo(tmp_path / "demo", grid=4, n_holdout=4, progress=False, log=lambda *a: None)
+    data = json.loads(demo.result_path.read_text())
+    for key in ("comparison", "validation", "measurement", "truth"):
+        assert key in data
+    table = demo_table(demo)
+    assert "true" in table and "first-order" in table and "pointing" in table
+    v = data["validation"]
+    assert v["pointing_rms_arcmin"]["after"] < v["pointing_rms_arcmin"]["before"]
+    shutil.rmtree(tmp_path / "demo")
