@@ -34,7 +34,7 @@ def detected(tmp_path_factory):
 def test_broken_picture_is_skipped_with_its_reason(detected):
     root, result = detected
     assert result.n_ok == 24
-    (image, reason), = result.rejected
+    ((image, reason),) = result.rejected
     assert image.endswith("0007.png") and reason
     data = json.loads((root / "detections.json").read_text())
     assert [p["status"] for p in data["pictures"]].count("rejected") == 1
@@ -88,3 +88,20 @@ def test_demo_small(tmp_path):
     v = data["validation"]
     assert v["pointing_rms_arcmin"]["after"] < v["pointing_rms_arcmin"]["before"]
     shutil.rmtree(tmp_path / "demo")
+
+
+def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
+    """Issue 4's target at a small size (benchmarks/corner_level.py runs it at full size)."""
+    from spherical_calib.vision.render import RenderOptions
+    from spherical_calib.workflow import level_study
+
+    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=1.0))
+    assert 0.02 < np.mean(s.sigma_px) < 0.1  # "about 0.05 px corner noise"
+    corner = s.nse["corner level"]
+    iso = s.nse["pose level, isotropic weights"]
+    full = s.nse["pose level, full PnP covariance"]
+    # Mean of 3 draws of NSE/14: std about 0.2 around 1 for an efficient estimator.
+    assert np.mean(corner) <= 1.3 + 0.6
+    assert np.mean(full) <= 2.5
+    assert np.mean(iso) > 10 * np.mean(corner)
+    assert 0.3 < np.mean(s.nees["corner level"]) < 2.0  # honest sigmas
