@@ -1,0 +1,169 @@
+"""Image data sets: the DATASET folder of SPEC §2.2.
+
+    DATASET/joints.csv     image,q1,q5        (image path relative to DATASET; rad)
+    DATASET/camera.json    intrinsics (see spherical_calib.vision.camera)
+    DATASET/target.json    the ChArUco board (see spherical_calib.vision.target)
+    DATASET/images/...     the pictures
+
+Reading validates the three description files (raising :class:`InputError` naming the file and
+row); the pictures themselves are only opened by the detector, which skips a missing or
+unreadable one with its reason instead of failing. This module needs no cv2.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from spherical_calib.exceptions import InputError
+from spherical_calib.vision.camera import Camera, load_camera, save_camera
+from spherical_calib.vision.target import CharucoTarget, load_target, save_target
+
+JOINTS_FILE = "joints.csv"
+CAMERA_FILE = "camera.json"
+TARGET_FILE = "target.json"
+IMAGES_DIR = "images"
+JOINT_COLUMNS = ("image", "q1", "q5")
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A validated DATASET folder.
+
+    Attributes:
+        root: The folder.
+        images: Picture paths relative to ``root``, in ``joints.csv`` order. Length N.
+        q: Actuated joint readings (q1, q5), rad. Shape (N, 2).
+        camera: The camera (``camera.json``).
+        target: The board (``target.json``).
+    """
+
+    root: Path
+    images: tuple[str, ...]
+    q: np.ndarray
+    camera: Camera
+    target: CharucoTarget
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def image_path(self, i: int) -> Path:
+        """Absolute path of picture ``i``."""
+        return self.root / self.images[i]
+
+    @property
+    def joints_path(self) -> Path:
+        """``root / joints.csv``."""
+        return self.root / JOINTS_FILE
+
+
+def read_dataset(path: str | os.PathLike) -> Dataset:
+    """Read and validate a DATASET folder (SPEC §2.2).
+
+    Raises:
+        InputError: the folder or one of joints.csv, camera.json, target.json is missing or
+            invalid (naming the file, and the 1-based data row for joints.csv).
+    """
+    root = Path(path)
+    if not root.exists():
+        raise InputError("data set folder not found", str(root))
+    if not root.is_dir():
+        raise InputError("is not a folder (expected a DATASET folder with joints.csv)", str(root))
+    camera = load_camera(root / CAMERA_FILE)
+    target = load_target(root / TARGET_FILE)
+    images, q = read_joints(root / JOINTS_FILE)
+    return Dataset(root=root, images=images, q=q, camera=camera, target=target)
+
+
+def read_joints(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
+    """Read ``joints.csv`` (``image,q1,q5``; extra columns are ignored).
+
+    Returns:
+        (images, q): the picture paths, and the joint readings in rad, shape (N, 2).
+
+    Raises:
+        InputError: missing or unreadable file, wrong header, no rows, a short row, an empty
+            image name, a repeated image, a non-number or non-finite joint value.
+    """
+    path = str(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = [r for r in csv.reader(f) if any(cell.strip() for cell in r)]
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"cannot read file ({exc})", path) from None
+    if not rows:
+        raise InputError("file is empty (expected a header image,q1,q5)", path)
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in JOINT_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"header lacks column(s) {', '.join(missing)}; expected image,q1,q5", path)
+    if len(set(header)) != len(header):
+        raise InputError("header repeats a column name", path)
+    col = {name: i for i, name in enumerate(header)}
+    data = rows[1:]
+    if not data:
+        raise InputError("file has a header but no pictures", path)
+    images: list[str] = []
+    seen: dict[str, int] = {}
+    q = np.empty((len(data), 2))
+    for r, cells in enumerate(data, start=1):
+        if len(cells) != len(header):
+            raise InputError(f"has {len(cells)} fields, the header has {len(header)}", path, r)
+        name = cells[col["image"]].strip()
+        if not name:
+            raise InputError("column 'image' is empty", path, r)
+        if name in seen:
+            raise InputError(f"image {name!r} is already listed in row {seen[name]}", path, r)
+        seen[name] = r
+        images.append(name)
+        for j, c in enumerate(("q1", "q5")):
+            text = cells[col[c]].strip()
+            try:
+                value = float(text)
+            except ValueError:
+                raise InputError(f"column {c!r} is not a number: {text!r}", path, r) from None
+            if not math.isfinite(value):
+                raise InputError(f"column {c!r} is not finite: {text!r}", path, r)
+            q[r - 1, j] = value
+    return tuple(images), q
+
+
+def write_joints(path: str | os.PathLike, images: Sequence[str], q: np.ndarray) -> None:
+    """Write ``joints.csv`` atomically (``image,q1,q5``, full float precision)."""
+    q = np.asarray(q, dtype=float).reshape(-1, 2)
+    if len(images) != len(q):
+        raise ValueError("need one joint pair per image")
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    try:
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(JOINT_COLUMNS)
+            for name, (q1, q5) in zip(images, q, strict=True):
+                w.writerow([name, repr(float(q1)), repr(float(q5))])
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_dataset_files(
+    root: str | os.PathLike,
+    images: Sequence[str],
+    q: np.ndarray,
+    camera: Camera,
+    target: CharucoTarget,
+) -> None:
+    """Write camera.json, target.json and (last) joints.csv into an existing folder."""
+    root = Path(root)
+    save_camera(camera, root / CAMERA_FILE)
+    save_target(target, root / TARGET_FILE)
+    write_joints(root / JOINTS_FILE, images, q)

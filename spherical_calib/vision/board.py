@@ -1,0 +1,329 @@
+"""OpenCV ChArUco boards, the board's exact texture, and printable boards at true scale.
+
+:func:`charuco_board` builds (and caches per process) the ``cv2.aruco.CharucoBoard`` of a
+:class:`~spherical_calib.vision.target.CharucoTarget`. :class:`BoardTexture` is the board's
+printed face as an exact function of the target-frame position (squares and marker cells as
+ideal black/white regions), used by the renderer and for printing. :func:`write_board` writes
+a PNG (with its resolution recorded) or a vector PDF whose page is the physical size.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import struct
+import tempfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from spherical_calib.exceptions import InputError
+from spherical_calib.vision.target import CharucoTarget
+
+METRES_PER_INCH = 0.0254
+POINTS_PER_INCH = 72.0
+
+
+@functools.lru_cache(maxsize=16)
+def charuco_board(target: CharucoTarget) -> cv2.aruco.CharucoBoard:
+    """The OpenCV board of ``target`` (cached per process; treat it as read-only)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
+    board = cv2.aruco.CharucoBoard(
+        (target.squares_x, target.squares_y),
+        float(target.square_length),
+        float(target.marker_length),
+        dictionary,
+    )
+    board.setLegacyPattern(bool(target.legacy_pattern))
+    return board
+
+
+@dataclass(frozen=True, eq=False)
+class BoardTexture:
+    """The printed face of a ChArUco board as an exact black/white function of (x, y) in {T}.
+
+    Attributes:
+        target: The board.
+        square_is_black: Whether square (iy, ix) is black. Shape (squares_y, squares_x).
+        square_marker: Index into the marker arrays of the marker in square (iy, ix), or -1.
+            Shape (squares_y, squares_x).
+        marker_ids: Dictionary id of each marker. Shape (K,).
+        marker_origin: Top-left corner (x, y) of each marker in {T}, m. Shape (K, 2).
+        marker_cells: Black cells of each marker, border included, indexed [k, row (y), col (x)].
+            Shape (K, n + 2, n + 2) for an n x n dictionary with a one-cell border.
+    """
+
+    target: CharucoTarget
+    square_is_black: np.ndarray
+    square_marker: np.ndarray
+    marker_ids: np.ndarray
+    marker_origin: np.ndarray
+    marker_cells: np.ndarray
+
+    @staticmethod
+    @functools.lru_cache(maxsize=16)
+    def of(target: CharucoTarget) -> BoardTexture:
+        """The texture of ``target``, taken from OpenCV's board layout (cached)."""
+        board = charuco_board(target)
+        dictionary = board.getDictionary()
+        obj = np.array(board.getObjPoints(), dtype=float).reshape(-1, 4, 3)
+        ids = np.asarray(board.getIds(), dtype=int).ravel()
+        s = target.square_length
+        cells_per_side = dictionary.markerSize + 2
+        square_marker = np.full((target.squares_y, target.squares_x), -1, dtype=int)
+        cells = np.empty((len(ids), cells_per_side, cells_per_side), dtype=bool)
+        for k, marker_id in enumerate(ids):
+            centre = obj[k].mean(axis=0)
+            square_marker[int(centre[1] // s), int(centre[0] // s)] = k
+            image = cv2.aruco.generateImageMarker(dictionary, int(marker_id), cells_per_side, 1)
+            cells[k] = image < 128
+        return BoardTexture(
+            target=target,
+            square_is_black=square_marker < 0,
+            square_marker=square_marker,
+            marker_ids=ids,
+            marker_origin=obj[:, 0, :2].copy(),
+            marker_cells=cells,
+        )
+
+    def reflectance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whiteness of the board at (x, y) in {T}: 1 white, 0 black, NaN outside the board.
+
+        Args:
+            x: x in {T}, m. Any shape.
+            y: y in {T}, m. Same shape as x.
+
+        Returns:
+            float32 array of the same shape.
+        """
+        t = self.target
+        s = t.square_length
+        fx = np.floor(x / s)
+        fy = np.floor(y / s)
+        inside = (fx >= 0) & (fx < t.squares_x) & (fy >= 0) & (fy < t.squares_y)
+        ix = np.where(inside, fx, 0).astype(np.intp)
+        iy = np.where(inside, fy, 0).astype(np.intp)
+        out = np.where(self.square_is_black[iy, ix], np.float32(0), np.float32(1))
+        k = self.square_marker[iy, ix]
+        in_marker_square = inside & (k >= 0)
+        if np.any(in_marker_square):
+            km = k[in_marker_square]
+            n = self.marker_cells.shape[1]
+            cell = t.marker_length / n
+            cx = np.floor((x[in_marker_square] - self.marker_origin[km, 0]) / cell)
+            cy = np.floor((y[in_marker_square] - self.marker_origin[km, 1]) / cell)
+            in_cell = (cx >= 0) & (cx < n) & (cy >= 0) & (cy < n)
+            cxi = np.where(in_cell, cx, 0).astype(np.intp)
+            cyi = np.where(in_cell, cy, 0).astype(np.intp)
+            black = in_cell & self.marker_cells[km, cyi, cxi]
+            sub = out[in_marker_square]
+            sub[black] = 0
+            out[in_marker_square] = sub
+        out[~inside] = np.nan
+        return out
+
+    def black_rectangles(self) -> np.ndarray:
+        """Every black region as a rectangle [x0, y0, x1, y1] in {T}, m (rows of cells merged
+        horizontally). Shape (R, 4)."""
+        t = self.target
+        s = t.square_length
+        rects = []
+        for iy, ix in zip(*np.nonzero(self.square_is_black), strict=True):
+            rects.append((ix * s, iy * s, (ix + 1) * s, (iy + 1) * s))
+        n = self.marker_cells.shape[1]
+        cell = t.marker_length / n
+        for k in range(len(self.marker_ids)):
+            x0, y0 = self.marker_origin[k]
+            for row in range(n):
+                col = 0
+                while col < n:
+                    if not self.marker_cells[k, row, col]:
+                        col += 1
+                        continue
+                    start = col
+                    while col < n and self.marker_cells[k, row, col]:
+                        col += 1
+                    rects.append(
+                        (x0 + start * cell, y0 + row * cell, x0 + col * cell, y0 + (row + 1) * cell)
+                    )
+        return np.array(rects, dtype=float)
+
+
+@dataclass(frozen=True)
+class BoardImageResult:
+    """A printable board written to disk.
+
+    Attributes:
+        path: The file written (PNG or PDF).
+        page_size_m: Physical page size (width, height), m.
+        pixels: Raster size (width, height) for a PNG, None for a PDF.
+        dpi: Raster resolution, dots per inch (PNG); None for a PDF (vector).
+        square_length_m: The board's square side, m (for checking the print).
+    """
+
+    path: Path
+    page_size_m: tuple[float, float]
+    pixels: tuple[int, int] | None
+    dpi: float | None
+    square_length_m: float
+
+
+def board_image(target: CharucoTarget, dpi: float = 600.0, margin: float = 0.005) -> np.ndarray:
+    """Raster the board at true scale: white margin around it, each pixel sampled at its centre.
+
+    Args:
+        target: The board.
+        dpi: Resolution, dots per inch.
+        margin: White margin around the board, m.
+
+    Returns:
+        uint8 grayscale image (0 black, 255 white). Shape (H, W) with W = round((board width +
+        2 margin) * dpi / 0.0254).
+    """
+    ppm = dpi / METRES_PER_INCH
+    width_m, height_m = target.size
+    w = int(round((width_m + 2 * margin) * ppm))
+    h = int(round((height_m + 2 * margin) * ppm))
+    texture = BoardTexture.of(target)
+    x = (np.arange(w) + 0.5) / ppm - margin
+    y = (np.arange(h) + 0.5) / ppm - margin
+    X, Y = np.meshgrid(x, y)
+    refl = texture.reflectance(X, Y)
+    return np.where(np.isnan(refl) | (refl > 0.5), 255, 0).astype(np.uint8)
+
+
+def write_board(
+    target: CharucoTarget,
+    path: str | os.PathLike,
+    dpi: float = 600.0,
+    margin: float = 0.005,
+) -> BoardImageResult:
+    """Write a printable board at true scale, as PNG (raster) or PDF (vector), by extension.
+
+    The PNG records its resolution (pHYs chunk) so that printing at that resolution gives the
+    true size. The PDF page is the board plus margins in physical units, with a caption stating
+    the board, the square and marker sizes, and a 10 mm scale bar for checking the print.
+
+    Args:
+        target: The board.
+        path: Output file, ``.png`` or ``.pdf``.
+        dpi: PNG resolution, dots per inch (ignored for PDF).
+        margin: White margin around the board, m.
+
+    Raises:
+        InputError: an unsupported extension, a non-positive dpi or a negative margin.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".png", ".pdf"):
+        raise InputError("board output must end in .png or .pdf", str(path))
+    if not dpi > 0:
+        raise InputError(f"dpi must be positive, got {dpi}")
+    if margin < 0:
+        raise InputError(f"margin must not be negative, got {margin}")
+    if suffix == ".png":
+        image = board_image(target, dpi, margin)
+        ok, encoded = cv2.imencode(".png", image)
+        if not ok:
+            raise InputError("could not encode the board image", str(path))
+        data = _png_with_resolution(encoded.tobytes(), dpi / METRES_PER_INCH)
+        h, w = image.shape
+        result = BoardImageResult(
+            path,
+            (w / dpi * METRES_PER_INCH, h / dpi * METRES_PER_INCH),
+            (w, h),
+            dpi,
+            target.square_length,
+        )
+    else:
+        data, page = _board_pdf(target, margin)
+        result = BoardImageResult(path, page, None, None, target.square_length)
+    _write_bytes_atomically(data, path)
+    return result
+
+
+def _write_bytes_atomically(data: bytes, path: Path) -> None:
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent)
+    except FileNotFoundError:
+        raise InputError("output folder does not exist", str(path)) from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _png_with_resolution(png: bytes, pixels_per_metre: float) -> bytes:
+    """Insert a pHYs chunk (pixels per metre) after IHDR in an encoded PNG."""
+    ppm = int(round(pixels_per_metre))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    ihdr_end = 8 + 4 + 4 + 13 + 4  # signature, length, type, IHDR data, CRC
+    return png[:ihdr_end] + chunk + png[ihdr_end:]
+
+
+def _board_pdf(target: CharucoTarget, margin: float) -> tuple[bytes, tuple[float, float]]:
+    """A one-page vector PDF of the board; returns (bytes, page size (w, h) in m)."""
+    pt = POINTS_PER_INCH / METRES_PER_INCH  # points per metre
+    width_m, height_m = target.size
+    caption_m = 0.016
+    page_w = width_m + 2 * margin
+    page_w = max(page_w, 0.09)  # room for the caption
+    page_h = height_m + 2 * margin + caption_m
+    x_off = (page_w - width_m) / 2
+    top = page_h - margin  # PDF y grows upwards; the board's y grows downwards.
+
+    def to_pdf(x: float, y: float) -> tuple[float, float]:
+        return (x_off + x) * pt, (top - y) * pt
+
+    ops = ["0 g"]
+    for x0, y0, x1, y1 in BoardTexture.of(target).black_rectangles():
+        px, py = to_pdf(x0, y1)
+        ops.append(f"{px:.4f} {py:.4f} {(x1 - x0) * pt:.4f} {(y1 - y0) * pt:.4f} re")
+    ops.append("f")
+    # 10 mm scale bar and the caption below the board.
+    bar_y = (caption_m - 0.004) * pt
+    ops.append(f"{x_off * pt:.4f} {bar_y:.4f} {0.010 * pt:.4f} {0.0008 * pt:.4f} re f")
+    lines = [
+        f"ChArUco {target.squares_x} x {target.squares_y} squares, {target.dictionary}"
+        + (", legacy pattern" if target.legacy_pattern else ""),
+        f"square {target.square_length * 1e3:.3f} mm, marker {target.marker_length * 1e3:.3f} mm;"
+        f" board {width_m * 1e3:.3f} x {height_m * 1e3:.3f} mm",
+        "Print at 100 % (no scaling). The bar above is 10.000 mm.",
+    ]
+    ops.append("BT /F1 6 Tf")
+    for i, line in enumerate(lines):
+        y = (caption_m - 0.0075 - i * 0.0027) * pt
+        text = line.replace("\\", "\\\\").replace("(", "\\(").replace(")", "\\)")
+        ops.append(f"1 0 0 1 {x_off * pt:.4f} {y:.4f} Tm ({text}) Tj")
+    ops.append("ET")
+    content = "\n".join(ops).encode("ascii")
+    objects = [
+        b"<< /Type /Catalog /Pages 2 0 R >>",
+        b"<< /Type /Pages /Kids [3 0 R] /Count 1 >>",
+        (
+            f"<< /Type /Page /Parent 2 0 R /MediaBox [0 0 {page_w * pt:.4f} {page_h * pt:.4f}] "
+            "/Resources << /Font << /F1 5 0 R >> >> /Contents 4 0 R >>"
+        ).encode("ascii"),
+        b"<< /Length " + str(len(content)).encode() + b" >>\nstream\n" + content + b"\nendstream",
+        b"<< /Type /Font /Subtype /Type1 /BaseFont /Helvetica >>",
+    ]
+    out = bytearray(b"%PDF-1.4\n")
+    offsets = []
+    for i, body in enumerate(objects, start=1):
+        offsets.append(len(out))
+        out += f"{i} 0 obj\n".encode() + body + b"\nendobj\n"
+    xref = len(out)
+    out += f"xref\n0 {len(objects) + 1}\n0000000000 65535 f \n".encode()
+    for off in offsets:
+        out += f"{off:010d} 00000 n \n".encode()
+    out += (
+        f"trailer\n<< /Size {len(objects) + 1} /Root 1 0 R >>\nstartxref\n{xref}\n%%EOF\n"
+    ).encode()
+    return bytes(out), (page_w, page_h)

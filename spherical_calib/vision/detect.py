@@ -1,0 +1,453 @@
+"""ChArUco detection and board pose (PnP) with its covariance, for one picture.
+
+Pipeline (:class:`Detector`):
+
+1. Read the picture as 8-bit grayscale; reject it if unreadable or not the camera's size.
+2. ``cv2.aruco.CharucoDetector.detectBoard`` finds the markers and interpolates the ChArUco
+   corners, refined by ``cornerSubPix`` with OpenCV's per-corner window (limited by the
+   distance to the nearest marker corner). OpenCV 5 returns the corners as (M, 2) float32 and
+   the ids as (M,) int32 (OpenCV 4 used (M, 1, 2) and (M, 1)); both are accepted.
+3. At least ``min_corners`` corners (default 6), not all on one line.
+4. PnP: ``solvePnPGeneric(SOLVEPNP_IPPE)`` gives the two planar solutions, each refined by
+   ``solvePnPRefineLM`` with the lens distortion; the one with the smaller residual is kept.
+5. Rejections: *ambiguous* when the other solution fits almost as well (RMS ratio below
+   ``ambiguity_ratio``) while being a genuinely different pose (more than
+   ``ambiguity_sigmas`` standard deviations apart in rotation); *implausible* when the target
+   is behind the camera, seen from its back, or at a distance outside ``distance_range``; a
+   *high reprojection error* when the RMS exceeds ``max_rms_px`` or one corner's error exceeds
+   ``max_corner_error_px``.
+6. Covariance of the pose, 6 x 6 over [t (3), r (3)] in the camera frame, with the SPEC's
+   convention ``t_meas = t + n_t``, ``R_meas = Exp(n_r) R``: the Gauss-Newton estimate
+   ``Sigma = sigma^2 (J^T J)^-1`` with J the 2M x 6 Jacobian of the corner pixels with respect
+   to (dt, dr), d pixel/d t = d pixel/d p_cam and d pixel/d r = -d pixel/d p_cam [R p_target]x,
+   and ``sigma^2 = SSR / (2M - 6)`` (the residual variance per pixel coordinate) or, when
+   ``corner_sigma_px`` is given, that fixed value squared.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from spherical_calib.kinematics.lie import make_pose, pose_inverse, skew, so3_exp, so3_log
+from spherical_calib.vision.board import charuco_board
+from spherical_calib.vision.camera import Camera, pixel_from_camera_point
+from spherical_calib.vision.target import CharucoTarget
+
+STATUS_OK = "ok"
+STATUS_REJECTED = "rejected"
+
+
+@dataclass(frozen=True)
+class DetectionOptions:
+    """Detection settings and rejection thresholds.
+
+    Attributes:
+        min_corners: Fewest ChArUco corners for a pose (>= 4 for PnP; 6 leaves >= 6 degrees of
+            freedom for the residual variance).
+        max_rms_px: Largest accepted reprojection RMS over the 2M residual coordinates, px.
+            Rendered pictures give ~0.05 px; real ones with an unmodelled lens ~1 px.
+        max_corner_error_px: Largest accepted reprojection error of a single corner, px.
+        ambiguity_ratio: The pose is ambiguous if the second IPPE solution's RMS is below this
+            multiple of the best one's ...
+        ambiguity_sigmas: ... and the two rotations differ by more than this many standard
+            deviations (of the best solution's rotation covariance).
+        distance_range: Accepted distance from the camera centre to the target origin, m.
+        corner_sigma_px: Fixed corner noise (px) for the covariance; None estimates it from the
+            residuals, sigma^2 = SSR / (2M - 6).
+        min_markers: Fewest markers adjacent to a corner for OpenCV to interpolate it (1 or 2).
+        aruco3: Use OpenCV's faster "ArUco 3" marker search (downscaled thresholding).
+    """
+
+    min_corners: int = 6
+    max_rms_px: float = 2.0
+    max_corner_error_px: float = 6.0
+    ambiguity_ratio: float = 1.5
+    ambiguity_sigmas: float = 5.0
+    distance_range: tuple[float, float] = (0.01, 20.0)
+    corner_sigma_px: float | None = None
+    min_markers: int = 1
+    aruco3: bool = False
+
+    def __post_init__(self) -> None:
+        if self.min_corners < 4:
+            raise ValueError("min_corners must be at least 4 (PnP)")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The result of detecting the board in one picture.
+
+    Attributes:
+        image: Name of the picture (as given, e.g. relative to the data set).
+        status: ``"ok"`` or ``"rejected"``.
+        reason: Why the picture was rejected, None if ok.
+        corner_ids: ChArUco corner ids found (index into ``CharucoTarget.chessboard_corners``).
+            Shape (M,).
+        corners_px: Their pixel positions (OpenCV convention). Shape (M, 2).
+        n_markers: Number of ArUco markers found.
+        T_cam_target: Pose of {T} in {C}, m (None when no pose was computed). Shape (4, 4).
+        covariance: Pose covariance over [t, r] in {C} (m^2, m rad, rad^2; see module doc).
+            Shape (6, 6). None when no pose.
+        rms_px: Reprojection RMS over the 2M coordinates, px (NaN when no pose).
+        sigma_px: The corner noise used for the covariance, px (NaN when no pose).
+        residuals_px: Reprojection residuals (projected - detected), px. Shape (M, 2), or None.
+        second_rms_px: RMS of the other IPPE solution after refinement, px (NaN if none).
+    """
+
+    image: str
+    status: str
+    reason: str | None = None
+    corner_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    n_markers: int = 0
+    T_cam_target: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    rms_px: float = math.nan
+    sigma_px: float = math.nan
+    residuals_px: np.ndarray | None = None
+    second_rms_px: float = math.nan
+
+    @property
+    def ok(self) -> bool:
+        """Whether the picture gave a usable pose."""
+        return self.status == STATUS_OK
+
+    def as_json(self) -> dict[str, Any]:
+        """A JSON-ready summary (the per-picture entry of ``detections.json``)."""
+
+        def finite(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        return {
+            "image": self.image,
+            "status": self.status,
+            "reason": self.reason,
+            "n_markers": int(self.n_markers),
+            "corner_ids": [int(i) for i in self.corner_ids],
+            "corners_px": np.asarray(self.corners_px, float).round(6).tolist(),
+            "rms_px": finite(self.rms_px),
+            "sigma_px": finite(self.sigma_px),
+            "second_rms_px": finite(self.second_rms_px),
+            "T_cam_target": None if self.T_cam_target is None else self.T_cam_target.tolist(),
+            "covariance": None if self.covariance is None else self.covariance.tolist(),
+        }
+
+
+class Detector:
+    """Detects the board and its pose in pictures from one camera (holds the OpenCV objects).
+
+    Args:
+        target: The board.
+        camera: The camera's intrinsics and distortion.
+        options: Settings and thresholds.
+    """
+
+    def __init__(
+        self, target: CharucoTarget, camera: Camera, options: DetectionOptions | None = None
+    ) -> None:
+        self.target = target
+        self.camera = camera
+        self.options = options or DetectionOptions()
+        self._detector = make_charuco_detector(target, self.options)
+        self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
+        self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
+
+    def detect(self, image: str | os.PathLike | np.ndarray, name: str | None = None) -> Detection:
+        """Detect the board and its pose in one picture; never raises on a bad picture.
+
+        Args:
+            image: A file path or an already loaded grayscale/BGR uint8 image.
+            name: The name to report (default: the path, or ``"<array>"``).
+
+        Returns:
+            A :class:`Detection`, ok or rejected with its reason.
+        """
+        if isinstance(image, np.ndarray):
+            name = "<array>" if name is None else name
+            gray = _as_gray(image)
+            if gray is None:
+                return Detection(name, STATUS_REJECTED, "not an 8-bit grayscale or BGR image")
+        else:
+            name = str(image) if name is None else name
+            gray = read_gray(image)
+            if gray is None:
+                return Detection(name, STATUS_REJECTED, "unreadable image")
+        h, w = gray.shape
+        if (w, h) != self.camera.image_size:
+            cw, ch = self.camera.image_size
+            return Detection(
+                name, STATUS_REJECTED, f"image is {w}x{h} px, the camera's is {cw}x{ch} px"
+            )
+        return self.detect_gray(gray, name)
+
+    def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
+        """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`)."""
+        opts = self.options
+        corners, ids, marker_ids = detect_charuco_corners(self._detector, gray)
+        n_markers = len(marker_ids)
+        base = Detection(
+            name, STATUS_REJECTED, corner_ids=ids, corners_px=corners, n_markers=n_markers
+        )
+        if n_markers == 0:
+            return replace(base, reason="no marker of the target found")
+        if len(ids) < opts.min_corners:
+            return replace(
+                base,
+                reason=f"only {len(ids)} ChArUco corners found (minimum {opts.min_corners})",
+            )
+        p_target = self.target.chessboard_corners[ids]
+        if collinear(p_target[:, :2]):
+            return replace(base, reason="the corners found lie on one line")
+        solutions = self._pnp(p_target, corners)
+        if not solutions:
+            return replace(base, reason="PnP failed")
+        best = solutions[0]
+        T, residuals, ssr = best
+        dof = 2 * len(ids) - 6
+        rms = math.sqrt(ssr / (2 * len(ids)))
+        if opts.corner_sigma_px is not None:
+            sigma = float(opts.corner_sigma_px)
+        else:
+            sigma = math.sqrt(ssr / dof) if dof > 0 else math.nan
+        covariance = pose_covariance(self.camera, T, p_target, sigma)
+        second_rms = math.nan
+        result = replace(
+            base,
+            T_cam_target=T,
+            covariance=covariance,
+            rms_px=rms,
+            sigma_px=sigma,
+            residuals_px=residuals,
+        )
+        if len(solutions) > 1:
+            T2, _, ssr2 = solutions[1]
+            second_rms = math.sqrt(ssr2 / (2 * len(ids)))
+            result = replace(result, second_rms_px=second_rms)
+            if _plausible(T2, opts) is None and second_rms < opts.ambiguity_ratio * rms:
+                dr = so3_log(T2[:3, :3] @ T[:3, :3].T)
+                cov_r = covariance[3:, 3:]
+                try:
+                    d2 = float(dr @ np.linalg.solve(cov_r, dr))
+                except np.linalg.LinAlgError:
+                    d2 = math.inf
+                if d2 > opts.ambiguity_sigmas**2:
+                    return replace(
+                        result,
+                        reason=(
+                            f"ambiguous pose: the other IPPE solution fits almost as well "
+                            f"(RMS {second_rms:.3f} px vs {rms:.3f} px) "
+                            f"{math.degrees(float(np.linalg.norm(dr))):.2f} deg away"
+                        ),
+                    )
+        why = _plausible(T, opts)
+        if why is not None:
+            return replace(result, reason=f"implausible pose: {why}")
+        if not rms <= opts.max_rms_px:
+            return replace(
+                result,
+                reason=f"reprojection RMS {rms:.3f} px above the {opts.max_rms_px} px limit",
+            )
+        worst = float(np.max(np.linalg.norm(residuals, axis=-1)))
+        if worst > opts.max_corner_error_px:
+            return replace(
+                result,
+                reason=f"a corner's reprojection error {worst:.2f} px is above the "
+                f"{opts.max_corner_error_px} px limit",
+            )
+        return replace(result, status=STATUS_OK)
+
+    def _pnp(
+        self, p_target: np.ndarray, corners: np.ndarray
+    ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """IPPE's solutions refined by LM, sorted by residual: [(T_cam_target, residuals, SSR)]."""
+        obj = np.ascontiguousarray(p_target, dtype=np.float64)
+        img = np.ascontiguousarray(corners, dtype=np.float64)
+        try:
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+                obj, img, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE
+            )
+        except cv2.error:
+            return []
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
+        out = []
+        for k in range(int(n)):
+            rvec, tvec = rvecs[k].astype(np.float64), tvecs[k].astype(np.float64)
+            try:
+                rvec, tvec = cv2.solvePnPRefineLM(
+                    obj, img, self._K, self._dist, rvec, tvec, criteria
+                )
+            except cv2.error:
+                pass
+            T = make_pose(so3_exp(rvec.ravel()), tvec.ravel())
+            if not np.all(np.isfinite(T)):
+                continue
+            p_cam = obj @ T[:3, :3].T + T[:3, 3]
+            if np.any(p_cam[:, 2] <= 0):
+                residuals = np.full_like(img, np.inf)
+                ssr = math.inf
+            else:
+                residuals = self.camera.pixel_from_camera_point(p_cam) - img
+                ssr = float(np.sum(residuals**2))
+            out.append((T, residuals, ssr))
+        out.sort(key=lambda s: s[2])
+        return [s for s in out if math.isfinite(s[2])]
+
+
+def pose_covariance(
+    camera: Camera, T_cam_target: np.ndarray, p_target: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Gauss-Newton covariance of a PnP pose, over [t, r] in {C} (see the module doc).
+
+    Args:
+        camera: Intrinsics and distortion.
+        T_cam_target: The pose, m. Shape (4, 4).
+        p_target: The corners used, in {T}, m. Shape (M, 3).
+        sigma_px: Corner noise per pixel coordinate, px.
+
+    Returns:
+        Covariance, m^2 / m rad / rad^2. Shape (6, 6).
+    """
+    J = pixel_D_pose(camera, T_cam_target, p_target).reshape(-1, 6)
+    info = J.T @ J
+    return sigma_px**2 * np.linalg.inv(info)
+
+
+def pixel_D_pose(camera: Camera, T_cam_target: np.ndarray, p_target: np.ndarray) -> np.ndarray:
+    """Jacobian of the corner pixels with respect to the pose perturbation [dt, dr] in {C}.
+
+    With ``t' = t + dt`` and ``R' = Exp(dr) R``: p_cam' = p_cam + dt - [R p_target]x dr.
+
+    Args:
+        camera: Intrinsics and distortion.
+        T_cam_target: The pose, m. Shape (4, 4).
+        p_target: Points in {T}, m. Shape (M, 3).
+
+    Returns:
+        d pixel / d [dt, dr], px/m and px/rad. Shape (M, 2, 6).
+    """
+    R, t = T_cam_target[:3, :3], T_cam_target[:3, 3]
+    rotated = p_target @ R.T
+    _, uv_D_p = pixel_from_camera_point(camera.K, camera.dist, rotated + t)
+    J = np.empty((len(p_target), 2, 6))
+    J[:, :, :3] = uv_D_p
+    J[:, :, 3:] = -uv_D_p @ skew(rotated)
+    return J
+
+
+def make_charuco_detector(
+    target: CharucoTarget, options: DetectionOptions | None = None
+) -> cv2.aruco.CharucoDetector:
+    """An OpenCV ChArUco detector for the target (local-homography corner interpolation)."""
+    options = options or DetectionOptions()
+    detector_params = cv2.aruco.DetectorParameters()
+    detector_params.useAruco3Detection = bool(options.aruco3)
+    charuco_params = cv2.aruco.CharucoParameters()
+    charuco_params.minMarkers = int(options.min_markers)
+    return cv2.aruco.CharucoDetector(charuco_board(target), charuco_params, detector_params)
+
+
+def detect_charuco_corners(
+    detector: cv2.aruco.CharucoDetector, gray: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run ``detectBoard``; return (corners (M, 2) float64 px, ids (M,) int, marker ids (K,))."""
+    corners, ids, _, marker_ids = detector.detectBoard(gray)
+    marker_ids = np.zeros(0, int) if marker_ids is None else np.asarray(marker_ids).ravel()
+    if ids is None or corners is None or len(ids) == 0:
+        return np.zeros((0, 2)), np.zeros(0, dtype=int), marker_ids.astype(int)
+    ids = np.asarray(ids).reshape(-1).astype(int)
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    order = np.argsort(ids, kind="stable")
+    return corners[order], ids[order], marker_ids.astype(int)
+
+
+def format_rejections(rejected: list[tuple[str, str]], limit: int = 3) -> str:
+    """One line listing the first ``limit`` (image, reason) pairs and how many more there are."""
+    shown = "; ".join(f"{image}: {reason}" for image, reason in rejected[:limit])
+    more = len(rejected) - limit
+    return shown + (f"; and {more} more" if more > 0 else "")
+
+
+def read_gray(path: str | os.PathLike) -> np.ndarray | None:
+    """Read a picture as 8-bit grayscale, or None when it cannot be read or decoded."""
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except (OSError, ValueError):
+        return None
+    if data.size == 0:
+        return None
+    try:
+        gray = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+        return None
+    if gray is None or gray.ndim != 2 or gray.size == 0:
+        return None
+    return gray
+
+
+def detect_image(
+    image: str | os.PathLike | np.ndarray,
+    target: CharucoTarget,
+    camera: Camera,
+    options: DetectionOptions | None = None,
+    *,
+    name: str | None = None,
+) -> Detection:
+    """Detect the board and its pose in one picture (see the module doc for the pipeline).
+
+    Args:
+        image: A file path or a loaded uint8 image (grayscale or BGR).
+        target: The board.
+        camera: Intrinsics and distortion (the picture must have ``camera.image_size``).
+        options: Settings and thresholds (defaults: :class:`DetectionOptions`).
+        name: Name to report for the picture.
+
+    Returns:
+        A :class:`Detection` (ok, or rejected with a reason; never raises on a bad picture).
+    """
+    return _cached_detector(target, camera, options or DetectionOptions()).detect(image, name)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_detector(target: CharucoTarget, camera: Camera, options: DetectionOptions) -> Detector:
+    return Detector(target, camera, options)
+
+
+def _as_gray(image: np.ndarray) -> np.ndarray | None:
+    if image.dtype != np.uint8:
+        return None
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return image[:, :, 0]
+    return None
+
+
+def collinear(xy: np.ndarray, tol: float = 1e-6) -> bool:
+    centred = xy - xy.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    return bool(s[1] <= tol * max(s[0], 1e-12))
+
+
+def _plausible(T_cam_target: np.ndarray, options: DetectionOptions) -> str | None:
+    """None if the pose is physically plausible, else why not."""
+    t = T_cam_target[:3, 3]
+    if t[2] <= 0:
+        return "target behind the camera"
+    distance = float(np.linalg.norm(t))
+    lo, hi = options.distance_range
+    if not lo <= distance <= hi:
+        return f"distance {distance:.4g} m outside [{lo}, {hi}] m"
+    if pose_inverse(T_cam_target)[2, 3] >= 0:
+        return "target seen from its back"
+    return None
