@@ -1,0 +1,45 @@
+"""``spherical-calib report``: the HTML report of a saved calibration result."""
+
+from __future__ import annotations
+
+import argparse
+
+from spherical_calib.exceptions import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``report`` subcommand to the command line's subparsers."""
+    p = sub.add_parser(
+        "report",
+        help="write the HTML report of a result.json",
+        description="Write one self-contained HTML file (plots embedded) from a result.json "
+        "written by 'spherical-calib calibrate': the errors with their uncertainty, "
+        "correlations, identifiability, residuals, outliers, and where present the comparison "
+        "of methods, the measurement system and the validation on held-out poses.",
+    )
+    p.add_argument("result", metavar="result.json", help="a calibration result (SPEC §2.3)")
+    p.add_argument("-o", "--output", metavar="report.html", default="report.html",
+                   help="where to write the report (default ./report.html)")  # fmt: skip
+    p.add_argument(
+        "--compare",
+        metavar="OTHER.json",
+        help="a second result on the same data (e.g. the other method) to compare with",
+    )
+    p.add_argument("--title", help="page title (default from the method)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read the result(s), write the report; bad input raises InputError (exit status 2)."""
+    from spherical_calib.io.result_json import read_result
+    from spherical_calib.report.html import write_report
+
+    result = read_result(args.result).data
+    comparison = read_result(args.compare).data if args.compare else None
+    try:
+        path = write_report(result, args.output, comparison=comparison, title=args.title)
+    except OSError as exc:
+        raise InputError(f"cannot write the report ({exc.strerror or exc})", args.output) from None
+    if not getattr(args, "quiet", False):
+        print(f"wrote {path}")
+    return 0
