@@ -95,3 +95,11 @@ def test_missing_file_via_the_installed_entry_point(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert "no.csv: file not found" in proc.stderr
+
+
+def test_calibrate_with_report(good_csv, tmp_path):
+    out, html = tmp_path / "result.json", tmp_path / "report.html"
+    assert main(["calibrate", str(good_csv), "-o", str(out), "--report", str(html), "-q"]) == 0
+    text = html.read_text()
+    assert text.startswith("<!DOCTYPE html") or "<html" in text[:200]
+    assert "dtheta1" in text and "data:image/png;base64" in text

@@ -105,6 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--workers", type=int, default=2, help="detection processes (default 2)")
     p.add_argument("-o", "--output", metavar="result.json", default="result.json",
                    help="where to write the result (default ./result.json)")  # fmt: skip
+    p.add_argument("--report", metavar="report.html", help="also write the HTML report")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of a table")
     p.set_defaults(func=run)
 
@@ -146,9 +147,13 @@ def run(args: argparse.Namespace) -> int:
     data = result.to_json_dict()
     data["input"] = os.fspath(source)
     write_json(data, args.output)
+    if args.report:
+        from spherical_calib.report.html import write_report
+
+        write_report(data, args.report)
     if args.json:
         print(json.dumps(data, indent=2))
     elif not args.quiet:
         print(result_summary(result, images=obs.image))
-        print(f"\nwrote {args.output}")
+        print(f"\nwrote {args.output}" + (f" and {args.report}" if args.report else ""))
     return 0

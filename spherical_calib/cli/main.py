@@ -19,7 +19,9 @@ from spherical_calib.exceptions import ConvergenceError, InputError
 #: Modules that register subcommands, in the order they appear in ``--help``.
 COMMAND_MODULES: tuple[str, ...] = (
     "workflow_commands",
+    "vision_commands",
     "calibrate_commands",
+    "report_commands",
     "model_commands",
     "kinematics_commands",
 )
