@@ -218,7 +218,7 @@ def run_demo(
     t0 = time.perf_counter()
     measurement = measurement_summary(detected)
     data = fg.to_json_dict()
-    data["comparison"] = {"first-order": fo.to_json_dict()}
+    data["comparison"] = fo.to_json_dict()
     data["validation"] = val.to_json_dict()
     data["validation_first_order"] = val_fo.to_json_dict()
     data["measurement"] = measurement
@@ -297,8 +297,10 @@ class LevelStudy:
         lines = [f"{'solve':<32} {'mean NSE':>9} {'mean NEES':>10}"]
         for k in self.nse:
             lines.append(f"{k:<32} {np.mean(self.nse[k]):9.2f} {np.mean(self.nees[k]):10.2f}")
-        lines.append(f"corner noise (pooled PnP estimate): {np.mean(self.sigma_px):.3f} px; "
-                     f"{len(self.sigma_px)} draws; NSE against the corner-level Cramér–Rao bound")  # fmt: skip
+        lines.append(
+            f"corner noise (pooled PnP estimate): {np.mean(self.sigma_px):.3f} px; "
+            f"{len(self.sigma_px)} draws; NSE against the corner-level Cramér–Rao bound"
+        )
         return "\n".join(lines)
 
 

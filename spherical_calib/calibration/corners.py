@@ -208,6 +208,11 @@ def solve_corner_level(
     info = dict(start.info)
     info.update(
         level="corner",
+        noise=f"corner noise sigma_px = {sigma:.4f} px ("
+        + ("given" if sigma_px is not None else "pooled PnP residuals")
+        + ")",
+        picture_chi2=chi2.tolist(),
+        picture_chi2_threshold=chi2_quantile(2 * m).tolist(),
         sigma_px=sigma,
         sigma_px_source="given" if sigma_px is not None else "pooled PnP residuals",
         n_corners=int(m.sum()),

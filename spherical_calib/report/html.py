@@ -556,18 +556,23 @@ def _section_outliers(ctx: _Context) -> str:
     out = _outliers(r)
     info = r.get("info") or {}
     thr = info.get("outlier_threshold_chi2_6")
-    rule = (
-        f"squared whitened residual above {_fmt(thr, '.4g')} (the 99.9% point of χ² with 6 dof)"
-        if thr is not None
-        else "squared whitened residual above the threshold"
-    )
+    corner_level = "picture_chi2" in info
+    if corner_level:
+        rule = "pixel χ² of its corners above the 99.9% point of χ² with 2M dof (M corners)"
+    elif thr is not None:
+        rule = (
+            f"squared whitened residual above {_fmt(thr, '.4g')} (the 99.9% point of χ² with 6 dof)"
+        )
+    else:
+        rule = "squared whitened residual above the threshold"
     if not out:
         return f"<p>No outliers: no row has a {_esc(rule)}.</p>"
     rows_info = info.get("rows") or {}
     images = rows_info.get("image")
     q1, q5 = _arr(rows_info.get("q1")), _arr(rows_info.get("q5"))
     pos, rot = _per_row(r, "after", "position_um"), _per_row(r, "after", "rotation_arcsec")
-    m2 = _per_row(r, "after", "mahalanobis2")
+    m2 = _arr(info["picture_chi2"]) if corner_level else _per_row(r, "after", "mahalanobis2")
+    limit = _arr(info.get("picture_chi2_threshold")) if corner_level else None
 
     def cell(a: np.ndarray | None, i: int, spec: str) -> str:
         return _fmt(a[i], spec) if a is not None and i < len(a) else "—"
@@ -579,11 +584,13 @@ def _section_outliers(ctx: _Context) -> str:
             str(i + 1), img,
             _fmt(math.degrees(q1[i]), "+.2f") if i < len(q1) else "—",
             _fmt(math.degrees(q5[i]), "+.2f") if i < len(q5) else "—",
-            cell(pos, i, ".4g"), cell(rot, i, ".4g"), cell(m2, i, ".4g"),
+            cell(pos, i, ".4g"), cell(rot, i, ".4g"),
+            cell(m2, i, ".4g") + (f" / {cell(limit, i, '.4g')}" if limit is not None else ""),
         ])  # fmt: skip
+    chi2_head = "pixel χ² / limit" if corner_level else "χ² (whitened)"
     table = _table(
         ["row", "picture", "q1 (deg)", "q5 (deg)", "position (µm)", "rotation (arcsec)",
-         "χ² (whitened)"],
+         chi2_head],
         rows, "nmnnnnn",
     )  # fmt: skip
     kernel = r.get("robust", "none")
@@ -593,8 +600,9 @@ def _section_outliers(ctx: _Context) -> str:
         else "flagged after the fit (no robust kernel: they did pull the estimate)"
     )
     return (
-        f"<p>{len(out)} row(s) with a {_esc(rule)}, {how}. Residuals are those of the "
-        "calibrated model. Rows are 1-based, as in the observations file.</p>" + table
+        f"<p>{len(out)} row(s) with a {_esc(rule)}, {how}. Position and rotation are the pose "
+        "residuals of the calibrated model. Rows are 1-based, as in the observations "
+        "file.</p>" + table
     )
 
 
