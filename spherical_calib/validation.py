@@ -30,11 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from spherical_calib.calibration.handeye import refine_poses, robot_world_hand_eye
+from spherical_calib.calibration.problem import checked_platform_poses
 from spherical_calib.calibration.result import Residuals
 from spherical_calib.compensation import RAD_TO_ARCMIN, angle_between
-from spherical_calib.exceptions import ConvergenceError, InputError, KinematicsError
+from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.io.observations import Observations, read_observations
-from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.ik import pointing_direction
@@ -152,16 +152,6 @@ def _observation_noise(obs: Observations, sigma_t: float | None, sigma_r: float 
     return whitening(st, sr, n=len(obs))
 
 
-def _platform_poses(q: np.ndarray, errors, geometry: Geometry, source: str) -> np.ndarray:
-    try:
-        return platform_pose(q, errors, geometry)
-    except KinematicsError as exc:
-        row = exc.indices[0] + 1 if exc.indices else None
-        raise InputError(
-            f"the loop cannot close at these joint values ({exc})", source, row
-        ) from None
-
-
 def validate(
     model,
     observations: Observations | str | os.PathLike,
@@ -197,21 +187,10 @@ def validate(
     errors = ErrorParameters.coerce(model.errors)
     X = np.asarray(model.T_cam_base, dtype=float)
     Y = np.asarray(model.T_M_target, dtype=float)
-    if len(obs) < MIN_ROWS:
-        raise InputError(f"{len(obs)} observation(s); at least {MIN_ROWS} are needed", src)
-    outside = np.flatnonzero(~geometry.within_limits(obs.q))
-    if outside.size:
-        r = int(outside[0])
-        raise InputError(
-            f"joint values q1, q5 = {np.degrees(obs.q[r]).round(4).tolist()} deg are outside the "
-            f"limits {np.degrees(geometry.q_limits).round(3).tolist()} deg",
-            src,
-            r + 1,
-        )
     A = obs.T_cam_target
     whiten = _observation_noise(obs, sigma_t, sigma_r)
-    T_nominal = _platform_poses(obs.q, None, geometry, src)
-    T_model = _platform_poses(obs.q, errors, geometry, src)
+    T_nominal = checked_platform_poses(obs, geometry, min_rows=MIN_ROWS)
+    T_model = checked_platform_poses(obs, geometry, errors, min_rows=MIN_ROWS)
 
     def residuals(T_base_M, T_cam_base, T_M_target) -> Residuals:
         r = pose_residual(A, predict(T_cam_base, T_base_M, T_M_target))

@@ -117,8 +117,13 @@ def calibrate_dataset(
         refit = solve_corner_level(problem.subset(keep), corners.subset(keep), result, sigma_px,
                                    "none", max_iterations, refine_intrinsics)  # fmt: skip
         after = problem.residuals(refit.errors.vector, refit.T_cam_base, refit.T_M_target)
-        result = dataclasses.replace(refit, outliers=result.outliers, residuals_after=after,
-                                     robust=robust, residuals_before=result.residuals_before)  # fmt: skip
+        result = dataclasses.replace(
+            refit,
+            outliers=result.outliers,
+            residuals_after=after,
+            robust=robust,
+            residuals_before=result.residuals_before,
+        )
     return result
 
 

@@ -142,6 +142,34 @@ def parse_parameter_names(names: Sequence[str], what: str) -> list[str]:
     return out
 
 
+def checked_platform_poses(
+    obs: Observations, geometry: Geometry, errors=None, min_rows: int = MIN_ROWS
+) -> np.ndarray:
+    """T_0_M (N, 4, 4) of the observation rows, after checking that the data can be used.
+
+    Raises:
+        InputError: fewer than ``min_rows`` rows, joints outside the geometry's limits, or
+            joints where the loop cannot close (naming the file and the 1-based row).
+    """
+    src = obs.source
+    if len(obs) < min_rows:
+        raise InputError(f"{len(obs)} observation(s); at least {min_rows} are needed", src)
+    outside = np.flatnonzero(~geometry.within_limits(obs.q))
+    if outside.size:
+        r = int(outside[0])
+        raise InputError(
+            f"joint values q1, q5 = {np.degrees(obs.q[r]).round(4).tolist()} deg are outside the "
+            f"limits {np.degrees(geometry.q_limits).round(3).tolist()} deg",
+            src,
+            r + 1,
+        )
+    try:
+        return pose_and_sensitivity(obs.q, errors, geometry)[0]
+    except KinematicsError as exc:
+        row = exc.indices[0] + 1 if exc.indices else None
+        raise InputError(f"the loop cannot close at these joint values ({exc})", src, row) from None
+
+
 def prepare(
     obs: Observations,
     geometry: Geometry | None = None,
@@ -161,22 +189,7 @@ def prepare(
     """
     geometry = Geometry.nominal() if geometry is None else geometry
     src = obs.source
-    if len(obs) < MIN_ROWS:
-        raise InputError(f"{len(obs)} observation(s); at least {MIN_ROWS} are needed", src)
-    outside = np.flatnonzero(~geometry.within_limits(obs.q))
-    if outside.size:
-        r = int(outside[0])
-        raise InputError(
-            f"joint values q1, q5 = {np.degrees(obs.q[r]).round(4).tolist()} deg are outside the "
-            f"limits {np.degrees(geometry.q_limits).round(3).tolist()} deg",
-            src, r + 1,
-        )  # fmt: skip
-    try:
-        T_base_M0, _ = pose_and_sensitivity(obs.q, None, geometry)
-    except KinematicsError as exc:
-        row = exc.indices[0] + 1 if exc.indices else None
-        raise InputError(f"the loop cannot close at these joint values ({exc})", src, row) from None
-
+    T_base_M0 = checked_platform_poses(obs, geometry)
     cov, noise_source = _noise(obs, sigma_t, sigma_r, use_covariance)
     whiten = np.linalg.inv(np.linalg.cholesky(cov))
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from spherical_calib.exceptions import InputError, KinematicsError
+from spherical_calib.io.csvtable import read_csv_table
 
 DIRECTION_COLUMNS = ("x", "y", "z")
 
@@ -136,35 +137,11 @@ def parse_direction(text: str) -> np.ndarray:
 
 def read_directions(path: str | os.PathLike) -> np.ndarray:
     """The x,y,z columns of a CSV with a header. Shape (N, 3). InputError naming the row."""
-    path = str(path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f) if any(c.strip() for c in r)]
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read file ({exc})", path) from None
-    if not rows:
-        raise InputError("file is empty (expected a header with x,y,z)", path)
-    header = [h.strip() for h in rows[0]]
-    if not all(c in header for c in DIRECTION_COLUMNS):
-        raise InputError("header lacks the columns x, y and z", path)
-    cols = [header.index(c) for c in DIRECTION_COLUMNS]
-    out = np.empty((len(rows) - 1, 3))
-    for r, cells in enumerate(rows[1:], start=1):
-        if len(cells) != len(header):
-            raise InputError(f"has {len(cells)} fields, the header has {len(header)}", path, r)
-        for k, (name, i) in enumerate(zip(DIRECTION_COLUMNS, cols, strict=True)):
-            try:
-                out[r - 1, k] = float(cells[i])
-            except ValueError:
-                raise InputError(
-                    f"column {name!r} is not a number: {cells[i]!r}", path, r
-                ) from None
-        if not np.all(np.isfinite(out[r - 1])) or np.linalg.norm(out[r - 1]) < 1e-12:
-            raise InputError("direction must be finite and not zero", path, r)
-    if not len(out):
-        raise InputError("file has a header but no directions", path)
+    table = read_csv_table(path, DIRECTION_COLUMNS, "with columns x,y,z", "directions")
+    out = table.floats(DIRECTION_COLUMNS)
+    zero = np.flatnonzero(np.linalg.norm(out, axis=-1) < 1e-12)
+    if zero.size:
+        raise InputError("direction must not be zero", table.path, int(zero[0]) + 1)
     return out
 
 

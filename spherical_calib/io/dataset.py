@@ -13,7 +13,6 @@ unreadable one with its reason instead of failing. This module needs no cv2.
 from __future__ import annotations
 
 import csv
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from spherical_calib.exceptions import InputError
+from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.vision.camera import Camera, load_camera, save_camera
 from spherical_calib.vision.target import CharucoTarget, load_target, save_target
 
@@ -91,48 +91,16 @@ def read_joints(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
         InputError: missing or unreadable file, wrong header, no rows, a short row, an empty
             image name, a repeated image, a non-number or non-finite joint value.
     """
-    path = str(path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f) if any(cell.strip() for cell in r)]
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise InputError(f"cannot read file ({exc})", path) from None
-    if not rows:
-        raise InputError("file is empty (expected a header image,q1,q5)", path)
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in JOINT_COLUMNS if c not in header]
-    if missing:
-        raise InputError(f"header lacks column(s) {', '.join(missing)}; expected image,q1,q5", path)
-    if len(set(header)) != len(header):
-        raise InputError("header repeats a column name", path)
-    col = {name: i for i, name in enumerate(header)}
-    data = rows[1:]
-    if not data:
-        raise InputError("file has a header but no pictures", path)
-    images: list[str] = []
+    table = read_csv_table(path, JOINT_COLUMNS, "image,q1,q5", "pictures")
+    images = table.column("image")
     seen: dict[str, int] = {}
-    q = np.empty((len(data), 2))
-    for r, cells in enumerate(data, start=1):
-        if len(cells) != len(header):
-            raise InputError(f"has {len(cells)} fields, the header has {len(header)}", path, r)
-        name = cells[col["image"]].strip()
+    for r, name in enumerate(images, start=1):
         if not name:
-            raise InputError("column 'image' is empty", path, r)
+            raise InputError("column 'image' is empty", table.path, r)
         if name in seen:
-            raise InputError(f"image {name!r} is already listed in row {seen[name]}", path, r)
+            raise InputError(f"image {name!r} is already listed in row {seen[name]}", table.path, r)
         seen[name] = r
-        images.append(name)
-        for j, c in enumerate(("q1", "q5")):
-            text = cells[col[c]].strip()
-            try:
-                value = float(text)
-            except ValueError:
-                raise InputError(f"column {c!r} is not a number: {text!r}", path, r) from None
-            if not math.isfinite(value):
-                raise InputError(f"column {c!r} is not finite: {text!r}", path, r)
-            q[r - 1, j] = value
+    q = table.floats(("q1", "q5"))
     return tuple(images), q
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from spherical_calib.exceptions import InputError
+from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.kinematics.lie import make_pose, matrix_to_quat, quat_to_matrix
 
 REQUIRED_COLUMNS = ("q1", "q5", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
@@ -96,16 +97,6 @@ class Observations:
         )
 
 
-def _parse_float(text: str, path: str, row: int, column: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise InputError(f"column {column!r} is not a number: {text!r}", path, row) from None
-    if not math.isfinite(value):
-        raise InputError(f"column {column!r} is not finite: {text!r}", path, row)
-    return value
-
-
 def read_observations(path: str | os.PathLike) -> Observations:
     """Read and validate an ``observations.csv`` (SPEC §2.1).
 
@@ -114,47 +105,19 @@ def read_observations(path: str | os.PathLike) -> Observations:
             non-number, NaN/inf, a non-unit quaternion, or a non-positive sigma, naming the
             file, the 1-based data row and the column.
     """
-    path = str(path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read file ({exc})", path) from None
-    rows = [r for r in rows if any(cell.strip() for cell in r)]
-    if not rows:
-        raise InputError("file is empty (expected a header q1,q5,tx,ty,tz,qw,qx,qy,qz)", path)
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
-    if missing:
-        raise InputError(
-            f"header lacks column(s) {', '.join(missing)}; expected q1,q5,tx,ty,tz,qw,qx,qy,qz",
-            path,
-        )
-    if len(set(header)) != len(header):
-        raise InputError("header repeats a column name", path)
-    data = rows[1:]
-    if not data:
-        raise InputError("file has a header but no observations", path)
+    table = read_csv_table(path, REQUIRED_COLUMNS, ",".join(REQUIRED_COLUMNS), "observations")
+    path, header, data = table.path, table.header, table.rows
     col = {name: i for i, name in enumerate(header)}
     has_cov = all(c in col for c in COV_COLUMNS)
-    numeric = list(REQUIRED_COLUMNS) + [c for c in SIGMA_COLUMNS if c in col]
-    numeric += list(COV_COLUMNS) if has_cov else []
+    sigma_cols = [c for c in SIGMA_COLUMNS if c in col]
+    numeric = list(REQUIRED_COLUMNS) + sigma_cols + (list(COV_COLUMNS) if has_cov else [])
     n = len(data)
-    values = {c: np.empty(n) for c in numeric}
-    for r, cells in enumerate(data, start=1):
-        if len(cells) != len(header):
-            raise InputError(f"has {len(cells)} fields, the header has {len(header)}", path, r)
-        for c in numeric:
-            text = cells[col[c]].strip()
-            if c in SIGMA_COLUMNS and text == "":
-                values[c][r - 1] = math.nan
-                continue
-            v = _parse_float(text, path, r, c)
-            if c in SIGMA_COLUMNS and v <= 0:
-                raise InputError(f"column {c!r} must be positive, got {v}", path, r)
-            values[c][r - 1] = v
+    values = dict(zip(numeric, table.floats(numeric, allow_empty=SIGMA_COLUMNS).T, strict=True))
+    for c in sigma_cols:
+        bad = np.flatnonzero(values[c] <= 0)
+        if bad.size:
+            r = int(bad[0])
+            raise InputError(f"column {c!r} must be positive, got {values[c][r]}", path, r + 1)
     quat = np.stack([values[c] for c in ("qw", "qx", "qy", "qz")], -1)
     norm = np.linalg.norm(quat, axis=-1)
     bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_TOLERANCE)
