@@ -1,0 +1,85 @@
+"""The scripts in examples/ run at a small size and recover a known truth (issue 5)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spherical_calib.compensation import pointing_sigma
+from spherical_calib.kinematics.closure import platform_pose
+from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+from spherical_calib.kinematics.ik import pointing_direction
+from spherical_calib.workflow import default_device
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load(name: str):
+    """Import examples/<name>.py as a module (the folder is not a package)."""
+    spec = importlib.util.spec_from_file_location(f"examples_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _within(estimate: np.ndarray, truth: np.ndarray, sigma: np.ndarray, k: float = 4.0) -> None:
+    z = (estimate - truth) / sigma
+    assert np.max(np.abs(z)) < k, dict(zip(PARAMETER_NAMES, z.round(2), strict=True))
+
+
+@pytest.fixture(scope="module")
+def saved_model(tmp_path_factory):
+    """calibrate_from_csv.main on a simulated 6 x 6 CSV: (result, path of result.json, seed)."""
+    out = tmp_path_factory.mktemp("example_csv") / "result.json"
+    result = load("calibrate_from_csv").main(None, out, grid=6, seed=3)
+    return result, out, 3
+
+
+def test_calibrate_from_csv_recovers_the_simulated_device(saved_model, capsys):
+    result, out, seed = saved_model
+    assert result.converged
+    _within(result.errors.vector, default_device(seed).errors.vector, result.sigma)
+    data = json.loads(out.read_text())
+    assert set(data["error_parameters"]) == set(PARAMETER_NAMES)
+    assert (out.parent / "observations.csv").exists()
+
+
+def test_calibrate_from_csv_reads_a_given_csv(saved_model, tmp_path):
+    _, out, seed = saved_model
+    again = load("calibrate_from_csv").main(out.parent / "observations.csv",
+                                            tmp_path / "r.json", method="first-order")  # fmt: skip
+    _within(again.errors.vector, default_device(seed).errors.vector, again.sigma)
+
+
+def test_simulate_detect_calibrate_lands_within_sigmas_of_truth_json(tmp_path):
+    result, truth = load("simulate_detect_calibrate").main(tmp_path, grid=4, seed=1)
+    assert result.converged and result.info["level"] == "corner"
+    np.testing.assert_array_equal(truth, default_device(1).errors.vector)
+    _within(result.errors.vector, truth, result.sigma)
+
+
+def test_compensate_with_saved_model_points_the_true_device(saved_model):
+    _, out, seed = saved_model
+    comp = load("compensate_with_saved_model").main(out, n=8, seed=5)
+    device = default_device(seed)
+    true_geometry = device.geometry.with_errors(device.errors)
+    wanted = comp.directions
+
+    def true_error(q):
+        u = pointing_direction(platform_pose(q, None, true_geometry))
+        return np.arccos(np.clip(np.sum(u * wanted, axis=-1), -1.0, 1.0))
+
+    before, after = true_error(comp.q_nominal), true_error(comp.q)
+    # The remaining error is the calibration's own: within a few of its predicted sigma.
+    from spherical_calib.io.result_json import read_result
+
+    saved = read_result(out)
+    sigma = pointing_sigma(comp.q, saved.calibrated_geometry, saved.covariance)
+    assert np.all(after < 4.0 * sigma + 1e-9), (after / sigma).round(2)
+    assert np.sqrt(np.mean(after**2)) < 0.2 * np.sqrt(np.mean(before**2))
