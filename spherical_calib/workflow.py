@@ -142,6 +142,8 @@ class DemoResult:
         outdir: Output folder. device: the truth.
         factor_graph, first_order: the two calibrations (CalibrationResult).
         validation, validation_first_order: held-out validation of each (ValidationResult).
+        compensation: true pointing errors on held-out wanted directions, commanded by the
+            nominal IK (before) and by compensation with the calibrated model (after).
         result_path, report_path: written files. seconds: wall time per stage.
     """
 
@@ -152,6 +154,7 @@ class DemoResult:
     validation: object
     validation_first_order: object
     measurement: dict
+    compensation: object
     result_path: Path
     report_path: Path | None
     seconds: dict
@@ -181,6 +184,7 @@ def run_demo(
     import time
 
     from spherical_calib.calibration import calibrate_dataset
+    from spherical_calib.compensation import pointing_study, workspace_directions
     from spherical_calib.validation import validate
     from spherical_calib.vision.pipeline import detect_dataset
 
@@ -209,10 +213,15 @@ def run_demo(
     fg = calibrate_dataset(out / "dataset", "factor-graph", level="corner")
     fo = calibrate_dataset(out / "dataset", "first-order", level="pose")
     t["calibrate"] = time.perf_counter() - t0
-    log(f"[4/5] validating on {held.n_ok} held-out poses")
+    log(f"[4/5] validating on {held.n_ok} held-out poses; compensating 50 held-out directions")
     t0 = time.perf_counter()
     val = validate(fg, held.observations)
     val_fo = validate(fo, held.observations)
+    # Compensation: drive the TRUE device with joint commands from the calibrated model.
+    wanted = workspace_directions(rng, 50, range_deg)
+    comp = pointing_study(
+        wanted, fg.calibrated_geometry, device.geometry.with_errors(device.errors)
+    )
     t["validate"] = time.perf_counter() - t0
     log("[5/5] writing result.json and report.html")
     t0 = time.perf_counter()
@@ -222,6 +231,7 @@ def run_demo(
     data["validation"] = val.to_json_dict()
     data["validation_first_order"] = val_fo.to_json_dict()
     data["measurement"] = measurement
+    data["compensation"] = comp.summary()
     data["truth"] = {
         "error_parameters": dict(zip(PARAMETER_NAMES, device.errors.vector.tolist(), strict=True)),
         "T_cam_base": {"matrix": device.T_cam_base.tolist()},
@@ -238,7 +248,9 @@ def run_demo(
         report_path = out / "report.html"
         write_report(data, report_path)
     t["report"] = time.perf_counter() - t0
-    return DemoResult(out, device, fg, fo, val, val_fo, measurement, result_path, report_path, t)
+    return DemoResult(
+        out, device, fg, fo, val, val_fo, measurement, comp, result_path, report_path, t
+    )
 
 
 def demo_table(demo: DemoResult) -> str:
@@ -260,6 +272,7 @@ def demo_table(demo: DemoResult) -> str:
     lines.append(f"factor graph within {np.max(np.abs(z)):.2f} sigma of the truth "
                  f"(NEES/14 = {np.mean(z**2):.2f})")  # fmt: skip
     v = demo.validation.to_json_dict()
+    c = demo.compensation.summary()
     b, a = fg.residuals_before, fg.residuals_after
     lines += [
         "",
@@ -272,6 +285,9 @@ def demo_table(demo: DemoResult) -> str:
         f"{v['position_rms_um']['after']:12.2f}",
         f"{'held-out pointing RMS (arcmin)':<34}{v['pointing_rms_arcmin']['before']:12.3f}"
         f"{v['pointing_rms_arcmin']['after']:12.3f}",
+        f"{'compensated pointing RMS (arcmin)':<34}"
+        f"{c['before_arcmin']['rms']:12.3f}{c['after_arcmin']['rms']:12.3f}"
+        f"   ({c['ratio_rms']:.0f}x, true device, {c['n']} held-out directions)",
         f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]

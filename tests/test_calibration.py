@@ -135,31 +135,38 @@ def test_closed_form_hand_eye_matches_opencv(rng):
     np.testing.assert_allclose(R_g2c, pose_inverse(Y)[:3, :3], atol=1e-6)
 
 
-def _mc(truth_errors, n_draws, **kw):
+@pytest.fixture(scope="module")
+def oracle_truth(truth_errors):
+    """Noise-free poses of the 64-pose grid from the independent oracle."""
+    X, Y = default_T_cam_base(), default_T_M_target()
+    return np.array([oracle.observe(qk, truth_errors, X, Y) for qk in workspace_grid(8)])
+
+
+def _mc(truth_errors, oracle_truth, n_draws, **kw):
     device = Device(ErrorParameters(truth_errors))
     return monte_carlo(device, workspace_grid(8), SIGMA_T, SIGMA_R, n_draws=n_draws, seed=3,
-                       n_jobs=1, **kw).summary()  # fmt: skip
+                       n_jobs=1, T_cam_target_true=oracle_truth, **kw).summary()  # fmt: skip
 
 
-def test_efficiency_and_honest_uncertainty_small(truth_errors):
+def test_efficiency_and_honest_uncertainty_small(truth_errors, oracle_truth):
     """Issue 3's accuracy targets at a small size (the benchmark runs them at full size)."""
-    s = _mc(truth_errors, 24)
+    s = _mc(truth_errors, oracle_truth, 24)
     for m in ("factor-graph", "first-order"):
         assert s[m]["mean_nse"] <= 1.2 + 0.25  # mean of 24 draws: std about 0.08 around 1
         assert abs(s[m]["mean_nees"] - 1.0) < 0.3
         assert s[m]["sigma_over_crb_max_dev"] < 0.10
 
 
-def test_robust_solve_names_the_outliers(truth_errors):
-    s = _mc(truth_errors, 8, robust="huber", n_outliers=4)
+def test_robust_solve_names_the_outliers(truth_errors, oracle_truth):
+    s = _mc(truth_errors, oracle_truth, 8, robust="huber", n_outliers=4)
     for m in ("factor-graph", "first-order"):
         assert s[m]["outliers_found"] == 1.0
         assert s[m]["mean_nse"] <= 2.0
 
 
 @pytest.mark.slow
-def test_efficiency_full_size(truth_errors):
-    s = _mc(truth_errors, 400)
+def test_efficiency_full_size(truth_errors, oracle_truth):
+    s = _mc(truth_errors, oracle_truth, 400)
     for m in ("factor-graph", "first-order"):
         assert s[m]["mean_nse"] <= 1.2
         assert abs(s[m]["mean_nees"] - 1.0) < 0.1

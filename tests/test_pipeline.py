@@ -49,6 +49,17 @@ def test_dataset_calibration_lands_within_sigmas_of_truth(detected, level):
     assert np.max(np.abs(z)) < 4.0, dict(zip(PARAMETER_NAMES, z.round(2), strict=True))
 
 
+def test_refined_intrinsics_stay_consistent_with_the_truth(detected):
+    root, _ = detected
+    res = calibrate_dataset(root, refine_intrinsics=True)
+    z = (res.errors.vector - _truth(root)) / res.sigma
+    assert np.max(np.abs(z)) < 4.0
+    truth = json.loads((root / TRUTH_FILE).read_text())["camera"]["K"]
+    k = res.info["intrinsics"]
+    assert abs(k["fx"] - truth[0][0]) / truth[0][0] < 0.01
+    assert abs(k["cx"] - truth[0][2]) < 5.0
+
+
 def test_first_order_on_a_dataset(detected):
     root, _ = detected
     res = calibrate_dataset(root, "first-order")
