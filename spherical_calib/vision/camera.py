@@ -1,16 +1,16 @@
 """The pinhole camera with OpenCV's radial-tangential lens distortion (numpy only).
 
-``camera.json`` (SPEC §2.2): ``{"image_size": [w, h], "K": [[fx, s, cx], [0, fy, cy], [0, 0, 1]],
-"dist": [k1, k2, p1, p2, k3]}`` in pixels. The camera frame {C} is OpenCV's (x right, y down,
-z forward). Pixel coordinates follow OpenCV: the centre of the top-left pixel is (0, 0), the
-image spans [-0.5, w - 0.5] x [-0.5, h - 0.5].
+``camera.json`` (SPEC §2.2): ``{"image_size": [w, h], "K": [[fx, 0, cx], [0, fy, cy],
+[0, 0, 1]], "dist": [k1, k2, p1, p2, k3]}`` in pixels (no skew: OpenCV's projection ignores it).
+The camera frame {C} is OpenCV's (x right, y down, z forward). Pixel coordinates follow OpenCV:
+the centre of the top-left pixel is (0, 0), the image spans [-0.5, w - 0.5] x [-0.5, h - 0.5].
 
 The model, for a point p_cam = (X, Y, Z) in {C} with Z > 0::
 
     x, y = X / Z, Y / Z;  r2 = x^2 + y^2;  radial = 1 + k1 r2 + k2 r2^2 + k3 r2^3
     xd = x radial + 2 p1 x y + p2 (r2 + 2 x^2)
     yd = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
-    u = fx xd + s yd + cx,  v = fy yd + cy
+    u = fx xd + cx,  v = fy yd + cy
 
 identical to ``cv2.projectPoints`` (checked in the tests). This module has no cv2 so that the
 corner-level factors can use :func:`pixel_from_camera_point` and its Jacobian.
@@ -35,7 +35,7 @@ class Camera:
 
     Attributes:
         image_size: (width, height) in pixels.
-        K: Camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], pixels. Shape (3, 3).
+        K: Camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels. Shape (3, 3).
         dist: Distortion coefficients [k1, k2, p1, p2, k3] (OpenCV order). Shape (5,).
     """
 
@@ -46,6 +46,8 @@ class Camera:
     def __post_init__(self) -> None:
         K = np.array(self.K, dtype=float).reshape(3, 3)
         dist = np.array(self.dist, dtype=float).reshape(5)
+        if K[0, 1] != 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+            raise ValueError("K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
         K.setflags(write=False)
         dist.setflags(write=False)
         object.__setattr__(self, "K", K)
@@ -81,7 +83,7 @@ class Camera:
 
         Raises:
             InputError: a missing key, a wrong shape, a non-finite value, a non-positive image
-                size or focal length, or a last row of K other than [0, 0, 1].
+                size or focal length, a skew, or a last row of K other than [0, 0, 1].
         """
         if not isinstance(data, Mapping):
             raise InputError("camera description must be a JSON object", source)
@@ -99,8 +101,10 @@ class Camera:
         dist = _numeric_array(data["dist"], "dist", (5,), source)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise InputError("K must have positive focal lengths fx, fy", source)
-        if K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-            raise InputError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]", source)
+        if K[0, 1] != 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+            raise InputError(
+                "K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenCV model, no skew)", source
+            )
         return Camera(image_size=(size[0], size[1]), K=K, dist=dist)
 
     def as_dict(self) -> dict[str, Any]:
@@ -136,10 +140,10 @@ class Camera:
             distortion is invertible (inside the image for a sane lens).
         """
         uv = np.asarray(uv, dtype=float)
-        fx, s, cx = self.K[0]
+        fx, cx = self.K[0, 0], self.K[0, 2]
         fy, cy = self.K[1, 1], self.K[1, 2]
         yd = (uv[..., 1] - cy) / fy
-        xd = (uv[..., 0] - cx - s * yd) / fx
+        xd = (uv[..., 0] - cx) / fx
         target = np.stack([xd, yd], axis=-1)
         xy = target.copy()
         for _ in range(iterations):

@@ -6,7 +6,9 @@ Pipeline (:class:`Detector`):
 2. ``cv2.aruco.CharucoDetector.detectBoard`` finds the markers and interpolates the ChArUco
    corners, refined by ``cornerSubPix`` with OpenCV's per-corner window (limited by the
    distance to the nearest marker corner). OpenCV 5 returns the corners as (M, 2) float32 and
-   the ids as (M,) int32 (OpenCV 4 used (M, 1, 2) and (M, 1)); both are accepted.
+   the ids as (M,) int32 (OpenCV 4 used (M, 1, 2) and (M, 1)); both are accepted. Then (by
+   default) each corner is refined again to the picture's centre of point symmetry
+   (:mod:`spherical_calib.vision.corners`), about 4x more accurate than ``cornerSubPix``.
 3. At least ``min_corners`` corners (default 6), not all on one line.
 4. PnP: ``solvePnPGeneric(SOLVEPNP_IPPE)`` gives the two planar solutions, each refined by
    ``solvePnPRefineLM`` with the lens distortion; the one with the smaller residual is kept.
@@ -39,6 +41,7 @@ import numpy as np
 from spherical_calib.kinematics.lie import make_pose, pose_inverse, skew, so3_exp, so3_log
 from spherical_calib.vision.board import charuco_board
 from spherical_calib.vision.camera import Camera, pixel_from_camera_point
+from spherical_calib.vision.corners import refine_corners_symmetric, symmetric_radius
 from spherical_calib.vision.target import CharucoTarget
 
 STATUS_OK = "ok"
@@ -64,6 +67,8 @@ class DetectionOptions:
             residuals, sigma^2 = SSR / (2M - 6).
         min_markers: Fewest markers adjacent to a corner for OpenCV to interpolate it (1 or 2).
         aruco3: Use OpenCV's faster "ArUco 3" marker search (downscaled thresholding).
+        refinement: ``"symmetric"`` (point-symmetry refinement after OpenCV's) or ``"opencv"``
+            (OpenCV's ``cornerSubPix`` only).
     """
 
     min_corners: int = 6
@@ -75,10 +80,13 @@ class DetectionOptions:
     corner_sigma_px: float | None = None
     min_markers: int = 1
     aruco3: bool = False
+    refinement: str = "symmetric"
 
     def __post_init__(self) -> None:
         if self.min_corners < 4:
             raise ValueError("min_corners must be at least 4 (PnP)")
+        if self.refinement not in ("symmetric", "opencv"):
+            raise ValueError(f"refinement must be 'symmetric' or 'opencv', got {self.refinement!r}")
 
 
 @dataclass(frozen=True)
@@ -191,8 +199,7 @@ class Detector:
     def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
         """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`)."""
         opts = self.options
-        corners, ids, marker_ids = detect_charuco_corners(self._detector, gray)
-        n_markers = len(marker_ids)
+        corners, ids, n_markers = find_corners(self._detector, gray, self.target, opts.refinement)
         base = Detection(
             name, STATUS_REJECTED, corner_ids=ids, corners_px=corners, n_markers=n_markers
         )
@@ -356,16 +363,61 @@ def make_charuco_detector(
 
 def detect_charuco_corners(
     detector: cv2.aruco.CharucoDetector, gray: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Run ``detectBoard``; return (corners (M, 2) float64 px, ids (M,) int, marker ids (K,))."""
-    corners, ids, _, marker_ids = detector.detectBoard(gray)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run ``detectBoard`` and normalise OpenCV 4/5 shapes.
+
+    Returns:
+        (corners, ids, marker_corners, marker_ids): ChArUco corners sorted by id, px, float64,
+        shape (M, 2); their ids, shape (M,); all detected marker corners, px, shape (K, 4, 2);
+        the marker ids, shape (K,).
+    """
+    corners, ids, marker_corners, marker_ids = detector.detectBoard(gray)
     marker_ids = np.zeros(0, int) if marker_ids is None else np.asarray(marker_ids).ravel()
+    if marker_corners is None or len(marker_corners) == 0:
+        marker_xy = np.zeros((0, 4, 2))
+    else:
+        marker_xy = np.concatenate(
+            [np.asarray(m, dtype=np.float64).reshape(-1, 4, 2) for m in marker_corners]
+        )
     if ids is None or corners is None or len(ids) == 0:
-        return np.zeros((0, 2)), np.zeros(0, dtype=int), marker_ids.astype(int)
+        return np.zeros((0, 2)), np.zeros(0, dtype=int), marker_xy, marker_ids.astype(int)
     ids = np.asarray(ids).reshape(-1).astype(int)
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     order = np.argsort(ids, kind="stable")
-    return corners[order], ids[order], marker_ids.astype(int)
+    return corners[order], ids[order], marker_xy, marker_ids.astype(int)
+
+
+def find_corners(
+    detector: cv2.aruco.CharucoDetector,
+    gray: np.ndarray,
+    target: CharucoTarget,
+    refinement: str = "symmetric",
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """ChArUco corners of a picture, with the chosen sub-pixel refinement.
+
+    Args:
+        detector: From :func:`make_charuco_detector`.
+        gray: 8-bit grayscale picture. Shape (H, W).
+        target: The board (for the symmetric window size).
+        refinement: ``"symmetric"`` or ``"opencv"`` (see :class:`DetectionOptions`).
+
+    Returns:
+        (corners, ids, n_markers): corners sorted by id, px, shape (M, 2); ids, shape (M,);
+        the number of markers found.
+    """
+    corners, ids, marker_xy, marker_ids = detect_charuco_corners(detector, gray)
+    if refinement == "symmetric" and len(ids):
+        radius = symmetric_radius(corners, marker_xy.reshape(-1, 2), _symmetric_zone(target))
+        corners, _ = refine_corners_symmetric(gray, corners, radius)
+    return corners, ids, len(marker_ids)
+
+
+@functools.lru_cache(maxsize=16)
+def _symmetric_zone(target: CharucoTarget) -> float:
+    """(gap + cell) / gap: marker gap to the square edge and marker cell (border included)."""
+    cells = charuco_board(target).getDictionary().markerSize + 2
+    gap = (target.square_length - target.marker_length) / 2
+    return 1.0 + (target.marker_length / cells) / gap
 
 
 def format_rejections(rejected: list[tuple[str, str]], limit: int = 3) -> str:

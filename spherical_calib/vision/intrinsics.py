@@ -1,7 +1,8 @@
 """Intrinsic camera calibration from ChArUco pictures (``spherical-calib camera``).
 
 Every picture of a folder is searched for ChArUco corners (``CharucoDetector``, no camera
-model needed); pictures with at least ``min_corners`` corners not on one line enter OpenCV's
+model needed); corners are refined by point symmetry (:mod:`.corners`); pictures with at least
+``min_corners`` corners not on one line enter OpenCV's
 ``calibrateCameraExtended`` with the standard radial-tangential model [k1, k2, p1, p2, k3]. It
 returns the RMS reprojection error, each picture's RMS, and the standard deviations of the
 intrinsics (from the Jacobian and the residual variance). Pictures whose RMS exceeds
@@ -24,7 +25,7 @@ from spherical_calib.exceptions import InputError
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import (
     collinear,
-    detect_charuco_corners,
+    find_corners,
     format_rejections,
     make_charuco_detector,
     read_gray,
@@ -115,16 +116,19 @@ class IntrinsicsResult:
         return "\n".join(lines)
 
 
-def _find(detector: Any, path: str) -> tuple[str, np.ndarray, np.ndarray, tuple[int, int] | None]:
+def _find(
+    context: tuple[Any, CharucoTarget], path: str
+) -> tuple[str, np.ndarray, np.ndarray, tuple[int, int] | None]:
+    detector, target = context
     gray = read_gray(path)
     if gray is None:
         return "unreadable image", np.zeros((0, 2)), np.zeros(0, int), None
-    corners, ids, _ = detect_charuco_corners(detector, gray)
+    corners, ids, _ = find_corners(detector, gray, target)
     return "", corners, ids, (gray.shape[1], gray.shape[0])
 
 
-def _make_detector(target: CharucoTarget) -> Any:
-    return make_charuco_detector(target)
+def _make_detector(target: CharucoTarget) -> tuple[Any, CharucoTarget]:
+    return make_charuco_detector(target), target
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:

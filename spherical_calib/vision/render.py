@@ -1,16 +1,18 @@
 """A synthetic camera: unbiased pictures of the ChArUco board at a known pose.
 
-Inverse mapping with supersampling: each output pixel (centre at integer (u, v), area
-[u - 1/2, u + 1/2] x [v - 1/2, v + 1/2], OpenCV's convention) is split into S x S sub-pixels; each
-sub-pixel centre is undistorted to a ray of {C}, intersected with the board plane z = 0 of {T},
-and the board's exact texture (:class:`~spherical_calib.vision.board.BoardTexture`) is sampled
-there; the sub-pixel values are averaged (box filter = the pixel's area). Then uneven light
-(a smooth multiplicative field), a Gaussian blur (the lens' PSF), additive Gaussian noise and
-8-bit quantisation.
+Inverse mapping with supersampling: each output pixel (centre at integer (u, v), area [u - 1/2,
+u + 1/2] x [v - 1/2, v + 1/2], OpenCV's convention) is sampled at S^2 points of a lattice
+centred on the pixel (:func:`sample_pattern`); each sample is undistorted to a ray of {C},
+intersected with the board plane z = 0 of {T}, and the board's exact texture
+(:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there; the samples are averaged
+(box filter = the pixel's area). Then uneven light (a smooth multiplicative field), a Gaussian
+blur (the lens' PSF), additive Gaussian noise and 8-bit quantisation.
 
 The undistortion is exact (Newton) at the pixel corners and bilinearly interpolated inside a
 pixel, an error below 1e-5 px for any sane lens; it is cached per camera. Only the board's
-bounding box in the image is supersampled; the rest is the flat background.
+bounding box is rendered (the rest is the flat background), and within it only the pixels near
+an edge are supersampled (``adaptive``); a 1280 x 1024 picture takes ~0.1 s (board of the
+default scene) to ~0.3 s (board filling the picture).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ class RenderOptions:
     """How pictures are rendered (see :func:`render_target`).
 
     Attributes:
-        supersample: Sub-pixels per pixel along each axis (S; S x S samples per pixel).
+        supersample: S: S x S samples per pixel (on a lattice, see :func:`sample_pattern`).
         blur_sigma_px: Standard deviation of the Gaussian blur (optics), px; 0 for none.
         noise_std: Standard deviation of the additive Gaussian noise, grey levels (of 255).
         illumination: Strength of the uneven light: relative brightness change from the image
@@ -78,7 +80,7 @@ def render_target(
         T_cam_target: Pose of the target frame {T} in the camera frame {C}, m. Shape (4, 4).
         target: The board.
         camera: Intrinsics and distortion; the picture has ``camera.image_size``.
-        supersample: Sub-pixels per pixel and axis (>= 1).
+        supersample: S: S x S samples per pixel, on a rank-1 lattice (>= 1).
         blur_sigma_px: Gaussian blur sigma, px (0: none).
         noise_std: Additive Gaussian noise sigma, grey levels (0: none).
         illumination: Uneven-light strength (0: uniform); its direction is drawn from ``rng``.
@@ -179,14 +181,38 @@ def _supersample(
     g00, g01 = g[rows, cols], g[rows, cols + 1]
     g10, g11 = g[rows + 1, cols], g[rows + 1, cols + 1]
     acc = np.zeros(len(rows))
-    offsets = (np.arange(n) + 0.5) / n
-    for b in offsets:
+    pattern = sample_pattern(n * n)
+    for a, b in pattern:
         left = g00 + b * (g10 - g00)
         right = g01 + b * (g11 - g01)
-        for a in offsets:
-            acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
-    out[rows, cols] = acc / n**2
+        acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
+    out[rows, cols] = acc / len(pattern)
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def sample_pattern(n: int) -> np.ndarray:
+    """Sub-pixel sample positions in [0, 1)^2: a rank-1 (Korobov) lattice of n points.
+
+    ``((k + 1/2) / n, ((g k) mod n + 1/2) / n)`` with the generator g that spreads the points
+    best. Every point has its own x and its own y, so an edge parallel to a pixel axis is
+    located to 1/n px (a square S x S grid: only 1/S), and the pattern is centred on the pixel
+    centre (no half-pixel bias). Shape (n, 2).
+    """
+    k = np.arange(n)
+    best, best_g = -1.0, 1
+    for g in range(1, max(n, 2)):
+        if math.gcd(g, n) != 1:
+            continue
+        pts = np.stack([(k + 0.5) / n, ((g * k) % n + 0.5) / n], -1)
+        d = np.abs(pts[:, None] - pts[None])
+        d = np.minimum(d, 1 - d)
+        dist = np.hypot(d[..., 0], d[..., 1]) + np.eye(n) * 9
+        if dist.min() > best + 1e-12:
+            best, best_g = float(dist.min()), g
+    pattern = np.stack([(k + 0.5) / n, ((best_g * k) % n + 0.5) / n], -1)
+    pattern.setflags(write=False)
+    return pattern
 
 
 def _smallest_feature_px(T_cam_target: np.ndarray, target: CharucoTarget, camera: Camera) -> float:
