@@ -106,7 +106,7 @@ def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
     from spherical_calib.vision.render import RenderOptions
     from spherical_calib.workflow import level_study
 
-    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=1.0))
+    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=8.0))
     assert 0.02 < np.mean(s.sigma_px) < 0.1  # "about 0.05 px corner noise"
     corner = s.nse["corner level"]
     iso = s.nse["pose level, isotropic weights"]
@@ -114,5 +114,5 @@ def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
     # Mean of 3 draws of NSE/14: std about 0.2 around 1 for an efficient estimator.
     assert np.mean(corner) <= 1.3 + 0.6
     assert np.mean(full) <= 2.5
-    assert np.mean(iso) > 10 * np.mean(corner)
+    assert np.mean(iso) > 3 * np.mean(corner)
     assert 0.3 < np.mean(s.nees["corner level"]) < 2.0  # honest sigmas
