@@ -25,16 +25,19 @@ def main(draws: int = 400, jobs: int = 2, seed: int = 1) -> dict:
     device = random_device(np.random.default_rng(seed))
     q = workspace_grid(8, 40.0)
     out = {}
-    for title, kw in (
-        ("clean data", {"methods": ("factor-graph", "first-order"), "n_draws": draws}),
-        ("literal first-order update", {"methods": ("first-order-plain",), "n_draws": max(draws // 8, 10)}),
-        ("4 gross outliers, Huber", {"methods": ("factor-graph", "first-order"), "robust": "huber",
-                                     "n_outliers": 4, "n_draws": max(draws // 4, 10)}),
-        ("4 gross outliers, Cauchy", {"methods": ("factor-graph", "first-order"), "robust": "cauchy",
-                                      "n_outliers": 4, "n_draws": max(draws // 4, 10)}),
+    both = ("factor-graph", "first-order")
+    few, some = max(draws // 8, 10), max(draws // 4, 10)
+    scenarios = (
+        ("clean data", {"methods": both, "n_draws": draws}),
+        ("literal first-order update", {"methods": ("first-order-plain",), "n_draws": few}),
+        ("4 gross outliers, Huber", {"methods": both, "robust": "huber", "n_outliers": 4,
+                                     "n_draws": some}),
+        ("4 gross outliers, Cauchy", {"methods": both, "robust": "cauchy", "n_outliers": 4,
+                                      "n_draws": some}),
         ("4 gross outliers, no kernel", {"methods": ("factor-graph",), "n_outliers": 4,
-                                         "n_draws": max(draws // 8, 10)}),
-    ):  # fmt: skip
+                                         "n_draws": few}),
+    )  # fmt: skip
+    for title, kw in scenarios:
         t0 = time.perf_counter()
         r = monte_carlo(device, q, 20e-6, 1e-4, seed=seed, n_jobs=jobs, progress=False, **kw)
         print(f"\n{title}: {kw['n_draws']} draws, {time.perf_counter() - t0:.1f} s")

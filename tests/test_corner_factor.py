@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import gtsam
 import numpy as np
 import pytest
@@ -31,12 +33,17 @@ def test_projection_jacobians(rng):
     P = np.c_[rng.uniform(-0.04, 0.04, (10, 2)), rng.uniform(0.2, 0.3, 10)]
     _, D_p, D_k = pixel_from_camera_point(P, k, jacobians=True)
     h = 1e-7
-    num_p = np.stack([(pixel_from_camera_point(P + h * e, k) - pixel_from_camera_point(P - h * e, k))
-                      / (2 * h) for e in np.eye(3)], -1)  # fmt: skip
+    proj = partial(pixel_from_camera_point, intrinsics=k)
+    num_p = np.stack([(proj(P + h * e) - proj(P - h * e)) / (2 * h) for e in np.eye(3)], -1)
     np.testing.assert_allclose(D_p, num_p, rtol=1e-6, atol=1e-6 * np.abs(D_p).max())
     steps = h * np.maximum(np.abs(k), 1.0)
-    num_k = np.stack([(pixel_from_camera_point(P, k + s * e) - pixel_from_camera_point(P, k - s * e))
-                      / (2 * s) for s, e in zip(steps, np.eye(9), strict=True)], -1)  # fmt: skip
+    num_k = np.stack(
+        [
+            (pixel_from_camera_point(P, k + s * e) - pixel_from_camera_point(P, k - s * e)) / (2 * s)
+            for s, e in zip(steps, np.eye(9), strict=True)
+        ],
+        -1,
+    )
     np.testing.assert_allclose(D_k, num_k, rtol=1e-5, atol=1e-6 * np.abs(D_k).max())
 
 
@@ -49,8 +56,8 @@ def _batch(rng, refine=False, n=3):
     e = random_errors(rng)
     X, Y = default_T_cam_base(), default_T_M_target()
     k = intrinsics_vector(K, DIST)
-    r0 = corner_residuals(FiveBarModel(), e, X, Y, k, q, picture, points, np.zeros((len(points), 2)),
-                          jacobians=False)  # fmt: skip
+    zero = np.zeros((len(points), 2))
+    r0 = corner_residuals(FiveBarModel(), e, X, Y, k, q, picture, points, zero, jacobians=False)
     pixels = r0 + rng.normal(0, 0.05, r0.shape)
     return CornerBatch(FiveBarModel(), q, picture, points, pixels, k, refine), e, X, Y, k
 
