@@ -39,7 +39,8 @@ def test_projection_jacobians(rng):
     steps = h * np.maximum(np.abs(k), 1.0)
     num_k = np.stack(
         [
-            (pixel_from_camera_point(P, k + s * e) - pixel_from_camera_point(P, k - s * e)) / (2 * s)
+            (pixel_from_camera_point(P, k + s * e) - pixel_from_camera_point(P, k - s * e))
+            / (2 * s)
             for s, e in zip(steps, np.eye(9), strict=True)
         ],
         -1,
