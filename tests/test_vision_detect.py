@@ -197,3 +197,19 @@ def test_ambiguous_pose_is_rejected():
     d = Detector(target, camera, DetectionOptions(ambiguity_ratio=1.1 * ratio)).detect(image)
     assert reason(d).startswith("ambiguous pose: the other IPPE solution fits almost as well")
     assert d.T_cam_target is not None
+
+
+def test_a_wrong_corner_is_dropped_as_an_outlier(rendered):
+    T, image = rendered[3]
+    detector = Detector(TARGET, CAMERA)
+    clean = detector.detect(image)
+    finder = detector._finder
+    corners, ids, n = finder.find(image)
+    bad = corners.copy()
+    bad[10] += [2.5, -1.5]  # a corner refined onto the wrong spot
+    detector._finder = type("Fixed", (), {"find": lambda self, gray: (bad, ids, n)})()
+    d = detector.detect(image)
+    assert d.ok and d.outlier_ids.tolist() == [int(ids[10])]
+    assert len(d.corner_ids) == len(ids) - 1
+    np.testing.assert_allclose(d.T_cam_target[:3, 3], clean.T_cam_target[:3, 3], atol=5e-6)
+    assert d.as_json()["outlier_ids"] == [int(ids[10])]

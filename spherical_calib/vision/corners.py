@@ -75,7 +75,7 @@ def refine_corners_symmetric(
         below 0.01 px, a well-conditioned system, moved less than max(1, 0.3 r) px); where
         not, the corner is left where it was. Shape (M,).
     """
-    img = np.asarray(gray, dtype=np.float64)
+    img = np.asarray(gray)  # gathered patch by patch: no full-image conversion
     h, w = img.shape
     q = np.array(corners_px, dtype=np.float64).reshape(-1, 2)
     start = q.copy()
@@ -99,6 +99,7 @@ def refine_corners_symmetric(
         rows = base[:, 1, None] + offsets[None]
         inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
         patch = img[np.clip(rows, 0, h - 1)[:, :, None], np.clip(cols, 0, w - 1)[:, None, :]]
+        patch = patch.astype(np.float64)
         valid = inside[:, :-1, :-1] & inside[:, 1:, :-1] & inside[:, :-1, 1:] & inside[:, 1:, 1:]
         fx = frac[:, 0, None, None]
         fy = frac[:, 1, None, None]

@@ -12,6 +12,8 @@ Pipeline (:class:`Detector`):
 3. At least ``min_corners`` corners (default 6), not all on one line.
 4. PnP: ``solvePnPGeneric(SOLVEPNP_IPPE)`` gives the two planar solutions, each refined by
    ``solvePnPRefineLM`` with the lens distortion; the one with the smaller residual is kept.
+   Corners far off that pose (``outlier_sigmas`` robust sigmas, at least ``outlier_min_px``)
+   are dropped and the pose solved again.
 5. Rejections: *ambiguous* when the other solution fits almost as well (RMS ratio below
    ``ambiguity_ratio``) while being a genuinely different pose (more than
    ``ambiguity_sigmas`` standard deviations apart in rotation); *implausible* when the target
@@ -65,10 +67,17 @@ class DetectionOptions:
         distance_range: Accepted distance from the camera centre to the target origin, m.
         corner_sigma_px: Fixed corner noise (px) for the covariance; None estimates it from the
             residuals, sigma^2 = SSR / (2M - 6).
-        min_markers: Fewest markers adjacent to a corner for OpenCV to interpolate it (1 or 2).
+        min_markers: Markers next to a corner needed to interpolate it (2, OpenCV's default:
+            a corner guessed from one marker alone can be off by pixels).
         aruco3: Use OpenCV's faster "ArUco 3" marker search (downscaled thresholding).
         refinement: ``"symmetric"`` (point-symmetry refinement after OpenCV's) or ``"opencv"``
             (OpenCV's ``cornerSubPix`` only).
+        fast_threshold_window: Try the marker search with this single threshold window first
+            (px; None: always OpenCV's full sweep). See :class:`CornerFinder`.
+        outlier_sigmas, outlier_min_px: After a first PnP, corners whose reprojection error
+            exceeds max(outlier_min_px, outlier_sigmas x the robust residual sigma) are dropped
+            (kept in ``Detection.outlier_ids``) and the pose solved again, provided at least
+            ``min_corners`` remain.
     """
 
     min_corners: int = 6
@@ -78,9 +87,12 @@ class DetectionOptions:
     ambiguity_sigmas: float = 5.0
     distance_range: tuple[float, float] = (0.01, 20.0)
     corner_sigma_px: float | None = None
-    min_markers: int = 1
+    min_markers: int = 2
     aruco3: bool = False
     refinement: str = "symmetric"
+    fast_threshold_window: int | None = 13
+    outlier_sigmas: float = 6.0
+    outlier_min_px: float = 1.0
 
     def __post_init__(self) -> None:
         if self.min_corners < 4:
@@ -108,6 +120,7 @@ class Detection:
         sigma_px: The corner noise used for the covariance, px (NaN when no pose).
         residuals_px: Reprojection residuals (projected - detected), px. Shape (M, 2), or None.
         second_rms_px: RMS of the other IPPE solution after refinement, px (NaN if none).
+        outlier_ids: Corners found but dropped as outliers after a first PnP. Shape (K,).
     """
 
     image: str
@@ -122,6 +135,7 @@ class Detection:
     sigma_px: float = math.nan
     residuals_px: np.ndarray | None = None
     second_rms_px: float = math.nan
+    outlier_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     @property
     def ok(self) -> bool:
@@ -144,6 +158,7 @@ class Detection:
             "rms_px": finite(self.rms_px),
             "sigma_px": finite(self.sigma_px),
             "second_rms_px": finite(self.second_rms_px),
+            "outlier_ids": [int(i) for i in self.outlier_ids],
             "T_cam_target": None if self.T_cam_target is None else self.T_cam_target.tolist(),
             "covariance": None if self.covariance is None else self.covariance.tolist(),
         }
@@ -164,7 +179,7 @@ class Detector:
         self.target = target
         self.camera = camera
         self.options = options or DetectionOptions()
-        self._detector = make_charuco_detector(target, self.options)
+        self._finder = CornerFinder(target, self.options)
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
 
@@ -199,7 +214,7 @@ class Detector:
     def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
         """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`)."""
         opts = self.options
-        corners, ids, n_markers = find_corners(self._detector, gray, self.target, opts.refinement)
+        corners, ids, n_markers = self._finder.find(gray)
         base = Detection(
             name, STATUS_REJECTED, corner_ids=ids, corners_px=corners, n_markers=n_markers
         )
@@ -216,8 +231,15 @@ class Detector:
         solutions = self._pnp(p_target, corners)
         if not solutions:
             return replace(base, reason="PnP failed")
-        best = solutions[0]
-        T, residuals, ssr = best
+        outliers = _outliers(solutions[0][1], opts)
+        if outliers.any() and np.count_nonzero(~outliers) >= opts.min_corners:
+            base = replace(base, outlier_ids=ids[outliers], corner_ids=ids[~outliers],
+                           corners_px=corners[~outliers])  # fmt: skip
+            ids, corners, p_target = ids[~outliers], corners[~outliers], p_target[~outliers]
+            solutions = self._pnp(p_target, corners)
+            if not solutions:
+                return replace(base, reason="PnP failed")
+        T, residuals, ssr = solutions[0]
         dof = 2 * len(ids) - 6
         rms = math.sqrt(ssr / (2 * len(ids)))
         if opts.corner_sigma_px is not None:
@@ -350,12 +372,24 @@ def pixel_D_pose(camera: Camera, T_cam_target: np.ndarray, p_target: np.ndarray)
 
 
 def make_charuco_detector(
-    target: CharucoTarget, options: DetectionOptions | None = None
+    target: CharucoTarget,
+    options: DetectionOptions | None = None,
+    threshold_window: int | None = None,
 ) -> cv2.aruco.CharucoDetector:
-    """An OpenCV ChArUco detector for the target (local-homography corner interpolation)."""
+    """An OpenCV ChArUco detector for the target (local-homography corner interpolation).
+
+    Args:
+        target: The board.
+        options: Detection settings (``min_markers``, ``aruco3``).
+        threshold_window: One adaptive-threshold window (px) instead of OpenCV's sweep
+            (3, 13, 23 px); None keeps the sweep.
+    """
     options = options or DetectionOptions()
     detector_params = cv2.aruco.DetectorParameters()
     detector_params.useAruco3Detection = bool(options.aruco3)
+    if threshold_window is not None:
+        detector_params.adaptiveThreshWinSizeMin = int(threshold_window)
+        detector_params.adaptiveThreshWinSizeMax = int(threshold_window)
     charuco_params = cv2.aruco.CharucoParameters()
     charuco_params.minMarkers = int(options.min_markers)
     return cv2.aruco.CharucoDetector(charuco_board(target), charuco_params, detector_params)
@@ -387,29 +421,46 @@ def detect_charuco_corners(
     return corners[order], ids[order], marker_xy, marker_ids.astype(int)
 
 
-def find_corners(
-    detector: cv2.aruco.CharucoDetector,
-    gray: np.ndarray,
-    target: CharucoTarget,
-    refinement: str = "symmetric",
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """ChArUco corners of a picture, with the chosen sub-pixel refinement.
+class CornerFinder:
+    """Finds the ChArUco corners of pictures of one board (holds the OpenCV detectors).
+
+    Marker search first uses a single adaptive-threshold window (``fast_threshold_window``,
+    about 3x faster than OpenCV's sweep of three windows); if that does not give every corner
+    of the board, the full sweep runs too and the result with more corners is kept, so the
+    shortcut never loses a corner. Then the chosen sub-pixel refinement.
 
     Args:
-        detector: From :func:`make_charuco_detector`.
-        gray: 8-bit grayscale picture. Shape (H, W).
-        target: The board (for the symmetric window size).
-        refinement: ``"symmetric"`` or ``"opencv"`` (see :class:`DetectionOptions`).
-
-    Returns:
-        (corners, ids, n_markers): corners sorted by id, px, shape (M, 2); ids, shape (M,);
-        the number of markers found.
+        target: The board.
+        options: Detection settings.
     """
-    corners, ids, marker_xy, marker_ids = detect_charuco_corners(detector, gray)
-    if refinement == "symmetric" and len(ids):
-        radius = symmetric_radius(corners, marker_xy.reshape(-1, 2), _symmetric_zone(target))
-        corners, _ = refine_corners_symmetric(gray, corners, radius)
-    return corners, ids, len(marker_ids)
+
+    def __init__(self, target: CharucoTarget, options: DetectionOptions | None = None) -> None:
+        self.target = target
+        self.options = options or DetectionOptions()
+        window = self.options.fast_threshold_window
+        self._fast = None if window is None else make_charuco_detector(target, self.options, window)
+        self._full = make_charuco_detector(target, self.options)
+
+    def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Corners of an 8-bit grayscale picture.
+
+        Returns:
+            (corners, ids, n_markers): corners sorted by id, px, shape (M, 2); ids, shape (M,);
+            the number of markers found.
+        """
+        found = None
+        if self._fast is not None:
+            found = detect_charuco_corners(self._fast, gray)
+        if found is None or len(found[1]) < self.target.n_corners:
+            full = detect_charuco_corners(self._full, gray)
+            if found is None or len(full[1]) > len(found[1]):
+                found = full
+        corners, ids, marker_xy, marker_ids = found
+        if self.options.refinement == "symmetric" and len(ids):
+            zone = _symmetric_zone(self.target)
+            radius = symmetric_radius(corners, marker_xy.reshape(-1, 2), zone)
+            corners, _ = refine_corners_symmetric(gray, corners, radius)
+        return corners, ids, len(marker_ids)
 
 
 @functools.lru_cache(maxsize=16)
@@ -489,6 +540,14 @@ def collinear(xy: np.ndarray, tol: float = 1e-6) -> bool:
     centred = xy - xy.mean(axis=0)
     s = np.linalg.svd(centred, compute_uv=False)
     return bool(s[1] <= tol * max(s[0], 1e-12))
+
+
+def _outliers(residuals: np.ndarray, options: DetectionOptions) -> np.ndarray:
+    """Corners whose reprojection error exceeds max(outlier_min_px, outlier_sigmas x the
+    robust sigma, median |e| / 1.177 for 2-D Gaussian errors). Shape (M,) bool."""
+    e = np.linalg.norm(residuals, axis=-1)
+    sigma = float(np.median(e)) / math.sqrt(2.0 * math.log(2.0))
+    return e > max(options.outlier_min_px, options.outlier_sigmas * sigma)
 
 
 def _plausible(T_cam_target: np.ndarray, options: DetectionOptions) -> str | None:

@@ -24,10 +24,9 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import (
+    CornerFinder,
     collinear,
-    find_corners,
     format_rejections,
-    make_charuco_detector,
     read_gray,
 )
 from spherical_calib.vision.parallel import parallel_map
@@ -117,18 +116,13 @@ class IntrinsicsResult:
 
 
 def _find(
-    context: tuple[Any, CharucoTarget], path: str
+    finder: CornerFinder, path: str
 ) -> tuple[str, np.ndarray, np.ndarray, tuple[int, int] | None]:
-    detector, target = context
     gray = read_gray(path)
     if gray is None:
         return "unreadable image", np.zeros((0, 2)), np.zeros(0, int), None
-    corners, ids, _ = find_corners(detector, gray, target)
+    corners, ids, _ = finder.find(gray)
     return "", corners, ids, (gray.shape[1], gray.shape[0])
-
-
-def _make_detector(target: CharucoTarget) -> tuple[Any, CharucoTarget]:
-    return make_charuco_detector(target), target
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:
@@ -187,7 +181,7 @@ def calibrate_intrinsics(
     found = parallel_map(
         _find,
         [str(p) for p in files],
-        setup=_make_detector,
+        setup=CornerFinder,
         setup_args=(target,),
         workers=workers,
         progress=progress,
