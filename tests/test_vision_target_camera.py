@@ -203,3 +203,17 @@ def test_board_png_and_pdf_at_true_scale(tmp_path):
     with pytest.raises(InputError, match=".png or .pdf"):
         write_board(target, tmp_path / "board.svg")
     assert not list(tmp_path.glob("*.part"))
+
+
+def test_pdf_rectangles_paint_the_board(tmp_path):
+    """The PDF's vector content (black_rectangles) reproduces OpenCV's board image."""
+    target = CharucoTarget(8, 6, 0.004, 0.0028, "DICT_5X5_100")
+    scale = 100 / 0.004  # px per metre: 100 px squares, 10 px marker cells
+    painted = np.full((600, 800), 255, np.uint8)
+    rects = BoardTexture.of(target).black_rectangles()
+    for x0, y0, x1, y1 in np.rint(rects * scale).astype(int):
+        painted[y0:y1, x0:x1] = 0
+    expected = charuco_board(target).generateImage((800, 600), marginSize=0, borderBits=1)
+    np.testing.assert_array_equal(painted, expected)
+    text = write_board(target, tmp_path / "b.pdf").path.read_bytes().decode("latin-1")
+    assert text.count(" re") == len(rects) + 1  # the rectangles and the 10 mm bar
