@@ -52,7 +52,7 @@ def test_failed_pictures_are_listed(pictures, tmp_path):
     (tmp_path / "blank.png").write_bytes(cv2.imencode(".png", np.full((600, 800), 90, np.uint8))[1])
     (tmp_path / "small.png").write_bytes(cv2.imencode(".png", np.zeros((60, 80), np.uint8))[1])
     result = calibrate_intrinsics([*files, tmp_path / "blank.png", tmp_path / "small.png"], TARGET,
-                                  progress=False, flags=cv2.CALIB_FIX_K3)  # fmt: skip
+                                  progress=False, fix_k3=True)  # fmt: skip
     reasons = {p.image: p.reason for p in result.pictures if not p.used}
     assert reasons["blank.png"] == "only 0 ChArUco corners found (minimum 8)"
     assert reasons["small.png"] == "picture is 80x60 px, the others 800x600 px"

@@ -118,8 +118,6 @@ def run_board(args: argparse.Namespace) -> int:
 
 def run_camera(args: argparse.Namespace) -> int:
     """``spherical-calib camera``."""
-    import cv2
-
     from spherical_calib.vision.camera import save_camera
     from spherical_calib.vision.intrinsics import calibrate_intrinsics
     from spherical_calib.vision.target import load_target
@@ -129,7 +127,7 @@ def run_camera(args: argparse.Namespace) -> int:
         args.images,
         target,
         min_corners=args.min_corners,
-        flags=cv2.CALIB_FIX_K3 if args.fix_k3 else 0,
+        fix_k3=args.fix_k3,
         workers=args.workers,
         progress=not _quiet(args),
     )

@@ -147,6 +147,7 @@ def calibrate_intrinsics(
     min_corners: int = 8,
     min_pictures: int = 3,
     flags: int = 0,
+    fix_k3: bool = False,
     outlier_factor: float = 4.0,
     workers: int = 2,
     progress: bool = True,
@@ -158,7 +159,8 @@ def calibrate_intrinsics(
         target: The board in the pictures.
         min_corners: Fewest corners for a picture to be used.
         min_pictures: Fewest usable pictures.
-        flags: Extra ``cv2.CALIB_*`` flags (e.g. ``cv2.CALIB_FIX_K3``).
+        flags: Extra ``cv2.CALIB_*`` flags.
+        fix_k3: Hold k3 at zero (``cv2.CALIB_FIX_K3``), for lenses with little distortion.
         outlier_factor: Drop pictures whose RMS exceeds this multiple of the median (and
             0.5 px), then calibrate again.
         workers: Parallel workers for the corner detection.
@@ -170,6 +172,8 @@ def calibrate_intrinsics(
     Raises:
         InputError: no pictures, or fewer than ``min_pictures`` usable ones.
     """
+    if fix_k3:
+        flags |= cv2.CALIB_FIX_K3
     if isinstance(images, str | os.PathLike):
         source = str(images)
         files = list_images(images)
