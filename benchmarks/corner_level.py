@@ -21,7 +21,7 @@ def main(draws: int = 12, grid: int = 8, seed: int = 1) -> None:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         s = level_study(tmp, n_draws=draws, grid=grid, seed=seed,
-                        render=RenderOptions(noise_std=8.0))  # fmt: skip
+                        render=RenderOptions(noise_std=14.0))  # fmt: skip
     print(f"{draws} draws of {grid * grid} rendered pictures, {time.perf_counter() - t0:.0f} s")
     print(s.table())
     print("target: corner level mean NSE <= 1.3 with NEES ~ 1; pose level with full PnP")

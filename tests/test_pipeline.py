@@ -106,7 +106,7 @@ def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
     from spherical_calib.vision.render import RenderOptions
     from spherical_calib.workflow import level_study
 
-    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=8.0))
+    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=14.0))
     assert 0.02 < np.mean(s.sigma_px) < 0.1  # "about 0.05 px corner noise"
     corner = s.nse["corner level"]
     iso = s.nse["pose level, isotropic weights"]
