@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from factors.camera import distort, intrinsics_vector
+from factors.camera import pixel_from_camera_point as _project
 from spherical_calib.exceptions import InputError
 from spherical_calib.vision.jsonfile import read_json, write_json
 
@@ -147,7 +149,7 @@ class Camera:
         target = np.stack([xd, yd], axis=-1)
         xy = target.copy()
         for _ in range(iterations):
-            d, J = _distort(self.dist, xy)
+            d, J = distort(xy, self.dist)
             r = d - target
             # Solve the 2x2 systems J step = r in closed form.
             a, b, c, e = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
@@ -166,8 +168,11 @@ def pixel_from_camera_point(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Project points of {C} to pixels, with the Jacobian d pixel / d p_cam.
 
+    The one implementation of the camera model is :func:`factors.camera.pixel_from_camera_point`
+    (numpy only), shared with the corner-level factors.
+
     Args:
-        K: Camera matrix. Shape (3, 3).
+        K: Camera matrix (no skew). Shape (3, 3).
         dist: [k1, k2, p1, p2, k3]. Shape (5,).
         p_cam: Points in the camera frame {C}, m, Z > 0. Shape (..., 3).
 
@@ -175,42 +180,18 @@ def pixel_from_camera_point(
         (pixels, pixel_D_p_cam): pixel coordinates, shape (..., 2), and their Jacobian with
         respect to the point, px/m, shape (..., 2, 3).
     """
-    p = np.asarray(p_cam, dtype=float)
-    inv_z = 1.0 / p[..., 2]
-    xy = p[..., :2] * inv_z[..., None]
-    uv, uv_D_xy = _pixel_from_normalized(np.asarray(K, float), np.asarray(dist, float), xy)
-    xy_D_p = np.zeros(p.shape[:-1] + (2, 3))
-    xy_D_p[..., 0, 0] = inv_z
-    xy_D_p[..., 1, 1] = inv_z
-    xy_D_p[..., :, 2] = -xy * inv_z[..., None]
-    return uv, uv_D_xy @ xy_D_p
-
-
-def _distort(dist: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distorted normalised coordinates and their Jacobian. (..., 2) -> (..., 2), (..., 2, 2)."""
-    k1, k2, p1, p2, k3 = dist
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    c = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)  # d radial / d r2, times 2
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    J = np.empty(xy.shape[:-1] + (2, 2))
-    J[..., 0, 0] = radial + c * x * x + 2.0 * p1 * y + 6.0 * p2 * x
-    J[..., 0, 1] = c * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-    J[..., 1, 0] = c * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-    J[..., 1, 1] = radial + c * y * y + 6.0 * p1 * y + 2.0 * p2 * x
-    return np.stack([xd, yd], axis=-1), J
+    k = intrinsics_vector(np.asarray(K, float), np.asarray(dist, float))
+    uv, D_p, _ = _project(np.asarray(p_cam, dtype=float), k, jacobians=True)
+    return uv, D_p
 
 
 def _pixel_from_normalized(
     K: np.ndarray, dist: np.ndarray, xy: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels from normalised coordinates and d pixel / d xy. (..., 2) -> (..., 2), (..., 2, 2)."""
-    d, J = _distort(dist, xy)
+    d, J = distort(xy, dist)
     A = K[:2, :2]
-    uv = d @ A.T + K[:2, 2]
-    return uv, A @ J
+    return d @ A.T + K[:2, 2], A @ J
 
 
 def _numeric_array(value: Any, name: str, shape: tuple[int, ...], source: str | None) -> np.ndarray:
