@@ -123,15 +123,21 @@ def simulate_dataset(
 
 def measurement_summary(detected) -> dict:
     """The report's measurement-system summary from a detection result."""
-    ok = [d for d in detected.detections if d.ok]
-    rms = [float(d.rms_px) for d in ok]
+    return measurement_summary_from_pictures([d.as_json() for d in detected.detections])
+
+
+def measurement_summary_from_pictures(pictures: list[dict]) -> dict:
+    """The same from the per-picture entries of ``detections.json``."""
+    ok = [p for p in pictures if p["status"] == "ok"]
+    rms = [float(p["rms_px"]) for p in ok]
     return {
         "corner_rms_px": float(np.median(rms)) if rms else None,
-        "n_images": len(detected.detections),
+        "n_images": len(pictures),
         "n_used": len(ok),
-        "rejected": [{"image": im, "reason": why} for im, why in detected.rejected],
+        "rejected": [{"image": p["image"], "reason": p["reason"]} for p in pictures
+                     if p["status"] != "ok"],
         "reprojection_rms_px": rms,
-    }
+    }  # fmt: skip
 
 
 @dataclass(frozen=True)

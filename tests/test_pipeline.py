@@ -116,3 +116,16 @@ def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
     assert np.mean(full) <= 2.5
     assert np.mean(iso) > 3 * np.mean(corner)
     assert 0.3 < np.mean(s.nees["corner level"]) < 2.0  # honest sigmas
+
+
+def test_report_of_a_dataset_with_its_measurement_and_validation(detected, tmp_path):
+    root, _ = detected
+    out, val, html = tmp_path / "r.json", tmp_path / "v.json", tmp_path / "r.html"
+    assert main(["calibrate", str(root), "-o", str(out), "-q"]) == 0
+    data = json.loads(out.read_text())
+    assert data["measurement"]["n_images"] == 25 and data["measurement"]["n_used"] == 24
+    assert data["measurement"]["rejected"][0]["image"].endswith("0007.png")
+    assert main(["validate", "--model", str(out), str(root), "-o", str(val), "-q"]) == 0
+    assert main(["report", str(out), "--validation", str(val), "-o", str(html), "-q"]) == 0
+    text = html.read_text()
+    assert "0007.png" in text and "held-out" in text

@@ -146,6 +146,12 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     data = result.to_json_dict()
     data["input"] = os.fspath(source)
+    if Path(args.input).is_dir():
+        from spherical_calib.io.result_json import read_json_file
+        from spherical_calib.workflow import measurement_summary_from_pictures
+
+        detections = read_json_file(Path(args.input) / "detections.json")
+        data["measurement"] = measurement_summary_from_pictures(detections["pictures"])
     write_json(data, args.output)
     if args.report:
         from spherical_calib.report.html import write_report

@@ -25,6 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="OTHER.json",
         help="a second result on the same data (e.g. the other method) to compare with",
     )
+    p.add_argument(
+        "--validation",
+        metavar="validation.json",
+        help="a held-out validation written by 'spherical-calib validate -o' to include",
+    )
     p.add_argument("--title", help="page title (default from the method)")
     p.set_defaults(func=run)
 
@@ -36,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
 
     result = read_result(args.result).data
     comparison = read_result(args.compare).data if args.compare else None
+    if args.validation:
+        from spherical_calib.io.result_json import read_json_file
+
+        result = dict(result, validation=read_json_file(args.validation))
     try:
         path = write_report(result, args.output, comparison=comparison, title=args.title)
     except OSError as exc:

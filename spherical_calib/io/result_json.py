@@ -66,8 +66,8 @@ class CalibratedModel:
         return self.geometry.with_errors(self.errors)
 
 
-def read_result(path: str | os.PathLike) -> CalibratedModel:
-    """Read a result.json written by ``calibrate`` (raises InputError naming the problem)."""
+def read_json_file(path: str | os.PathLike) -> dict:
+    """A JSON object from a file (InputError naming the file when missing or malformed)."""
     path = str(path)
     try:
         with open(path, encoding="utf-8") as f:
@@ -76,6 +76,15 @@ def read_result(path: str | os.PathLike) -> CalibratedModel:
         raise InputError("file not found", path) from None
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not a readable JSON file ({exc})", path) from None
+    if not isinstance(data, dict):
+        raise InputError("expected a JSON object", path)
+    return data
+
+
+def read_result(path: str | os.PathLike) -> CalibratedModel:
+    """Read a result.json written by ``calibrate`` (raises InputError naming the problem)."""
+    path = str(path)
+    data = read_json_file(path)
     try:
         params = data["error_parameters"]
         missing = [n for n in PARAMETER_NAMES if n not in params]
