@@ -8,6 +8,7 @@ joint poses (a grid over the workspace by default), renders the pictures and wri
 from __future__ import annotations
 
 import math
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -364,15 +365,9 @@ def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: i
             e = res.errors.vector - truth
             nees[k].append(float(e @ np.linalg.solve(res.covariance[:14, :14], e)) / 14)
             nse[k].append(e)
-        shutil_rmtree(root)
+        shutil.rmtree(root, ignore_errors=True)  # a scored draw's pictures are not kept
     crb = np.linalg.inv(np.mean(fishers, axis=0))[:14, :14]
     crb_inv = np.linalg.inv(crb)
     nse = {k: np.array([e @ crb_inv @ e / 14 for e in v]) for k, v in nse.items()}
     return LevelStudy(nse, {k: np.array(v) for k, v in nees.items()}, np.array(sig), crb)
 
-
-def shutil_rmtree(path: Path) -> None:
-    """Remove a folder tree (a rendered draw once scored)."""
-    import shutil
-
-    shutil.rmtree(path, ignore_errors=True)
