@@ -45,6 +45,7 @@ import time
 import numpy as np
 
 from factors.noise import OUTLIER_CHI2, robust_weight
+from spherical_calib.calibration.graph import embed_covariance
 from spherical_calib.calibration.handeye import refine_poses
 from spherical_calib.calibration.problem import Problem
 from spherical_calib.calibration.result import CalibrationResult
@@ -107,11 +108,7 @@ def _covariance(problem: Problem, errors, X, Y, weights) -> np.ndarray:
     ps = problem.prior_sigma[problem.free]
     k = np.flatnonzero(np.isfinite(ps))
     info[k, k] += 1.0 / ps[k] ** 2
-    cov_free = np.linalg.pinv(info, rcond=1e-14, hermitian=True)
-    idx = np.concatenate([np.flatnonzero(problem.free), np.arange(14, 26)])
-    out = np.zeros((26, 26))
-    out[np.ix_(idx, idx)] = cov_free
-    return out
+    return embed_covariance(problem, np.linalg.pinv(info, rcond=1e-14, hermitian=True))
 
 
 def solve_first_order(
