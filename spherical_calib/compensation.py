@@ -30,7 +30,7 @@ import numpy as np
 from spherical_calib.exceptions import KinematicsError
 from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES, Geometry
-from spherical_calib.kinematics.ik import inverse_kinematics, pointing_direction
+from spherical_calib.kinematics.ik import check_joint_limits, inverse_kinematics, pointing_direction
 from spherical_calib.kinematics.lie import cross
 from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
 
@@ -202,16 +202,7 @@ def compensate(
             active,
         )
     if check_limits:
-        out = ~model_geometry.within_limits(q)
-        if np.any(out):
-            idx = np.flatnonzero(out)
-            raise KinematicsError(
-                "out_of_limits",
-                f"{len(idx)} direction(s) need joints outside the limits "
-                f"{np.degrees(model_geometry.q_limits).round(3).tolist()} deg, first q = "
-                f"{np.degrees(q[idx[0]]).round(4).tolist()} deg",
-                idx,
-            )
+        check_joint_limits(q, model_geometry)
     return CompensationResult(
         directions=d.reshape(batch + (3,)),
         q=q.reshape(batch + (2,)),

@@ -45,6 +45,20 @@ def _cone_intersection(axis: np.ndarray, u: np.ndarray, ca: float, cb: float, si
     return z, rem, nn
 
 
+def check_joint_limits(q: np.ndarray, geometry: Geometry) -> None:
+    """Raise ``out_of_limits`` for the directions whose joints q (N, 2) leave the limits."""
+    out = ~geometry.within_limits(q)
+    if np.any(out):
+        idx = np.flatnonzero(out)
+        raise KinematicsError(
+            "out_of_limits",
+            f"{len(idx)} direction(s) need joints outside the limits "
+            f"{np.degrees(geometry.q_limits).round(3).tolist()} deg, first q = "
+            f"{np.degrees(q[idx[0]]).round(4).tolist()} deg",
+            idx,
+        )
+
+
 def _branches(geometry: Geometry) -> _Branches:
     home = _frames(geometry, np.zeros(2), np.concatenate([geometry.home_passive, np.zeros(3)]))
     z0, z1, u, z3, z4 = (home[i, :3, 2] for i in range(5))
@@ -120,13 +134,5 @@ def inverse_kinematics(direction, geometry: Geometry | None = None, check_limits
         idx = np.flatnonzero(bad_sing)
         raise KinematicsError("singular", f"{len(idx)} direction(s) at a five-bar singularity", idx)
     if check_limits:
-        out = ~geometry.within_limits(q)
-        if np.any(out):
-            idx = np.flatnonzero(out)
-            raise KinematicsError(
-                "out_of_limits",
-                f"{len(idx)} direction(s) need joints outside the limits, first q = "
-                f"{np.degrees(q[idx[0]]).round(4).tolist()} deg",
-                idx,
-            )
+        check_joint_limits(q, geometry)
     return q.reshape(batch + (2,))
