@@ -1,0 +1,347 @@
+"""The mechanism protocol: all that the layers above kinematics know of a device (SPEC §5).
+
+Every layer above this one (factors, calibration, identifiability, validation, planning, the
+report and the command line) talks to a device through :class:`Mechanism` and never imports a
+particular mechanism. A mechanism maps its parameters (P,) and a batch of joint readings
+(N, J) to the platform poses T_0_M (N, 4, 4) and their parameter Jacobian (N, 6, P), with the
+first-order convention of SPEC §1.4: de = [dp; dphi] in the base frame, translation first.
+
+Implementations:
+
+- :class:`FiveBar` — the SPEC's spherical five-bar (section 1), 14 errors, joints ``q1, q5``;
+- :class:`~spherical_calib.kinematics.serial.SerialChain` — a D-H chain (section 5.1), four
+  errors per joint, joints ``q1..qn``;
+- :class:`KnownPoses` — a device that reports T_0_M itself (section 5.2), no parameters,
+  joints ``bx, by, bz, bqw, bqx, bqy, bqz``.
+
+A mechanism is described by a TOML file (``--mechanism FILE``) whose ``[mechanism]`` table has a
+``type``; :func:`load_mechanism` reads one, :meth:`Mechanism.to_toml_dict` writes it back (the
+round trip is exact), and result.json stores that dict under ``"mechanism"``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from spherical_calib.exceptions import InputError, KinematicsError
+from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, Geometry
+from spherical_calib.kinematics.lie import make_pose, quat_to_matrix
+
+#: Tolerance on |q| - 1 for the quaternions of known platform poses (as for observations.csv).
+QUATERNION_TOLERANCE = 1e-6
+
+
+@runtime_checkable
+class Mechanism(Protocol):
+    """A device: parameters (P,) and joints (N, J) -> T_0_M (N, 4, 4), de/dparams (N, 6, P).
+
+    Attributes (read-only):
+        kind: ``"five-bar"``, ``"serial"`` or ``"known-poses"`` (the TOML ``type``).
+        name: Human-readable name for reports.
+        parameter_names: The P parameter names, in vector order (SPEC §1.2 / §5.1).
+        parameter_is_length: True where a parameter is a length (m), else an angle (rad).
+            Shape (P,).
+        joint_names: The J joint columns of observations.csv / joints.csv.
+        joint_is_angle: True where a joint reading is an angle (rad), else a length (m) or,
+            for known poses, a pose component. Shape (J,).
+        joint_limits: [[min, max], ...] per joint, rad or m, or None where there are none
+            (known poses). Shape (J, 2).
+        is_pointing: Whether the device is a pointing device (its platform axis z_M is what
+            it aims): then pointing accuracy, compensation and the pointing criterion apply.
+    """
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def parameter_is_length(self) -> np.ndarray: ...
+
+    @property
+    def joint_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def joint_is_angle(self) -> np.ndarray: ...
+
+    @property
+    def joint_limits(self) -> np.ndarray | None: ...
+
+    @property
+    def is_pointing(self) -> bool: ...
+
+    @property
+    def n_params(self) -> int: ...
+
+    def pose_and_jacobian(
+        self, params: np.ndarray, joints: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """T_0_M (N, 4, 4) and de/dparams (N, 6, P) at params (P,) and joints (N, J).
+
+        Raises:
+            KinematicsError: joints where the mechanism cannot be assembled (with indices).
+        """
+        ...
+
+    def within_limits(self, joints: np.ndarray) -> np.ndarray:
+        """Boolean mask (N,) of the joint rows (N, J) that are valid and inside the limits."""
+        ...
+
+    def workspace_grid(self, n: int) -> np.ndarray:
+        """An n-per-joint uniform grid over the joint limits, (n**J, J); known poses: error."""
+        ...
+
+    def with_parameters(self, params: np.ndarray) -> Mechanism:
+        """The nominal description with the parameters added (the calibrated mechanism)."""
+        ...
+
+    def to_toml_dict(self) -> dict:
+        """``{"mechanism": {...}}``: the TOML content that :func:`mechanism_from_dict` reads."""
+        ...
+
+
+def check_joint_rows(mechanism: Mechanism, joints: np.ndarray) -> np.ndarray:
+    """Joints as float (N, J), or KinematicsError naming the first invalid / out-of-limit row."""
+    q = np.asarray(joints, dtype=float)
+    J = len(mechanism.joint_names)
+    if q.ndim != 2 or q.shape[1] != J:
+        raise ValueError(f"joints must have shape (N, {J}), got {q.shape}")
+    bad = np.flatnonzero(~mechanism.within_limits(q))
+    if bad.size:
+        raise KinematicsError(
+            "out_of_limits",
+            f"{bad.size} joint row(s) outside the limits or invalid (first: row index "
+            f"{int(bad[0])})",
+            bad,
+        )
+    return q
+
+
+def _grid(limits: np.ndarray, n: int) -> np.ndarray:
+    axes = [np.linspace(lo, hi, n) for lo, hi in limits]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(limits))
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FiveBar:
+    """The spherical five-bar of SPEC §1: the 14 errors, joints (q1, q5).
+
+    Attributes:
+        geometry: Nominal D-H geometry, joint limits and assembly mode.
+    """
+
+    geometry: Geometry = field(default_factory=Geometry.nominal)
+
+    kind = "five-bar"
+    name = "spherical five-bar"
+    parameter_names = PARAMETER_NAMES
+    joint_names = ("q1", "q5")
+    is_pointing = True
+
+    @property
+    def parameter_is_length(self) -> np.ndarray:
+        return IS_LENGTH.copy()
+
+    @property
+    def joint_is_angle(self) -> np.ndarray:
+        return np.ones(2, dtype=bool)
+
+    @property
+    def joint_limits(self) -> np.ndarray:
+        return np.array(self.geometry.q_limits)
+
+    @property
+    def n_params(self) -> int:
+        return len(PARAMETER_NAMES)
+
+    def pose_and_jacobian(self, params, joints):
+        from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
+
+        return pose_and_sensitivity(np.asarray(joints, float), params, self.geometry)
+
+    def within_limits(self, joints) -> np.ndarray:
+        q = np.asarray(joints, dtype=float)
+        return np.all(np.isfinite(q), axis=-1) & self.geometry.within_limits(q)
+
+    def workspace_grid(self, n: int) -> np.ndarray:
+        return _grid(self.joint_limits, n)
+
+    def with_parameters(self, params) -> FiveBar:
+        return FiveBar(self.geometry.with_errors(params))
+
+    def to_toml_dict(self) -> dict:
+        return {"mechanism": {"type": self.kind, "geometry": self.geometry.to_toml_dict()}}
+
+    @staticmethod
+    def from_table(table: Mapping, source: str) -> FiveBar:
+        geometry = table.get("geometry")
+        return FiveBar(Geometry.nominal() if geometry is None
+                       else Geometry.from_toml_dict(geometry, source))  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------
+KNOWN_POSE_COLUMNS: tuple[str, ...] = ("bx", "by", "bz", "bqw", "bqx", "bqy", "bqz")
+
+
+@dataclass(frozen=True)
+class KnownPoses:
+    """A device that reports its platform pose T_0_M itself (SPEC §5.2): no parameters.
+
+    The "joints" of a row are the reported pose, ``bx, by, bz`` (m) and the unit quaternion
+    ``bqw, bqx, bqy, bqz`` (Hamilton, scalar first). Calibration is then hand-eye calibration
+    with a fixed camera: only T_cam_base and T_M_target are estimated.
+
+    Attributes:
+        name: Shown in reports.
+    """
+
+    name: str = "known platform poses"
+
+    kind = "known-poses"
+    parameter_names = ()
+    joint_names = KNOWN_POSE_COLUMNS
+    joint_limits = None
+    is_pointing = False
+
+    @property
+    def parameter_is_length(self) -> np.ndarray:
+        return np.zeros(0, dtype=bool)
+
+    @property
+    def joint_is_angle(self) -> np.ndarray:
+        return np.zeros(7, dtype=bool)
+
+    @property
+    def n_params(self) -> int:
+        return 0
+
+    def pose_and_jacobian(self, params, joints):
+        b = np.asarray(joints, dtype=float).reshape(-1, 7)
+        quat = b[:, 3:] / np.linalg.norm(b[:, 3:], axis=-1, keepdims=True)
+        T = make_pose(quat_to_matrix(quat), b[:, :3])
+        return T, np.zeros((len(b), 6, 0))
+
+    def within_limits(self, joints) -> np.ndarray:
+        b = np.asarray(joints, dtype=float)
+        finite = np.all(np.isfinite(b), axis=-1)
+        with np.errstate(invalid="ignore"):
+            unit = np.abs(np.linalg.norm(b[..., 3:], axis=-1) - 1.0) <= QUATERNION_TOLERANCE
+        return finite & unit
+
+    def workspace_grid(self, n: int) -> np.ndarray:
+        raise ValueError("a known-poses device has no joint space to grid")
+
+    def with_parameters(self, params) -> KnownPoses:
+        if np.asarray(params).size:
+            raise ValueError("a known-poses device has no parameters")
+        return self
+
+    def to_toml_dict(self) -> dict:
+        return {"mechanism": {"type": self.kind, "name": self.name}}
+
+    @staticmethod
+    def from_table(table: Mapping, source: str) -> KnownPoses:
+        return KnownPoses(str(table.get("name", KnownPoses.name)))
+
+
+# --------------------------------------------------------------------------------------------
+MECHANISM_TYPES = ("five-bar", "serial", "known-poses")
+
+
+def default_mechanism() -> FiveBar:
+    """The built-in device: the SPEC's nominal five-bar."""
+    return FiveBar(Geometry.nominal())
+
+
+def mechanism_from_dict(data: Mapping, source: str = "<mechanism>") -> Mechanism:
+    """Parse ``{"mechanism": {"type": ..., ...}}`` (a mechanism TOML's content, or the
+    ``"mechanism"`` entry of result.json).
+
+    Raises:
+        InputError: no ``[mechanism]`` table, an unknown type, or a malformed description.
+    """
+    table = data.get("mechanism") if isinstance(data, Mapping) else None
+    if not isinstance(table, Mapping):
+        raise InputError("no [mechanism] table", source)
+    kind = table.get("type")
+    try:
+        if kind == "five-bar":
+            return FiveBar.from_table(table, source)
+        if kind == "known-poses":
+            return KnownPoses.from_table(table, source)
+        if kind == "serial":
+            from spherical_calib.kinematics.serial import SerialChain
+
+            return SerialChain.from_table(table, source)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"malformed [mechanism] ({type(exc).__name__}: {exc})", source) from None
+    raise InputError(
+        f"unknown mechanism type {kind!r}; choose from {', '.join(MECHANISM_TYPES)}", source
+    )
+
+
+def load_mechanism(path: str | os.PathLike) -> Mechanism:
+    """Read a mechanism TOML file (``--mechanism FILE``); InputError naming the file."""
+    path = str(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read TOML ({exc})", path) from None
+    return mechanism_from_dict(data, path)
+
+
+def save_mechanism(mechanism: Mechanism, path: str | os.PathLike, comment: str = "") -> None:
+    """Write a mechanism TOML file that :func:`load_mechanism` reads back exactly."""
+    import tomli_w
+
+    text = tomli_w.dumps(mechanism.to_toml_dict())
+    header = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
+    tmp = f"{path}.part"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(header + text)
+    os.replace(tmp, path)
+
+
+def parameter_unit_scale(mechanism: Mechanism, length_m: float = 1e-3, angle_rad: float = 1e-3):
+    """Per-parameter display / scaling unit (P,): ``length_m`` for lengths, else ``angle_rad``."""
+    return np.where(mechanism.parameter_is_length, length_m, angle_rad)
+
+
+def format_parameter(mechanism: Mechanism, index: int, value: float) -> str:
+    """A parameter value with its unit: µm for lengths, millidegrees for angles."""
+    if mechanism.parameter_is_length[index]:
+        return f"{value * 1e6:.2f} µm"
+    return f"{math.degrees(value) * 1e3:.3f} mdeg"
+
+
+__all__ = [
+    "FiveBar",
+    "KNOWN_POSE_COLUMNS",
+    "KnownPoses",
+    "MECHANISM_TYPES",
+    "Mechanism",
+    "check_joint_rows",
+    "default_mechanism",
+    "format_parameter",
+    "load_mechanism",
+    "mechanism_from_dict",
+    "parameter_unit_scale",
+    "save_mechanism",
+]
