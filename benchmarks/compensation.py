@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from spherical_calib.calibration import calibrate
+from spherical_calib.api import calibrate
 from spherical_calib.compensation import (
     RAD_TO_ARCMIN,
     compensate,

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spherical_calib.calibration import CalibrationResult, calibrate
+from spherical_calib.api import calibrate
+from spherical_calib.calibration import CalibrationResult
 from spherical_calib.io.observations import write_observations
 from spherical_calib.io.result_json import write_json
 from spherical_calib.kinematics.scene import workspace_grid

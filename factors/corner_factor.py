@@ -112,7 +112,7 @@ class CornerBatch:
     def evaluate_values(self, values: gtsam.Values):
         k = values.atVector(keys.INTRINSICS) if self.refine_intrinsics else self.intrinsics
         return self.evaluate(
-            values.atVector(keys.ERRORS),
+            keys.parameters_of(values, self.model.n_params),
             values.atPose3(keys.CAM_BASE).matrix(),
             values.atPose3(keys.M_TARGET).matrix(),
             k,
@@ -120,7 +120,7 @@ class CornerBatch:
 
     @property
     def keys(self) -> list[int]:
-        base = [keys.ERRORS, keys.CAM_BASE, keys.M_TARGET]
+        base = keys.unknown_keys(self.model.n_params)
         return base + [keys.INTRINSICS] if self.refine_intrinsics else base
 
 
@@ -129,11 +129,10 @@ def _corner_error(batch: CornerBatch, k: int, this, values, H):
     s = batch.slices[k]
     if H is not None:
         m = s.stop - s.start
-        H[0] = D_p[s].reshape(2 * m, -1)
-        H[1] = D_c[s].reshape(2 * m, 6)
-        H[2] = D_h[s].reshape(2 * m, 6)
-        if batch.refine_intrinsics:
-            H[3] = D_k[s].reshape(2 * m, 9)
+        blocks = ([D_p] if batch.model.n_params else []) + [D_c, D_h]
+        blocks += [D_k] if batch.refine_intrinsics else []
+        for slot, D in enumerate(blocks):
+            H[slot] = D[s].reshape(2 * m, -1)
     return r[s].reshape(-1)
 
 

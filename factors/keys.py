@@ -12,3 +12,15 @@ CAM_BASE = gtsam.symbol("c", 0)
 M_TARGET = gtsam.symbol("h", 0)
 #: Vector variable of camera intrinsics (when refined).
 INTRINSICS = gtsam.symbol("k", 0)
+
+
+def unknown_keys(n_params: int) -> list[int]:
+    """Keys of a calibration's unknowns: the parameters (only if there are any), the poses."""
+    return ([ERRORS] if n_params else []) + [CAM_BASE, M_TARGET]
+
+
+def parameters_of(values: gtsam.Values, n_params: int):
+    """The parameter vector in ``values`` (an empty vector for a model without parameters)."""
+    import numpy as np
+
+    return values.atVector(ERRORS) if n_params else np.zeros(0)

@@ -4,21 +4,36 @@ The pose residual is r = [t_pred - t_meas; Log(R_pred R_meas^T)] (camera frame, 
 :mod:`spherical_calib.kinematics.observation`), so sigma_t / sigma_r and a 6x6 covariance over
 [t; r] apply to it directly.
 
-Robust kernels act on the Mahalanobis norm of the whole 6-D whitened residual. For inliers
-that norm follows a chi distribution with 6 degrees of freedom (mean 2.35); the default
-threshold ``ROBUST_K`` = 4.10 is its 99% quantile, so Huber leaves 99% of inliers untouched.
+Robust kernels act on the Mahalanobis norm of a factor's whole whitened residual. For inliers
+that norm follows a chi distribution with as many degrees of freedom as the residual has
+dimensions (6 for a pose, 2 M for a picture of M corners), so the kernel's threshold scales
+with the dimension: k(dim) = sqrt(chi2_dim 99% quantile) (:func:`robust_threshold`; 4.10 for
+a pose, 9.4 for 48 dimensions). Huber then leaves 99% of inliers untouched whatever the
+factor's size. The kernel only finds the outliers: the reported estimate and covariance
+always come from a Gaussian solve on the inliers (see ``spherical_calib.calibration.solve``).
 """
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
-#: sqrt(chi2_6 0.99): the robust kernels' default threshold on the whitened residual norm.
+from spherical_calib.stats import chi2_quantile
+
+#: Probability of the chi-square quantile that sets the robust kernels' thresholds.
+ROBUST_PROBABILITY = 0.99
+#: sqrt(chi2_6 0.99): the robust threshold of a 6-D pose residual.
 ROBUST_K = 4.10
 #: chi2_6 0.999: a row whose squared whitened residual exceeds this is named an outlier.
 OUTLIER_CHI2 = 22.458
 ROBUST_KERNELS = ("none", "huber", "cauchy")
+
+
+def robust_threshold(dim: int) -> float:
+    """k(dim) = sqrt of the 99% chi-square quantile with ``dim`` dof (4.10 for dim = 6)."""
+    return math.sqrt(float(chi2_quantile(int(dim), ROBUST_PROBABILITY)))
 
 
 def gaussian(
@@ -32,10 +47,24 @@ def gaussian(
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_t] * 3 + [sigma_r] * 3, dtype=float))
 
 
-def robust(base: gtsam.noiseModel.Base, kernel: str = "none", k: float = ROBUST_K):
-    """Wrap a noise model in a Huber or Cauchy kernel (``"none"`` returns it unchanged)."""
+def robust(
+    base: gtsam.noiseModel.Base,
+    kernel: str = "none",
+    k: float | None = None,
+    dim: int | None = None,
+):
+    """Wrap a noise model in a Huber or Cauchy kernel (``"none"`` returns it unchanged).
+
+    Args:
+        base: The Gaussian noise model.
+        kernel: ``"none"``, ``"huber"`` or ``"cauchy"``.
+        k: Threshold on the whitened norm (default :func:`robust_threshold` of ``dim``).
+        dim: The residual's dimension (default the noise model's).
+    """
     if kernel == "none":
         return base
+    if k is None:
+        k = robust_threshold(base.dim() if dim is None else dim)
     if kernel == "huber":
         est = gtsam.noiseModel.mEstimator.Huber.Create(k)
     elif kernel == "cauchy":
@@ -45,8 +74,11 @@ def robust(base: gtsam.noiseModel.Base, kernel: str = "none", k: float = ROBUST_
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
-def robust_weight(squared_norm: np.ndarray, kernel: str, k: float = ROBUST_K) -> np.ndarray:
-    """IRLS weight of a residual with the given squared whitened norm (same kernels as GTSAM)."""
+def robust_weight(squared_norm: np.ndarray, kernel: str, k=ROBUST_K) -> np.ndarray:
+    """IRLS weight of a residual with the given squared whitened norm (same kernels as GTSAM).
+
+    ``k`` may be an array (one threshold per residual, e.g. :func:`robust_threshold` of each
+    residual's dimension)."""
     s = np.sqrt(np.asarray(squared_norm, dtype=float))
     if kernel == "none":
         return np.ones_like(s)

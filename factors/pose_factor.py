@@ -88,26 +88,29 @@ class PoseBatch:
     def evaluate_values(self, values: gtsam.Values):
         """:meth:`evaluate` at the variables of a gtsam ``Values``."""
         return self.evaluate(
-            values.atVector(keys.ERRORS),
+            keys.parameters_of(values, self.model.n_params),
             values.atPose3(keys.CAM_BASE).matrix(),
             values.atPose3(keys.M_TARGET).matrix(),
         )
+
+    @property
+    def keys(self) -> list[int]:
+        """The factor keys: the parameters (when the model has any), then the two poses."""
+        return keys.unknown_keys(self.model.n_params)
 
 
 def _pose_error(batch: PoseBatch, index: int, this, values, H):
     r, D_p, D_c, D_h = batch.evaluate_values(values)
     if H is not None:
-        H[0] = D_p[index]
-        H[1] = D_c[index]
-        H[2] = D_h[index]
+        blocks = ([D_p] if batch.model.n_params else []) + [D_c, D_h]
+        for slot, D in enumerate(blocks):
+            H[slot] = D[index]
     return r[index]
 
 
 def pose_factor(batch: PoseBatch, index: int, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
     """The factor of observation ``index`` of the batch, with the given noise model."""
-    return gtsam.CustomFactor(
-        noise, [keys.ERRORS, keys.CAM_BASE, keys.M_TARGET], partial(_pose_error, batch, index)
-    )
+    return gtsam.CustomFactor(noise, batch.keys, partial(_pose_error, batch, index))
 
 
 def _prior_error(indices: np.ndarray, mean: np.ndarray, n: int, this, values, H):

@@ -52,7 +52,7 @@ def demo_result(seed: int = 3, n_grid: int = 7) -> dict:
         The factor-graph result dict with ``truth``, ``comparison`` (the first-order result),
         ``measurement`` and ``validation`` (illustrative figures) added.
     """
-    from spherical_calib.calibration import calibrate
+    from spherical_calib.api import calibrate
     from spherical_calib.io.observations import Observations
     from spherical_calib.kinematics.geometry import PARAMETER_NAMES
     from spherical_calib.simulation import random_device, simulate_observations

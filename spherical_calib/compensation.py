@@ -32,6 +32,7 @@ from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES, Geometry
 from spherical_calib.kinematics.ik import check_joint_limits, inverse_kinematics, pointing_direction
 from spherical_calib.kinematics.lie import cross
+from spherical_calib.kinematics.observation import angle_between
 from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
 
 #: Columns of the sensitivity J that are the derivatives with respect to q1 and q5.
@@ -44,12 +45,6 @@ MAX_STEP_RAD = 0.1
 #: Smallest singular value of d(direction)/dq (rad of axis per rad of joint) accepted.
 SINGULAR_VALUE_MIN = 1e-6
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
-
-
-def angle_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Angle between directions (..., 3) and (..., 3), rad, accurate at small angles. (...,)."""
-    u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
-    return np.arctan2(np.linalg.norm(cross(u, v), axis=-1), np.sum(u * v, axis=-1))
 
 
 def pointing_direction_and_jacobian(q, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:

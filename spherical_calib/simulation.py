@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spherical_calib.io.observations import Observations
+from spherical_calib.measurements import Observations
 from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geometry
 from spherical_calib.kinematics.lie import make_pose, so3_exp

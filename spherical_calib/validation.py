@@ -30,16 +30,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from spherical_calib.calibration.handeye import refine_poses, robot_world_hand_eye
-from spherical_calib.calibration.problem import checked_platform_poses
+from spherical_calib.calibration.problem import as_mechanism, checked_platform_poses
 from spherical_calib.calibration.result import Residuals
-from spherical_calib.compensation import RAD_TO_ARCMIN, angle_between
 from spherical_calib.exceptions import ConvergenceError, InputError
-from spherical_calib.io.observations import Observations, read_observations
-from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
+from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.ik import pointing_direction
+from spherical_calib.measurements import Observations
+
+RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 from spherical_calib.kinematics.lie import pose_inverse
-from spherical_calib.kinematics.observation import pose_residual, predict
+from spherical_calib.kinematics.observation import angle_between, pose_residual, predict
 
 #: Fewest observations for the nominal re-fit of the two poses (12 unknowns, 6 rows each).
 MIN_ROWS = 3
@@ -61,7 +62,7 @@ class ValidationResult:
             T_M_target re-fitted to these data; camera frame, m and rad.
         residuals_after: Per-row residuals of the calibrated model, nothing re-fitted.
         pointing_before_rad: Angle between the measured platform axis and the nominal model's
-            axis at the commanded q, rad. Shape (N,).
+            axis at the commanded q, rad; empty for a device that does not point. Shape (N,).
         pointing_after_rad: The same with the calibrated model, rad. Shape (N,).
         T_cam_base_nominal: T_C_0 re-fitted with the nominal model (4, 4).
         T_M_target_nominal: T_M_T re-fitted with the nominal model (4, 4).
@@ -78,7 +79,11 @@ class ValidationResult:
 
     @property
     def n_poses(self) -> int:
-        return len(self.pointing_after_rad)
+        return len(self.residuals_after.r)
+
+    @property
+    def has_pointing(self) -> bool:
+        return len(self.pointing_after_rad) > 0
 
     @property
     def pointing_before_arcmin(self) -> np.ndarray:
@@ -94,16 +99,21 @@ class ValidationResult:
         """JSON-ready figures (RMS over all rows)."""
         b, a = self.residuals_before, self.residuals_after
         pb, pa = self.pointing_before_arcmin, self.pointing_after_arcmin
-        return {
+        out = {
             "n_poses": self.n_poses,
             "position_rms_um": {"before": b.rms_position_um(), "after": a.rms_position_um()},
+            "position_mean_um": {
+                "before": float(np.mean(b.position_um)),
+                "after": float(np.mean(a.position_um)),
+            },
             "rotation_rms_arcsec": {
                 "before": b.rms_rotation_arcsec(),
                 "after": a.rms_rotation_arcsec(),
             },
-            "pointing_arcmin": {"before": pb.tolist(), "after": pa.tolist()},
-            "pointing_rms_arcmin": {"before": _rms(pb), "after": _rms(pa)},
-            "pointing_max_arcmin": {"before": float(np.max(pb)), "after": float(np.max(pa))},
+            "rotation_mean_arcsec": {
+                "before": float(np.mean(b.rotation_arcsec)),
+                "after": float(np.mean(a.rotation_arcsec)),
+            },
             "per_row": {
                 "position_um": {"before": b.position_um.tolist(), "after": a.position_um.tolist()},
                 "rotation_arcsec": {
@@ -121,17 +131,28 @@ class ValidationResult:
             },
             "source": self.source,
         }
+        if self.has_pointing:
+            out["pointing_arcmin"] = {"before": pb.tolist(), "after": pa.tolist()}
+            out["pointing_rms_arcmin"] = {"before": _rms(pb), "after": _rms(pa)}
+            out["pointing_max_arcmin"] = {"before": float(np.max(pb)), "after": float(np.max(pa))}
+        return out
 
     def table(self) -> str:
         """A readable summary table."""
         b, a = self.residuals_before, self.residuals_after
         pb, pa = self.pointing_before_arcmin, self.pointing_after_arcmin
         rows = [
+            ("position mean", "µm", float(np.mean(b.position_um)), float(np.mean(a.position_um))),
             ("position RMS", "µm", b.rms_position_um(), a.rms_position_um()),
+            ("rotation mean", "arcsec", float(np.mean(b.rotation_arcsec)),
+             float(np.mean(a.rotation_arcsec))),
             ("rotation RMS", "arcsec", b.rms_rotation_arcsec(), a.rms_rotation_arcsec()),
-            ("pointing RMS", "arcmin", _rms(pb), _rms(pa)),
-            ("pointing max", "arcmin", float(np.max(pb)), float(np.max(pa))),
-        ]
+        ]  # fmt: skip
+        if self.has_pointing:
+            rows += [
+                ("pointing RMS", "arcmin", _rms(pb), _rms(pa)),
+                ("pointing max", "arcmin", float(np.max(pb)), float(np.max(pa))),
+            ]
         lines = [
             f"Validation on {self.n_poses} held-out poses ({self.source})",
             f"{'':<16}{'unit':<8}{'before':>12}{'after':>12}",
@@ -162,8 +183,9 @@ def validate(
     """Residuals and pointing errors of a calibration on observations it was not fitted to.
 
     Args:
-        model: A calibrated model: anything with ``errors`` (ErrorParameters or 14-vector),
-            ``geometry`` (the nominal Geometry), ``T_cam_base`` and ``T_M_target`` (4, 4) —
+        model: A calibrated model: anything with ``errors`` (a parameter vector or an object
+            with ``.vector``), ``mechanism`` (or, for the five-bar, ``geometry``),
+            ``T_cam_base`` and ``T_M_target`` (4, 4) —
             a :class:`~spherical_calib.io.result_json.CalibratedModel` or a
             :class:`~spherical_calib.calibration.result.CalibrationResult`.
         observations: An :class:`Observations` or the path of an ``observations.csv``.
@@ -178,19 +200,19 @@ def validate(
         InputError: unreadable observations, too few rows, joints outside the limits or where
             the loop cannot close (naming the row), or a nominal re-fit that does not converge.
     """
+    mech = getattr(model, "mechanism", None)
+    mech = as_mechanism(mech if mech is not None else getattr(model, "geometry", None))
     obs = observations
     if not isinstance(obs, Observations):
-        obs = read_observations(obs)
+        obs = read_observations(obs, mech.joint_names)
     src = obs.source
-    geometry = getattr(model, "geometry", None)
-    geometry = Geometry.nominal() if geometry is None else geometry
-    errors = ErrorParameters.coerce(model.errors)
+    errors = np.asarray(getattr(model.errors, "vector", model.errors), dtype=float)
     X = np.asarray(model.T_cam_base, dtype=float)
     Y = np.asarray(model.T_M_target, dtype=float)
     A = obs.T_cam_target
     whiten = _observation_noise(obs, sigma_t, sigma_r)
-    T_nominal = checked_platform_poses(obs, geometry, min_rows=MIN_ROWS)
-    T_model = checked_platform_poses(obs, geometry, errors, min_rows=MIN_ROWS)
+    T_nominal = checked_platform_poses(obs, mech, min_rows=MIN_ROWS)
+    T_model = checked_platform_poses(obs, mech, errors, min_rows=MIN_ROWS)
 
     def residuals(T_base_M, T_cam_base, T_M_target) -> Residuals:
         r = pose_residual(A, predict(T_cam_base, T_base_M, T_M_target))
@@ -203,13 +225,17 @@ def validate(
     except (ConvergenceError, np.linalg.LinAlgError) as exc:
         raise InputError(f"cannot fit T_cam_base / T_M_target to these data ({exc})", src) from None
 
-    T_measured = pose_inverse(X) @ A @ pose_inverse(Y)
-    u_measured = pointing_direction(T_measured)
+    if mech.is_pointing:
+        u_measured = pointing_direction(pose_inverse(X) @ A @ pose_inverse(Y))
+        before = angle_between(pointing_direction(T_nominal), u_measured)
+        after = angle_between(pointing_direction(T_model), u_measured)
+    else:
+        before = after = np.zeros(0)
     return ValidationResult(
         residuals_before=residuals(T_nominal, X0, Y0),
         residuals_after=residuals(T_model, X, Y),
-        pointing_before_rad=angle_between(pointing_direction(T_nominal), u_measured),
-        pointing_after_rad=angle_between(pointing_direction(T_model), u_measured),
+        pointing_before_rad=before,
+        pointing_after_rad=after,
         T_cam_base_nominal=X0,
         T_M_target_nominal=Y0,
         source=src,

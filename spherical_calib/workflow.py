@@ -190,7 +190,7 @@ def run_demo(
     """
     import time
 
-    from spherical_calib.calibration import calibrate_dataset
+    from spherical_calib.api import calibrate_dataset
     from spherical_calib.compensation import pointing_study, workspace_directions
     from spherical_calib.validation import validate
     from spherical_calib.vision.pipeline import detect_dataset
@@ -333,11 +333,8 @@ def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: i
     calibrate each draw three ways: pose level with isotropic weights, pose level with the full
     PnP covariances, and corner level. Scores against the corner-level Cramér–Rao bound."""
     from spherical_calib.calibration import prepare, solve
-    from spherical_calib.calibration.corners import (
-        corner_fisher,
-        read_corner_data,
-        solve_corner_level,
-    )
+    from spherical_calib.calibration.corners import corner_fisher, solve_corner_level
+    from spherical_calib.io.detections import read_corner_data
     from spherical_calib.vision.pipeline import detect_dataset
 
     device = default_device(seed)
@@ -358,9 +355,9 @@ def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: i
         full = solve(problem, "factor-graph")
         corners = read_corner_data(root, obs)
         corner = solve_corner_level(problem, corners, full)
-        sig.append(corners.sigma_px)
+        sig.append(corners.pooled_sigma_px)
         fishers.append(corner_fisher(problem, corners, truth, device.T_cam_base,
-                                     device.T_M_target, corners.sigma_px))  # fmt: skip
+                                     device.T_M_target, corners.pooled_sigma_px))  # fmt: skip
         for k, res in zip(keys, (iso, full, corner), strict=True):
             e = res.errors.vector - truth
             nees[k].append(float(e @ np.linalg.solve(res.covariance[:14, :14], e)) / 14)

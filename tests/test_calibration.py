@@ -8,9 +8,10 @@ import numpy as np
 import oracle
 import pytest
 
-from spherical_calib.calibration import calibrate, prepare, solve_factor_graph, solve_first_order
+from spherical_calib.api import calibrate
+from spherical_calib.calibration import prepare, solve_factor_graph, solve_first_order
 from spherical_calib.calibration.handeye import robot_world_hand_eye
-from spherical_calib.calibration.montecarlo import monte_carlo
+from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.observations import Observations, read_observations
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, ErrorParameters

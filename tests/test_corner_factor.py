@@ -13,7 +13,7 @@ import spherical_calib as sc
 from factors import keys
 from factors.camera import intrinsics_vector, pixel_from_camera_point
 from factors.corner_factor import CornerBatch, corner_factor, corner_residuals
-from spherical_calib.calibration.model import FiveBarModel
+from spherical_calib.kinematics.mechanism import FiveBar as FiveBarModel
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 
 K = np.array([[2600.0, 0.0, 640.0], [0.0, 2600.0, 512.0], [0.0, 0.0, 1.0]])

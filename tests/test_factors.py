@@ -12,7 +12,7 @@ from factors import keys
 from factors.mechanism import FreeSubset, MechanismModel
 from factors.noise import gaussian, robust, robust_weight
 from factors.pose_factor import PoseBatch, parameter_prior, pose_factor, pose_residuals
-from spherical_calib.calibration.model import FiveBarModel
+from spherical_calib.kinematics.mechanism import FiveBar as FiveBarModel
 from spherical_calib.kinematics.observation import predict
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from spherical_calib.calibration import calibrate_dataset
+from spherical_calib.api import calibrate_dataset
 from spherical_calib.cli.main import main
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
 from spherical_calib.workflow import TRUTH_FILE, demo_table, run_demo, simulate_dataset

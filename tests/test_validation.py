@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from spherical_calib.calibration import calibrate
+from spherical_calib.api import calibrate
 from spherical_calib.cli.main import main
 from spherical_calib.compensation import angle_between
 from spherical_calib.io.observations import Observations, write_observations

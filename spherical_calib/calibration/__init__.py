@@ -1,28 +1,34 @@
-"""Calibration: the factor graph, the first-order method beside it, and one entry point."""
+"""Calibration: the factor graph, the first-order method beside it, for any mechanism.
+
+This layer takes arrays and types (:class:`~spherical_calib.measurements.Observations`,
+:class:`~spherical_calib.measurements.CornerData`, a
+:class:`~spherical_calib.kinematics.mechanism.Mechanism`) and never reads files: the entry
+points that take paths are :func:`spherical_calib.api.calibrate` and
+:func:`spherical_calib.api.calibrate_dataset`.
+"""
 
 from __future__ import annotations
 
-import dataclasses
-import os
 from collections.abc import Mapping, Sequence
-
-import numpy as np
 
 from spherical_calib.calibration.first_order import solve_first_order
 from spherical_calib.calibration.graph import solve_factor_graph
 from spherical_calib.calibration.problem import Problem, prepare
 from spherical_calib.calibration.result import CalibrationResult, Residuals
 from spherical_calib.calibration.solve import solve
-from spherical_calib.io.observations import Observations, read_observations
+from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import Geometry
+from spherical_calib.kinematics.mechanism import Mechanism
+from spherical_calib.measurements import Observations
 
 METHODS = ("factor-graph", "first-order")
 
 
 def calibrate(
-    observations: Observations | str | os.PathLike,
+    observations: Observations,
     method: str = "factor-graph",
     *,
+    mechanism: Mechanism | None = None,
     geometry: Geometry | None = None,
     sigma_t: float | None = None,
     sigma_r: float | None = None,
@@ -33,21 +39,23 @@ def calibrate(
     check_identifiability: bool = True,
     refit_inliers: bool = True,
 ) -> CalibrationResult:
-    """Estimate the 14 errors, T_cam_base and T_M_target from pose observations.
+    """Estimate the mechanism's parameters, T_cam_base and T_M_target from pose observations.
 
     Args:
-        observations: An :class:`Observations` or the path of an ``observations.csv``.
+        observations: The observations (for a file, use :func:`spherical_calib.api.calibrate`).
         method: ``"factor-graph"`` (GTSAM LM with marginals) or ``"first-order"``.
-        geometry: Nominal geometry (default: the built-in device).
-        sigma_t: Translation noise std (m) where the rows give none (default 20 µm).
-        sigma_r: Rotation noise std (rad) where the rows give none (default 1e-4 rad).
-        robust: ``"none"``, ``"huber"`` or ``"cauchy"``.
-        prior_sigma: Gaussian priors (mean 0) on errors: name -> std (m or rad).
-        fix: Names of errors held at zero.
+        mechanism: The device (default: the five-bar of ``geometry``).
+        geometry: Nominal five-bar geometry (default: the built-in device).
+        sigma_t: Translation noise std (m) where the rows give none.
+        sigma_r: Rotation noise std (rad) where the rows give none. With neither given nor
+            in the rows, the noise is estimated from the data (see :mod:`.solve`).
+        robust: ``"none"``, ``"huber"`` or ``"cauchy"``: finds outliers; the estimate is a
+            Gaussian refit on the inliers.
+        prior_sigma: Gaussian priors (mean 0) on parameters: name -> std (m or rad).
+        fix: Names of parameters held at zero.
         max_iterations: Iteration cap of either method.
         check_identifiability: Refuse data that cannot determine the unknowns.
-        refit_inliers: With a robust kernel, refit the rows not named outliers (see
-            :mod:`.solve`).
+        refit_inliers: With a robust kernel, refit the inliers (see :mod:`.solve`).
 
     Returns:
         A :class:`CalibrationResult`.
@@ -55,76 +63,18 @@ def calibrate(
     Raises:
         InputError: bad data (see :func:`~spherical_calib.calibration.problem.prepare`).
     """
-    from spherical_calib.exceptions import InputError
-
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if not isinstance(observations, Observations):
-        observations = read_observations(observations)
+        raise TypeError(
+            "calibration.calibrate takes Observations; for a file use spherical_calib.api.calibrate"
+        )
     problem = prepare(
-        observations, geometry, sigma_t, sigma_r, fix=fix, prior_sigma=prior_sigma,
-        check_identifiability=check_identifiability,
+        observations, mechanism if mechanism is not None else geometry, sigma_t, sigma_r,
+        fix=fix, prior_sigma=prior_sigma, check_identifiability=check_identifiability,
     )  # fmt: skip
     return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,
                  refit_inliers=refit_inliers)  # fmt: skip
-
-
-LEVELS = ("corner", "pose")
-
-
-def calibrate_dataset(
-    dataset: str | os.PathLike,
-    method: str = "factor-graph",
-    *,
-    level: str = "corner",
-    geometry: Geometry | None = None,
-    sigma_px: float | None = None,
-    refine_intrinsics: bool = False,
-    robust: str = "none",
-    prior_sigma: Mapping[str, float] | None = None,
-    fix: Sequence[str] = (),
-    max_iterations: int = 100,
-) -> CalibrationResult:
-    """Calibrate from a detected DATASET (``observations.csv`` and ``detections.json``).
-
-    ``level="corner"`` (default, factor graph only) fits the detected corners with the fixed
-    camera of the data set (see :mod:`.corners`); ``level="pose"`` fits the PnP poses with their
-    full covariances. The first-order method works on poses. The pose-level solve always runs
-    first, as the corner level's start.
-    """
-    from pathlib import Path
-
-    from spherical_calib.calibration.corners import read_corner_data, solve_corner_level
-    from spherical_calib.exceptions import InputError
-
-    if level not in LEVELS:
-        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    root = Path(dataset)
-    obs = read_observations(root / "observations.csv")
-    problem = prepare(obs, geometry, fix=fix, prior_sigma=prior_sigma)
-    pose_only = level == "pose" or method == "first-order"
-    pose = solve(problem, method if pose_only else "factor-graph", robust_kernel=robust,
-                 max_iterations=max_iterations)  # fmt: skip
-    if pose_only:
-        return pose
-    corners = read_corner_data(root, obs)
-    result = solve_corner_level(problem, corners, pose, sigma_px, robust, max_iterations,
-                                refine_intrinsics)  # fmt: skip
-    if robust != "none" and result.outliers:
-        keep = np.setdiff1d(np.arange(len(obs)), result.outliers)
-        refit = solve_corner_level(problem.subset(keep), corners.subset(keep), result, sigma_px,
-                                   "none", max_iterations, refine_intrinsics)  # fmt: skip
-        after = problem.residuals(refit.errors.vector, refit.T_cam_base, refit.T_M_target)
-        result = dataclasses.replace(
-            refit,
-            outliers=result.outliers,
-            residuals_after=after,
-            robust=robust,
-            residuals_before=result.residuals_before,
-        )
-    return result
 
 
 __all__ = [
@@ -133,7 +83,6 @@ __all__ = [
     "Problem",
     "Residuals",
     "calibrate",
-    "calibrate_dataset",
     "prepare",
     "solve_factor_graph",
     "solve",

@@ -7,8 +7,10 @@ Each iteration, with the current errors lambda:
    refinement (:func:`~.handeye.refine_poses`).
 2. **Pose errors.** The measured platform poses T_0_M^meas(k) = X^-1 A_k Y^-1 against the
    modelled T_0_M(q_k; lambda) give de_k = [p^meas - p; log(R^meas R^T)] in the base frame.
-3. **Linear update.** Solve the stacked, weighted system de = J dlambda (J the 6x14 sensitivity
-   of SPEC §1.4) and set lambda <- lambda + dlambda.
+3. **Linear update.** Solve the stacked, weighted system de = J dlambda (J the 6xP parameter
+   Jacobian of the mechanism, the five-bar's 6x14 sensitivity of SPEC §1.4) and set
+   lambda <- lambda + dlambda. Nothing here is particular to a mechanism: any mechanism's J
+   serves, and with no parameters (known platform poses) the method is step 1 alone.
 
 **Weights.** Measurement noise n = [n_t; n_r] on A_k (camera frame, SPEC §2.1) reaches de_k as
 G_k n with G_k = [[R_X^T, -R_X^T [c_k]x], [0, R_X^T]], c_k = R_A,k t(Y^-1); each row is
@@ -33,8 +35,9 @@ The step is then a Gauss–Newton step in lambda, and the iteration converges qu
 
 **Convergence.** Stop when the largest update |dlambda_i| is below ``tolerance`` (default
 1e-10 rad or m), or after ``max_iterations`` (then ``converged`` is false). The covariance
-reported is that of the final linearisation of all 26 unknowns, (A^T A)^-1 with A the whitened
-Jacobian of the camera-frame residuals, plus any priors.
+reported is that of the final linearisation of all P + 12 unknowns, (A^T A)^-1 with A the
+whitened Jacobian of the camera-frame residuals, plus any priors
+(:func:`~spherical_calib.kinematics.identifiability.information`).
 """
 
 from __future__ import annotations
@@ -44,15 +47,18 @@ import time
 
 import numpy as np
 
-from factors.noise import OUTLIER_CHI2, robust_weight
-from spherical_calib.calibration.graph import embed_covariance
+from factors.noise import ROBUST_K, robust_weight
 from spherical_calib.calibration.handeye import refine_poses
 from spherical_calib.calibration.problem import Problem
-from spherical_calib.calibration.result import CalibrationResult
-from spherical_calib.kinematics.geometry import ErrorParameters
+from spherical_calib.calibration.result import CalibrationResult, build_result
+from spherical_calib.kinematics.identifiability import (
+    covariance_from_information,
+    information,
+    unknown_scales,
+    whitening_from_covariance,
+)
 from spherical_calib.kinematics.lie import pose_inverse, skew, so3_log
 from spherical_calib.kinematics.observation import residual_jacobians
-from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
 
 log = logging.getLogger(__name__)
 UPDATES = ("projected", "plain")
@@ -74,8 +80,7 @@ def _de_whitening(A, X, Y, covariances):
     G[:, :3, :3] = RXt
     G[:, :3, 3:] = -RXt @ skew(c)
     G[:, 3:, 3:] = RXt
-    cov = G @ covariances @ np.swapaxes(G, -1, -2)
-    return np.linalg.inv(np.linalg.cholesky(cov))
+    return whitening_from_covariance(G @ covariances @ np.swapaxes(G, -1, -2))
 
 
 def _pose_columns(T_meas, Y):
@@ -98,17 +103,14 @@ def _pose_columns(T_meas, Y):
     return D
 
 
-def _covariance(problem: Problem, errors, X, Y, weights) -> np.ndarray:
-    """26x26 covariance of the final linearisation (fixed parameters: zero rows)."""
-    T_base_M, J = pose_and_sensitivity(problem.q, errors, problem.geometry)
+def _covariance(problem: Problem, errors, X, Y) -> np.ndarray:
+    """Covariance of the final linearisation over (free parameters, poses)."""
+    T_base_M, J = problem.mechanism.pose_and_jacobian(errors, problem.q)
     D_e, D_c, D_h = residual_jacobians(X, T_base_M, Y, J)
     Aw = problem.whiten @ np.concatenate([D_e[..., problem.free], D_c, D_h], axis=-1)
-    Aw = (Aw * np.sqrt(weights)[:, None, None]).reshape(-1, problem.n_free + 12)
-    info = Aw.T @ Aw
-    ps = problem.prior_sigma[problem.free]
-    k = np.flatnonzero(np.isfinite(ps))
-    info[k, k] += 1.0 / ps[k] ** 2
-    return embed_covariance(problem, np.linalg.pinv(info, rcond=1e-14, hermitian=True))
+    prior = np.concatenate([problem.prior_sigma[problem.free], np.full(12, np.inf)])
+    scales = unknown_scales(problem.mechanism)[np.r_[problem.free, np.ones(12, bool)]]
+    return covariance_from_information(information(Aw, prior), scales)
 
 
 def solve_first_order(
@@ -119,6 +121,7 @@ def solve_first_order(
     update: str = "projected",
     initial_errors: np.ndarray | None = None,
     initial_poses: tuple[np.ndarray, np.ndarray] | None = None,
+    rows: np.ndarray | None = None,
 ) -> CalibrationResult:
     """The first-order iterative method on a prepared problem (see the module docstring).
 
@@ -128,34 +131,41 @@ def solve_first_order(
         max_iterations: Iteration cap.
         tolerance: Convergence threshold on max |dlambda_i| (rad or m).
         update: ``"projected"`` (default) or ``"plain"`` (de = J dlambda only).
-        initial_errors: Start for the 14 errors (default: nominal).
+        initial_errors: Start for the parameters (P,) (default: nominal).
         initial_poses: Start (T_cam_base, T_M_target) (default: the problem's closed form).
+        rows: Fit these rows only (0-based; default all); residuals cover every row.
 
     Returns:
         The :class:`CalibrationResult` (``method="first-order"``).
     """
+    full = problem
+    rows = np.arange(len(problem.observations)) if rows is None else np.asarray(rows, int)
+    problem = problem.subset(rows)
     if update not in UPDATES:
         raise ValueError(f"update must be one of {UPDATES}")
     t0 = time.perf_counter()
     A = problem.observations.T_cam_target
     free = problem.free
-    lam = np.zeros(14) if initial_errors is None else np.asarray(initial_errors, float).copy()
-    lam = np.where(free, lam, problem.fixed_values)
+    lam = problem.start_errors(initial_errors).copy()
     X, Y = initial_poses or (problem.T_cam_base0, problem.T_M_target0)
     weights = np.ones(len(A))
     ps = problem.prior_sigma[free]
     pk = np.flatnonzero(np.isfinite(ps))
     converged = False
     it = 0
+    step = np.zeros(0)
     for it in range(1, max_iterations + 1):
-        T_base_M, J = pose_and_sensitivity(problem.q, lam, problem.geometry)
+        T_base_M, J = problem.mechanism.pose_and_jacobian(lam, problem.q)
         sw = np.sqrt(weights)[:, None, None]
         X, Y, _ = refine_poses(A, T_base_M, X, Y, problem.whiten * sw)
+        if problem.n_free == 0:  # nothing but the poses: step 1 is the whole method
+            converged = True
+            break
         de, T_meas = _platform_errors(A, X, Y, T_base_M)
         W = _de_whitening(A, X, Y, problem.covariances)
         if robust_kernel != "none":
             m2 = np.sum(np.einsum("nij,nj->ni", W, de) ** 2, axis=-1)
-            weights = robust_weight(m2, robust_kernel)
+            weights = robust_weight(m2, robust_kernel, ROBUST_K)
             sw = np.sqrt(weights)[:, None, None]
         cols = J[..., free]
         if update == "projected":
@@ -173,40 +183,35 @@ def solve_first_order(
         if np.max(np.abs(step)) < tolerance:
             converged = True
             break
-    T_base_M, _ = pose_and_sensitivity(problem.q, lam, problem.geometry)
+    T_base_M, _ = problem.mechanism.pose_and_jacobian(lam, problem.q)
     X, Y, _ = refine_poses(A, T_base_M, X, Y, problem.whiten * np.sqrt(weights)[:, None, None])
-    before = problem.residuals(np.where(free, 0.0, problem.fixed_values), problem.T_cam_base0,
-                               problem.T_M_target0)  # fmt: skip
+    if converged:
+        reason = (
+            f"converged: largest update {np.max(np.abs(step), initial=0.0):.3g} below "
+            f"{tolerance:g} after {it} iteration(s)"
+        )
+    else:
+        reason = (
+            f"stopped: iteration cap {max_iterations} reached (last update "
+            f"{np.max(np.abs(step), initial=0.0):.3g})"
+        )
+    start = problem.residuals(problem.start_errors(), problem.T_cam_base0, problem.T_M_target0)
     after = problem.residuals(lam, X, Y)
-    cost_w = 0.5 * float(np.sum(weights * after.mahalanobis2))
-    return CalibrationResult(
-        method="first-order",
-        converged=converged,
-        iterations=it,
-        errors=ErrorParameters(lam),
-        covariance=_covariance(problem, lam, X, Y, weights),
+    return build_result(
+        full,
+        "first-order",
+        free_params=lam[free],
         T_cam_base=X,
         T_M_target=Y,
-        residuals_before=before,
-        residuals_after=after,
-        outliers=tuple(int(i) for i in np.flatnonzero(after.mahalanobis2 > OUTLIER_CHI2)),
-        cost_initial=0.5 * float(np.sum(before.mahalanobis2)),
-        cost_final=cost_w,
-        fixed=problem.fixed_names,
-        priors=problem.priors,
+        covariance_free=_covariance(problem, lam, X, Y),
+        converged=converged,
+        convergence=reason,
+        iterations=it,
+        cost_initial=0.5 * float(np.sum(start.mahalanobis2)),
+        cost_final=0.5 * float(np.sum(weights * after.mahalanobis2)),
         robust=robust_kernel,
-        geometry=problem.geometry,
-        info={
-            "n_observations": len(A),
-            "noise": problem.noise_source,
-            "update": update,
-            "tolerance": tolerance,
-            "outlier_threshold_chi2_6": OUTLIER_CHI2,
-            "time_solve_s": time.perf_counter() - t0,
-            "chi2_per_dof": float(
-                np.sum(after.mahalanobis2) / max(6 * len(A) - problem.n_free - 12, 1)
-            ),
-        },
+        rows_used=rows,
+        info={"update": update, "tolerance": tolerance, "time_solve_s": time.perf_counter() - t0},
     )
 
 

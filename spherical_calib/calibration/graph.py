@@ -1,68 +1,127 @@
 """The factor-graph calibration: one pose factor per observation, Levenberg–Marquardt, marginals.
 
-Variables: the free error parameters (a Vector), T_cam_base and T_M_target (Pose3). Each
-observation is a :func:`factors.pose_factor.pose_factor` with its own (optionally robust)
-noise model; priors (``prior_sigma``) are Gaussian factors on single parameters; parameters
-held fixed are not variables at all. The start comes from the closed-form hand-eye solution on
-the nominal model (see :mod:`.handeye`), so no guess from the user is needed.
+Variables: the free mechanism parameters (a Vector; absent when there are none, as for known
+platform poses), T_cam_base and T_M_target (Pose3). Each observation is a
+:func:`factors.pose_factor.pose_factor` with its own (optionally robust) noise model; priors
+(``prior_sigma``) are Gaussian factors on single parameters; held parameters are not variables
+at all. The start comes from the closed-form hand-eye solution on the nominal model (see
+:mod:`.handeye`), so no guess from the user is needed.
 
-The joint covariance of all unknowns is GTSAM's marginal covariance at the solution (for a
-robust solve: of the final, re-weighted linearisation), converted to the package's pose tangent
-order [dt; dr].
+**Convergence** (:func:`run_lm`) is GTSAM's own: the run has converged when the last
+iteration's relative decrease of the cost is below :data:`RELATIVE_TOLERANCE` or its absolute
+decrease below :data:`ABSOLUTE_TOLERANCE`. Stopping on the iteration cap, or because the
+damping lambda reached its upper bound (no step lowers the cost any more, before either
+tolerance was met) gives ``converged = False`` with that reason.
+
+**Damping.** LM damps with lambda times the diagonal of the information (``diagonal damping``,
+scale-invariant: a parameter in metres and one in radians are damped alike) rather than lambda
+times the identity; ``benchmarks/lm_damping.py`` compares the two from good and poor starts.
+
+The joint covariance of all unknowns is GTSAM's marginal covariance at the solution, converted
+to the package's pose tangent order [dt; dr].
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from factors import keys
-from factors.noise import OUTLIER_CHI2, gaussian, robust
+from factors.noise import gaussian, robust
 from factors.pose_factor import PoseBatch, parameter_prior, pose_factor
 from spherical_calib.calibration.problem import Problem
-from spherical_calib.calibration.result import CalibrationResult
-from spherical_calib.kinematics.geometry import ErrorParameters
+from spherical_calib.calibration.result import CalibrationResult, build_result
 
 log = logging.getLogger(__name__)
 #: Pose tangent reorder: GTSAM [dr; dt] -> package [dt; dr] (an involution).
 FROM_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+RELATIVE_TOLERANCE = 1e-10
+ABSOLUTE_TOLERANCE = 1e-12
+LAMBDA_UPPER_BOUND = 1e10
+DIAGONAL_DAMPING = True
 
 
-def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int):
-    """Levenberg–Marquardt with the package's tolerances.
+@dataclass(frozen=True)
+class LMOutcome:
+    """What a Levenberg–Marquardt run gives.
 
-    Returns:
-        (estimate, iterations, initial cost, final cost, converged).
+    Attributes:
+        estimate: The final values. iterations: iterations run.
+        cost_initial, cost_final: 0.5 * sum of squared whitened residuals (robust cost).
+        converged: GTSAM's tolerance criteria met. reason: why the run stopped, in words.
+        lambda_final: The damping at the end.
     """
+
+    estimate: gtsam.Values
+    iterations: int
+    cost_initial: float
+    cost_final: float
+    converged: bool
+    reason: str
+    lambda_final: float
+
+
+def run_lm(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    max_iterations: int,
+    diagonal_damping: bool = DIAGONAL_DAMPING,
+) -> LMOutcome:
+    """Levenberg–Marquardt with the package's tolerances and an honest convergence verdict."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(1e-12)
+    params.setRelativeErrorTol(RELATIVE_TOLERANCE)
+    params.setAbsoluteErrorTol(ABSOLUTE_TOLERANCE)
     params.setErrorTol(0.0)
-    params.iterationHook = lambda it, before, after: log.debug(
-        "  LM iteration %d: cost %.6g -> %.6g", it, before, after
-    )
+    params.setlambdaUpperBound(LAMBDA_UPPER_BOUND)
+    params.setDiagonalDamping(diagonal_damping)
+    history: list[tuple[float, float]] = []
+
+    def hook(it, before, after):
+        history.append((float(before), float(after)))
+        log.debug("  LM iteration %d: cost %.6g -> %.6g", it, before, after)
+
+    params.iterationHook = hook
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    cost_initial = graph.error(values)
+    cost_initial = float(graph.error(values))
     est = optimizer.optimize()
     iterations = int(optimizer.iterations())
-    return (
-        est,
-        iterations,
-        float(cost_initial),
-        float(graph.error(est)),
-        iterations < max_iterations,
+    cost_final = float(graph.error(est))
+    lam = float(optimizer.lambda_())
+    before, after = history[-1] if history else (cost_initial, cost_final)
+    decrease = before - after
+    met = cost_final <= ABSOLUTE_TOLERANCE or (
+        decrease >= 0
+        and (decrease <= ABSOLUTE_TOLERANCE or decrease <= RELATIVE_TOLERANCE * abs(before))
     )
+    if lam >= LAMBDA_UPPER_BOUND:
+        converged, reason = False, (
+            f"stopped: the damping reached its upper bound ({LAMBDA_UPPER_BOUND:g}) with no "
+            f"step lowering the cost"
+        )
+    elif met:
+        converged = True
+        reason = (
+            f"converged: cost decrease {decrease:.3g} below the tolerances (relative "
+            f"{RELATIVE_TOLERANCE:g}, absolute {ABSOLUTE_TOLERANCE:g}) after {iterations} "
+            f"iteration(s)"
+        )
+    elif iterations >= max_iterations:
+        converged, reason = False, f"stopped: iteration cap {max_iterations} reached"
+    else:
+        converged, reason = False, "stopped before meeting the tolerances"
+    return LMOutcome(est, iterations, cost_initial, cost_final, converged, reason, lam)
 
 
 def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int):
-    """Marginal covariance of (errors, T_cam_base, T_M_target), poses in [dt; dr] order."""
+    """Marginal covariance of (free parameters, T_cam_base, T_M_target), poses [dt; dr]."""
     cov = (
         gtsam.Marginals(graph, est)
-        .jointMarginalCovariance(gtsam.KeyVector([keys.ERRORS, keys.CAM_BASE, keys.M_TARGET]))
+        .jointMarginalCovariance(gtsam.KeyVector(keys.unknown_keys(n_free)))
         .fullMatrix()
     )
     order = np.concatenate([np.arange(n_free), n_free + FROM_GTSAM, n_free + 6 + FROM_GTSAM])
@@ -78,23 +137,20 @@ def add_parameter_priors(graph: gtsam.NonlinearFactorGraph, problem: Problem) ->
 
 
 def initial_values(problem: Problem, initial_errors=None, initial_poses=None) -> gtsam.Values:
-    """Values holding the free errors (default nominal) and the two poses."""
-    e0 = np.zeros(14) if initial_errors is None else np.asarray(initial_errors, float)
-    e0 = np.where(problem.free, e0, problem.fixed_values)
+    """Values holding the free parameters (default nominal) and the two poses."""
+    e0 = problem.start_errors(initial_errors)
     X0, Y0 = initial_poses or (problem.T_cam_base0, problem.T_M_target0)
     values = gtsam.Values()
-    values.insert(keys.ERRORS, e0[problem.free])
+    if problem.n_free:
+        values.insert(keys.ERRORS, e0[problem.free])
     values.insert(keys.CAM_BASE, gtsam.Pose3(X0))
     values.insert(keys.M_TARGET, gtsam.Pose3(Y0))
     return values
 
 
-def embed_covariance(problem: Problem, cov_free: np.ndarray) -> np.ndarray:
-    """26x26 covariance with zero rows/columns for the fixed parameters."""
-    idx = np.concatenate([np.flatnonzero(problem.free), np.arange(14, 26)])
-    out = np.zeros((26, 26))
-    out[np.ix_(idx, idx)] = cov_free
-    return out
+def free_parameters(values: gtsam.Values, n_free: int) -> np.ndarray:
+    """The free parameters held in ``values`` (empty when there are none)."""
+    return keys.parameters_of(values, n_free)
 
 
 def solve_factor_graph(
@@ -103,6 +159,7 @@ def solve_factor_graph(
     max_iterations: int = 100,
     initial_errors: np.ndarray | None = None,
     initial_poses: tuple[np.ndarray, np.ndarray] | None = None,
+    rows: np.ndarray | None = None,
 ) -> CalibrationResult:
     """Levenberg–Marquardt on the factor graph of a prepared problem.
 
@@ -110,57 +167,44 @@ def solve_factor_graph(
         problem: From :func:`~spherical_calib.calibration.problem.prepare`.
         robust_kernel: ``"none"``, ``"huber"`` or ``"cauchy"`` (see :mod:`factors.noise`).
         max_iterations: LM iteration cap.
-        initial_errors: Start for the 14 errors (default: nominal, zero).
+        initial_errors: Start for the parameters (P,) (default: nominal, zero).
         initial_poses: Start (T_cam_base, T_M_target) (default: the problem's closed form).
+        rows: Fit these rows only (0-based; default all); residuals cover every row.
 
     Returns:
         The :class:`CalibrationResult` (``method="factor-graph"``).
     """
     t0 = time.perf_counter()
     obs = problem.observations
-    batch = PoseBatch(problem.model, obs.q, obs.T_cam_target)
+    rows = np.arange(len(obs)) if rows is None else np.asarray(rows, int)
+    batch = PoseBatch(problem.model, obs.joints, obs.T_cam_target)
     graph = gtsam.NonlinearFactorGraph()
-    for k in range(len(obs)):
-        noise = robust(gaussian(covariance=problem.covariances[k]), robust_kernel)
+    for k in rows:
+        noise = robust(gaussian(covariance=problem.covariances[k]), robust_kernel, dim=6)
         graph.add(pose_factor(batch, k, noise))
     add_parameter_priors(graph, problem)
     values = initial_values(problem, initial_errors, initial_poses)
-    est, iterations, cost_initial, cost_final, converged = run_lm(graph, values, max_iterations)
+    lm = run_lm(graph, values, max_iterations)
     t_solve = time.perf_counter()
-    P = problem.n_free
-    cov = joint_covariance(graph, est, P)
-    errors = problem.full_errors(est.atVector(keys.ERRORS))
-    X, Y = est.atPose3(keys.CAM_BASE).matrix(), est.atPose3(keys.M_TARGET).matrix()
-    before = problem.residuals(
-        problem.fixed_values * ~problem.free, problem.T_cam_base0, problem.T_M_target0
-    )
-    after = problem.residuals(errors, X, Y)
-    outliers = tuple(int(i) for i in np.flatnonzero(after.mahalanobis2 > OUTLIER_CHI2))
-    return CalibrationResult(
-        method="factor-graph",
-        converged=converged,
-        iterations=iterations,
-        errors=ErrorParameters(errors),
-        covariance=embed_covariance(problem, cov),
-        T_cam_base=X,
-        T_M_target=Y,
-        residuals_before=before,
-        residuals_after=after,
-        outliers=outliers,
-        cost_initial=cost_initial,
-        cost_final=cost_final,
-        fixed=problem.fixed_names,
-        priors=problem.priors,
+    cov = joint_covariance(graph, lm.estimate, problem.n_free)
+    return build_result(
+        problem,
+        "factor-graph",
+        free_params=free_parameters(lm.estimate, problem.n_free),
+        T_cam_base=lm.estimate.atPose3(keys.CAM_BASE).matrix(),
+        T_M_target=lm.estimate.atPose3(keys.M_TARGET).matrix(),
+        covariance_free=cov,
+        converged=lm.converged,
+        convergence=lm.reason,
+        iterations=lm.iterations,
+        cost_initial=lm.cost_initial,
+        cost_final=lm.cost_final,
         robust=robust_kernel,
-        geometry=problem.geometry,
+        rows_used=rows,
         info={
-            "n_observations": len(obs),
-            "level": "pose",
-            "noise": problem.noise_source,
-            "outlier_threshold_chi2_6": OUTLIER_CHI2,
             "batch_evaluations": batch.evaluations,
             "time_solve_s": t_solve - t0,
             "time_marginals_s": time.perf_counter() - t_solve,
-            "chi2_per_dof": float(np.sum(after.mahalanobis2) / max(6 * len(obs) - P - 12, 1)),
+            "lm_lambda_final": lm.lambda_final,
         },
     )

@@ -1,9 +1,28 @@
 """What both calibration methods share: validated data, noise, parameter set-up, start values.
 
-:func:`prepare` turns observations and options into a :class:`Problem`, raising
-:class:`~spherical_calib.exceptions.InputError` for anything the data cannot support: too few
-rows, joints outside the limits or where the loop does not close, and unknowns the data cannot
-determine (named, with the remedies ``--fix`` and ``--prior-sigma``).
+:func:`prepare` turns observations, a mechanism (default: the five-bar) and options into a
+:class:`Problem`, raising :class:`~spherical_calib.exceptions.InputError` for anything the
+data cannot support: too few rows, joint columns that are not the mechanism's, joints outside
+the limits or where the mechanism cannot be assembled, and unknowns the data cannot determine
+(named, with the remedies ``--fix`` and ``--prior-sigma``).
+
+**Which parameters are estimated.** The user's ``fix`` list is held at ``fixed_values``. Of
+the rest, the base parameters are found from the data (see
+:func:`~spherical_calib.kinematics.identifiability.identifiable_parameters`): a parameter the
+observations cannot tell apart from T_cam_base, T_M_target or the other parameters is
+
+- held at zero, with the reason, when it is dependent for *every* pose set — the same test on
+  a generic grid over the joint limits finds it dependent too (a structural dependency, such
+  as a serial chain's last-joint offsets absorbed by T_M_target);
+- refused, naming it, when only this pose set fails to determine it (more poses would): the
+  user chooses between better data, ``--fix`` and ``--prior-sigma``.
+
+A parameter with a prior (``prior_sigma``) is always estimated.
+
+**Noise.** Per-row covariances, per-row sigmas or the given sigma_t / sigma_r weight the rows.
+When none is given, the noise is *estimated from the data* (``noise_estimated``): the solve
+starts from :data:`DEFAULT_SIGMA_T` / :data:`DEFAULT_SIGMA_R` and :mod:`.solve` estimates one
+variance component for translation and one for rotation from the residuals.
 """
 
 from __future__ import annotations
@@ -11,25 +30,42 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from factors.mechanism import FreeSubset
 from spherical_calib.calibration.handeye import refine_poses, robot_world_hand_eye
-from spherical_calib.calibration.model import FiveBarModel
 from spherical_calib.calibration.result import Residuals
 from spherical_calib.exceptions import InputError, KinematicsError
-from spherical_calib.io.observations import Observations
-from spherical_calib.kinematics.geometry import N_ERRORS, PARAMETER_NAMES, Geometry
-from spherical_calib.kinematics.identifiability import IdentifiabilityReport, identifiability
+from spherical_calib.kinematics.geometry import Geometry
+from spherical_calib.kinematics.identifiability import (
+    IdentifiabilityReport,
+    identifiability,
+    identifiable_parameters,
+    stacked_jacobian,
+    whitening_from_covariance,
+)
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import pose_residual, predict
-from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
+from spherical_calib.measurements import Observations
 
-#: Fewest observations accepted (26 unknowns, 6 equations each; identifiability decides more).
+#: Fewest observations accepted (identifiability decides more).
 MIN_ROWS = 5
 DEFAULT_SIGMA_T = 20e-6
 DEFAULT_SIGMA_R = 1e-4
+#: Poses per joint of the generic grid that tells structural from data dependencies.
+GENERIC_GRID_POINTS = {1: 64, 2: 8, 3: 4}
+FIX_REASON = "held fixed by the user (--fix)"
+
+
+def as_mechanism(mechanism: Mechanism | Geometry | None) -> Mechanism:
+    """A mechanism from a mechanism, a five-bar geometry, or None (the built-in five-bar)."""
+    if mechanism is None:
+        return FiveBar(Geometry.nominal())
+    if isinstance(mechanism, Geometry):
+        return FiveBar(mechanism)
+    return mechanism
 
 
 @dataclass(frozen=True)
@@ -38,20 +74,22 @@ class Problem:
 
     Attributes:
         observations: The data.
-        geometry: Nominal geometry.
+        mechanism: The device model (its nominal description; parameters are errors on it).
         whiten: Per-row whitening matrices L^-1 for the residual [t; r]. Shape (N, 6, 6).
         covariances: Per-row residual covariance over [t; r]. Shape (N, 6, 6).
-        noise_source: How the noise was set: "covariance", "per-row sigmas", "defaults"...
-        free: Mask of estimated error parameters. Shape (14,).
-        fixed_values: Values of the fixed parameters (others ignored). Shape (14,).
-        prior_sigma: Prior std per error parameter, inf where none. Shape (14,).
+        noise_source: How the noise was set: "per-row pose covariance", "defaults"...
+        free: Mask of estimated parameters. Shape (P,).
+        fixed_values: Values of the held parameters (others ignored). Shape (P,).
+        prior_sigma: Prior std per parameter, inf where none. Shape (P,).
         model: The mechanism model over the free parameters.
         T_cam_base0, T_M_target0: Start values from the closed form at the nominal model.
-        identifiability: Identifiability at the start values.
+        identifiability: Identifiability of the estimated unknowns at the start values.
+        fixed_reasons: Name -> why a held parameter is held.
+        noise_estimated: True when no noise was given and :mod:`.solve` estimates it.
     """
 
     observations: Observations
-    geometry: Geometry
+    mechanism: Mechanism
     whiten: np.ndarray
     covariances: np.ndarray
     noise_source: str
@@ -62,22 +100,39 @@ class Problem:
     T_cam_base0: np.ndarray
     T_M_target0: np.ndarray
     identifiability: IdentifiabilityReport
+    fixed_reasons: dict[str, str] = field(default_factory=dict)
+    noise_estimated: bool = False
 
     @property
     def q(self) -> np.ndarray:
-        return self.observations.q
+        """Joint readings (N, J)."""
+        return self.observations.joints
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """All the mechanism's parameter names (P,)."""
+        return tuple(self.mechanism.parameter_names)
+
+    @property
+    def n_params(self) -> int:
+        return self.mechanism.n_params
 
     @property
     def n_free(self) -> int:
         return int(np.count_nonzero(self.free))
 
     @property
+    def geometry(self) -> Geometry | None:
+        """The five-bar's nominal geometry (None for other mechanisms)."""
+        return getattr(self.mechanism, "geometry", None)
+
+    @property
     def fixed_names(self) -> tuple[str, ...]:
-        return tuple(n for n, f in zip(PARAMETER_NAMES, self.free, strict=True) if not f)
+        return tuple(n for n, f in zip(self.names, self.free, strict=True) if not f)
 
     @property
     def priors(self) -> dict[str, float]:
-        return {n: float(s) for n, s in zip(PARAMETER_NAMES, self.prior_sigma, strict=True)
+        return {n: float(s) for n, s in zip(self.names, self.prior_sigma, strict=True)
                 if math.isfinite(s)}  # fmt: skip
 
     def subset(self, rows) -> Problem:
@@ -90,89 +145,199 @@ class Problem:
             covariances=self.covariances[rows],
         )
 
+    def with_covariances(self, covariances: np.ndarray, noise_source: str) -> Problem:
+        """The same problem with other per-row noise covariances (N, 6, 6)."""
+        return dataclasses.replace(
+            self,
+            covariances=covariances,
+            whiten=whitening_from_covariance(covariances),
+            noise_source=noise_source,
+        )
+
     def full_errors(self, free_params: np.ndarray) -> np.ndarray:
-        """The 14-vector from the free parameters."""
+        """The full parameter vector (P,) from the free parameters."""
         return self.model.expand(free_params)
 
+    def start_errors(self, initial=None) -> np.ndarray:
+        """Full parameter vector (P,) to start from: ``initial`` (default 0), held ones fixed."""
+        e0 = np.zeros(self.n_params) if initial is None else np.asarray(initial, float)
+        return np.where(self.free, e0, self.fixed_values)
+
     def residuals(self, errors: np.ndarray, T_cam_base, T_M_target) -> Residuals:
-        """Residuals of every row at the given 14 errors and poses."""
-        T_base_M, _ = pose_and_sensitivity(self.q, errors, self.geometry)
+        """Residuals of every row at the given parameters (P,) and poses."""
+        T_base_M, _ = self.mechanism.pose_and_jacobian(np.asarray(errors, float), self.q)
         r = pose_residual(self.observations.T_cam_target, predict(T_cam_base, T_base_M, T_M_target))
         rw = np.einsum("nij,nj->ni", self.whiten, r)
         return Residuals(r=r, mahalanobis2=np.sum(rw * rw, axis=-1))
 
 
 def _noise(obs: Observations, sigma_t, sigma_r, use_covariance: bool):
+    """(covariances (N, 6, 6), description, estimated-from-data flag)."""
     n = len(obs)
     if obs.covariance is not None and use_covariance:
-        return obs.covariance.copy(), "per-row pose covariance"
+        return obs.covariance.copy(), "per-row pose covariance", False
+    for name, value in (("--sigma-t", sigma_t), ("--sigma-r", sigma_r)):
+        if value is not None and not (float(value) > 0):
+            raise InputError(f"{name} must be positive, got {value}")
     st = np.where(np.isfinite(obs.sigma_t), obs.sigma_t, np.nan)
     sr = np.where(np.isfinite(obs.sigma_r), obs.sigma_r, np.nan)
-    from_rows = bool(np.all(np.isfinite(st)) and np.all(np.isfinite(sr)))
-    given_t = DEFAULT_SIGMA_T if sigma_t is None else float(sigma_t)
-    given_r = DEFAULT_SIGMA_R if sigma_r is None else float(sigma_r)
-    if not (given_t > 0 and given_r > 0):
-        raise InputError("--sigma-t and --sigma-r must be positive")
-    st = np.where(np.isfinite(st), st, given_t)
-    sr = np.where(np.isfinite(sr), sr, given_r)
-    if from_rows:
+    rows_t, rows_r = bool(np.all(np.isfinite(st))), bool(np.all(np.isfinite(sr)))
+    estimated = False
+    if rows_t and rows_r:
         source = "per-row sigma_t, sigma_r"
-    elif sigma_t is None or sigma_r is None:
-        source = f"assumed sigma_t = {given_t:g} m, sigma_r = {given_r:g} rad (defaults)"
+    elif sigma_t is None and sigma_r is None and not np.any(np.isfinite(st) | np.isfinite(sr)):
+        estimated = True
+        source = "estimated from the residuals"
     else:
-        source = f"sigma_t = {given_t:g} m, sigma_r = {given_r:g} rad"
+        source = (
+            f"sigma_t = {DEFAULT_SIGMA_T if sigma_t is None else sigma_t:g} m, "
+            f"sigma_r = {DEFAULT_SIGMA_R if sigma_r is None else sigma_r:g} rad"
+            + (" (defaults where not given)" if sigma_t is None or sigma_r is None else "")
+        )
+    st = np.where(np.isfinite(st), st, DEFAULT_SIGMA_T if sigma_t is None else float(sigma_t))
+    sr = np.where(np.isfinite(sr), sr, DEFAULT_SIGMA_R if sigma_r is None else float(sigma_r))
     cov = np.zeros((n, 6, 6))
     cov[:, [0, 1, 2], [0, 1, 2]] = (st**2)[:, None]
     cov[:, [3, 4, 5], [3, 4, 5]] = (sr**2)[:, None]
-    return cov, source
+    return cov, source, estimated
 
 
-def parse_parameter_names(names: Sequence[str], what: str) -> list[str]:
-    """Validate parameter names given on the command line."""
+def parse_parameter_names(
+    names: Sequence[str], what: str, known: Sequence[str] | None = None
+) -> list[str]:
+    """Validate parameter names given on the command line (default: the five-bar's)."""
+    if known is None:
+        known = FiveBar().parameter_names
     out = []
     for n in names:
         n = n.strip()
         if not n:
             continue
-        if n not in PARAMETER_NAMES:
+        if n not in known:
             raise InputError(
-                f"{what}: unknown parameter {n!r}; known: {', '.join(PARAMETER_NAMES)}"
+                f"{what}: unknown parameter {n!r}; known: {', '.join(known) or '(none)'}"
             )
         out.append(n)
     return out
 
 
 def checked_platform_poses(
-    obs: Observations, geometry: Geometry, errors=None, min_rows: int = MIN_ROWS
+    obs: Observations,
+    mechanism: Mechanism | Geometry | None,
+    errors=None,
+    min_rows: int = MIN_ROWS,
 ) -> np.ndarray:
     """T_0_M (N, 4, 4) of the observation rows, after checking that the data can be used.
 
     Raises:
-        InputError: fewer than ``min_rows`` rows, joints outside the geometry's limits, or
-            joints where the loop cannot close (naming the file and the 1-based row).
+        InputError: fewer than ``min_rows`` rows, joint columns that are not the mechanism's,
+            joints outside its limits, or joints where it cannot be assembled (naming the file
+            and the 1-based row).
     """
+    mech = as_mechanism(mechanism)
     src = obs.source
+    if tuple(obs.joint_names) != tuple(mech.joint_names):
+        raise InputError(
+            f"the joint columns {','.join(obs.joint_names)} are not those of the {mech.name} "
+            f"({','.join(mech.joint_names)}); pass the right --mechanism",
+            src,
+        )
     if len(obs) < min_rows:
         raise InputError(f"{len(obs)} observation(s); at least {min_rows} are needed", src)
-    outside = np.flatnonzero(~geometry.within_limits(obs.q))
+    outside = np.flatnonzero(~mech.within_limits(obs.joints))
     if outside.size:
         r = int(outside[0])
+        limits = mech.joint_limits
+        where = (
+            f"outside the limits {_limits_text(mech)}"
+            if limits is not None
+            else "not a valid platform pose (finite position, unit quaternion)"
+        )
         raise InputError(
-            f"joint values q1, q5 = {np.degrees(obs.q[r]).round(4).tolist()} deg are outside the "
-            f"limits {np.degrees(geometry.q_limits).round(3).tolist()} deg",
+            f"joint values {', '.join(mech.joint_names)} = {_joints_text(mech, obs.joints[r])} "
+            f"are {where}",
             src,
             r + 1,
         )
+    params = np.zeros(mech.n_params) if errors is None else np.asarray(errors, float)
     try:
-        return pose_and_sensitivity(obs.q, errors, geometry)[0]
+        return mech.pose_and_jacobian(params, obs.joints)[0]
     except KinematicsError as exc:
         row = exc.indices[0] + 1 if exc.indices else None
         raise InputError(f"the loop cannot close at these joint values ({exc})", src, row) from None
 
 
+def _joints_text(mech: Mechanism, q: np.ndarray) -> str:
+    vals = [
+        f"{math.degrees(v):.4g} deg" if a else f"{v:.6g}"
+        for v, a in zip(q, mech.joint_is_angle, strict=True)
+    ]
+    return "(" + ", ".join(vals) + ")"
+
+
+def _limits_text(mech: Mechanism) -> str:
+    parts = []
+    for (lo, hi), a in zip(mech.joint_limits, mech.joint_is_angle, strict=True):
+        parts.append(
+            f"[{math.degrees(lo):.4g}, {math.degrees(hi):.4g}] deg" if a else f"[{lo:g}, {hi:g}] m"
+        )
+    return ", ".join(parts)
+
+
+def _generic_joints(mech: Mechanism) -> np.ndarray | None:
+    """A generic pose set over the joint limits (None without limits)."""
+    limits = mech.joint_limits
+    if limits is None:
+        return None
+    n = GENERIC_GRID_POINTS.get(len(limits), 3)
+    # Avoid the exact ends (a +-180 deg revolute grid would repeat a pose) and exact symmetry.
+    span = limits[:, 1] - limits[:, 0]
+    inner = np.stack([limits[:, 0] + 0.03 * span, limits[:, 1] - 0.05 * span], axis=-1)
+    return np.stack(
+        np.meshgrid(*[np.linspace(lo, hi, n) for lo, hi in inner], indexing="ij"), axis=-1
+    ).reshape(-1, len(limits))
+
+
+def _parameter_set(mech, obs, X, Y, whiten, free_user, fixed_values, prior_sigma, check):
+    """(free mask, reasons) after finding the structurally dependent parameters."""
+    free = free_user.copy()
+    reasons = {n: FIX_REASON for n, f in zip(mech.parameter_names, free_user, strict=True) if not f}
+    if mech.n_params == 0:
+        return free, reasons
+    candidates = free_user & ~np.isfinite(prior_sigma)
+    A = whiten @ stacked_jacobian(obs.joints, X, Y, fixed_values * ~free_user, mechanism=mech)
+    data = identifiable_parameters(A, mech, candidates)
+    dependent = candidates & ~data.estimable
+    if not dependent.any():
+        return free, reasons
+    generic = _generic_joints(mech)
+    structural = dependent.copy()
+    if generic is not None:
+        try:
+            Ag = stacked_jacobian(generic, X, Y, fixed_values * ~free_user, mechanism=mech)
+            w = np.mean(whiten, axis=0)
+            gen = identifiable_parameters(w @ Ag, mech, candidates)
+            structural = dependent & ~gen.estimable
+        except KinematicsError:
+            pass  # a generic pose the mechanism cannot take: judge by the data alone
+    for j in np.flatnonzero(structural):
+        name = mech.parameter_names[j]
+        free[j] = False
+        reasons[name] = data.reasons.get(name, "dependent")
+    data_only = [mech.parameter_names[j] for j in np.flatnonzero(dependent & ~structural)]
+    if data_only and check:
+        raise InputError(
+            f"the data cannot determine {', '.join(data_only)} "
+            f"({'; '.join(data.reasons[n] for n in data_only)}): add poses spread over the "
+            f"workspace, hold parameters fixed (--fix) or give priors (--prior-sigma)",
+            obs.source,
+        )
+    return free, reasons
+
+
 def prepare(
     obs: Observations,
-    geometry: Geometry | None = None,
+    mechanism: Mechanism | Geometry | None = None,
     sigma_t: float | None = None,
     sigma_r: float | None = None,
     fix: Sequence[str] = (),
@@ -180,49 +345,70 @@ def prepare(
     prior_sigma: Mapping[str, float] | None = None,
     use_covariance: bool = True,
     check_identifiability: bool = True,
+    geometry: Geometry | None = None,
 ) -> Problem:
     """Validate observations and options and compute the start values.
 
-    Raises:
-        InputError: too few rows, joints outside the limits or where the loop cannot close
-            (naming the row), unknown parameter names, or unknowns the data cannot determine.
-    """
-    geometry = Geometry.nominal() if geometry is None else geometry
-    src = obs.source
-    T_base_M0 = checked_platform_poses(obs, geometry)
-    cov, noise_source = _noise(obs, sigma_t, sigma_r, use_covariance)
-    whiten = np.linalg.inv(np.linalg.cholesky(cov))
+    Args:
+        obs: The observations (joint columns of ``mechanism``).
+        mechanism: The device (default: the five-bar; a :class:`Geometry` means the five-bar
+            with that geometry).
+        sigma_t, sigma_r: Noise std (m, rad) where the rows give none; with neither given
+            anywhere the noise is estimated from the data (see the module docstring).
+        fix: Names of parameters held at ``fixed_values`` (default 0).
+        fixed_values: Values of held parameters, name -> value.
+        prior_sigma: Gaussian priors (mean 0), name -> std (m or rad).
+        use_covariance: Use the rows' full covariances where present.
+        check_identifiability: Refuse data that cannot determine the unknowns.
+        geometry: Five-bar geometry (kept for callers of the five-bar-only API).
 
-    fix = parse_parameter_names(fix, "--fix")
-    free = np.array([n not in fix for n in PARAMETER_NAMES])
-    fv = np.zeros(N_ERRORS)
+    Raises:
+        InputError: too few rows, wrong joint columns, joints outside the limits or where the
+            loop cannot close (naming the row), unknown parameter names, or unknowns the data
+            cannot determine.
+    """
+    mech = as_mechanism(mechanism if mechanism is not None else geometry)
+    names = tuple(mech.parameter_names)
+    P = mech.n_params
+    src = obs.source
+    T_base_M0 = checked_platform_poses(obs, mech)
+    cov, noise_source, estimated = _noise(obs, sigma_t, sigma_r, use_covariance)
+    whiten = whitening_from_covariance(cov)
+
+    fix = parse_parameter_names(fix, "--fix", names)
+    free_user = np.array([n not in fix for n in names], dtype=bool)
+    fv = np.zeros(P)
     for name, value in (fixed_values or {}).items():
-        fv[PARAMETER_NAMES.index(parse_parameter_names([name], "fixed value")[0])] = float(value)
-    ps = np.full(N_ERRORS, np.inf)
+        fv[names.index(parse_parameter_names([name], "fixed value", names)[0])] = float(value)
+    ps = np.full(P, np.inf)
     for name, s in (prior_sigma or {}).items():
         if not (float(s) > 0):
             raise InputError(f"--prior-sigma for {name} must be positive, got {s}")
-        ps[PARAMETER_NAMES.index(parse_parameter_names([name], "--prior-sigma")[0])] = float(s)
-    model = FreeSubset(FiveBarModel(geometry), free, fv)
+        ps[names.index(parse_parameter_names([name], "--prior-sigma", names)[0])] = float(s)
 
     X, Y = robot_world_hand_eye(obs.T_cam_target, T_base_M0)
     X, Y, _ = refine_poses(obs.T_cam_target, T_base_M0, X, Y, whiten)
+    free, reasons = _parameter_set(
+        mech, obs, X, Y, whiten, free_user, fv, ps, check_identifiability
+    )
+    model = FreeSubset(mech, free, fv)
     report = identifiability(
-        obs.q, X, Y, geometry=geometry, covariance=cov,
+        obs.joints, X, Y, errors=fv * ~free, covariance=cov, mechanism=mech,
         free=np.concatenate([free, np.ones(12, bool)]),
         prior_sigma=np.concatenate([ps, np.full(12, np.inf)]),
     )  # fmt: skip
     if check_identifiability and report.rank < len(report.names):
-        names = report.unobservable_parameters()
-        err_names = [n for n in names if n in PARAMETER_NAMES]
+        bad = report.unobservable_parameters()
+        err_names = [n for n in bad if n in names]
         raise InputError(
             f"the data cannot determine {len(report.names) - report.rank} combination(s) of the "
-            f"unknowns, involving {', '.join(err_names or names)}: add poses spread over the "
+            f"unknowns, involving {', '.join(err_names or bad)}: add poses spread over the "
             f"workspace, hold parameters fixed (--fix) or give priors (--prior-sigma)",
             src,
         )
     return Problem(
-        observations=obs, geometry=geometry, whiten=whiten, covariances=cov,
+        observations=obs, mechanism=mech, whiten=whiten, covariances=cov,
         noise_source=noise_source, free=free, fixed_values=fv, prior_sigma=ps, model=model,
-        T_cam_base0=X, T_M_target0=Y, identifiability=report,
+        T_cam_base0=X, T_M_target0=Y, identifiability=report, fixed_reasons=reasons,
+        noise_estimated=estimated,
     )  # fmt: skip

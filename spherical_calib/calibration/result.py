@@ -1,4 +1,14 @@
-"""The calibration result object, shared by both methods, and its result.json form (SPEC §2.3)."""
+"""The calibration result, its one builder, the outlier rule, and its result.json form.
+
+Every method (factor graph, first-order, corner level) ends in :func:`build_result`, which
+computes the residuals before and after, the chi-square per degree of freedom, the outliers
+and the embedded covariance the same way for all of them.
+
+**Outlier rule.** A row (a pose observation, or a picture at the corner level) is an outlier
+when its squared whitened residual exceeds the 99.9% quantile of chi-square with that row's
+degrees of freedom (6 for a pose, 2 M for a picture of M corners); the quantile is exact
+(:func:`chi2_quantile`). The test uses the noise model the estimate was computed with.
+"""
 
 from __future__ import annotations
 
@@ -7,17 +17,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spherical_calib.kinematics.geometry import (
-    IS_LENGTH,
-    PARAMETER_NAMES,
-    ErrorParameters,
-    Geometry,
-)
-from spherical_calib.kinematics.identifiability import UNKNOWN_NAMES
+from spherical_calib.kinematics.geometry import Geometry
+from spherical_calib.kinematics.identifiability import POSE_UNKNOWN_NAMES
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
+from spherical_calib.stats import chi2_quantile
 
 RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
+#: Probability of the outlier test's quantile.
+OUTLIER_PROBABILITY = 0.999
+OUTLIER_RULE = "squared whitened residual of a row above the 99.9% quantile of chi2(its dof)"
 
 
+def outlier_rows(chi2: np.ndarray, dof: np.ndarray) -> tuple[int, ...]:
+    """Rows whose chi-square exceeds its :data:`OUTLIER_PROBABILITY` quantile."""
+    threshold = chi2_quantile(np.asarray(dof), OUTLIER_PROBABILITY)
+    return tuple(int(i) for i in np.flatnonzero(chi2 > threshold))
+
+
+# ---- residuals -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Residuals:
     """Per-row pose residuals r = [t_pred - t_meas; Log(R_pred R_meas^T)] (camera frame).
@@ -61,35 +78,39 @@ class Residuals:
         }
 
 
+# ---- the result ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CalibrationResult:
     """Estimates, their joint covariance and diagnostics of one calibration.
 
     Attributes:
         method: ``"factor-graph"`` or ``"first-order"``.
-        converged: Whether the solver met its convergence criterion.
+        converged: Whether the solver met its convergence criterion (not an iteration cap or
+            a damping bound); ``convergence`` says which criterion ended it.
         iterations: Solver iterations.
-        errors: Estimated 14 errors (rad, m).
-        covariance: Joint covariance of the 26 unknowns over :data:`UNKNOWN_NAMES` (the 14
-            errors, then T_cam_base and T_M_target tangents [dt; dr], body frame: R = R_hat
-            Exp(dr), t = t_hat + R_hat dt). Fixed parameters have zero rows. Shape (26, 26).
+        errors: Estimated parameters (rad, m), held ones at their fixed values.
+        covariance: Joint covariance of the P + 12 unknowns over :attr:`unknown_names` (the
+            parameters, then T_cam_base and T_M_target tangents [dt; dr], body frame: R = R_hat
+            Exp(dr), t = t_hat + R_hat dt). Held parameters have zero rows. Shape (P+12, P+12).
         T_cam_base: Estimated T_C_0 (4, 4). T_M_target: estimated T_M_T (4, 4).
-        residuals_before: Residuals with the nominal model (errors 0, poses re-fitted).
+        residuals_before: Residuals with the nominal model (parameters 0, poses re-fitted).
         residuals_after: Residuals with the estimate.
-        outliers: 0-based row indices whose squared whitened residual exceeds the threshold.
+        outliers: 0-based rows named outliers by the outlier rule (module docstring).
         cost_initial: Cost 0.5 * sum of squared whitened residuals at the start.
         cost_final: The same at the estimate (robust cost when a kernel is used).
         fixed: Names of the parameters held fixed.
         priors: Name -> prior sigma of the parameters with Gaussian priors.
-        robust: Robust kernel used.
+        robust: Robust kernel used to find the outliers.
         info: Anything else worth keeping (timings, settings, noise assumptions).
-        geometry: The nominal geometry the errors are relative to.
+        mechanism: The nominal mechanism the parameters are relative to.
+        fixed_reasons: Name -> why a held parameter is held.
+        convergence: Why the solver stopped, in words.
     """
 
     method: str
     converged: bool
     iterations: int
-    errors: ErrorParameters
+    errors: Parameters
     covariance: np.ndarray
     T_cam_base: np.ndarray
     T_M_target: np.ndarray
@@ -102,49 +123,86 @@ class CalibrationResult:
     priors: dict[str, float] = field(default_factory=dict)
     robust: str = "none"
     info: dict = field(default_factory=dict)
-    geometry: Geometry = field(default_factory=Geometry.nominal)
+    mechanism: Mechanism = field(default_factory=FiveBar)
+    fixed_reasons: dict[str, str] = field(default_factory=dict)
+    convergence: str = ""
 
     @property
-    def calibrated_geometry(self) -> Geometry:
-        """The actual D-H table: nominal geometry plus the estimated errors."""
-        return self.geometry.with_errors(self.errors)
+    def names(self) -> tuple[str, ...]:
+        """Parameter names (P,)."""
+        return tuple(self.mechanism.parameter_names)
+
+    @property
+    def unknown_names(self) -> tuple[str, ...]:
+        """Names of the covariance's rows: the parameters, then the pose tangents."""
+        return self.names + POSE_UNKNOWN_NAMES
+
+    @property
+    def n_params(self) -> int:
+        return self.mechanism.n_params
+
+    @property
+    def geometry(self) -> Geometry | None:
+        """The five-bar's nominal geometry (None for other mechanisms)."""
+        return getattr(self.mechanism, "geometry", None)
+
+    @property
+    def calibrated_mechanism(self) -> Mechanism:
+        """The nominal description plus the estimated parameters."""
+        return self.mechanism.with_parameters(self.errors.vector)
+
+    @property
+    def calibrated_geometry(self) -> Geometry | None:
+        """The five-bar's actual D-H table: nominal geometry plus the estimated errors."""
+        return getattr(self.calibrated_mechanism, "geometry", None)
 
     @property
     def sigma(self) -> np.ndarray:
-        """Standard deviations of the 14 errors (rad, m). Shape (14,)."""
-        return np.sqrt(np.maximum(np.diag(self.covariance)[:14], 0.0))
+        """Standard deviations of the parameters (rad, m), 0 for held ones. Shape (P,)."""
+        return np.sqrt(np.maximum(np.diag(self.covariance)[: self.n_params], 0.0))
+
+    @property
+    def estimated(self) -> np.ndarray:
+        """Mask of the estimated parameters. Shape (P,)."""
+        return np.array([n not in self.fixed for n in self.names], dtype=bool)
 
     @property
     def correlation(self) -> np.ndarray:
-        """Correlation matrix of the 26 unknowns (NaN rows for fixed ones). Shape (26, 26)."""
+        """Correlation matrix of the unknowns (NaN rows for held ones). Shape (P+12, P+12)."""
         s = np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
         with np.errstate(invalid="ignore", divide="ignore"):
             return self.covariance / np.outer(s, s)
 
     def to_json_dict(self) -> dict:
-        """The SPEC §2.3 result.json content (plus extra keys)."""
+        """The SPEC §2.3 / §5.3 result.json content (plus extra keys)."""
         sig = self.sigma
         n = len(self.residuals_after.r)
         inliers = np.setdiff1d(np.arange(n), self.outliers)
         params = {}
-        for k, name in enumerate(PARAMETER_NAMES):
+        is_len = self.mechanism.parameter_is_length
+        for k, name in enumerate(self.names):
             entry = {"value": float(self.errors.vector[k]), "sigma": float(sig[k])}
-            entry["unit"] = "m" if IS_LENGTH[k] else "rad"
+            entry["unit"] = "m" if is_len[k] else "rad"
             if name in self.fixed:
+                entry["sigma"] = 0.0
                 entry["fixed"] = True
+                entry["reason"] = self.fixed_reasons.get(name, "held fixed")
             if name in self.priors:
                 entry["prior_sigma"] = self.priors[name]
             params[name] = entry
-        return {
+        keep = np.concatenate([self.estimated, np.ones(12, bool)])
+        out = {
             "method": self.method,
             "converged": bool(self.converged),
+            "convergence": self.convergence,
             "iterations": int(self.iterations),
+            "mechanism": self.mechanism.to_toml_dict()["mechanism"],
             "error_parameters": params,
             "covariance": {
-                "order": list(UNKNOWN_NAMES),
-                "convention": "errors in rad/m; poses: body-frame tangent [dt; dr], "
+                "order": [u for u, k in zip(self.unknown_names, keep, strict=True) if k],
+                "convention": "parameters in rad/m; poses: body-frame tangent [dt; dr], "
                 "R = R_hat Exp(dr), t = t_hat + R_hat dt",
-                "matrix": self.covariance.tolist(),
+                "matrix": self.covariance[np.ix_(keep, keep)].tolist(),
             },
             "T_cam_base": {"matrix": self.T_cam_base.tolist()},
             "T_M_target": {"matrix": self.T_M_target.tolist()},
@@ -155,10 +213,105 @@ class CalibrationResult:
                 "rms_over": "inlier rows",
             },
             "outliers": [int(i) for i in self.outliers],
+            "outlier_rule": self.info.get("outlier_rule", OUTLIER_RULE),
             "cost": {"initial": self.cost_initial, "final": self.cost_final},
             "robust": self.robust,
-            "fixed": list(self.fixed),
+            "fixed": [
+                {"name": n, "reason": self.fixed_reasons.get(n, "held fixed")} for n in self.fixed
+            ],
+            "noise": self.info.get("noise"),
             "info": self.info,
-            "nominal_geometry": self.geometry.to_toml_dict(),
-            "calibrated_geometry": self.calibrated_geometry.to_toml_dict(),
         }
+        if self.geometry is not None:
+            out["nominal_geometry"] = self.geometry.to_toml_dict()
+            out["calibrated_geometry"] = self.calibrated_geometry.to_toml_dict()
+        return out
+
+
+def embed(free: np.ndarray, cov_free: np.ndarray) -> np.ndarray:
+    """(P+12)^2 covariance with zero rows/columns for the held parameters."""
+    free = np.asarray(free, dtype=bool)
+    idx = np.concatenate([np.flatnonzero(free), free.size + np.arange(12)])
+    out = np.zeros((free.size + 12, free.size + 12))
+    out[np.ix_(idx, idx)] = cov_free
+    return out
+
+
+def build_result(
+    problem,
+    method: str,
+    *,
+    free_params: np.ndarray,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    covariance_free: np.ndarray,
+    converged: bool,
+    convergence: str,
+    iterations: int,
+    cost_initial: float,
+    cost_final: float,
+    robust: str = "none",
+    row_chi2: np.ndarray | None = None,
+    row_dof: np.ndarray | None = None,
+    n_unknowns_extra: int = 0,
+    rows_used: np.ndarray | None = None,
+    info: dict | None = None,
+) -> CalibrationResult:
+    """The one place a :class:`CalibrationResult` is assembled.
+
+    Args:
+        problem: The :class:`~.problem.Problem` that was solved (pose-level rows).
+        method: Method name.
+        free_params: Estimated free parameters (P_free,).
+        T_cam_base, T_M_target: Estimated poses (4, 4).
+        covariance_free: Covariance over (free parameters, T_cam_base, T_M_target), pose
+            tangents [dt; dr]. Shape (P_free + 12, P_free + 12).
+        converged, convergence: The solver's verdict and its reason.
+        iterations, cost_initial, cost_final: Solver figures.
+        robust: Robust kernel used to find outliers.
+        row_chi2: Squared whitened residual per row under the fitted noise model (default:
+            the pose-level Mahalanobis norms). Shape (N,).
+        row_dof: Degrees of freedom of each row (default 6). Shape (N,).
+        n_unknowns_extra: Unknowns beyond parameters and poses (e.g. refined intrinsics).
+        rows_used: The rows the estimate was fitted to (default all); chi2/dof counts these.
+        info: Method-specific extras.
+    """
+    errors = problem.full_errors(np.asarray(free_params, float))
+    before = problem.residuals(problem.start_errors(), problem.T_cam_base0, problem.T_M_target0)
+    after = problem.residuals(errors, T_cam_base, T_M_target)
+    chi2 = after.mahalanobis2 if row_chi2 is None else np.asarray(row_chi2, float)
+    dof = np.full(len(chi2), 6) if row_dof is None else np.asarray(row_dof, int)
+    n_unknowns = problem.n_free + 12 + n_unknowns_extra
+    used = np.arange(len(chi2)) if rows_used is None else np.asarray(rows_used, int)
+    full_info = {
+        "n_observations": len(problem.observations),
+        "n_rows_fitted": int(used.size),
+        "level": "pose",
+        "noise": problem.noise_source,
+        "outlier_rule": OUTLIER_RULE,
+        "row_chi2": chi2.tolist(),
+        "row_chi2_threshold": np.atleast_1d(chi2_quantile(dof, OUTLIER_PROBABILITY)).tolist(),
+        "chi2_per_dof": float(chi2[used].sum() / max(int(dof[used].sum()) - n_unknowns, 1)),
+    }
+    full_info.update(info or {})
+    return CalibrationResult(
+        method=method,
+        converged=bool(converged),
+        iterations=int(iterations),
+        errors=Parameters(problem.names, errors),
+        covariance=embed(problem.free, covariance_free),
+        T_cam_base=np.asarray(T_cam_base, float),
+        T_M_target=np.asarray(T_M_target, float),
+        residuals_before=before,
+        residuals_after=after,
+        outliers=outlier_rows(chi2, dof),
+        cost_initial=float(cost_initial),
+        cost_final=float(cost_final),
+        fixed=problem.fixed_names,
+        priors=problem.priors,
+        robust=robust,
+        info=full_info,
+        mechanism=problem.mechanism,
+        fixed_reasons=dict(problem.fixed_reasons),
+        convergence=convergence,
+    )

@@ -111,7 +111,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spherical_calib.calibration import calibrate
+    from spherical_calib.api import calibrate
     from spherical_calib.io.observations import read_observations
     from spherical_calib.io.result_json import write_json
     from spherical_calib.kinematics.geometry import load_geometry
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     fix = [n for n in args.fix.split(",") if n.strip()]
     priors = parse_prior_sigma(args.prior_sigma)
     if source.is_dir():
-        from spherical_calib.calibration import calibrate_dataset
+        from spherical_calib.api import calibrate_dataset
 
         if not (source / "observations.csv").exists() or not (source / "detections.json").exists():
             from spherical_calib.vision.pipeline import detect_dataset

@@ -176,7 +176,7 @@ def run_compensate(args: argparse.Namespace) -> int:
         raise _kinematics_input_error(exc, source) from None
     sigma = None
     if model.covariance is not None:
-        sigma = pointing_sigma(result.q, model.calibrated_geometry, model.covariance)
+        sigma = pointing_sigma(result.q, model.calibrated_geometry, model.parameter_covariance())
     table = {
         "frame": "base {0}",
         "directions": result.directions.tolist(),

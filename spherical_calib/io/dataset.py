@@ -1,6 +1,7 @@
 """Image data sets: the DATASET folder of SPEC §2.2.
 
-    DATASET/joints.csv     image,q1,q5        (image path relative to DATASET; rad)
+    DATASET/joints.csv     image,q1,q5        (image path relative to DATASET; rad; for another
+                                               mechanism its joint columns, SPEC §5)
     DATASET/camera.json    intrinsics (see spherical_calib.vision.camera)
     DATASET/target.json    the ChArUco board (see spherical_calib.vision.target)
     DATASET/images/...     the pictures
@@ -22,6 +23,7 @@ import numpy as np
 
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.csvtable import read_csv_table
+from spherical_calib.measurements import FIVE_BAR_JOINTS
 from spherical_calib.vision.camera import Camera, load_camera, save_camera
 from spherical_calib.vision.target import CharucoTarget, load_target, save_target
 
@@ -29,7 +31,7 @@ JOINTS_FILE = "joints.csv"
 CAMERA_FILE = "camera.json"
 TARGET_FILE = "target.json"
 IMAGES_DIR = "images"
-JOINT_COLUMNS = ("image", "q1", "q5")
+JOINT_COLUMNS = ("image",) + FIVE_BAR_JOINTS
 
 
 @dataclass(frozen=True)
@@ -39,9 +41,11 @@ class Dataset:
     Attributes:
         root: The folder.
         images: Picture paths relative to ``root``, in ``joints.csv`` order. Length N.
-        q: Actuated joint readings (q1, q5), rad. Shape (N, 2).
+        q: Joint readings in the columns ``joint_names`` (the five-bar's q1, q5 in rad).
+            Shape (N, J).
         camera: The camera (``camera.json``).
         target: The board (``target.json``).
+        joint_names: The mechanism's joint columns.
     """
 
     root: Path
@@ -49,6 +53,7 @@ class Dataset:
     q: np.ndarray
     camera: Camera
     target: CharucoTarget
+    joint_names: tuple[str, ...] = FIVE_BAR_JOINTS
 
     def __len__(self) -> int:
         return len(self.images)
@@ -63,8 +68,10 @@ class Dataset:
         return self.root / JOINTS_FILE
 
 
-def read_dataset(path: str | os.PathLike) -> Dataset:
-    """Read and validate a DATASET folder (SPEC §2.2).
+def read_dataset(
+    path: str | os.PathLike, joint_names: Sequence[str] = FIVE_BAR_JOINTS
+) -> Dataset:
+    """Read and validate a DATASET folder (SPEC §2.2), joints in the columns ``joint_names``.
 
     Raises:
         InputError: the folder or one of joints.csv, camera.json, target.json is missing or
@@ -77,21 +84,26 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
         raise InputError("is not a folder (expected a DATASET folder with joints.csv)", str(root))
     camera = load_camera(root / CAMERA_FILE)
     target = load_target(root / TARGET_FILE)
-    images, q = read_joints(root / JOINTS_FILE)
-    return Dataset(root=root, images=images, q=q, camera=camera, target=target)
+    images, q = read_joints(root / JOINTS_FILE, joint_names)
+    return Dataset(root=root, images=images, q=q, camera=camera, target=target,
+                   joint_names=tuple(joint_names))  # fmt: skip
 
 
-def read_joints(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
-    """Read ``joints.csv`` (``image,q1,q5``; extra columns are ignored).
+def read_joints(
+    path: str | os.PathLike, joint_names: Sequence[str] = FIVE_BAR_JOINTS
+) -> tuple[tuple[str, ...], np.ndarray]:
+    """Read ``joints.csv`` (``image,q1,q5``, or the mechanism's joint columns; extra columns
+    are ignored).
 
     Returns:
-        (images, q): the picture paths, and the joint readings in rad, shape (N, 2).
+        (images, q): the picture paths, and the joint readings, shape (N, J).
 
     Raises:
         InputError: missing or unreadable file, wrong header, no rows, a short row, an empty
             image name, a repeated image, a non-number or non-finite joint value.
     """
-    table = read_csv_table(path, JOINT_COLUMNS, "image,q1,q5", "pictures")
+    columns = ("image",) + tuple(joint_names)
+    table = read_csv_table(path, columns, ",".join(columns), "pictures")
     images = table.column("image")
     seen: dict[str, int] = {}
     for r, name in enumerate(images, start=1):
@@ -100,23 +112,28 @@ def read_joints(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray]:
         if name in seen:
             raise InputError(f"image {name!r} is already listed in row {seen[name]}", table.path, r)
         seen[name] = r
-    q = table.floats(("q1", "q5"))
+    q = table.floats(tuple(joint_names))
     return tuple(images), q
 
 
-def write_joints(path: str | os.PathLike, images: Sequence[str], q: np.ndarray) -> None:
-    """Write ``joints.csv`` atomically (``image,q1,q5``, full float precision)."""
-    q = np.asarray(q, dtype=float).reshape(-1, 2)
+def write_joints(
+    path: str | os.PathLike,
+    images: Sequence[str],
+    q: np.ndarray,
+    joint_names: Sequence[str] = FIVE_BAR_JOINTS,
+) -> None:
+    """Write ``joints.csv`` atomically (``image,q1,q5`` or the given joint columns)."""
+    q = np.asarray(q, dtype=float).reshape(-1, len(joint_names))
     if len(images) != len(q):
-        raise ValueError("need one joint pair per image")
+        raise ValueError("need one joint row per image")
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     try:
         with open(tmp, "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
-            w.writerow(JOINT_COLUMNS)
-            for name, (q1, q5) in zip(images, q, strict=True):
-                w.writerow([name, repr(float(q1)), repr(float(q5))])
+            w.writerow(("image",) + tuple(joint_names))
+            for name, row in zip(images, q, strict=True):
+                w.writerow([name, *(repr(float(v)) for v in row)])
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -129,9 +146,10 @@ def write_dataset_files(
     q: np.ndarray,
     camera: Camera,
     target: CharucoTarget,
+    joint_names: Sequence[str] = FIVE_BAR_JOINTS,
 ) -> None:
     """Write camera.json, target.json and (last) joints.csv into an existing folder."""
     root = Path(root)
     save_camera(camera, root / CAMERA_FILE)
     save_target(target, root / TARGET_FILE)
-    write_joints(root / JOINTS_FILE, images, q)
+    write_joints(root / JOINTS_FILE, images, q, joint_names)

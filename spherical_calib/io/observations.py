@@ -2,6 +2,10 @@
 
     q1,q5,tx,ty,tz,qw,qx,qy,qz[,sigma_t,sigma_r][,image][,cov_00,...,cov_55][,extra...]
 
+For another mechanism (SPEC §5) the joint columns are that mechanism's (``q1..qn`` for a
+serial chain, ``bx,by,bz,bqw,bqx,bqy,bqz`` for known platform poses); the rest is the same.
+The :class:`~spherical_calib.measurements.Observations` type itself lives below calibration.
+
 The optional full pose covariance is stored in 21 extra columns ``cov_ij`` (i <= j, upper
 triangle, row-major) over the perturbation vector [tx, ty, tz, rx, ry, rz] with the SPEC's noise
 convention: ``t_meas = t + n_t`` and ``R_meas = Exp(n_r) R``, both in the camera frame {C}.
@@ -14,7 +18,6 @@ import csv
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,95 +25,38 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.kinematics.lie import make_pose, matrix_to_quat, quat_to_matrix
+from spherical_calib.measurements import FIVE_BAR_JOINTS, Observations
 
-REQUIRED_COLUMNS = ("q1", "q5", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
+POSE_COLUMNS = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
+REQUIRED_COLUMNS = FIVE_BAR_JOINTS + POSE_COLUMNS
 SIGMA_COLUMNS = ("sigma_t", "sigma_r")
 COV_INDEX = tuple((i, j) for i in range(6) for j in range(i, 6))
 COV_COLUMNS = tuple(f"cov_{i}{j}" for i, j in COV_INDEX)
 QUATERNION_TOLERANCE = 1e-6
 
 
-@dataclass(frozen=True)
-class Observations:
-    """A set of pose observations of the target by the camera.
-
-    Attributes:
-        q: Actuated joint readings (q1, q5) in rad. Shape (N, 2).
-        T_cam_target: Measured poses of the target frame {T} in the camera frame {C}, metres.
-            Shape (N, 4, 4).
-        sigma_t: Per-row isotropic translation noise std in m, NaN where absent. Shape (N,).
-        sigma_r: Per-row isotropic rotation noise std in rad, NaN where absent. Shape (N,).
-        covariance: Per-row full 6x6 covariance over [t (3), r (3)] in {C} (see module doc),
-            or None when the file has none. Shape (N, 6, 6).
-        image: Source image per row (relative to the data set), or None.
-        extra: Other columns, kept verbatim: name -> N strings.
-        source: The file the observations came from, for messages.
-    """
-
-    q: np.ndarray
-    T_cam_target: np.ndarray
-    sigma_t: np.ndarray
-    sigma_r: np.ndarray
-    covariance: np.ndarray | None = None
-    image: tuple[str, ...] | None = None
-    extra: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    source: str = "<memory>"
-
-    def __len__(self) -> int:
-        return int(self.q.shape[0])
-
-    def subset(self, rows: Sequence[int] | np.ndarray) -> Observations:
-        """The observations at the given row indices (0-based), in that order."""
-        rows = np.asarray(rows, dtype=int)
-        return Observations(
-            q=self.q[rows],
-            T_cam_target=self.T_cam_target[rows],
-            sigma_t=self.sigma_t[rows],
-            sigma_r=self.sigma_r[rows],
-            covariance=None if self.covariance is None else self.covariance[rows],
-            image=None if self.image is None else tuple(self.image[i] for i in rows),
-            extra={k: tuple(v[i] for i in rows) for k, v in self.extra.items()},
-            source=self.source,
-        )
-
-    @staticmethod
-    def from_arrays(
-        q: np.ndarray,
-        T_cam_target: np.ndarray,
-        sigma_t: float | np.ndarray = math.nan,
-        sigma_r: float | np.ndarray = math.nan,
-        covariance: np.ndarray | None = None,
-        image: Sequence[str] | None = None,
-    ) -> Observations:
-        """Build from arrays (q (N, 2) rad, T_cam_target (N, 4, 4) m), broadcasting sigmas."""
-        q = np.asarray(q, dtype=float).reshape(-1, 2)
-        n = q.shape[0]
-        return Observations(
-            q=q,
-            T_cam_target=np.asarray(T_cam_target, dtype=float).reshape(n, 4, 4),
-            sigma_t=np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,)).copy(),
-            sigma_r=np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,)).copy(),
-            covariance=None
-            if covariance is None
-            else np.asarray(covariance, float).reshape(n, 6, 6),
-            image=None if image is None else tuple(image),
-        )
-
-
-def read_observations(path: str | os.PathLike) -> Observations:
+def read_observations(
+    path: str | os.PathLike, joint_names: Sequence[str] = FIVE_BAR_JOINTS
+) -> Observations:
     """Read and validate an ``observations.csv`` (SPEC §2.1).
+
+    Args:
+        path: The file.
+        joint_names: The mechanism's joint columns (default the five-bar's ``q1, q5``).
 
     Raises:
         InputError: a missing or unreadable file, a wrong header, an empty file, a short row, a
             non-number, NaN/inf, a non-unit quaternion, or a non-positive sigma, naming the
             file, the 1-based data row and the column.
     """
-    table = read_csv_table(path, REQUIRED_COLUMNS, ",".join(REQUIRED_COLUMNS), "observations")
+    joint_names = tuple(joint_names)
+    required = joint_names + POSE_COLUMNS
+    table = read_csv_table(path, required, ",".join(required), "observations")
     path, header, data = table.path, table.header, table.rows
     col = {name: i for i, name in enumerate(header)}
     has_cov = all(c in col for c in COV_COLUMNS)
     sigma_cols = [c for c in SIGMA_COLUMNS if c in col]
-    numeric = list(REQUIRED_COLUMNS) + sigma_cols + (list(COV_COLUMNS) if has_cov else [])
+    numeric = list(required) + sigma_cols + (list(COV_COLUMNS) if has_cov else [])
     n = len(data)
     values = dict(zip(numeric, table.floats(numeric, allow_empty=SIGMA_COLUMNS).T, strict=True))
     for c in sigma_cols:
@@ -140,7 +86,7 @@ def read_observations(path: str | os.PathLike) -> Observations:
                 "pose covariance (cov_ij) is not positive definite", path, int(bad[0]) + 1
             )
     known = (
-        set(REQUIRED_COLUMNS)
+        set(required)
         | set(SIGMA_COLUMNS)
         | {"image"}
         | (set(COV_COLUMNS) if has_cov else set())
@@ -148,7 +94,7 @@ def read_observations(path: str | os.PathLike) -> Observations:
     extra = {h: tuple(cells[col[h]] for cells in data) for h in header if h not in known}
     nan = np.full(n, math.nan)
     return Observations(
-        q=np.stack([values["q1"], values["q5"]], -1),
+        joints=np.stack([values[c] for c in joint_names], -1),
         T_cam_target=make_pose(quat_to_matrix(quat), t),
         sigma_t=values.get("sigma_t", nan),
         sigma_r=values.get("sigma_r", nan.copy()),
@@ -156,13 +102,14 @@ def read_observations(path: str | os.PathLike) -> Observations:
         image=tuple(cells[col["image"]] for cells in data) if "image" in col else None,
         extra=extra,
         source=path,
+        joint_names=joint_names,
     )
 
 
 def write_observations(obs: Observations, path: str | os.PathLike) -> None:
     """Write observations as SPEC §2.1 CSV (atomically: no partial file on failure)."""
     path = Path(path)
-    header = list(REQUIRED_COLUMNS)
+    header = list(obs.joint_names) + list(POSE_COLUMNS)
     has_sigma = bool(np.any(np.isfinite(obs.sigma_t)) or np.any(np.isfinite(obs.sigma_r)))
     if has_sigma:
         header += list(SIGMA_COLUMNS)
@@ -182,7 +129,7 @@ def write_observations(obs: Observations, path: str | os.PathLike) -> None:
         w = csv.writer(f)
         w.writerow(header)
         for k in range(len(obs)):
-            row = [fmt(obs.q[k, 0]), fmt(obs.q[k, 1]), *map(fmt, t[k]), *map(fmt, quat[k])]
+            row = [*map(fmt, obs.joints[k]), *map(fmt, t[k]), *map(fmt, quat[k])]
             if has_sigma:
                 row += [fmt(obs.sigma_t[k]), fmt(obs.sigma_r[k])]
             if obs.image is not None:

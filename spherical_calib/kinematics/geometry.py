@@ -80,14 +80,15 @@ class ErrorParameters:
 
     @staticmethod
     def coerce(errors) -> ErrorParameters:
-        """Accept None (zero), an ErrorParameters, a 14-vector or a name -> value mapping."""
+        """Accept None (zero), an ErrorParameters, a 14-vector, a name -> value mapping, or
+        any parameter object with a ``vector`` (e.g. a calibration result's ``errors``)."""
         if errors is None:
             return ErrorParameters.zero()
         if isinstance(errors, ErrorParameters):
             return errors
         if isinstance(errors, Mapping):
             return ErrorParameters.from_mapping(errors)
-        return ErrorParameters.from_vector(errors)
+        return ErrorParameters.from_vector(getattr(errors, "vector", errors))
 
     def as_vector(self) -> np.ndarray:
         """The 14-vector (a copy), SPEC order."""

@@ -1,8 +1,18 @@
-"""Identifiability of the 26 unknowns from a set of poses (errors, T_cam_base, T_M_target).
+"""Identifiability of the unknowns from a set of poses (mechanism parameters and both poses).
 
 The stacked Jacobian of the observation residual (see :mod:`.observation`) with respect to
-all 26 unknowns, with rows whitened by the measurement noise, is the square root of the Fisher
-information: ``F = A^T A``. Its inverse is the Cramér–Rao bound on the estimates.
+all P + 12 unknowns (the mechanism's P parameters, then T_cam_base and T_M_target), with rows
+whitened by the measurement noise, is the square root of the Fisher information:
+``F = A^T A`` (:func:`information`). Its inverse is the Cramér–Rao bound on the estimates
+(:func:`covariance_from_information`). Every Fisher information and whitening in the package
+goes through these functions.
+
+**Which parameters can be estimated** (:func:`identifiable_parameters`): the pose unknowns are
+always estimated; the parameter columns are taken greedily by QR with column pivoting on what
+the poses (and the parameters already taken) leave unexplained, and a parameter whose column is
+explained to a relative residual below :data:`IDENTIFIABLE_RTOL` is dependent. The reason is
+read off the least-squares combination that explains it: "absorbed by T_M_target",
+"collinear with da2". These are the "base parameters" of the identification literature.
 
 For the singular values and the condition number the columns are scaled to their units: a
 length counts in millimetres and an angle in milliradians (``LENGTH_SCALE_M``,
@@ -17,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, Geometry
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT, residual_jacobians
-from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
 
 LENGTH_SCALE_M = 1e-3
 ANGLE_SCALE_RAD = 1e-3
@@ -27,24 +37,75 @@ UNOBSERVABLE_RCOND = 1e-9
 #: Singular values (scaled) below which a direction counts as weak: sigma > 1 mm or 1 mrad.
 WEAK_SINGULAR_VALUE = 1.0
 
-UNKNOWN_NAMES: tuple[str, ...] = (
-    PARAMETER_NAMES
-    + tuple(f"T_cam_base.{c}" for c in POSE_TANGENT)
-    + tuple(f"T_M_target.{c}" for c in POSE_TANGENT)
+#: Relative residual of a parameter's (whitened, unit-scaled) column, after projection on the
+#: pose columns and the parameters already taken, below which it counts as dependent.
+IDENTIFIABLE_RTOL = 1e-6
+
+POSE_UNKNOWN_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
+    f"T_M_target.{c}" for c in POSE_TANGENT
 )
-UNKNOWN_IS_LENGTH = np.concatenate([IS_LENGTH, [True] * 3 + [False] * 3, [True] * 3 + [False] * 3])
+POSE_IS_LENGTH = np.array([True] * 3 + [False] * 3 + [True] * 3 + [False] * 3)
+#: The five-bar's 26 unknowns (14 errors, then the pose tangents).
+UNKNOWN_NAMES: tuple[str, ...] = PARAMETER_NAMES + POSE_UNKNOWN_NAMES
+UNKNOWN_IS_LENGTH = np.concatenate([IS_LENGTH, POSE_IS_LENGTH])
 
 
-def unknown_scales() -> np.ndarray:
-    """Unit scale of each of the 26 unknowns (m or rad). Shape (26,)."""
-    return np.where(UNKNOWN_IS_LENGTH, LENGTH_SCALE_M, ANGLE_SCALE_RAD)
+def unknown_names(mechanism: Mechanism) -> tuple[str, ...]:
+    """The P + 12 unknowns of a mechanism: its parameters, then the two pose tangents."""
+    return tuple(mechanism.parameter_names) + POSE_UNKNOWN_NAMES
+
+
+def unknown_scales(mechanism: Mechanism | None = None) -> np.ndarray:
+    """Unit scale of each unknown (m or rad): 1 mm or 1 mrad. Shape (P + 12,)."""
+    is_len = (
+        UNKNOWN_IS_LENGTH
+        if mechanism is None
+        else np.concatenate([mechanism.parameter_is_length, POSE_IS_LENGTH])
+    )
+    return np.where(is_len, LENGTH_SCALE_M, ANGLE_SCALE_RAD)
+
+
+def whitening_from_covariance(covariance: np.ndarray) -> np.ndarray:
+    """Whitening matrices L^{-1} (..., n, n) with L L^T = covariance (..., n, n)."""
+    return np.linalg.inv(np.linalg.cholesky(np.asarray(covariance, dtype=float)))
+
+
+def information(A_whitened: np.ndarray, prior_sigma: np.ndarray | None = None) -> np.ndarray:
+    """Fisher information A^T A of whitened residual Jacobian rows, plus Gaussian priors.
+
+    Args:
+        A_whitened: Whitened Jacobian, any leading shape, last axis the n unknowns.
+        prior_sigma: Prior std per unknown (n,), inf where none.
+
+    Returns:
+        The information matrix (n, n).
+    """
+    A = np.asarray(A_whitened, dtype=float)
+    A = A.reshape(-1, A.shape[-1])
+    F = A.T @ A
+    if prior_sigma is not None:
+        ps = np.asarray(prior_sigma, dtype=float)
+        k = np.flatnonzero(np.isfinite(ps))
+        F[k, k] += 1.0 / ps[k] ** 2
+    return F
+
+
+def covariance_from_information(F: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
+    """(Pseudo-)inverse of an information matrix, computed on unit-scaled unknowns.
+
+    Scaling by ``scales`` (e.g. :func:`unknown_scales`) keeps lengths and angles comparable;
+    directions with relative singular value below :data:`UNOBSERVABLE_RCOND` get zero variance.
+    """
+    s = np.ones(len(F)) if scales is None else np.asarray(scales, dtype=float)
+    Fs = F * s[:, None] * s[None, :]
+    cov = np.linalg.pinv(Fs, rcond=UNOBSERVABLE_RCOND**2, hermitian=True)
+    return s[:, None] * cov * s[None, :]
 
 
 def whitening(sigma_t, sigma_r, covariance=None, n: int = 1) -> np.ndarray:
     """Whitening matrices L^{-1} (n, 6, 6) with L L^T the residual covariance over [t; r]."""
     if covariance is not None:
-        L = np.linalg.cholesky(np.asarray(covariance, dtype=float).reshape(-1, 6, 6))
-        return np.linalg.inv(L)
+        return whitening_from_covariance(np.asarray(covariance, dtype=float).reshape(-1, 6, 6))
     st = np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,))
     sr = np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,))
     W = np.zeros((n, 6, 6))
@@ -54,11 +115,44 @@ def whitening(sigma_t, sigma_r, covariance=None, n: int = 1) -> np.ndarray:
     return W
 
 
-def stacked_jacobian(q, T_cam_base, T_M_target, errors=None, geometry: Geometry | None = None):
-    """Un-whitened stacked Jacobian of the residuals w.r.t. the 26 unknowns. Shape (N, 6, 26)."""
-    T_base_M, J = pose_and_sensitivity(np.asarray(q, dtype=float).reshape(-1, 2), errors, geometry)
+def _mechanism(mechanism: Mechanism | None, geometry: Geometry | None) -> Mechanism:
+    if mechanism is not None:
+        return mechanism
+    return FiveBar(Geometry.nominal() if geometry is None else geometry)
+
+
+def stacked_jacobian(
+    q,
+    T_cam_base,
+    T_M_target,
+    errors=None,
+    geometry: Geometry | None = None,
+    mechanism: Mechanism | None = None,
+):
+    """Un-whitened stacked Jacobian of the residuals w.r.t. the P + 12 unknowns.
+
+    Args:
+        q: Joint readings (N, J). T_cam_base, T_M_target: (4, 4).
+        errors: Mechanism parameters (P,) at which to linearise (None: nominal, zero).
+        geometry: Five-bar geometry (when ``mechanism`` is None). mechanism: the mechanism.
+
+    Returns:
+        Shape (N, 6, P + 12), pose columns [dt; dr] body frame.
+    """
+    mech = _mechanism(mechanism, geometry)
+    params = np.zeros(mech.n_params) if errors is None else _as_vector(errors, mech)
+    q = np.asarray(q, dtype=float).reshape(-1, len(mech.joint_names))
+    T_base_M, J = mech.pose_and_jacobian(params, q)
     D_err, D_cb, D_mt = residual_jacobians(T_cam_base, T_base_M, T_M_target, J)
     return np.concatenate([D_err, D_cb, D_mt], axis=-1)
+
+
+def _as_vector(errors, mech: Mechanism) -> np.ndarray:
+    if hasattr(errors, "vector"):
+        return np.asarray(errors.vector, dtype=float)
+    if isinstance(errors, dict):
+        return np.array([float(errors.get(n, 0.0)) for n in mech.parameter_names])
+    return np.asarray(errors, dtype=float).reshape(mech.n_params)
 
 
 @dataclass(frozen=True)
@@ -93,6 +187,7 @@ class IdentifiabilityReport:
         crb_sigma: Its square-rooted diagonal (m or rad). Shape (P,).
         correlations: The strongest correlations (name_a, name_b, rho), |rho| descending.
         n_poses: Number of poses.
+        is_length: True where an unknown is a length (m), else an angle (rad). Shape (P,).
     """
 
     names: tuple[str, ...]
@@ -104,6 +199,7 @@ class IdentifiabilityReport:
     crb_sigma: np.ndarray
     correlations: tuple[tuple[str, str, float], ...]
     n_poses: int
+    is_length: np.ndarray | None = None
 
     @property
     def unobservable(self) -> tuple[Combination, ...]:
@@ -129,8 +225,13 @@ class IdentifiabilityReport:
             "  weakest combinations:",
         ]
         lines += [f"    {c}" for c in self.weakest]
-        lines.append("  Cramér–Rao sigma of the errors:")
-        for name, s, is_len in zip(self.names[:14], self.crb_sigma[:14], IS_LENGTH, strict=True):
+        lines.append("  Cramér–Rao sigma of the parameters:")
+        is_length = (
+            self.is_length if self.is_length is not None else np.zeros(len(self.names), bool)
+        )
+        for name, s, is_len in zip(self.names, self.crb_sigma, is_length, strict=True):
+            if name in POSE_UNKNOWN_NAMES:
+                continue
             val = f"{s * 1e6:10.2f} µm" if is_len else f"{np.degrees(s) * 1e3:10.3f} mdeg"
             lines.append(f"    {name:<8} {val}")
         lines.append("  strongest correlations:")
@@ -151,27 +252,30 @@ def identifiability(
     prior_sigma: np.ndarray | None = None,
     n_weakest: int = 4,
     n_correlations: int = 8,
+    mechanism: Mechanism | None = None,
 ) -> IdentifiabilityReport:
     """Identifiability analysis of the observation model at the given poses.
 
     Args:
-        q: Actuated joints, rad. Shape (N, 2).
+        q: Joint readings (N, J) (the five-bar's actuated joints, rad).
         T_cam_base: T_C_0, (4, 4). T_M_target: T_M_T, (4, 4).
-        errors: Errors at which to linearise (None: nominal).
-        geometry: Nominal geometry.
+        errors: Parameters at which to linearise (None: nominal).
+        geometry: Nominal five-bar geometry (when ``mechanism`` is None).
         sigma_t: Translation noise std, m (scalar or (N,)). sigma_r: rotation noise, rad.
         covariance: Optional per-pose 6x6 covariance over [t; r] (N, 6, 6), overrides sigmas.
-        free: Optional boolean mask (26,) of the unknowns that are estimated; the others are
-            taken as known (e.g. parameters held fixed).
-        prior_sigma: Optional Gaussian prior std per unknown (26,), inf where none (m, rad).
+        free: Optional boolean mask (P + 12,) of the unknowns that are estimated; the others
+            are taken as known (e.g. parameters held fixed).
+        prior_sigma: Optional Gaussian prior std per unknown (P + 12,), inf where none.
         n_weakest: How many weak directions to name. n_correlations: how many pairs.
+        mechanism: The mechanism (default: the five-bar of ``geometry``).
 
     Returns:
         An :class:`IdentifiabilityReport`.
     """
-    q = np.asarray(q, dtype=float).reshape(-1, 2)
+    mech = _mechanism(mechanism, geometry)
+    q = np.asarray(q, dtype=float).reshape(-1, len(mech.joint_names))
     n = q.shape[0]
-    A = stacked_jacobian(q, T_cam_base, T_M_target, errors, geometry)
+    A = stacked_jacobian(q, T_cam_base, T_M_target, errors, mechanism=mech)
     A = whitening(sigma_t, sigma_r, covariance, n) @ A
     A = A.reshape(-1, A.shape[-1])
     if prior_sigma is not None:
@@ -180,18 +284,19 @@ def identifiability(
         P = np.zeros((rows.size, A.shape[-1]))
         P[np.arange(rows.size), rows] = 1.0 / ps[rows]
         A = np.concatenate([A, P], axis=0)
-    names = np.array(UNKNOWN_NAMES)
-    scales = unknown_scales()
+    names = np.array(unknown_names(mech))
+    scales = unknown_scales(mech)
+    is_length = np.concatenate([mech.parameter_is_length, POSE_IS_LENGTH])
     if free is not None:
         free = np.asarray(free, dtype=bool)
-        A, names, scales = A[:, free], names[free], scales[free]
+        A, names, scales, is_length = A[:, free], names[free], scales[free], is_length[free]
     _, s, Vt = np.linalg.svd(A * scales, full_matrices=False)
     tol = UNOBSERVABLE_RCOND * s[0] if s.size else 0.0
     rank = int(np.sum(s > tol))
     cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
     weak = []
     for k in range(len(s) - 1, max(len(s) - 1 - max(n_weakest, len(s) - rank), -1), -1):
-        v = Vt[k] / np.max(np.abs(Vt[k])) * np.max(np.abs(Vt[k]))
+        v = Vt[k] / np.max(np.abs(Vt[k]))  # largest coefficient +-1
         order = np.argsort(-np.abs(v))
         terms = tuple((str(names[i]), float(v[i])) for i in order if abs(v[i]) >= 0.15)
         weak.append(Combination(float(s[k]), terms))
@@ -215,4 +320,101 @@ def identifiability(
         crb_sigma=sig,
         correlations=corr,
         n_poses=n,
+        is_length=is_length,
     )
+
+
+@dataclass(frozen=True)
+class IdentifiableSet:
+    """Which of a mechanism's parameters the data can tell apart (the base parameters).
+
+    Attributes:
+        estimable: True for the parameters that can be estimated. Shape (P,).
+        reasons: Name -> why a dependent parameter cannot be estimated ("absorbed by
+            T_M_target", "collinear with da2").
+        relative_residual: For each parameter, the relative norm of its column left
+            unexplained when it was judged (1 for an independent direction). Shape (P,).
+    """
+
+    estimable: np.ndarray
+    reasons: dict[str, str]
+    relative_residual: np.ndarray
+
+
+def _reason(names, coef, col_norms, kept) -> str:
+    """Name what explains a dependent column, from its least-squares coefficients."""
+    contrib = np.abs(coef) * col_norms
+    total = contrib.sum()
+    if not total > 0:
+        return "does not affect the observations"
+    share = contrib / total
+    blocks = []
+    for label, idx in (("T_cam_base", range(0, 6)), ("T_M_target", range(6, 12))):
+        if share[list(idx)].sum() >= 0.1:
+            blocks.append(label)
+    params = [kept[i] for i in np.argsort(-share[12:]) if share[12 + i] >= 0.1]
+    if params and not blocks:
+        return "collinear with " + ", ".join(names[j] for j in params)
+    if params:
+        return "absorbed by " + " and ".join(blocks) + " with " + ", ".join(
+            names[j] for j in params
+        )
+    return "absorbed by " + " and ".join(blocks) if blocks else "dependent"
+
+
+def identifiable_parameters(
+    A_whitened: np.ndarray,
+    mechanism: Mechanism,
+    candidates: np.ndarray | None = None,
+    rtol: float = IDENTIFIABLE_RTOL,
+) -> IdentifiableSet:
+    """Greedy QR with column pivoting over the parameters, the pose columns taken first.
+
+    Args:
+        A_whitened: Whitened stacked Jacobian, rows x (P + 12) (any leading shape), columns
+            in the order of :func:`unknown_names`.
+        mechanism: The mechanism (names, units).
+        candidates: Mask (P,) of the parameters that may be estimated (default all); the
+            others (held fixed by the user) are left out of the analysis.
+        rtol: Relative residual below which a column is dependent.
+
+    Returns:
+        An :class:`IdentifiableSet`; non-candidates are not estimable and have no reason.
+    """
+    A = np.asarray(A_whitened, dtype=float)
+    A = A.reshape(-1, A.shape[-1]) * unknown_scales(mechanism)
+    P = mechanism.n_params
+    names = mechanism.parameter_names
+    cand = np.ones(P, bool) if candidates is None else np.asarray(candidates, bool)
+    pose = A[:, P:]
+    Q, _ = np.linalg.qr(pose)
+    basis = [Q[:, k] for k in range(Q.shape[1])]
+    estimable = np.zeros(P, bool)
+    rel = np.ones(P)
+    norms = np.linalg.norm(A[:, :P], axis=0)
+    rel[cand & (norms == 0)] = 0.0
+    remaining = [j for j in range(P) if cand[j] and norms[j] > 0]
+    B = np.stack(basis, axis=1)
+    while remaining:
+        R = A[:, remaining] - B @ (B.T @ A[:, remaining])
+        res = np.linalg.norm(R, axis=0) / norms[remaining]
+        best = int(np.argmax(res))
+        j = remaining[best]
+        if res[best] < rtol:
+            break
+        estimable[j] = True
+        rel[j] = res[best]
+        B = np.concatenate([B, (R[:, best] / np.linalg.norm(R[:, best]))[:, None]], axis=1)
+        remaining.pop(best)
+    reasons: dict[str, str] = {}
+    kept = np.flatnonzero(estimable)
+    M = np.concatenate([A[:, P:], A[:, kept]], axis=1)
+    col_norms = np.linalg.norm(M, axis=0)
+    for j in np.flatnonzero(cand & ~estimable):
+        if norms[j] == 0:
+            reasons[names[j]] = "does not affect the observations"
+            continue
+        coef = np.linalg.lstsq(M, A[:, j], rcond=None)[0]
+        rel[j] = np.linalg.norm(A[:, j] - M @ coef) / norms[j]
+        reasons[names[j]] = _reason(names, coef, col_norms, list(kept))
+    return IdentifiableSet(estimable=estimable, reasons=reasons, relative_residual=rel)

@@ -337,6 +337,7 @@ __all__ = [
     "KnownPoses",
     "MECHANISM_TYPES",
     "Mechanism",
+    "Parameters",
     "check_joint_rows",
     "default_mechanism",
     "format_parameter",
@@ -345,3 +346,48 @@ __all__ = [
     "parameter_unit_scale",
     "save_mechanism",
 ]
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """Values of a mechanism's parameters, by name (the generic form of ErrorParameters).
+
+    Attributes:
+        names: Parameter names, in vector order. Shape (P,).
+        vector: Values, rad or m. Shape (P,).
+    """
+
+    names: tuple[str, ...]
+    vector: np.ndarray
+
+    def __post_init__(self) -> None:
+        v = np.array(self.vector, dtype=float).reshape(-1)
+        if v.shape != (len(self.names),):
+            raise ValueError(f"{len(self.names)} parameter names but {v.size} values")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("parameter vector has non-finite entries")
+        v.setflags(write=False)
+        object.__setattr__(self, "names", tuple(self.names))
+        object.__setattr__(self, "vector", v)
+
+    @staticmethod
+    def zero(mechanism: Mechanism) -> Parameters:
+        return Parameters(tuple(mechanism.parameter_names), np.zeros(mechanism.n_params))
+
+    @staticmethod
+    def from_mapping(mechanism: Mechanism, values: Mapping[str, float]) -> Parameters:
+        """From name -> value; every name must be the mechanism's, missing ones are 0."""
+        names = tuple(mechanism.parameter_names)
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {unknown}; known: {names}")
+        return Parameters(names, np.array([float(values.get(n, 0.0)) for n in names]))
+
+    def as_vector(self) -> np.ndarray:
+        return self.vector.copy()
+
+    def as_dict(self) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.names, self.vector, strict=True)}
+
+    def __len__(self) -> int:
+        return len(self.names)

@@ -20,10 +20,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from spherical_calib.kinematics.lie import skew, so3_left_jacobian_inverse, so3_log
+from spherical_calib.kinematics.lie import cross, skew, so3_left_jacobian_inverse, so3_log
 
 #: Names of the pose tangent coordinates, in the package's [dt; dr] order.
 POSE_TANGENT = ("tx", "ty", "tz", "rx", "ry", "rz")
+
+
+def angle_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Angle between directions (..., 3) and (..., 3), rad, accurate at small angles. (...,)."""
+    u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
+    return np.arctan2(np.linalg.norm(cross(u, v), axis=-1), np.sum(u * v, axis=-1))
 
 
 def predict(T_cam_base: np.ndarray, T_base_M: np.ndarray, T_M_target: np.ndarray) -> np.ndarray:

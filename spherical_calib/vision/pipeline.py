@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -127,6 +128,7 @@ def detect_dataset(
     min_pictures: int = MIN_PICTURES,
     write: bool = True,
     backend: str = "thread",
+    joint_names: Sequence[str] | None = None,
 ) -> DetectDatasetResult:
     """Detect the board in every picture of a DATASET and write its observations.
 
@@ -144,6 +146,7 @@ def detect_dataset(
         min_pictures: Fewest usable pictures; fewer raise InputError (default 3).
         write: Write the two files (False: only return the result).
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
+        joint_names: The mechanism's joint columns of joints.csv (default the five-bar's).
 
     Returns:
         A :class:`DetectDatasetResult`.
@@ -152,7 +155,10 @@ def detect_dataset(
         InputError: an invalid data set (see :func:`read_dataset`), or fewer than
             ``min_pictures`` usable pictures (nothing is written then).
     """
-    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset)
+    if isinstance(dataset, Dataset):
+        ds = dataset
+    else:
+        ds = read_dataset(dataset, *(() if joint_names is None else (joint_names,)))
     options = options or DetectionOptions()
     start = time.perf_counter()
     tasks = [(str(ds.image_path(i)), name) for i, name in enumerate(ds.images)]
@@ -184,6 +190,7 @@ def detect_dataset(
         sigma_r=sigma_r,
         covariance=covariance,
         image=[ds.images[i] for i in ok],
+        joint_names=ds.joint_names,
     )
     obs_path = det_path = None
     if write:

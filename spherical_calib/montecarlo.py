@@ -1,4 +1,6 @@
-"""Monte Carlo over noise draws on one simulated device: errors against the Cramér–Rao bound.
+"""Monte Carlo over pose-level noise draws on one simulated device: errors against the CRB.
+
+It lives at the workflow level (it needs the simulator), above the calibration layer.
 
 For each draw the noise-free poses get fresh noise (and optional gross outliers), every method
 calibrates, and the 14-error estimation error e = x_hat - x is scored:
@@ -24,8 +26,8 @@ from joblib import Parallel, delayed
 
 from spherical_calib.calibration.problem import prepare
 from spherical_calib.calibration.solve import solve
-from spherical_calib.io.observations import Observations
 from spherical_calib.kinematics.identifiability import identifiability
+from spherical_calib.measurements import Observations
 from spherical_calib.simulation import Device, add_outliers, add_pose_noise
 
 

@@ -1,0 +1,87 @@
+"""The entry points that take files: calibrate an ``observations.csv`` or a DATASET folder.
+
+Thin: each reads its inputs with :mod:`spherical_calib.io` into arrays, hands them to
+:mod:`spherical_calib.calibration`, and returns the :class:`CalibrationResult`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from spherical_calib.calibration import METHODS, CalibrationResult
+from spherical_calib.calibration import calibrate as calibrate_observations
+from spherical_calib.calibration.corners import solve_corner_level
+from spherical_calib.calibration.problem import as_mechanism, prepare
+from spherical_calib.calibration.solve import solve
+from spherical_calib.exceptions import InputError
+from spherical_calib.io.detections import read_corner_data
+from spherical_calib.io.observations import read_observations
+from spherical_calib.kinematics.geometry import Geometry
+from spherical_calib.kinematics.mechanism import Mechanism
+from spherical_calib.measurements import Observations
+
+LEVELS = ("corner", "pose")
+
+
+def calibrate(
+    observations: Observations | str | os.PathLike,
+    method: str = "factor-graph",
+    *,
+    mechanism: Mechanism | None = None,
+    geometry: Geometry | None = None,
+    **options,
+) -> CalibrationResult:
+    """:func:`spherical_calib.calibration.calibrate` on Observations or an observations.csv.
+
+    ``options`` are those of :func:`spherical_calib.calibration.calibrate` (sigma_t, sigma_r,
+    robust, prior_sigma, fix, max_iterations, check_identifiability, refit_inliers).
+    """
+    mech = as_mechanism(mechanism if mechanism is not None else geometry)
+    if not isinstance(observations, Observations):
+        observations = read_observations(observations, mech.joint_names)
+    return calibrate_observations(observations, method, mechanism=mech, **options)
+
+
+def calibrate_dataset(
+    dataset: str | os.PathLike,
+    method: str = "factor-graph",
+    *,
+    level: str = "corner",
+    mechanism: Mechanism | None = None,
+    geometry: Geometry | None = None,
+    sigma_px: float | None = None,
+    refine_intrinsics: bool = False,
+    robust: str = "none",
+    prior_sigma: Mapping[str, float] | None = None,
+    fix: Sequence[str] = (),
+    max_iterations: int = 100,
+    noise_model: str = "per-picture",
+) -> CalibrationResult:
+    """Calibrate from a detected DATASET (``observations.csv`` and ``detections.json``).
+
+    ``level="corner"`` (default, factor graph only) fits the detected corners with the camera
+    of the data set (see :mod:`spherical_calib.calibration.corners`); ``level="pose"`` fits
+    the PnP poses with their full covariances. The first-order method works on poses. The
+    pose-level solve always runs first, as the corner level's start.
+    """
+    if level not in LEVELS:
+        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    mech = as_mechanism(mechanism if mechanism is not None else geometry)
+    root = Path(dataset)
+    obs = read_observations(root / "observations.csv", mech.joint_names)
+    problem = prepare(obs, mech, fix=fix, prior_sigma=prior_sigma)
+    pose_only = level == "pose" or method == "first-order"
+    pose = solve(problem, method if pose_only else "factor-graph", robust_kernel=robust,
+                 max_iterations=max_iterations)  # fmt: skip
+    if pose_only:
+        return pose
+    corners = read_corner_data(root, obs)
+    return solve_corner_level(problem, corners, pose, sigma_px, robust, max_iterations,
+                              refine_intrinsics, noise_model)  # fmt: skip
+
+
+__all__ = ["LEVELS", "calibrate", "calibrate_dataset"]

@@ -1,0 +1,163 @@
+"""The measurement types the calibration takes: plain arrays, no files, no cv2 (numpy only).
+
+- :class:`Observations`: pose observations T_C_T of the target with the mechanism's joint
+  readings (SPEC §2.1); :mod:`spherical_calib.io.observations` reads and writes them.
+- :class:`CornerData`: the detected corners of the usable pictures, with the camera intrinsics
+  and each picture's own PnP fit; :mod:`spherical_calib.io.detections` reads them from a
+  DATASET's ``detections.json``.
+
+Both live below the calibration layer so that it takes arrays and types only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: The five-bar's joint columns (SPEC §2.1), the default.
+FIVE_BAR_JOINTS: tuple[str, ...] = ("q1", "q5")
+
+
+@dataclass(frozen=True)
+class Observations:
+    """A set of pose observations of the target by the camera.
+
+    Attributes:
+        joints: Joint readings per row, in the columns ``joint_names`` (rad or m; for known
+            platform poses the 7 pose columns). Shape (N, J).
+        T_cam_target: Measured poses of the target frame {T} in the camera frame {C}, metres.
+            Shape (N, 4, 4).
+        sigma_t: Per-row isotropic translation noise std in m, NaN where absent. Shape (N,).
+        sigma_r: Per-row isotropic rotation noise std in rad, NaN where absent. Shape (N,).
+        covariance: Per-row full 6x6 covariance over [t (3), r (3)] in {C} (SPEC noise
+            convention), or None. Shape (N, 6, 6).
+        image: Source image per row (relative to the data set), or None.
+        extra: Other columns, kept verbatim: name -> N strings.
+        source: The file the observations came from, for messages.
+        joint_names: The joint column names (default the five-bar's ``q1, q5``).
+    """
+
+    joints: np.ndarray
+    T_cam_target: np.ndarray
+    sigma_t: np.ndarray
+    sigma_r: np.ndarray
+    covariance: np.ndarray | None = None
+    image: tuple[str, ...] | None = None
+    extra: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    source: str = "<memory>"
+    joint_names: tuple[str, ...] = FIVE_BAR_JOINTS
+
+    def __len__(self) -> int:
+        return int(self.joints.shape[0])
+
+    @property
+    def q(self) -> np.ndarray:
+        """The joint readings (N, J) (the five-bar's (q1, q5) in rad)."""
+        return self.joints
+
+    def subset(self, rows: Sequence[int] | np.ndarray) -> Observations:
+        """The observations at the given row indices (0-based), in that order."""
+        rows = np.asarray(rows, dtype=int)
+        return dataclasses.replace(
+            self,
+            joints=self.joints[rows],
+            T_cam_target=self.T_cam_target[rows],
+            sigma_t=self.sigma_t[rows],
+            sigma_r=self.sigma_r[rows],
+            covariance=None if self.covariance is None else self.covariance[rows],
+            image=None if self.image is None else tuple(self.image[i] for i in rows),
+            extra={k: tuple(v[i] for i in rows) for k, v in self.extra.items()},
+        )
+
+    @staticmethod
+    def from_arrays(
+        q: np.ndarray,
+        T_cam_target: np.ndarray,
+        sigma_t: float | np.ndarray = math.nan,
+        sigma_r: float | np.ndarray = math.nan,
+        covariance: np.ndarray | None = None,
+        image: Sequence[str] | None = None,
+        joint_names: Sequence[str] = FIVE_BAR_JOINTS,
+    ) -> Observations:
+        """Build from arrays (joints (N, J), T_cam_target (N, 4, 4) m), broadcasting sigmas."""
+        names = tuple(joint_names)
+        q = np.asarray(q, dtype=float).reshape(-1, len(names))
+        n = q.shape[0]
+        return Observations(
+            joints=q,
+            T_cam_target=np.asarray(T_cam_target, dtype=float).reshape(n, 4, 4),
+            sigma_t=np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,)).copy(),
+            sigma_r=np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,)).copy(),
+            covariance=None
+            if covariance is None
+            else np.asarray(covariance, float).reshape(n, 6, 6),
+            image=None if image is None else tuple(image),
+            joint_names=names,
+        )
+
+
+@dataclass(frozen=True)
+class CornerData:
+    """Detected corners of the usable pictures, in observation-row order.
+
+    Attributes:
+        picture: Row (picture) index of each corner, grouped and increasing. Shape (C,).
+        points_target: Corner positions in {T}, m. Shape (C, 3).
+        pixels: Detected pixels (OpenCV convention: the centre of the top-left pixel is
+            (0, 0)). Shape (C, 2).
+        intrinsics: The camera as (fx, fy, cx, cy, k1, k2, p1, p2, k3) (px; see
+            :mod:`factors.camera`). Shape (9,).
+        image_size: (width, height) in px.
+        pnp_ssr_px2: Each picture's own PnP sum of squared corner residuals, px^2, NaN where
+            unknown. Shape (N,).
+        n_rows: Number of pictures N.
+        source: The detections file.
+    """
+
+    picture: np.ndarray
+    points_target: np.ndarray
+    pixels: np.ndarray
+    intrinsics: np.ndarray
+    image_size: tuple[int, int]
+    pnp_ssr_px2: np.ndarray
+    n_rows: int
+    source: str = "<memory>"
+
+    def corners_per_picture(self) -> np.ndarray:
+        """Corner count M_k per picture. Shape (N,)."""
+        return np.bincount(self.picture, minlength=self.n_rows)
+
+    @property
+    def pnp_dof(self) -> np.ndarray:
+        """Degrees of freedom of each picture's PnP fit, 2 M_k - 6. Shape (N,)."""
+        return 2 * self.corners_per_picture() - 6
+
+    @property
+    def pooled_sigma_px(self) -> float:
+        """Pooled PnP estimate of the corner noise, sqrt(sum SSR_k / sum (2 M_k - 6)), px."""
+        ok = np.isfinite(self.pnp_ssr_px2) & (self.pnp_dof > 0)
+        dof = float(np.sum(self.pnp_dof[ok]))
+        return math.sqrt(float(np.sum(self.pnp_ssr_px2[ok])) / dof) if dof > 0 else math.nan
+
+    def subset(self, rows) -> CornerData:
+        """The corners of some pictures only (0-based row indices, in that order)."""
+        rows = np.asarray(rows, dtype=int)
+        remap = np.full(self.n_rows, -1)
+        remap[rows] = np.arange(rows.size)
+        keep = np.isin(self.picture, rows)
+        order = np.argsort(remap[self.picture[keep]], kind="stable")
+        return dataclasses.replace(
+            self,
+            picture=remap[self.picture[keep]][order],
+            points_target=self.points_target[keep][order],
+            pixels=self.pixels[keep][order],
+            pnp_ssr_px2=self.pnp_ssr_px2[rows],
+            n_rows=rows.size,
+        )
+
+
+__all__ = ["FIVE_BAR_JOINTS", "CornerData", "Observations"]
