@@ -197,7 +197,10 @@ def solve_corner_level(
         )  # fmt: skip
         current = result
         ssr = np.asarray(result.info["picture_ssr_px2"])
-        rows = np.setdiff1d(np.arange(corners.n_rows), result.outliers)
+        # The noise is fitted to the rows the estimate is fitted to.
+        rows = np.arange(corners.n_rows)
+        if robust_kernel != "none" and refit_inliers:
+            rows = np.setdiff1d(rows, result.outliers)
         new_var, tau2, phi = _next_noise(model, ssr, m, s2, n_unknowns, rows)
         change = np.max(np.abs(np.sqrt(new_var) / noise.sigma_px - 1.0))
         history.append({"tau_px": math.sqrt(tau2), "phi": phi, "max_change": float(change)})

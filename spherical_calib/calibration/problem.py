@@ -50,8 +50,15 @@ from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import pose_residual, predict
 from spherical_calib.measurements import Observations
 
-#: Fewest observations accepted (identifiability decides more).
+#: Fewest observations accepted for the five-bar (identifiability decides more); in general
+#: :func:`fewest_rows`.
 MIN_ROWS = 5
+
+
+def fewest_rows(mechanism) -> int:
+    """Fewest rows for P + 12 unknowns at 6 equations a row, and never fewer than three
+    (the closed-form hand-eye start needs motions about two axes)."""
+    return max(3, math.ceil((mechanism.n_params + 12) / 6))
 DEFAULT_SIGMA_T = 20e-6
 DEFAULT_SIGMA_R = 1e-4
 #: Poses per joint of the generic grid that tells structural from data dependencies.
@@ -225,7 +232,7 @@ def checked_platform_poses(
     obs: Observations,
     mechanism: Mechanism | Geometry | None,
     errors=None,
-    min_rows: int = MIN_ROWS,
+    min_rows: int | None = None,
 ) -> np.ndarray:
     """T_0_M (N, 4, 4) of the observation rows, after checking that the data can be used.
 
@@ -235,6 +242,7 @@ def checked_platform_poses(
             and the 1-based row).
     """
     mech = as_mechanism(mechanism)
+    min_rows = fewest_rows(mech) if min_rows is None else min_rows
     src = obs.source
     if tuple(obs.joint_names) != tuple(mech.joint_names):
         raise InputError(
