@@ -1,10 +1,13 @@
-"""Corner-level against pose-level calibration on rendered pictures (issue 4).
+"""The corner noise model on rendered pictures: NEES, efficiency and false outliers (issue 8).
 
-Renders one device's 64 poses (grid over +-40 deg) ``--draws`` times with fresh picture noise
-(about 0.05 px corner noise), detects, and calibrates each draw three ways. Prints mean NSE
-against the corner-level Cramér–Rao bound (target for the corner level: <= 1.3) and NEES.
+Runs :func:`spherical_calib.corner_study.corner_study`: ``--draws`` independent devices and
+placements (a new device, camera/board placement and so new sub-pixel corner positions per
+draw), a 7x7 grid of 49 clean pictures each, rendered, detected and calibrated at the corner
+level with each corner noise model, and at the pose level for reference. Prints mean NEES/14,
+NSE/14 against the corner-level bound at the detector's own per-picture noise, and the false
+outliers per set. Targets: NEES/14 within 0.9–1.1, NSE/14 <= 1.2, <= 0.2 false outliers.
 
-Run: ``python benchmarks/corner_level.py [--draws 12] [--grid 8]``. Asserts nothing.
+Run: ``python benchmarks/corner_level.py [--draws 30] [--grid 7]``. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -13,24 +16,22 @@ import argparse
 import tempfile
 import time
 
-from spherical_calib.vision.render import RenderOptions
-from spherical_calib.workflow import level_study
+from spherical_calib.corner_study import corner_study
 
 
-def main(draws: int = 12, grid: int = 8, seed: int = 1) -> None:
+def main(draws: int = 30, grid: int = 7, seed: int = 1, workers: int = 2) -> None:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        s = level_study(tmp, n_draws=draws, grid=grid, seed=seed,
-                        render=RenderOptions(noise_std=14.0))  # fmt: skip
-    print(f"{draws} draws of {grid * grid} rendered pictures, {time.perf_counter() - t0:.0f} s")
+        s = corner_study(tmp, n_draws=draws, grid=grid, seed=seed, progress=True,
+                         workers=workers)  # fmt: skip
+    print(f"{time.perf_counter() - t0:.0f} s")
     print(s.table())
-    print("target: corner level mean NSE <= 1.3 with NEES ~ 1; pose level with full PnP")
-    print("covariances close to it; isotropic pose weights many times the bound.")
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--draws", type=int, default=12)
-    ap.add_argument("--grid", type=int, default=8)
+    ap.add_argument("--draws", type=int, default=30)
+    ap.add_argument("--grid", type=int, default=7)
+    ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args()
-    main(a.draws, a.grid)
+    main(a.draws, a.grid, a.seed)
