@@ -83,3 +83,15 @@ def test_compensate_with_saved_model_points_the_true_device(saved_model):
     sigma = pointing_sigma(comp.q, saved.calibrated_geometry, saved.covariance)
     assert np.all(after < 4.0 * sigma + 1e-9), (after / sigma).round(2)
     assert np.sqrt(np.mean(after**2)) < 0.2 * np.sqrt(np.mean(before**2))
+
+
+def test_real_charuco_hand_eye_meets_the_issue_targets():
+    """Real photographs, robot flange poses, intrinsics refined in the known-poses solve: the
+    issue's targets (half the data set's own project's limits), and the lens's barrel
+    distortion found (k1 < 0, as a 15-photo camera calibration gives: -0.137 +- 0.012)."""
+    out = load("real_charuco_hand_eye").main()
+    assert out["n_kept"] >= 3
+    assert out["cost_per_residual_px"] <= 0.75
+    assert out["mean_position_mm"] <= 3.5
+    assert out["mean_rotation_deg"] <= 0.75
+    assert -0.2 < out["k1"] < -0.05
