@@ -47,7 +47,13 @@ two blocks shifted by 22.5 deg), in blocks of 8 rows per q1 value. So
 - ``random``: R random half splits (seeded); mean, spread and how many meet the targets. The
   least arbitrary figure, given here so that no single split is picked for its result.
 
-Run: ``python benchmarks/real_positioner_study.py``. Prints tables; asserts nothing.
+6. **Simulated check** of this pipeline: the same fits on simulated data of known truth (new
+   device, placement and noise per draw, at the estimated noise): the estimates land within
+   their sigmas, the variance components recover the noise, and the held-out errors of an exact
+   model on the ``alternate`` split give the noise floor to compare the real figures with.
+
+Run: ``python benchmarks/real_positioner_study.py [--random R] [--simulate D]`` (about a minute
+with the defaults on a busy 2-core machine). Prints tables; asserts nothing.
 """
 
 from __future__ import annotations
@@ -339,7 +345,9 @@ def held_out(chain, free, q, T, calib, valid) -> tuple[Fit, float, float]:
     return f, float(dp.mean() * 1e3), float(np.degrees(dr.mean()))
 
 
-def main(splits: tuple[str, ...] = tuple(SPLITS), n_random: int = 40, seed: int = 0) -> dict:
+def main(
+    splits: tuple[str, ...] = tuple(SPLITS), n_random: int = 40, seed: int = 0, n_sim: int = 20
+) -> dict:
     """Print the study's tables; return its figures."""
     chain, q, T = load()
     n = len(q)
@@ -466,7 +474,59 @@ def main(splits: tuple[str, ...] = tuple(SPLITS), n_random: int = 40, seed: int 
           f"{np.degrees(dr_in.mean()):.4f} deg (noise-only expectation for isotropic noise: "
           f"{np.sqrt(8 / np.pi) * fb.sigma_t_m * 1e3:.3f} mm, "
           f"{np.degrees(np.sqrt(8 / np.pi) * fb.sigma_r_rad):.4f} deg)")  # fmt: skip
+    if n_sim:
+        out["simulated"] = simulated_check(chain, q, fb, n_sim, seed + 1)
     return out
+
+
+def simulated_check(chain, q, reference: Fit, n_draws: int = 20, seed: int = 1) -> dict:
+    """The same pipeline on simulated data of known truth (the D-H model exact, isotropic noise).
+
+    Per draw a new device and placement: dalpha1 ~ U(+-50 mdeg), da1 ~ U(+-1 mm), both poses
+    moved from ``reference``'s by U(+-10 mm, +-1 deg) per component, and new noise at
+    ``reference``'s sigmas (t_meas = t + n_t, R_meas = Exp(n_r) R, camera frame). Checks that the
+    fit recovers the truth within its sigmas, that the variance components recover the noise,
+    and what held-out errors an exact model gives on the ``alternate`` split (the noise floor).
+    """
+    rng = np.random.default_rng(seed)
+    free = ("dalpha1", "da1")
+    idx = [chain.parameter_names.index(f) for f in free]
+    st, sr = reference.sigma_t_m, reference.sigma_r_rad
+    z, ratio_t, ratio_r, held = [], [], [], []
+    calib, valid = SPLITS["alternate"](len(q))
+    for _ in range(n_draws):
+        params = np.zeros(chain.n_params)
+        params[idx] = rng.uniform(-1, 1, 2) * [np.radians(0.05), 1e-3]
+        poses = [retract(T0, rng.uniform(-1, 1, 6) * np.repeat([0.01, np.radians(1.0)], 3))
+                 for T0 in (reference.T_C0, reference.T_MT)]  # fmt: skip
+        T = poses[0] @ chain.platform_pose(params, q) @ poses[1]
+        T[:, :3, 3] += rng.normal(0.0, st, (len(q), 3))
+        T[:, :3, :3] = (
+            Rotation.from_rotvec(rng.normal(0.0, sr, (len(q), 3))).as_matrix() @ T[:, :3, :3]
+        )
+        f = fit(chain, free, q, T, hand_eye(chain, q, T))
+        z.append((f.params[idx] - params[idx]) / np.sqrt(np.diag(f.cov)[:2]))
+        ratio_t.append(f.sigma_t_m / st)
+        ratio_r.append(f.sigma_r_rad / sr)
+        _, pa, ra = held_out(chain, (), q, T, calib, valid)
+        _, pb, rb = held_out(chain, free, q, T, calib, valid)
+        held.append((pa, ra, pb, rb))
+    z, held = np.array(z), np.array(held)
+    print(f"\nSimulated check ({n_draws} draws, exact D-H model, isotropic noise sigma_t = "
+          f"{st * 1e3:.4f} mm, sigma_r = {np.degrees(sr) * 1e3:.2f} mdeg, new device and "
+          f"placement per draw):")  # fmt: skip
+    for k, name in enumerate(free):
+        zk = z[:, k]
+        print(f"  (estimate - truth) / sigma of {name}: mean {zk.mean():+.2f}, std "
+              f"{zk.std(ddof=1):.2f}  (expect 0 +- {1 / np.sqrt(n_draws):.2f}, 1)")  # fmt: skip
+    print(f"  estimated / true sigma_t: {np.mean(ratio_t):.3f} +- {np.std(ratio_t, ddof=1):.3f}; "
+          f"sigma_r: {np.mean(ratio_r):.3f} +- {np.std(ratio_r, ddof=1):.3f}")  # fmt: skip
+    m = held.mean(axis=0)
+    print(f"  held-out (alternate split), mean over draws: (a) {m[0]:.4f} mm {m[1]:.4f} deg; "
+          f"(b) {m[2]:.4f} mm {m[3]:.4f} deg")  # fmt: skip
+    return {"z_mean": z.mean(axis=0).tolist(), "z_std": z.std(axis=0, ddof=1).tolist(),
+            "sigma_t_ratio": float(np.mean(ratio_t)), "sigma_r_ratio": float(np.mean(ratio_r)),
+            "held_out_alternate": m.tolist()}  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -475,5 +535,7 @@ if __name__ == "__main__":
                     help="validation split(s) to run (default: all)")  # fmt: skip
     ap.add_argument("--random", type=int, default=40, help="random half splits (0: none)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--simulate", type=int, default=20,
+                    help="draws of the simulated check of the pipeline (0: none)")  # fmt: skip
     a = ap.parse_args()
-    main(tuple(a.split) if a.split else tuple(SPLITS), a.random, a.seed)
+    main(tuple(a.split) if a.split else tuple(SPLITS), a.random, a.seed, a.simulate)
