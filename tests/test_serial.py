@@ -3,6 +3,7 @@ against central differences, the TOML round trip and the errors on malformed des
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -169,6 +170,8 @@ def test_toml_round_trip_is_exact(chain):
     assert mechanism_from_dict(chain.to_toml_dict()) == chain
     text = tomli_w.dumps(chain.to_toml_dict())
     assert mechanism_from_dict(tomllib.loads(text)) == chain
+    # result.json stores the same dict as JSON (SPEC §5).
+    assert mechanism_from_dict(json.loads(json.dumps(chain.to_toml_dict()))) == chain
 
 
 @settings(max_examples=30, deadline=None)
@@ -274,6 +277,17 @@ def test_malformed_file_names_the_file(tmp_path):
     path.write_text(text)
     with pytest.raises(InputError, match=r"mechanism\.toml: \[\[mechanism.joint\]\] 2: 'd_m'"):
         load_mechanism(path)
+
+
+def test_direct_construction_is_checked():
+    with pytest.raises(ValueError, match="joint type"):
+        DHJoint("revolut", 0.0, 0.0, 0.0, 0.0, (-1.0, 1.0))
+    with pytest.raises(ValueError, match="min < max"):
+        DHJoint("prismatic", 0.0, 0.0, 0.0, 0.0, (0.2, 0.1))
+    with pytest.raises(ValueError, match="non-finite"):
+        DHJoint("revolute", float("inf"), 0.0, 0.0, 0.0, (-1.0, 1.0))
+    with pytest.raises(ValueError, match="at least one joint"):
+        SerialChain(())
 
 
 # ------------------------------------------------------------------------------------ protocol

@@ -71,6 +71,19 @@ class DHJoint:
     alpha_deg: float
     limits: tuple[float, float]
 
+    def __post_init__(self) -> None:
+        if self.type not in JOINT_TYPES:
+            raise ValueError(f"joint type {self.type!r} is not one of {JOINT_TYPES}")
+        for key in _NUMBER_KEYS:
+            object.__setattr__(self, key, float(getattr(self, key)))
+        lo, hi = (float(x) for x in self.limits)
+        values = (self.theta_deg, self.d_m, self.a_m, self.alpha_deg, lo, hi)
+        if not all(math.isfinite(x) for x in values):
+            raise ValueError(f"non-finite D-H constant or limit in {self}")
+        if not lo < hi:
+            raise ValueError(f"joint limits need min < max, got {self.limits}")
+        object.__setattr__(self, "limits", (lo, hi))
+
     @property
     def is_revolute(self) -> bool:
         return self.type == "revolute"
@@ -138,15 +151,6 @@ def _number(value: object, key: str, fail) -> float:
     if not math.isfinite(x):
         raise fail(f"{key!r} must be finite, got {x}")
     return x
-
-
-def _rot_z(theta: np.ndarray) -> np.ndarray:
-    """Rz(theta) Tz(0) homogeneous, (N,) -> (N, 4, 4)."""
-    c, s = np.cos(theta), np.sin(theta)
-    H = np.zeros(theta.shape + (4, 4))
-    H[..., 0, 0], H[..., 0, 1], H[..., 1, 0], H[..., 1, 1] = c, -s, s, c
-    H[..., 2, 2] = H[..., 3, 3] = 1.0
-    return H
 
 
 def dh_transform(theta, d, a, alpha) -> np.ndarray:
