@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from spherical_calib.kinematics import identifiable
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
 from spherical_calib.kinematics.identifiability import stacked_jacobian, whitening
-from spherical_calib.kinematics.identifiable import identifiable_parameters
-from spherical_calib.kinematics.mechanism import load_mechanism
+from spherical_calib.kinematics.identifiable import identifiable_for, identifiable_parameters
+from spherical_calib.kinematics.mechanism import FiveBar, load_mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT, residual_jacobians
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 
@@ -73,6 +74,31 @@ def test_five_bar_good_grid_keeps_all_fourteen():
     assert out.kept == PARAMETER_NAMES
     assert out.fixed == {}
     assert np.all(out.pivots > 1e-4)
+
+
+def test_generic_path_matches_the_five_bar_one():
+    """The mechanism-generic stacked Jacobian equals the five-bar's own, and so do the sets."""
+    rng = np.random.default_rng(4)
+    q = workspace_grid(5, 40.0)
+    errors = rng.normal(0.0, 1e-3, 14)
+    T_cb, T_mt = default_T_cam_base(), default_T_M_target()
+    np.testing.assert_allclose(
+        identifiable.stacked_jacobian(FiveBar(), q, T_cb, T_mt, errors),
+        stacked_jacobian(q, T_cb, T_mt, errors),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    out = identifiable_for(FiveBar(), q, T_cb, T_mt, 20e-6, 1e-4, errors)
+    assert out.kept == PARAMETER_NAMES
+
+
+def test_positioner_through_identifiable_for():
+    chain = load_mechanism(DATA / "mechanism.toml")
+    q = np.loadtxt(DATA / "observations.csv", delimiter=",", skiprows=1, usecols=(0, 1))
+    rng = np.random.default_rng(9)
+    out = identifiable_for(chain, q, random_pose(rng, 1.0), random_pose(rng, 0.1), 2e-4, 5e-4)
+    assert out.kept == ("dalpha1", "da1")
+    assert identifiable.POSE_NAMES == POSE_NAMES
 
 
 def test_five_bar_one_pose_loses_parameters():
