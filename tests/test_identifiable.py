@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from spherical_calib.kinematics import identifiable
@@ -160,6 +161,20 @@ def test_independent_of_column_units():
     ref = identifiable_parameters(A, names, 6)
     scaled = identifiable_parameters(A * 10.0 ** rng.uniform(-6, 6, A.shape[1]), names, 6)
     assert scaled.kept == ref.kept and scaled.fixed == ref.fixed
+
+
+@pytest.mark.parametrize("rank", [7, 4])
+def test_pivoted_qr_matches_lapack(rank):
+    """Against LAPACK's geqp3 (scipy.linalg.qr with pivoting), full rank and rank deficient."""
+    rng = np.random.default_rng(rank)
+    M = rng.normal(size=(40, rank)) @ rng.normal(size=(rank, 7)) * 10.0 ** rng.uniform(-3, 3, 7)
+    Q, diag, order = identifiable.pivoted_qr(M, tol=1e-10 * np.linalg.norm(M))
+    _, R, piv = scipy.linalg.qr(M, mode="economic", pivoting=True)
+    np.testing.assert_array_equal(order[:rank], piv[:rank])
+    np.testing.assert_allclose(diag[:rank], np.abs(np.diag(R))[:rank], rtol=1e-9)
+    assert Q.shape == (40, rank) and np.all(diag[rank:] == 0.0)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(rank), atol=1e-13)
+    np.testing.assert_allclose(Q @ (Q.T @ M), M, atol=1e-9 * np.abs(M).max())
 
 
 def test_shape_errors():

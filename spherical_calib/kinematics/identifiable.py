@@ -36,7 +36,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.observation import POSE_TANGENT, residual_jacobians
@@ -83,6 +82,43 @@ class IdentifiableSet:
         return np.array([n in self.kept for n in self.names], dtype=bool)
 
 
+def pivoted_qr(M: np.ndarray, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """QR with column pivoting (Businger–Golub), by Gram–Schmidt with reorthogonalisation.
+
+    Each step takes the column with the largest norm left after projecting out the columns
+    taken so far. Numpy only (the kinematics layer does not import scipy).
+
+    Args:
+        M: Matrix (m, n).
+        tol: Stop once the largest remaining norm is <= tol.
+
+    Returns:
+        (Q (m, k) orthonormal basis of the k columns taken, diag (n,) the |R_jj| in pivot
+        order (zeros after the stop), order (n,) the column indices in pivot order).
+    """
+    W = np.array(M, dtype=float, copy=True)
+    m, n = W.shape
+    order = np.arange(n)
+    diag = np.zeros(n)
+    Q = np.zeros((m, 0))
+    for k in range(min(m, n)):
+        norms = np.linalg.norm(W[:, k:], axis=0)
+        j = k + int(np.argmax(norms))
+        if norms[j - k] <= tol or norms[j - k] == 0.0:
+            break
+        W[:, [k, j]] = W[:, [j, k]]
+        order[[k, j]] = order[[j, k]]
+        diag[k] = norms[j - k]
+        q = W[:, k] / diag[k]
+        q -= Q @ (Q.T @ q)  # reorthogonalise against round-off
+        q /= np.linalg.norm(q)
+        Q = np.column_stack([Q, q])
+        rest = W[:, k + 1 :]
+        for _ in range(2):  # "twice is enough"
+            rest -= np.outer(q, q @ rest)
+    return Q, diag, order
+
+
 def _group(name: str) -> str:
     """``"T_M_target.rz"`` -> ``"T_M_target"``; a parameter name stays as it is."""
     return name.split(".", 1)[0]
@@ -125,22 +161,11 @@ def identifiable_parameters(
     pose_names = names[P:]
 
     # Orthonormal basis of the pose columns (rank-revealing, in case they are degenerate).
-    if poses.shape[1]:
-        Qp, Rp, _ = scipy.linalg.qr(poses, mode="economic", pivoting=True)
-        d = np.abs(np.diag(Rp))
-        Qp = Qp[:, : int(np.sum(d > rtol))]
-    else:
-        Qp = np.zeros((A.shape[0], 0))
+    Qp, _, _ = pivoted_qr(poses, rtol)
     B = par - Qp @ (Qp.T @ par)
+    B -= Qp @ (Qp.T @ B)  # twice is enough
     unexplained = np.linalg.norm(B, axis=0)
-
-    if P:
-        _, R, piv = scipy.linalg.qr(B, mode="economic", pivoting=True)
-        diag = np.abs(np.diag(R))
-        pivots = np.zeros(P)
-        pivots[: diag.size] = diag
-    else:
-        piv, pivots = np.zeros(0, dtype=int), np.zeros(0)
+    _, pivots, piv = pivoted_qr(B)
     n_kept = int(np.sum(pivots > rtol))
     kept_idx = sorted(int(i) for i in piv[:n_kept])
     kept = tuple(names[i] for i in kept_idx)
@@ -234,5 +259,6 @@ __all__ = [
     "POSE_NAMES",
     "identifiable_for",
     "identifiable_parameters",
+    "pivoted_qr",
     "stacked_jacobian",
 ]
