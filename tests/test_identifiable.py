@@ -84,7 +84,7 @@ def test_generic_path_matches_the_five_bar_one():
     errors = rng.normal(0.0, 1e-3, 14)
     T_cb, T_mt = default_T_cam_base(), default_T_M_target()
     np.testing.assert_allclose(
-        identifiable.stacked_jacobian(FiveBar(), q, T_cb, T_mt, errors),
+        stacked_jacobian(q, T_cb, T_mt, errors, mechanism=FiveBar()),
         stacked_jacobian(q, T_cb, T_mt, errors),
         rtol=1e-12,
         atol=1e-12,

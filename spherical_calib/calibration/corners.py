@@ -191,8 +191,9 @@ def solve_corner_level(
     history = []
     for _ in range(NOISE_ROUNDS):
         result = robust_refit(
-            lambda rows, kernel, s, noise=noise: _fit(problem, corners, s or current, noise, rows,
-                                                      kernel, max_iterations, refine_intrinsics),
+            lambda rows, kernel, s, noise=noise, current=current: _fit(
+                problem, corners, s or current, noise, rows, kernel, max_iterations,
+                refine_intrinsics),
             corners.n_rows, robust_kernel, refit_inliers,
         )  # fmt: skip
         current = result

@@ -8,7 +8,7 @@ the limits or where the mechanism cannot be assembled, and unknowns the data can
 
 **Which parameters are estimated.** The user's ``fix`` list is held at ``fixed_values``. Of
 the rest, the base parameters are found from the data (see
-:func:`~spherical_calib.kinematics.identifiability.identifiable_parameters`): a parameter the
+:func:`~spherical_calib.kinematics.identifiable.identifiable_parameters`): a parameter the
 observations cannot tell apart from T_cam_base, T_M_target or the other parameters is
 
 - held at zero, with the reason, when it is dependent for *every* pose set — the same test on
@@ -42,10 +42,11 @@ from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.identifiability import (
     IdentifiabilityReport,
     identifiability,
-    identifiable_parameters,
     stacked_jacobian,
+    unknown_names,
     whitening_from_covariance,
 )
+from spherical_calib.kinematics.identifiable import identifiable_parameters
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import pose_residual, predict
 from spherical_calib.measurements import Observations
@@ -306,6 +307,18 @@ def _generic_joints(mech: Mechanism) -> np.ndarray | None:
     ).reshape(-1, len(limits))
 
 
+def _dependent(mech, joints, X, Y, whiten, params, candidates):
+    """(mask (P,) of dependent candidates, name -> reason) at these joints."""
+    cols = np.concatenate([np.flatnonzero(candidates), mech.n_params + np.arange(12)])
+    A = whiten @ stacked_jacobian(joints, X, Y, params, mechanism=mech)
+    names = unknown_names(mech)
+    found = identifiable_parameters(
+        A[..., cols], [names[c] for c in cols], int(np.count_nonzero(candidates))
+    )
+    dependent = np.array([n in found.fixed for n in mech.parameter_names]) & candidates
+    return dependent, found.fixed
+
+
 def _parameter_set(mech, obs, X, Y, whiten, free_user, fixed_values, prior_sigma, check):
     """(free mask, reasons) after finding the structurally dependent parameters."""
     free = free_user.copy()
@@ -313,30 +326,27 @@ def _parameter_set(mech, obs, X, Y, whiten, free_user, fixed_values, prior_sigma
     if mech.n_params == 0:
         return free, reasons
     candidates = free_user & ~np.isfinite(prior_sigma)
-    A = whiten @ stacked_jacobian(obs.joints, X, Y, fixed_values * ~free_user, mechanism=mech)
-    data = identifiable_parameters(A, mech, candidates)
-    dependent = candidates & ~data.estimable
+    params = fixed_values * ~free_user
+    dependent, why = _dependent(mech, obs.joints, X, Y, whiten, params, candidates)
     if not dependent.any():
         return free, reasons
     generic = _generic_joints(mech)
     structural = dependent.copy()
     if generic is not None:
         try:
-            Ag = stacked_jacobian(generic, X, Y, fixed_values * ~free_user, mechanism=mech)
-            w = np.mean(whiten, axis=0)
-            gen = identifiable_parameters(w @ Ag, mech, candidates)
-            structural = dependent & ~gen.estimable
+            w = np.broadcast_to(np.mean(whiten, axis=0), (len(generic), 6, 6))
+            gen, _ = _dependent(mech, generic, X, Y, w, params, candidates)
+            structural = dependent & gen
         except KinematicsError:
             pass  # a generic pose the mechanism cannot take: judge by the data alone
     for j in np.flatnonzero(structural):
-        name = mech.parameter_names[j]
         free[j] = False
-        reasons[name] = data.reasons.get(name, "dependent")
+        reasons[mech.parameter_names[j]] = why[mech.parameter_names[j]]
     data_only = [mech.parameter_names[j] for j in np.flatnonzero(dependent & ~structural)]
     if data_only and check:
         raise InputError(
             f"the data cannot determine {', '.join(data_only)} "
-            f"({'; '.join(data.reasons[n] for n in data_only)}): add poses spread over the "
+            f"({'; '.join(why[n] for n in data_only)}): add poses spread over the "
             f"workspace, hold parameters fixed (--fix) or give priors (--prior-sigma)",
             obs.source,
         )

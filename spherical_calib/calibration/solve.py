@@ -35,6 +35,7 @@ from spherical_calib.calibration.first_order import solve_first_order
 from spherical_calib.calibration.graph import solve_factor_graph
 from spherical_calib.calibration.problem import Problem
 from spherical_calib.calibration.result import CalibrationResult
+from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.observation import residual_jacobians
 
 #: Methods by name; "first-order-plain" is the literal update de = J dlambda (slow, see
@@ -84,6 +85,11 @@ def robust_refit(fit: Fit, n_rows: int, robust_kernel: str, refit: bool = True):
     if robust_kernel == "none" or not refit:
         return first
     inliers = np.setdiff1d(np.arange(n_rows), first.outliers)
+    if inliers.size < max(3, n_rows // 2):
+        raise InputError(
+            f"the robust kernel named {len(first.outliers)} of {n_rows} rows outliers: the "
+            f"noise model ({first.info.get('noise')}) is far from the data; check the sigmas"
+        )
     final = fit(inliers, "none", first)
     info = dict(final.info)
     info.update(
@@ -129,14 +135,21 @@ def _estimate_noise(problem: Problem, fit_problem, robust_kernel, refit):
     sigma_r = float(np.sqrt(problem.covariances[0, 3, 3]))
     n = len(problem.observations)
     history = []
+    kernel = "none"  # the noise level first, from all rows; then the kernel at that level
+    done = False
     for _ in range(VCE_MAX_ROUNDS):
-        result = robust_refit(partial(fit_problem, problem), n, robust_kernel, refit)
-        inliers = np.setdiff1d(np.arange(n), result.outliers)
-        phi_t, phi_r, red_t, red_r = variance_factors(problem, result, inliers)
+        result = robust_refit(partial(fit_problem, problem), n, kernel, refit)
+        rows = np.arange(n)
+        if kernel != "none" and refit:
+            rows = np.setdiff1d(rows, result.outliers)
+        phi_t, phi_r, red_t, red_r = variance_factors(problem, result, rows)
         history.append((sigma_t, sigma_r, phi_t, phi_r))
         done = abs(phi_t - 1) < VCE_TOLERANCE and abs(phi_r - 1) < VCE_TOLERANCE
-        if done:
+        if done and kernel == robust_kernel:
             break
+        if done:
+            kernel = robust_kernel
+            continue
         sigma_t, sigma_r = float(sigma_t * np.sqrt(phi_t)), float(sigma_r * np.sqrt(phi_r))
         cov = np.zeros((n, 6, 6))
         cov[:, [0, 1, 2], [0, 1, 2]] = sigma_t**2

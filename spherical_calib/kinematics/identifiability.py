@@ -7,12 +7,8 @@ whitened by the measurement noise, is the square root of the Fisher information:
 (:func:`covariance_from_information`). Every Fisher information and whitening in the package
 goes through these functions.
 
-**Which parameters can be estimated** (:func:`identifiable_parameters`): the pose unknowns are
-always estimated; the parameter columns are taken greedily by QR with column pivoting on what
-the poses (and the parameters already taken) leave unexplained, and a parameter whose column is
-explained to a relative residual below :data:`IDENTIFIABLE_RTOL` is dependent. The reason is
-read off the least-squares combination that explains it: "absorbed by T_M_target",
-"collinear with da2". These are the "base parameters" of the identification literature.
+Which parameters can be estimated at all (the "base parameters") is
+:mod:`.identifiable`'s question.
 
 For the singular values and the condition number the columns are scaled to their units: a
 length counts in millimetres and an angle in milliradians (``LENGTH_SCALE_M``,
@@ -36,10 +32,6 @@ ANGLE_SCALE_RAD = 1e-3
 UNOBSERVABLE_RCOND = 1e-9
 #: Singular values (scaled) below which a direction counts as weak: sigma > 1 mm or 1 mrad.
 WEAK_SINGULAR_VALUE = 1.0
-
-#: Relative residual of a parameter's (whitened, unit-scaled) column, after projection on the
-#: pose columns and the parameters already taken, below which it counts as dependent.
-IDENTIFIABLE_RTOL = 1e-6
 
 POSE_UNKNOWN_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
     f"T_M_target.{c}" for c in POSE_TANGENT
@@ -322,99 +314,3 @@ def identifiability(
         n_poses=n,
         is_length=is_length,
     )
-
-
-@dataclass(frozen=True)
-class IdentifiableSet:
-    """Which of a mechanism's parameters the data can tell apart (the base parameters).
-
-    Attributes:
-        estimable: True for the parameters that can be estimated. Shape (P,).
-        reasons: Name -> why a dependent parameter cannot be estimated ("absorbed by
-            T_M_target", "collinear with da2").
-        relative_residual: For each parameter, the relative norm of its column left
-            unexplained when it was judged (1 for an independent direction). Shape (P,).
-    """
-
-    estimable: np.ndarray
-    reasons: dict[str, str]
-    relative_residual: np.ndarray
-
-
-def _reason(names, coef, col_norms, kept) -> str:
-    """Name what explains a dependent column, from its least-squares coefficients."""
-    contrib = np.abs(coef) * col_norms
-    total = contrib.sum()
-    if not total > 0:
-        return "does not affect the observations"
-    share = contrib / total
-    blocks = []
-    for label, idx in (("T_cam_base", range(0, 6)), ("T_M_target", range(6, 12))):
-        if share[list(idx)].sum() >= 0.1:
-            blocks.append(label)
-    params = [kept[i] for i in np.argsort(-share[12:]) if share[12 + i] >= 0.1]
-    if params and not blocks:
-        return "collinear with " + ", ".join(names[j] for j in params)
-    if params:
-        return "absorbed by " + " and ".join(blocks) + " with " + ", ".join(
-            names[j] for j in params
-        )
-    return "absorbed by " + " and ".join(blocks) if blocks else "dependent"
-
-
-def identifiable_parameters(
-    A_whitened: np.ndarray,
-    mechanism: Mechanism,
-    candidates: np.ndarray | None = None,
-    rtol: float = IDENTIFIABLE_RTOL,
-) -> IdentifiableSet:
-    """Greedy QR with column pivoting over the parameters, the pose columns taken first.
-
-    Args:
-        A_whitened: Whitened stacked Jacobian, rows x (P + 12) (any leading shape), columns
-            in the order of :func:`unknown_names`.
-        mechanism: The mechanism (names, units).
-        candidates: Mask (P,) of the parameters that may be estimated (default all); the
-            others (held fixed by the user) are left out of the analysis.
-        rtol: Relative residual below which a column is dependent.
-
-    Returns:
-        An :class:`IdentifiableSet`; non-candidates are not estimable and have no reason.
-    """
-    A = np.asarray(A_whitened, dtype=float)
-    A = A.reshape(-1, A.shape[-1]) * unknown_scales(mechanism)
-    P = mechanism.n_params
-    names = mechanism.parameter_names
-    cand = np.ones(P, bool) if candidates is None else np.asarray(candidates, bool)
-    pose = A[:, P:]
-    Q, _ = np.linalg.qr(pose)
-    basis = [Q[:, k] for k in range(Q.shape[1])]
-    estimable = np.zeros(P, bool)
-    rel = np.ones(P)
-    norms = np.linalg.norm(A[:, :P], axis=0)
-    rel[cand & (norms == 0)] = 0.0
-    remaining = [j for j in range(P) if cand[j] and norms[j] > 0]
-    B = np.stack(basis, axis=1)
-    while remaining:
-        R = A[:, remaining] - B @ (B.T @ A[:, remaining])
-        res = np.linalg.norm(R, axis=0) / norms[remaining]
-        best = int(np.argmax(res))
-        j = remaining[best]
-        if res[best] < rtol:
-            break
-        estimable[j] = True
-        rel[j] = res[best]
-        B = np.concatenate([B, (R[:, best] / np.linalg.norm(R[:, best]))[:, None]], axis=1)
-        remaining.pop(best)
-    reasons: dict[str, str] = {}
-    kept = np.flatnonzero(estimable)
-    M = np.concatenate([A[:, P:], A[:, kept]], axis=1)
-    col_norms = np.linalg.norm(M, axis=0)
-    for j in np.flatnonzero(cand & ~estimable):
-        if norms[j] == 0:
-            reasons[names[j]] = "does not affect the observations"
-            continue
-        coef = np.linalg.lstsq(M, A[:, j], rcond=None)[0]
-        rel[j] = np.linalg.norm(A[:, j] - M @ coef) / norms[j]
-        reasons[names[j]] = _reason(names, coef, col_norms, list(kept))
-    return IdentifiableSet(estimable=estimable, reasons=reasons, relative_residual=rel)

@@ -37,17 +37,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spherical_calib.kinematics.identifiability import whitening
-from spherical_calib.kinematics.observation import POSE_TANGENT, residual_jacobians
+from spherical_calib.kinematics.identifiability import (
+    POSE_UNKNOWN_NAMES,
+    stacked_jacobian,
+    whitening,
+)
 
 #: Default threshold on the unexplained fraction of a unit-normalised parameter column.
 DEFAULT_RTOL = 1e-6
 #: A term enters a reason if its coefficient is at least this fraction of the largest one.
 REASON_FRACTION = 0.1
 #: Names of the 12 pose tangent columns, after the parameters.
-POSE_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
-    f"T_M_target.{c}" for c in POSE_TANGENT
-)
+POSE_NAMES: tuple[str, ...] = POSE_UNKNOWN_NAMES
 
 
 @dataclass(frozen=True)
@@ -208,25 +209,6 @@ def identifiable_parameters(
     )
 
 
-def stacked_jacobian(mechanism, joints, T_cam_base, T_M_target, params=None) -> np.ndarray:
-    """Un-whitened Jacobian of the pose residuals over [parameters, T_cam_base, T_M_target].
-
-    For any mechanism (the five-bar's own is :func:`.identifiability.stacked_jacobian`).
-
-    Args:
-        mechanism: A :class:`~spherical_calib.kinematics.mechanism.Mechanism`.
-        joints: Readings (N, J). T_cam_base: T_C_0 (4, 4). T_M_target: T_M_T (4, 4).
-        params: Parameters (P,) at which to linearise (None: zero).
-
-    Returns:
-        (N, 6, P + 12), columns named by ``mechanism.parameter_names + POSE_NAMES``; rows
-        [t; r] of the residual of :mod:`.observation` (m, rad).
-    """
-    p = np.zeros(mechanism.n_params) if params is None else np.asarray(params, dtype=float)
-    T_base_M, J = mechanism.pose_and_jacobian(p, joints)
-    return np.concatenate(residual_jacobians(T_cam_base, T_base_M, T_M_target, J), axis=-1)
-
-
 def identifiable_for(
     mechanism,
     joints,
@@ -246,7 +228,7 @@ def identifiable_for(
         params: Linearisation point (P,) or None. covariance: Optional (N, 6, 6) over [t; r].
         rtol: See :func:`identifiable_parameters`.
     """
-    D = stacked_jacobian(mechanism, joints, T_cam_base, T_M_target, params)
+    D = stacked_jacobian(joints, T_cam_base, T_M_target, params, mechanism=mechanism)
     A = whitening(sigma_t, sigma_r, covariance, len(D)) @ D
     return identifiable_parameters(
         A, tuple(mechanism.parameter_names) + POSE_NAMES, mechanism.n_params, rtol
@@ -260,5 +242,4 @@ __all__ = [
     "identifiable_for",
     "identifiable_parameters",
     "pivoted_qr",
-    "stacked_jacobian",
 ]
