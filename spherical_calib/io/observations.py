@@ -109,6 +109,13 @@ def read_observations(path: str | os.PathLike) -> Observations:
     path, header, data = table.path, table.header, table.rows
     col = {name: i for i, name in enumerate(header)}
     has_cov = all(c in col for c in COV_COLUMNS)
+    if not has_cov and any(c in col for c in COV_COLUMNS):
+        missing = [c for c in COV_COLUMNS if c not in col]
+        raise InputError(
+            f"header has only some of the 21 pose covariance columns cov_ij; missing "
+            f"{', '.join(missing)} (give all 21 or none)",
+            path,
+        )
     sigma_cols = [c for c in SIGMA_COLUMNS if c in col]
     numeric = list(REQUIRED_COLUMNS) + sigma_cols + (list(COV_COLUMNS) if has_cov else [])
     n = len(data)

@@ -1,17 +1,70 @@
-"""result.json (SPEC §2.3): writing atomically, and reading back what later commands need."""
+"""result.json (SPEC §2.3, §5.3): writing atomically, and reading it back fully validated.
+
+Every command that reads a calibration result (``report``, ``validate``, ``compensate``,
+``export-geometry``, ``plan --model``) goes through :func:`read_result`, which refuses, with an
+:class:`~spherical_calib.exceptions.InputError` naming the file and the key, anything that is
+not a complete, consistent result:
+
+- the keys of SPEC §2.3 (``method``, ``converged``, ``iterations``, ``error_parameters``,
+  ``covariance``, ``T_cam_base``, ``T_M_target``, ``residuals``, ``outliers``), of their types;
+- finite numbers only (``NaN`` / ``Infinity`` literals are refused anywhere in the file);
+- the mechanism: the ``"mechanism"`` entry (SPEC §5: the mechanism TOML's content as JSON,
+  either ``{"mechanism": {"type": ...}}`` or the bare ``{"type": ...}`` table), or, without
+  it, the five-bar of SPEC §1 on ``nominal_geometry`` (the built-in one when absent);
+- ``error_parameters``: exactly the mechanism's ``parameter_names``, each with a finite
+  ``value`` and a finite ``sigma >= 0``; held ones (``"fixed": true``) with ``"sigma": 0.0``;
+- ``T_cam_base`` and ``T_M_target``: 4x4 SE(3) matrices, rotation orthonormal to
+  :data:`ROTATION_TOLERANCE` with determinant +1, last row ``0 0 0 1``;
+- ``covariance``: ``order`` lists distinct names, every estimated parameter and the twelve
+  pose tangent names (:data:`POSE_TANGENT_NAMES`), held parameters optionally (SPEC §5.3
+  leaves them out; older results list all parameters first, with zero rows for held ones);
+  ``matrix`` is square, of ``len(order)``, symmetric and positive semi-definite. Both tests
+  are made on the correlation scale ``C_ij / (s_i s_j)``, ``s = sqrt(diag C)``, so that
+  variances of m^2 (1e-12) and rad^2 (1e-8) are judged alike: asymmetry at most
+  :data:`SYMMETRY_TOLERANCE`, eigenvalues at least ``-PSD_TOLERANCE * max eigenvalue``, and a
+  zero variance only with zero covariances.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.kinematics.geometry import PARAMETER_NAMES, ErrorParameters, Geometry
+from spherical_calib.io.outputs import atomic_open
+from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
+from spherical_calib.kinematics.observation import POSE_TANGENT
+
+#: Names of the pose tangent coordinates in ``covariance.order``, after the parameters.
+POSE_TANGENT_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
+    f"T_M_target.{c}" for c in POSE_TANGENT
+)
+#: The keys every result.json has (SPEC §2.3).
+REQUIRED_KEYS: tuple[str, ...] = (
+    "method",
+    "converged",
+    "iterations",
+    "error_parameters",
+    "covariance",
+    "T_cam_base",
+    "T_M_target",
+    "residuals",
+    "outliers",
+)
+#: Largest |R^T R - I| entry accepted in a pose's rotation.
+ROTATION_TOLERANCE = 1e-6
+#: Largest deviation of a pose's last row from 0 0 0 1.
+LAST_ROW_TOLERANCE = 1e-9
+#: Largest |C_ij - C_ji| / (s_i s_j) accepted in the covariance.
+SYMMETRY_TOLERANCE = 1e-8
+#: Smallest eigenvalue of the correlation matrix accepted, relative to the largest.
+PSD_TOLERANCE = 1e-8
 
 
 def _clean(obj):
@@ -29,79 +82,396 @@ def _clean(obj):
     return obj
 
 
-def write_json(data: dict, path: str | os.PathLike) -> None:
-    """Write a dict as pretty JSON, atomically (no partial file on failure)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(_clean(data), f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+def dumps_json(data: dict) -> str:
+    """``data`` as the pretty JSON text :func:`write_json` writes (NaN/inf become null)."""
+    return json.dumps(_clean(data), indent=2, allow_nan=False) + "\n"
 
 
-@dataclass(frozen=True)
-class CalibratedModel:
-    """What a saved calibration gives later commands (validate, compensate, report).
+def write_json(data: dict, path: str | os.PathLike, what: str = "the JSON file") -> None:
+    """Write a dict as pretty JSON, atomically (an existing file is untouched on failure)."""
+    text = dumps_json(data)
+    with atomic_open(path, what) as f:
+        f.write(text)
 
-    Attributes:
-        errors: Estimated errors. geometry: nominal geometry they are relative to.
-        T_cam_base, T_M_target: estimated poses (4, 4).
-        covariance: 26x26 joint covariance (see result.json), or None.
-        data: The whole parsed JSON.
+
+def _refuse_constant(name: str):
+    raise ValueError(f"non-finite number {name} (not valid JSON)")
+
+
+def read_json_file(path: str | os.PathLike, *, finite: bool = False) -> dict:
+    """A JSON object from a file (InputError naming the file when missing or malformed).
+
+    Args:
+        path: The file.
+        finite: Refuse the ``NaN``, ``Infinity`` and ``-Infinity`` literals Python's json
+            accepts.
     """
-
-    errors: ErrorParameters
-    geometry: Geometry
-    T_cam_base: np.ndarray
-    T_M_target: np.ndarray
-    covariance: np.ndarray | None
-    data: dict
-
-    @property
-    def calibrated_geometry(self) -> Geometry:
-        return self.geometry.with_errors(self.errors)
-
-
-def read_json_file(path: str | os.PathLike) -> dict:
-    """A JSON object from a file (InputError naming the file when missing or malformed)."""
     path = str(path)
+    hook = {"parse_constant": _refuse_constant} if finite else {}
     try:
         with open(path, encoding="utf-8") as f:
-            data = json.load(f)
+            data = json.load(f, **hook)
     except FileNotFoundError:
         raise InputError("file not found", path) from None
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except IsADirectoryError:
+        raise InputError("is a folder, expected a JSON file", path) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not a valid JSON file ({exc.msg} at line {exc.lineno})", path) from None
+    except ValueError as exc:  # _refuse_constant
+        raise InputError(str(exc), path) from None
+    except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"not a readable JSON file ({exc})", path) from None
     if not isinstance(data, dict):
         raise InputError("expected a JSON object", path)
     return data
 
 
-def read_result(path: str | os.PathLike) -> CalibratedModel:
-    """Read a result.json written by ``calibrate`` (raises InputError naming the problem)."""
-    path = str(path)
-    data = read_json_file(path)
-    try:
-        params = data["error_parameters"]
-        missing = [n for n in PARAMETER_NAMES if n not in params]
-        if missing:
-            raise InputError(f"error_parameters lacks {', '.join(missing)}", path)
-        errors = ErrorParameters(np.array([float(params[n]["value"]) for n in PARAMETER_NAMES]))
-        geometry = (
-            Geometry.from_toml_dict(data["nominal_geometry"], path)
-            if "nominal_geometry" in data
-            else Geometry.nominal()
+# ---- the model ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CalibratedModel:
+    """What a saved, validated calibration gives later commands (validate, compensate, ...).
+
+    Attributes:
+        mechanism: The nominal mechanism the parameters are relative to.
+        parameters: Estimated (and held) parameter values, in ``mechanism.parameter_names``
+            order; rad and m. Shape (P,).
+        sigma: Their standard deviations (0 for held ones), rad and m. Shape (P,).
+        fixed: Names of the held parameters.
+        T_cam_base: Estimated T_C_0, m. Shape (4, 4). T_M_target: estimated T_M_T, (4, 4).
+        covariance: Joint covariance over :attr:`covariance_names` (the P parameters in
+            mechanism order, then :data:`POSE_TANGENT_NAMES`), whatever the file's layout;
+            zero rows and columns for held parameters. Shape (P + 12, P + 12).
+        data: The whole parsed JSON.
+        source: The file, for messages.
+    """
+
+    mechanism: Mechanism
+    parameters: np.ndarray
+    sigma: np.ndarray
+    fixed: tuple[str, ...]
+    T_cam_base: np.ndarray
+    T_M_target: np.ndarray
+    covariance: np.ndarray
+    data: dict
+    source: str = "<memory>"
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(self.mechanism.parameter_names)
+
+    @property
+    def covariance_names(self) -> tuple[str, ...]:
+        return self.parameter_names + POSE_TANGENT_NAMES
+
+    def five_bar(self, what: str = "this command") -> FiveBar:
+        """The mechanism as a :class:`FiveBar`, or InputError when the result is of another."""
+        if not isinstance(self.mechanism, FiveBar):
+            raise InputError(
+                f"{what} needs a five-bar result; this one is of a {self.mechanism.kind} "
+                f"mechanism ({self.mechanism.name})",
+                self.source,
+            )
+        return self.mechanism
+
+    @property
+    def errors(self) -> ErrorParameters:
+        """The five-bar's 14 errors (InputError for another mechanism)."""
+        self.five_bar()
+        return ErrorParameters(self.parameters)
+
+    @property
+    def geometry(self) -> Geometry:
+        """The five-bar's nominal geometry (InputError for another mechanism)."""
+        return self.five_bar().geometry
+
+    @property
+    def calibrated_geometry(self) -> Geometry:
+        return self.geometry.with_errors(self.errors)
+
+
+# ---- validation ---------------------------------------------------------------------------------
+def _show(value) -> str:
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _number(value, where: str, source: str, *, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{where} must be a number, got {_show(value)}", source)
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputError(f"{where} is not finite ({value})", source)
+    if nonnegative and v < 0:
+        raise InputError(f"{where} must not be negative, got {v:g}", source)
+    return v
+
+
+def _matrix(value, where: str, source: str) -> np.ndarray:
+    """A finite 2-D matrix from a list of rows of numbers."""
+    if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+        raise InputError(f"{where} must be a non-empty list of rows, got {_show(value)}", source)
+    n_cols = len(value[0])
+    for i, row in enumerate(value):
+        if len(row) != n_cols:
+            raise InputError(f"{where} row {i} has {len(row)} entries, row 0 has {n_cols}", source)
+        for j, v in enumerate(row):
+            _number(v, f"{where}[{i}][{j}]", source)
+    if n_cols == 0:
+        raise InputError(f"{where} has empty rows", source)
+    return np.array(value, dtype=float)
+
+
+def _mapping(data: Mapping, key: str, source: str, where: str | None = None) -> Mapping:
+    value = data.get(key)
+    if not isinstance(value, Mapping):
+        what = "null" if value is None else f"a {type(value).__name__}"
+        raise InputError(f"{where or key} must be a JSON object, got {what}", source)
+    return value
+
+
+def validate_pose(value, key: str, source: str) -> np.ndarray:
+    """A ``{"matrix": [[4x4]]}`` entry as an SE(3) matrix (4, 4); InputError otherwise."""
+    if not isinstance(value, Mapping):
+        raise InputError(f'{key} must be {{"matrix": [[4x4]]}}, got {_show(value)}', source)
+    if "matrix" not in value:
+        raise InputError(f"{key} lacks 'matrix'", source)
+    T = _matrix(value["matrix"], f"{key}.matrix", source)
+    if T.shape != (4, 4):
+        raise InputError(f"{key}.matrix is {T.shape[0]}x{T.shape[1]}, expected 4x4", source)
+    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > LAST_ROW_TOLERANCE:
+        raise InputError(f"{key}.matrix: last row must be 0 0 0 1, got {T[3].tolist()}", source)
+    R = T[:3, :3]
+    off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOLERANCE or det <= 0:
+        raise InputError(
+            f"{key}.matrix: rotation part is not a rotation (max |R^T R - I| = {off:.3g}, "
+            f"det R = {det:.6g}; expected orthonormal with det +1)",
+            source,
         )
-        X = np.array(data["T_cam_base"]["matrix"], dtype=float).reshape(4, 4)
-        Y = np.array(data["T_M_target"]["matrix"], dtype=float).reshape(4, 4)
-        cov = data.get("covariance", {}).get("matrix")
-        cov = None if cov is None else np.array(cov, dtype=float)
-    except InputError:
-        raise
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"not a calibration result ({type(exc).__name__}: {exc})", path) from None
-    return CalibratedModel(errors, geometry, X, Y, cov, data)
+    return T
+
+
+def result_mechanism(data: Mapping, source: str) -> Mechanism:
+    """The mechanism of a result: its ``"mechanism"`` entry, else the five-bar of §1."""
+    if "mechanism" not in data:
+        if "nominal_geometry" in data:
+            return FiveBar(Geometry.from_toml_dict(data["nominal_geometry"], source))
+        return FiveBar(Geometry.nominal())
+    entry = data["mechanism"]
+    if not isinstance(entry, Mapping):
+        raise InputError(f"mechanism must be a JSON object, got {_show(entry)}", source)
+    holder = entry if isinstance(entry.get("mechanism"), Mapping) else {"mechanism": entry}
+    return mechanism_from_dict(holder, f"{source} (key 'mechanism')")
+
+
+def _parameters(data: Mapping, names: tuple[str, ...], mechanism: Mechanism, source: str):
+    params = _mapping(data, "error_parameters", source)
+    missing = [n for n in names if n not in params]
+    if missing:
+        raise InputError(
+            f"error_parameters lacks {', '.join(missing)} (the {mechanism.name} has "
+            f"{len(names)} parameters)",
+            source,
+        )
+    extra = [str(n) for n in params if n not in names]
+    if extra:
+        raise InputError(
+            f"error_parameters has {', '.join(extra)}, not a parameter of the "
+            f"{mechanism.name}" + (f" ({', '.join(names)})" if names else " (it has none)"),
+            source,
+        )
+    values, sigma, fixed = np.zeros(len(names)), np.zeros(len(names)), []
+    for k, n in enumerate(names):
+        entry = params[n]
+        where = f"error_parameters.{n}"
+        if not isinstance(entry, Mapping):
+            raise InputError(f'{where} must be {{"value": ..., "sigma": ...}}', source)
+        for key in ("value", "sigma"):
+            if key not in entry:
+                raise InputError(f"{where} lacks '{key}'", source)
+        values[k] = _number(entry["value"], f"{where}.value", source)
+        sigma[k] = _number(entry["sigma"], f"{where}.sigma", source, nonnegative=True)
+        held = entry.get("fixed", False)
+        if not isinstance(held, bool):
+            raise InputError(f"{where}.fixed must be true or false, got {_show(held)}", source)
+        if held:
+            if sigma[k] != 0.0:
+                raise InputError(f"{where} is held (fixed) but its sigma is {sigma[k]:g}", source)
+            fixed.append(n)
+    return values, sigma, tuple(fixed)
+
+
+def validate_covariance(
+    C: np.ndarray, order: list[str], source: str, where: str = "covariance.matrix"
+) -> None:
+    """Square, symmetric and PSD on the correlation scale (see the module docstring)."""
+    n = len(order)
+    if C.shape != (n, n):
+        raise InputError(
+            f"{where} is {C.shape[0]}x{C.shape[1]}, expected {n}x{n} (the length of "
+            f"covariance.order)",
+            source,
+        )
+    d = np.diag(C)
+    neg = np.flatnonzero(d < 0)
+    if neg.size:
+        raise InputError(
+            f"{where} is not positive semi-definite: the variance of {order[neg[0]]} is "
+            f"{d[neg[0]]:.3g}",
+            source,
+        )
+    s = np.sqrt(d)
+    scale = np.outer(s, s)
+    asym = np.abs(C - C.T)
+    bad = np.argwhere(asym > SYMMETRY_TOLERANCE * scale)
+    if bad.size:
+        i, j = (int(v) for v in bad[0])
+        raise InputError(
+            f"{where} is not symmetric: entry ({order[i]}, {order[j]}) is {C[i, j]:.6g}, "
+            f"({order[j]}, {order[i]}) is {C[j, i]:.6g}",
+            source,
+        )
+    zero = s == 0
+    loose = np.argwhere(zero[:, None] & (np.abs(C) > 0))
+    if loose.size:
+        i, j = (int(v) for v in loose[0])
+        raise InputError(
+            f"{where} is not positive semi-definite: {order[i]} has zero variance but a "
+            f"non-zero covariance with {order[j]}",
+            source,
+        )
+    keep = ~zero
+    if np.any(keep):
+        corr = C[np.ix_(keep, keep)] / scale[np.ix_(keep, keep)]
+        eig = np.linalg.eigvalsh(0.5 * (corr + corr.T))
+        if eig[0] < -PSD_TOLERANCE * max(eig[-1], 1.0):
+            raise InputError(
+                f"{where} is not positive semi-definite (smallest eigenvalue of the "
+                f"correlation matrix {eig[0]:.3g}, largest {eig[-1]:.3g})",
+                source,
+            )
+
+
+def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], source: str):
+    cov = _mapping(data, "covariance", source)
+    for key in ("order", "matrix"):
+        if key not in cov:
+            raise InputError(f"covariance lacks '{key}'", source)
+    order = cov["order"]
+    if not isinstance(order, list) or not all(isinstance(n, str) for n in order):
+        raise InputError(f"covariance.order must be a list of names, got {_show(order)}", source)
+    seen = set()
+    for n in order:
+        if n in seen:
+            raise InputError(f"covariance.order lists {n} twice", source)
+        seen.add(n)
+    known = set(names) | set(POSE_TANGENT_NAMES)
+    unknown = [n for n in order if n not in known]
+    if unknown:
+        raise InputError(
+            f"covariance.order has {', '.join(unknown)}: neither a parameter nor a pose "
+            f"tangent name",
+            source,
+        )
+    needed = [n for n in names if n not in fixed] + list(POSE_TANGENT_NAMES)
+    missing = [n for n in needed if n not in seen]
+    if missing:
+        raise InputError(f"covariance.order lacks {', '.join(missing)}", source)
+    C = _matrix(cov["matrix"], "covariance.matrix", source)
+    validate_covariance(C, order, source)
+    for k, n in enumerate(order):
+        if n in fixed and C[k, k] != 0.0:
+            raise InputError(
+                f"covariance.matrix: {n} is held (fixed) but has variance {C[k, k]:.3g}", source
+            )
+    canonical = names + POSE_TANGENT_NAMES
+    pos = [canonical.index(n) for n in order]
+    full = np.zeros((len(canonical), len(canonical)))
+    full[np.ix_(pos, pos)] = C
+    return full
+
+
+def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
+    """Check a parsed result.json fully (see the module docstring) and return its model.
+
+    Raises:
+        InputError: naming ``source`` and the first key that is missing or wrong.
+    """
+    if not isinstance(data, Mapping):
+        raise InputError("expected a JSON object", source)
+    missing = [k for k in REQUIRED_KEYS if k not in data]
+    if missing:
+        raise InputError(
+            f"not a calibration result: lacks {', '.join(missing)} (SPEC §2.3)", source
+        )
+    method = data["method"]
+    if not isinstance(method, str) or not method:
+        raise InputError(f"method must be a name, got {_show(method)}", source)
+    if not isinstance(data["converged"], bool):
+        raise InputError(f"converged must be true or false, got {_show(data['converged'])}", source)
+    it = data["iterations"]
+    if isinstance(it, bool) or not isinstance(it, int) or it < 0:
+        raise InputError(f"iterations must be a non-negative integer, got {_show(it)}", source)
+    _mapping(data, "residuals", source)
+    outliers = data["outliers"]
+    if not isinstance(outliers, list) or not all(
+        isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in outliers
+    ):
+        raise InputError(f"outliers must be a list of row indices, got {_show(outliers)}", source)
+    mechanism = result_mechanism(data, source)
+    names = tuple(mechanism.parameter_names)
+    values, sigma, fixed = _parameters(data, names, mechanism, source)
+    X = validate_pose(data["T_cam_base"], "T_cam_base", source)
+    Y = validate_pose(data["T_M_target"], "T_M_target", source)
+    covariance = _covariance(data, names, fixed, source)
+    return CalibratedModel(
+        mechanism=mechanism,
+        parameters=values,
+        sigma=sigma,
+        fixed=fixed,
+        T_cam_base=X,
+        T_M_target=Y,
+        covariance=covariance,
+        data=dict(data),
+        source=source,
+    )
+
+
+def read_result(path: str | os.PathLike) -> CalibratedModel:
+    """Read and fully validate a result.json (raises InputError naming the file and key)."""
+    path = str(path)
+    return validate_result(read_json_file(path, finite=True), path)
+
+
+def read_pose_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """T_cam_base and T_M_target (4, 4) each from a scene.json or a result.json (SPEC §6).
+
+    Raises:
+        InputError: a missing key or a matrix that is not SE(3), naming the file.
+    """
+    path = str(path)
+    data = read_json_file(path, finite=True)
+    for key in ("T_cam_base", "T_M_target"):
+        if key not in data:
+            raise InputError(f'lacks {key} (expected {{"{key}": {{"matrix": [[4x4]]}}}})', path)
+    return (
+        validate_pose(data["T_cam_base"], "T_cam_base", path),
+        validate_pose(data["T_M_target"], "T_M_target", path),
+    )
+
+
+__all__ = [
+    "POSE_TANGENT_NAMES",
+    "REQUIRED_KEYS",
+    "CalibratedModel",
+    "dumps_json",
+    "read_json_file",
+    "read_pose_file",
+    "read_result",
+    "result_mechanism",
+    "validate_covariance",
+    "validate_pose",
+    "validate_result",
+    "write_json",
+]

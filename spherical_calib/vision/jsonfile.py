@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 from typing import Any
 
 from spherical_calib.exceptions import InputError
+from spherical_calib.io.outputs import atomic_open
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -26,15 +26,8 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(f"cannot read file ({exc})", path) from None
 
 
-def write_json(data: Any, path: str | os.PathLike) -> None:
-    """Write ``data`` as indented JSON atomically (temporary name, then ``os.replace``)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+def write_json(data: Any, path: str | os.PathLike, what: str = "the JSON file") -> None:
+    """Write ``data`` as indented JSON atomically (see :mod:`spherical_calib.io.outputs`)."""
+    text = json.dumps(data, indent=2) + "\n"
+    with atomic_open(path, what) as f:
+        f.write(text)
