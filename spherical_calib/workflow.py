@@ -7,6 +7,7 @@ joint poses (a grid over the workspace by default), renders the pictures and wri
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from dataclasses import dataclass
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spherical_calib.io.result_json import write_json
+from spherical_calib.io.outputs import StagedOutputs, check_output_dir, check_outputs
+from spherical_calib.io.result_json import dumps_json, write_json
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 from spherical_calib.simulation import Device, random_errors
@@ -79,6 +81,38 @@ def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Came
     }
 
 
+def check_simulate_outputs(outdir: str | Path) -> Path:
+    """Check, before any rendering, that :func:`simulate_dataset` can write ``outdir``.
+
+    Raises:
+        InputError: ``outdir`` is a file or cannot be created, or one of the files it will
+            write there (joints.csv, camera.json, target.json, truth.json) cannot be written.
+    """
+    from spherical_calib.io.dataset import CAMERA_FILE, IMAGES_DIR, JOINTS_FILE, TARGET_FILE
+
+    root = check_output_dir(outdir, "the data set folder")
+    if root.exists():
+        check_output_dir(root / IMAGES_DIR, "the pictures folder")
+        names = (JOINTS_FILE, CAMERA_FILE, TARGET_FILE, TRUTH_FILE)
+        check_outputs([(root / name, name) for name in names])
+    return root
+
+
+def check_demo_outputs(outdir: str | Path) -> Path:
+    """Check, before any work, that :func:`run_demo` can write ``outdir``.
+
+    Raises:
+        InputError: ``outdir`` (or its dataset/, holdout/ folders, result.json, report.html)
+            cannot be written.
+    """
+    root = check_output_dir(outdir, "the demo folder")
+    if root.exists():
+        for sub in ("dataset", "holdout"):
+            check_simulate_outputs(root / sub)
+        check_outputs([(root / "result.json", "the result"), (root / "report.html", "the report")])
+    return root
+
+
 def simulate_dataset(
     outdir: str | Path,
     *,
@@ -107,6 +141,7 @@ def simulate_dataset(
     from spherical_calib.vision.pipeline import write_dataset
     from spherical_calib.vision.render import RenderOptions
 
+    check_simulate_outputs(outdir)
     device = device or default_device(seed)
     q = workspace_grid(grid, range_deg) if q is None else np.asarray(q, float).reshape(-1, 2)
     camera = camera or default_camera()
@@ -118,7 +153,7 @@ def simulate_dataset(
     render_dict = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                    for k, v in vars(render).items()}  # fmt: skip
     write_json(truth_dict(device, q, written.images, T, camera, target, render_dict),
-               Path(outdir) / TRUTH_FILE)  # fmt: skip
+               Path(outdir) / TRUTH_FILE, "the truth")  # fmt: skip
     return SimulatedDataset(Path(outdir), device, q, T, written.images)
 
 
@@ -195,7 +230,7 @@ def run_demo(
     from spherical_calib.validation import validate
     from spherical_calib.vision.pipeline import detect_dataset
 
-    out = Path(outdir)
+    out = check_demo_outputs(outdir)
     out.mkdir(parents=True, exist_ok=True)
     device = default_device(seed)
     rng = np.random.default_rng([seed, 2])
@@ -244,16 +279,14 @@ def run_demo(
         "T_cam_base": {"matrix": device.T_cam_base.tolist()},
         "T_M_target": {"matrix": device.T_M_target.tolist()},
     }
-    result_path = out / "result.json"
-    write_json(data, result_path)
-    report_path = None
-    try:
-        from spherical_calib.report.html import write_report
-    except ImportError:  # pragma: no cover - the report module ships with the package
-        write_report = None
-    if write_report is not None:
-        report_path = out / "report.html"
-        write_report(data, report_path)
+    from spherical_calib.report.html import build_report
+
+    result_path, report_path = out / "result.json", out / "report.html"
+    text = dumps_json(data)
+    report = build_report(json.loads(text))
+    with StagedOutputs() as staged:  # both files or neither
+        staged.write_text(result_path, text, "the result")
+        staged.write_text(report_path, report, "the report")
     t["report"] = time.perf_counter() - t0
     return DemoResult(
         out, device, fg, fo, val, val_fo, measurement, comp, result_path, report_path, t
@@ -370,4 +403,3 @@ def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: i
     crb_inv = np.linalg.inv(crb)
     nse = {k: np.array([e @ crb_inv @ e / 14 for e in v]) for k, v in nse.items()}
     return LevelStudy(nse, {k: np.array(v) for k, v in nees.items()}, np.array(sig), crb)
-

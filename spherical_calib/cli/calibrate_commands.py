@@ -87,9 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--level",
         choices=("corner", "pose"),
-        default="corner",
-        help="fit the detected corners (default) or the PnP poses with their "
-        "covariances; the first-order method always works on poses",
+        default=None,
+        help="fit the detected corners (default with the factor graph) or the PnP poses with "
+        "their covariances; the first-order method works on poses only",
     )
     g.add_argument(
         "--sigma-px",
@@ -110,21 +110,94 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def check_noise_options(obs, sigma_t: float | None, sigma_r: float | None) -> None:
+    """Refuse ``--sigma-t`` / ``--sigma-r`` that are not positive, or that no row would use
+    because every row of the observations gives its own noise (cov_ij or sigma columns)."""
+    import numpy as np
+
+    for flag, value, name, column in (("--sigma-t", sigma_t, "sigma_t", obs.sigma_t),
+                                      ("--sigma-r", sigma_r, "sigma_r", obs.sigma_r)):  # fmt: skip
+        if value is None:
+            continue
+        if not (value > 0 and np.isfinite(value)):
+            raise InputError(f"{flag} must be a positive number, got {value}")
+        if obs.covariance is not None or np.all(np.isfinite(column)):
+            cols = "cov_ij" if obs.covariance is not None else name
+            raise InputError(
+                f"{flag} does not apply: every row gives its own noise (the {cols} columns)",
+                obs.source,
+            )
+
+
+def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
+    """Refuse options that do not apply to this input; returns the level to use."""
+    if is_dataset:
+        given = [f for f, v in (("--sigma-t", args.sigma_t), ("--sigma-r", args.sigma_r))
+                 if v is not None]  # fmt: skip
+        if given:
+            raise InputError(
+                f"{' and '.join(given)} apply to an observations.csv only; a DATASET's "
+                f"detections carry their own pose covariances (set the corner noise with "
+                f"--sigma-px instead)",
+                args.input,
+            )
+        if args.method == "first-order":
+            if args.level == "corner":
+                raise InputError("--level corner needs --method factor-graph; the first-order "
+                                 "method works on poses (--level pose)")  # fmt: skip
+            level = "pose"
+        else:
+            level = args.level or "corner"
+        if level == "pose":
+            for flag, v in (("--sigma-px", args.sigma_px is not None),
+                            ("--refine-intrinsics", args.refine_intrinsics)):  # fmt: skip
+                if v:
+                    raise InputError(f"{flag} applies to the corner level only (--level corner "
+                                     f"with the factor graph)")  # fmt: skip
+        return level
+    given = [f for f, v in (("--level", args.level is not None),
+                            ("--sigma-px", args.sigma_px is not None),
+                            ("--refine-intrinsics", args.refine_intrinsics)) if v]  # fmt: skip
+    if given:
+        raise InputError(
+            f"{', '.join(given)} apply to a DATASET folder only; with an observations.csv the "
+            f"noise is its sigma_t, sigma_r or cov_ij columns, else --sigma-t and --sigma-r",
+            args.input,
+        )
+    return "pose"
+
+
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.calibration import calibrate
     from spherical_calib.io.observations import read_observations
-    from spherical_calib.io.result_json import write_json
+    from spherical_calib.io.outputs import StagedOutputs, check_outputs
+    from spherical_calib.io.result_json import dumps_json
     from spherical_calib.kinematics.geometry import load_geometry
     from spherical_calib.report.text import result_summary
 
     source = Path(args.input)
+    is_dataset = source.is_dir()
+    level = _check_options(args, is_dataset)
+    outputs = [(args.output, "the result"), (args.report, "the report")]
+    inputs = [source]
+    detect_first = False
+    if is_dataset:
+        from spherical_calib.vision.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE
+
+        found = [source / OBSERVATIONS_FILE, source / DETECTIONS_FILE]
+        detect_first = not all(p.exists() for p in found)
+        if detect_first:
+            outputs += [(found[0], "the observations"), (found[1], "the detections")]
+        else:
+            inputs += found
+    check_outputs(outputs, inputs)
     geometry = load_geometry(args.geometry) if args.geometry else None
     fix = [n for n in args.fix.split(",") if n.strip()]
     priors = parse_prior_sigma(args.prior_sigma)
-    if source.is_dir():
+    if is_dataset:
         from spherical_calib.calibration import calibrate_dataset
 
-        if not (source / "observations.csv").exists() or not (source / "detections.json").exists():
+        if detect_first:
             from spherical_calib.vision.pipeline import detect_dataset
 
             if not args.quiet:
@@ -133,32 +206,38 @@ def run(args: argparse.Namespace) -> int:
             if not args.quiet:
                 print(detected.summary(), file=sys.stderr)
         result = calibrate_dataset(
-            source, args.method, level=args.level, geometry=geometry, sigma_px=args.sigma_px,
+            source, args.method, level=level, geometry=geometry, sigma_px=args.sigma_px,
             refine_intrinsics=args.refine_intrinsics, robust=args.robust, prior_sigma=priors,
             fix=fix,
         )  # fmt: skip
         obs = read_observations(source / "observations.csv")
     else:
         obs = read_observations(source)
+        check_noise_options(obs, args.sigma_t, args.sigma_r)
         result = calibrate(
             obs, args.method, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
             robust=args.robust, prior_sigma=priors, fix=fix,
         )  # fmt: skip
     data = result.to_json_dict()
     data["input"] = os.fspath(source)
-    if Path(args.input).is_dir():
+    if is_dataset:
         from spherical_calib.io.result_json import read_json_file
         from spherical_calib.workflow import measurement_summary_from_pictures
 
-        detections = read_json_file(Path(args.input) / "detections.json")
+        detections = read_json_file(source / "detections.json")
         data["measurement"] = measurement_summary_from_pictures(detections["pictures"])
-    write_json(data, args.output)
+    text = dumps_json(data)
+    report = None
     if args.report:
-        from spherical_calib.report.html import write_report
+        from spherical_calib.report.html import build_report
 
-        write_report(data, args.report)
+        report = build_report(json.loads(text))
+    with StagedOutputs() as out:  # both files or neither
+        out.write_text(args.output, text, "the result")
+        if report is not None:
+            out.write_text(args.report, report, "the report")
     if args.json:
-        print(json.dumps(data, indent=2))
+        print(text, end="")
     elif not args.quiet:
         print(result_summary(result, images=obs.image))
         print(f"\nwrote {args.output}" + (f" and {args.report}" if args.report else ""))

@@ -1,12 +1,33 @@
-"""``spherical-calib identifiability``: how well a set of poses determines the 26 unknowns."""
+"""``spherical-calib identifiability``: how well a set of poses determines the 26 unknowns.
+
+The answer depends on the placement (T_cam_base, T_M_target) as much as on the poses, so the
+placement is taken from, in this order of preference, what the user gives:
+
+- ``--model result.json``: the calibrated placement (and the model's errors and nominal
+  geometry, which the analysis is linearised at);
+- ``--scene scene.json``: the expected placement (SPEC §6 keys ``T_cam_base``, ``T_M_target``);
+- ``--dataset DATASET``: the placement found from the data set's detections
+  (``observations.csv``) by the closed-form robot-world/hand-eye start of calibration;
+- none of them: the built-in default scene, and the command says so.
+
+The poses are ``--poses`` (a CSV with q1,q5), else the detected poses of ``--dataset``, else a
+grid over the workspace (``--grid``, ``--range-deg``).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
+import numpy as np
+
+from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics import identifiability, load_geometry
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
+
+DEFAULT_GRID = 8
+DEFAULT_RANGE_DEG = 40.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,11 +36,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="singular values, weakest combinations and correlations for a set of poses",
         description="Identifiability of the 14 errors, T_cam_base and T_M_target from camera "
         "pose observations at the given joint poses (default: a grid over the workspace), "
-        "in the default scene (camera 0.25 m from the device).",
+        "with the placement of --dataset, --scene or --model (default: the built-in scene, "
+        "camera 0.25 m from the device).",
     )
     p.add_argument("--poses", metavar="CSV", help="CSV with q1,q5 columns (rad), e.g. joints.csv")
-    p.add_argument("--grid", type=int, default=8, metavar="N", help="N x N grid (default 8)")
-    p.add_argument("--range-deg", type=float, default=40.0, help="grid half range (default 40)")
+    p.add_argument("--grid", type=int, metavar="N", help=f"N x N grid (default {DEFAULT_GRID})")
+    p.add_argument("--range-deg", type=float,
+                   help=f"grid half range (default {DEFAULT_RANGE_DEG:g})")  # fmt: skip
+    g = p.add_argument_group("placement (T_cam_base, T_M_target); at most one")
+    place = g.add_mutually_exclusive_group()
+    place.add_argument("--dataset", metavar="DATASET",
+                       help="a detected DATASET: the placement from its observations.csv "
+                       "(closed-form hand-eye start), and its poses unless --poses")  # fmt: skip
+    place.add_argument("--scene", metavar="scene.json",
+                       help='the expected placement: {"T_cam_base": {"matrix": ...}, '
+                       '"T_M_target": {"matrix": ...}}')  # fmt: skip
+    place.add_argument(
+        "--model",
+        metavar="result.json",
+        help="a calibration result: its placement, errors and nominal geometry",
+    )
     p.add_argument(
         "--sigma-t",
         type=float,
@@ -39,17 +75,70 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def placement(args: argparse.Namespace, geometry):
+    """(T_cam_base, T_M_target, errors, geometry, description, dataset observations or None)."""
+    from spherical_calib.io.result_json import read_pose_file, read_result
+
+    if args.model:
+        if args.geometry:
+            raise InputError("--geometry does not apply with --model: the result's nominal "
+                             "geometry is used")  # fmt: skip
+        model = read_result(args.model)
+        model.five_bar("identifiability")
+        return (model.T_cam_base, model.T_M_target, model.errors, model.geometry,
+                f"the calibration result {args.model}", None)  # fmt: skip
+    if args.scene:
+        X, Y = read_pose_file(args.scene)
+        return X, Y, None, geometry, f"the scene {args.scene}", None
+    if args.dataset:
+        from spherical_calib.calibration import prepare
+        from spherical_calib.io.observations import read_observations
+
+        root = Path(args.dataset)
+        if not root.is_dir():
+            raise InputError("is not a DATASET folder", str(root))
+        csv_path = root / "observations.csv"
+        if not csv_path.exists():
+            raise InputError("DATASET has no observations.csv; run 'spherical-calib detect' "
+                             "first", str(root))  # fmt: skip
+        obs = read_observations(csv_path)
+        problem = prepare(obs, geometry, check_identifiability=False)
+        return (problem.T_cam_base0, problem.T_M_target0, None, geometry,
+                f"the detections of {root} (closed-form hand-eye start, nominal model)",
+                obs)  # fmt: skip
+    return (default_T_cam_base(), default_T_M_target(), None, geometry,
+            "the built-in default scene (camera 0.25 m from the device); give --dataset, "
+            "--scene or --model for your own", None)  # fmt: skip
+
+
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.io.joints import read_joint_columns
 
     geometry = load_geometry(args.geometry) if args.geometry else None
-    q = read_joint_columns(args.poses) if args.poses else workspace_grid(args.grid, args.range_deg)
+    X, Y, errors, geometry, where, obs = placement(args, geometry)
+    grid_given = [f for f, v in (("--grid", args.grid), ("--range-deg", args.range_deg))
+                  if v is not None]  # fmt: skip
+    if args.poses:
+        q, poses = read_joint_columns(args.poses), f"{args.poses}"
+    elif obs is not None:
+        q, poses = obs.q, f"the {len(obs)} detected pictures of {args.dataset}"
+    else:
+        n = DEFAULT_GRID if args.grid is None else args.grid
+        half = DEFAULT_RANGE_DEG if args.range_deg is None else args.range_deg
+        if n < 2:
+            raise InputError(f"--grid must be at least 2, got {n}")
+        q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
+        grid_given = []
+    if grid_given:
+        raise InputError(f"{' and '.join(grid_given)} do not apply: the poses are {poses}")
     report = identifiability(
-        q, default_T_cam_base(), default_T_M_target(), geometry=geometry,
-        sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+        q, X, Y, errors=errors, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
     )  # fmt: skip
     if args.json:
         print(json.dumps({
+            "placement": {"source": where, "T_cam_base": {"matrix": np.asarray(X).tolist()},
+                          "T_M_target": {"matrix": np.asarray(Y).tolist()}},
+            "poses": {"source": poses, "n": int(len(q))},
             "names": report.names,
             "singular_values": report.singular_values.tolist(),
             "condition_number": report.condition_number,
@@ -60,5 +149,7 @@ def run(args: argparse.Namespace) -> int:
             "correlations": [list(c) for c in report.correlations],
         }, indent=2))  # fmt: skip
     else:
+        print(f"placement (T_cam_base, T_M_target): {where}")
+        print(f"poses: {poses}")
         print(report.table())
     return 0

@@ -98,10 +98,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---- export-geometry --------------------------------------------------------------------------
 def run_export(args: argparse.Namespace) -> int:
-    from spherical_calib.io.result_json import read_result
-    from spherical_calib.kinematics.geometry import save_geometry
+    import tomli_w
 
+    from spherical_calib.io.outputs import check_outputs, write_text_atomic
+    from spherical_calib.io.result_json import read_result
+
+    out = check_outputs([(args.output, "the geometry")], [args.model])[0]
     model = read_result(args.model)
+    model.five_bar("export-geometry")
     data = model.data
     comment = "\n".join(
         [
@@ -113,10 +117,10 @@ def run_export(args: argparse.Namespace) -> int:
             "written by: spherical-calib export-geometry",
         ]
     )
-    out = Path(args.output)
-    if not out.parent.exists():
-        raise InputError("output folder does not exist", str(out.parent))
-    save_geometry(model.calibrated_geometry, out, comment=comment)
+    # The text of kinematics.geometry.save_geometry, written through the one atomic writer.
+    header = "".join(f"# {line}\n" for line in comment.splitlines())
+    text = header + tomli_w.dumps(model.calibrated_geometry.to_toml_dict())
+    write_text_atomic(out, text, "the geometry")
     if not args.quiet:
         print(f"wrote {out}")
     return 0
@@ -159,13 +163,17 @@ def _kinematics_input_error(exc: KinematicsError, source: str | None) -> InputEr
 
 def run_compensate(args: argparse.Namespace) -> int:
     from spherical_calib.compensation import RAD_TO_ARCMIN, compensate, pointing_sigma
+    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.io.result_json import read_result
 
+    if args.direction is not None and args.output:
+        raise InputError("-o/--output goes with --directions (a CSV of directions)")
+    inputs = [args.model] + ([args.directions] if args.directions else [])
+    check_outputs([(args.output, "the joint commands")], inputs)
     model = read_result(args.model)
+    model.five_bar("compensate")
     if args.direction is not None:
         directions, source = parse_direction(args.direction)[None], None
-        if args.output:
-            raise InputError("-o/--output goes with --directions (a CSV of directions)")
     else:
         directions, source = read_directions(args.directions), str(args.directions)
     try:
@@ -250,26 +258,31 @@ def _write_commands(output, result, sigma, directions) -> None:
     if output is None:
         write(sys.stdout)
         return
-    out = Path(output)
-    tmp = out.with_name(out.name + ".part")
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as f:
-            write(f)
-        os.replace(tmp, out)
-    except FileNotFoundError:
-        raise InputError("cannot write the output (does its folder exist?)", str(out)) from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    from spherical_calib.io.outputs import atomic_open
+
+    with atomic_open(output, "the joint commands", newline="") as f:
+        write(f)
 
 
 # ---- validate ---------------------------------------------------------------------------------
 def run_validate(args: argparse.Namespace) -> int:
+    from spherical_calib.cli.calibrate_commands import check_noise_options
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.io.result_json import read_result, write_json
     from spherical_calib.validation import validate
 
     source = Path(args.input)
+    check_outputs([(args.output, "the validation")], [args.model, source])
     if source.is_dir():
+        given = [f for f, v in (("--sigma-t", args.sigma_t), ("--sigma-r", args.sigma_r))
+                 if v is not None]  # fmt: skip
+        if given:
+            raise InputError(
+                f"{' and '.join(given)} apply to an observations.csv only; a DATASET's "
+                f"detections carry their own pose covariances",
+                str(source),
+            )
         csv_path = source / "observations.csv"
         if not csv_path.exists():
             raise InputError(
@@ -277,11 +290,14 @@ def run_validate(args: argparse.Namespace) -> int:
             )
         source = csv_path
     model = read_result(args.model)
-    result = validate(model, source, sigma_t=args.sigma_t, sigma_r=args.sigma_r)
+    model.five_bar("validate")
+    obs = read_observations(source)
+    check_noise_options(obs, args.sigma_t, args.sigma_r)
+    result = validate(model, obs, sigma_t=args.sigma_t, sigma_r=args.sigma_r)
     data = result.to_json_dict()
     data["model"] = os.fspath(args.model)
     if args.output:
-        write_json(data, args.output)
+        write_json(data, args.output, "the validation")
     if args.json:
         print(json.dumps(data, indent=2))
     elif not args.quiet:

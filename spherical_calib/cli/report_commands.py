@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from spherical_calib.exceptions import InputError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``report`` subcommand to the command line's subparsers."""
@@ -36,19 +34,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Read the result(s), write the report; bad input raises InputError (exit status 2)."""
-    from spherical_calib.io.result_json import read_result
-    from spherical_calib.report.html import write_report
+    from spherical_calib.io.outputs import check_outputs, write_text_atomic
+    from spherical_calib.io.result_json import read_json_file, read_result
+    from spherical_calib.report.html import build_report
 
+    inputs = [p for p in (args.result, args.compare, args.validation) if p]
+    path = check_outputs([(args.output, "the report")], inputs)[0]
     result = read_result(args.result).data
     comparison = read_result(args.compare).data if args.compare else None
     if args.validation:
-        from spherical_calib.io.result_json import read_json_file
-
         result = dict(result, validation=read_json_file(args.validation))
-    try:
-        path = write_report(result, args.output, comparison=comparison, title=args.title)
-    except OSError as exc:
-        raise InputError(f"cannot write the report ({exc.strerror or exc})", args.output) from None
+    text = build_report(result, comparison=comparison, title=args.title)
+    write_text_atomic(path, text, "the report")
     if not getattr(args, "quiet", False):
         print(f"wrote {path}")
     return 0

@@ -95,11 +95,13 @@ def _quiet(args: argparse.Namespace) -> bool:
 def run_board(args: argparse.Namespace) -> int:
     """``spherical-calib board``."""
     from spherical_calib.exceptions import InputError
+    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.vision.board import write_board
     from spherical_calib.vision.target import load_target
 
     if args.margin_mm < 0:
         raise InputError(f"--margin-mm must not be negative, got {args.margin_mm}")
+    check_outputs([(args.output, "the board")], [args.target])
     target = load_target(args.target)
     result = write_board(target, Path(args.output), dpi=args.dpi, margin=args.margin_mm / 1e3)
     if not _quiet(args):
@@ -118,10 +120,12 @@ def run_board(args: argparse.Namespace) -> int:
 
 def run_camera(args: argparse.Namespace) -> int:
     """``spherical-calib camera``."""
+    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.vision.camera import save_camera
     from spherical_calib.vision.intrinsics import calibrate_intrinsics
     from spherical_calib.vision.target import load_target
 
+    check_outputs([(args.output, "the camera intrinsics")], [args.target])
     target = load_target(args.target)
     result = calibrate_intrinsics(
         args.images,
@@ -147,8 +151,10 @@ def run_camera(args: argparse.Namespace) -> int:
 def run_detect(args: argparse.Namespace) -> int:
     """``spherical-calib detect``."""
     from spherical_calib.exceptions import InputError
+    from spherical_calib.io.dataset import read_dataset
+    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.vision.detect import DetectionOptions
-    from spherical_calib.vision.pipeline import detect_dataset
+    from spherical_calib.vision.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE, detect_dataset
 
     try:
         options = DetectionOptions(
@@ -158,8 +164,14 @@ def run_detect(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    dataset = read_dataset(args.dataset)
+    check_outputs(
+        [(dataset.root / OBSERVATIONS_FILE, "the observations"),
+         (dataset.root / DETECTIONS_FILE, "the detections")],
+        [dataset.joints_path],
+    )  # fmt: skip
     result = detect_dataset(
-        args.dataset,
+        dataset,
         workers=args.workers,
         progress=not _quiet(args),
         options=options,

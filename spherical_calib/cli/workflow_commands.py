@@ -46,10 +46,11 @@ def _progress(args) -> bool:
 
 def run_simulate(args: argparse.Namespace) -> int:
     from spherical_calib.exceptions import InputError
-    from spherical_calib.workflow import default_device, simulate_dataset
+    from spherical_calib.workflow import check_simulate_outputs, default_device, simulate_dataset
 
     if args.grid < 2:
         raise InputError("--grid must be at least 2")
+    check_simulate_outputs(args.outdir)
     device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
     sim = simulate_dataset(
         args.outdir, device=device, grid=args.grid, range_deg=args.range_deg, seed=args.seed,
@@ -63,8 +64,14 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from spherical_calib.workflow import demo_table, run_demo
+    from spherical_calib.exceptions import InputError
+    from spherical_calib.workflow import check_demo_outputs, demo_table, run_demo
 
+    if args.grid < 2:
+        raise InputError("--grid must be at least 2")
+    if args.holdout < 1:
+        raise InputError("--holdout must be at least 1")
+    check_demo_outputs(args.outdir)
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else print
     demo = run_demo(args.outdir, seed=args.seed, grid=args.grid, n_holdout=args.holdout,
