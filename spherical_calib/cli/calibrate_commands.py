@@ -110,6 +110,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _verb(flags: list[str]) -> str:
+    return "applies" if len(flags) == 1 else "apply"
+
+
 def check_noise_options(obs, sigma_t: float | None, sigma_r: float | None) -> None:
     """Refuse ``--sigma-t`` / ``--sigma-r`` that are not positive, or that no row would use
     because every row of the observations gives its own noise (cov_ij or sigma columns)."""
@@ -122,9 +126,9 @@ def check_noise_options(obs, sigma_t: float | None, sigma_r: float | None) -> No
         if not (value > 0 and np.isfinite(value)):
             raise InputError(f"{flag} must be a positive number, got {value}")
         if obs.covariance is not None or np.all(np.isfinite(column)):
-            cols = "cov_ij" if obs.covariance is not None else name
+            cols = "cov_ij columns" if obs.covariance is not None else f"{name} column"
             raise InputError(
-                f"{flag} does not apply: every row gives its own noise (the {cols} columns)",
+                f"{flag} does not apply: every row gives its own noise (its {cols})",
                 obs.source,
             )
 
@@ -136,7 +140,7 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
                  if v is not None]  # fmt: skip
         if given:
             raise InputError(
-                f"{' and '.join(given)} apply to an observations.csv only; a DATASET's "
+                f"{' and '.join(given)} {_verb(given)} to an observations.csv only; a DATASET's "
                 f"detections carry their own pose covariances (set the corner noise with "
                 f"--sigma-px instead)",
                 args.input,
@@ -160,8 +164,9 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
                             ("--refine-intrinsics", args.refine_intrinsics)) if v]  # fmt: skip
     if given:
         raise InputError(
-            f"{', '.join(given)} apply to a DATASET folder only; with an observations.csv the "
-            f"noise is its sigma_t, sigma_r or cov_ij columns, else --sigma-t and --sigma-r",
+            f"{', '.join(given)} {_verb(given)} to a DATASET folder only; with an "
+            f"observations.csv the noise is its sigma_t, sigma_r or cov_ij columns, else "
+            f"--sigma-t and --sigma-r",
             args.input,
         )
     return "pose"

@@ -130,7 +130,10 @@ def run(args: argparse.Namespace) -> int:
         q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
         grid_given = []
     if grid_given:
-        raise InputError(f"{' and '.join(grid_given)} do not apply: the poses are {poses}")
+        raise InputError(
+            f"{' and '.join(grid_given)} "
+            f"{'does' if len(grid_given) == 1 else 'do'} not apply: the poses are {poses}"
+        )
     report = identifiability(
         q, X, Y, errors=errors, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
     )  # fmt: skip

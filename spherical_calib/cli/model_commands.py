@@ -266,7 +266,7 @@ def _write_commands(output, result, sigma, directions) -> None:
 
 # ---- validate ---------------------------------------------------------------------------------
 def run_validate(args: argparse.Namespace) -> int:
-    from spherical_calib.cli.calibrate_commands import check_noise_options
+    from spherical_calib.cli.calibrate_commands import _verb, check_noise_options
     from spherical_calib.io.observations import read_observations
     from spherical_calib.io.outputs import check_outputs
     from spherical_calib.io.result_json import read_result, write_json
@@ -279,7 +279,7 @@ def run_validate(args: argparse.Namespace) -> int:
                  if v is not None]  # fmt: skip
         if given:
             raise InputError(
-                f"{' and '.join(given)} apply to an observations.csv only; a DATASET's "
+                f"{' and '.join(given)} {_verb(given)} to an observations.csv only; a DATASET's "
                 f"detections carry their own pose covariances",
                 str(source),
             )
