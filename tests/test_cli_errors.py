@@ -208,6 +208,16 @@ def test_calibrate_bad_output_paths(case, capsys, good_csv, out_dir):
     )
 
 
+def test_calibrate_writes_both_files_and_nothing_else(capsys, good_csv, out_dir):
+    result, report = out_dir / "r.json", out_dir / "r.html"
+    result.write_text(SENTINEL)
+    code, _, err = run(capsys, ["calibrate", good_csv, "-o", result, "--report", report, "-q"])
+    assert code == 0, err
+    assert sorted(os.listdir(out_dir)) == ["r.html", "r.json"]
+    assert read_result(result).data["input"] == str(good_csv)
+    assert report.read_text().startswith("<!DOCTYPE html>")
+
+
 def test_calibrate_disk_full_on_the_report_keeps_the_old_result(
     capsys, good_csv, out_dir, monkeypatch
 ):
@@ -563,6 +573,19 @@ def test_detect_checks_its_outputs_before_detecting(capsys, tmp_path):
     root = _described_dataset(tmp_path / "ds")
     (root / "observations.csv").mkdir()
     assert_refused(capsys, ["detect", root], "observations.csv", "is a folder", folders=[root])
+
+
+def test_failing_detection_leaves_earlier_outputs_untouched(capsys, tmp_path):
+    root = _described_dataset(tmp_path / "ds")  # its one picture does not exist
+    for name in ("observations.csv", "detections.json"):
+        (root / name).write_text(SENTINEL)
+    assert_refused(
+        capsys,
+        ["detect", root, "--min-pictures", "1"],
+        "joints.csv",
+        "only 0 of 1 pictures",
+        folders=[root],
+    )
 
 
 def test_calibrate_dataset_checks_the_detection_outputs(capsys, tmp_path):

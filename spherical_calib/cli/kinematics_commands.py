@@ -1,7 +1,7 @@
 """``spherical-calib identifiability``: how well a set of poses determines the 26 unknowns.
 
 The answer depends on the placement (T_cam_base, T_M_target) as much as on the poses, so the
-placement is taken from, in this order of preference, what the user gives:
+placement is taken from one of (at most one may be given):
 
 - ``--model result.json``: the calibrated placement (and the model's errors and nominal
   geometry, which the analysis is linearised at);
