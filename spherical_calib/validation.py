@@ -206,7 +206,10 @@ def validate(
     if not isinstance(obs, Observations):
         obs = read_observations(obs, mech.joint_names)
     src = obs.source
-    errors = np.asarray(getattr(model.errors, "vector", model.errors), dtype=float)
+    params = getattr(model, "parameters", None)  # a CalibratedModel (any mechanism)
+    if params is None:
+        params = getattr(model.errors, "vector", model.errors)
+    errors = np.asarray(params, dtype=float)
     X = np.asarray(model.T_cam_base, dtype=float)
     Y = np.asarray(model.T_M_target, dtype=float)
     A = obs.T_cam_target
