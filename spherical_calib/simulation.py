@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spherical_calib.measurements import Observations
 from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geometry
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.kinematics.observation import predict
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
+from spherical_calib.measurements import Observations
 
 
 @dataclass(frozen=True)

@@ -11,13 +11,13 @@ import pytest
 from spherical_calib.api import calibrate
 from spherical_calib.calibration import prepare, solve_factor_graph, solve_first_order
 from spherical_calib.calibration.handeye import robot_world_hand_eye
-from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.observations import Observations, read_observations
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, ErrorParameters
 from spherical_calib.kinematics.identifiability import stacked_jacobian, whitening
 from spherical_calib.kinematics.lie import pose_inverse, so3_log
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
+from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.simulation import Device
 
 SIGMA_T, SIGMA_R = 20e-6, 1e-4

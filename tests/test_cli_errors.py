@@ -86,7 +86,7 @@ def good_csv(work) -> Path:
 
 @pytest.fixture(scope="module")
 def result_path(work, good_csv) -> Path:
-    """A real result (factor graph, dd1 and dd5 held), today's covariance layout (26 x 26)."""
+    """A real result (factor graph, dd1 and dd5 held): SPEC §5.3 layout, covariance 24 x 24."""
     path = work / "result.json"
     assert main(["calibrate", str(good_csv), "-o", str(path), "--fix", "dd1,dd5", "-q"]) == 0
     return path
@@ -377,7 +377,7 @@ def _mutate(data: dict, case: str) -> dict:
 
 MALFORMED = {
     "covariance null": "covariance must be a JSON object, got null",
-    "1x1 covariance": "covariance.matrix is 1x1, expected 26x26",
+    "1x1 covariance": "covariance.matrix is 1x1, expected 24x24",
     "asymmetric": "not symmetric: entry (dtheta1, dalpha1)",
     "not PSD": "covariance.matrix is not positive semi-definite",
     "negative variance": "the variance of dtheta1 is -",
