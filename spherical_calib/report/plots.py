@@ -46,7 +46,10 @@ def _style(ax, title: str | None = None) -> None:
 
 
 def correlation_heatmap(
-    corr: np.ndarray, names: Sequence[str], strongest: Sequence[tuple[int, int]] = ()
+    corr: np.ndarray,
+    names: Sequence[str],
+    strongest: Sequence[tuple[int, int]] = (),
+    separators: Sequence[int] = (),
 ) -> bytes:
     """Heat map of a correlation matrix.
 
@@ -55,21 +58,23 @@ def correlation_heatmap(
         names: Variable names, length n.
         strongest: (i, j) index pairs (i < j) whose two cells are outlined (their values are
             listed in a table beside the figure: at this size text in the cells is unreadable).
+        separators: Indices k where a new group of variables starts (e.g. the first pose
+            tangent after the mechanism's parameters); a line is drawn before each.
 
     Returns:
         PNG bytes.
     """
     n = len(names)
-    fig = _figure(8.6, 7.6)
+    side = float(np.clip(2.2 + 0.24 * n, 4.0, 8.6))
+    fig = _figure(side, side * 0.88)
     ax = fig.add_subplot()
     shown = np.ma.masked_invalid(np.asarray(corr, dtype=float))
     im = ax.imshow(shown, cmap="RdBu_r", vmin=-1.0, vmax=1.0, interpolation="nearest")
     ax.set_xticks(range(n), names, rotation=90, fontsize=8)
     ax.set_yticks(range(n), names, fontsize=8)
     ax.set_facecolor("#f0f0f0")  # fixed variables (NaN) show as light grey
-    # Separate the 14 errors from the two poses' tangents.
-    for k in (14, 20):
-        if k < n:
+    for k in separators:
+        if 0 < k < n:
             ax.axhline(k - 0.5, color="black", linewidth=0.8)
             ax.axvline(k - 0.5, color="black", linewidth=0.8)
     from matplotlib.patches import Rectangle
@@ -170,16 +175,20 @@ def workspace_maps(
     q5_deg: np.ndarray,
     panels: Sequence[tuple[str, np.ndarray, str]],
     outliers: Sequence[int] = (),
+    xlabel: str = "q1 (deg)",
+    ylabel: str = "q5 (deg)",
 ) -> bytes:
-    """Scatter maps of residuals over the (q1, q5) workspace, one panel each, 2 per row.
+    """Scatter maps of residuals over the space of two joints, one panel each, 2 per row.
 
     The colour scale of each panel spans the inliers only, so that a few gross outliers (drawn
     as black crosses) do not wash out the structure of the rest.
 
     Args:
-        q1_deg, q5_deg: Joint readings of the rows, degrees. Shape (N,) each.
+        q1_deg, q5_deg: Readings of the first and second joint of the rows, in display units
+            (degrees, or mm for a prismatic joint). Shape (N,) each.
         panels: (title, values (N,), colour-bar label) per panel.
         outliers: 0-based rows to mark.
+        xlabel, ylabel: Axis labels with their units.
 
     Returns:
         PNG bytes.
@@ -208,9 +217,10 @@ def workspace_maps(
         cb = fig.colorbar(sc, ax=ax, pad=0.02)
         cb.set_label(label, fontsize=9)
         cb.ax.tick_params(labelsize=8)
-        ax.set_xlabel("q1 (deg)", fontsize=9)
-        ax.set_ylabel("q5 (deg)", fontsize=9)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(xlabel, fontsize=9)
+        ax.set_ylabel(ylabel, fontsize=9)
+        if xlabel.endswith("(deg)") and ylabel.endswith("(deg)"):
+            ax.set_aspect("equal", adjustable="datalim")
         _style(ax, title)
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
@@ -273,4 +283,51 @@ def before_after_bars(
     ax.set_ylabel(ylabel, fontsize=9)
     ax.legend(fontsize=8, frameon=False, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2)
     _style(ax)
+    return _png(fig)
+
+
+def parameter_bars(
+    names: Sequence[str],
+    values: np.ndarray,
+    sigmas: np.ndarray,
+    is_length: Sequence[bool],
+    truth: np.ndarray | None = None,
+) -> bytes:
+    """Estimates with their 95% intervals (±1.96 σ) as horizontal bars, lengths and angles apart.
+
+    Args:
+        names: Parameter names, length P (only estimated ones; held ones are listed apart).
+        values: Estimates in display units (µm for lengths, mdeg for angles). Shape (P,).
+        sigmas: Their standard deviations, same units. Shape (P,).
+        is_length: Per parameter, a length (µm panel) or an angle (mdeg panel). Length P.
+        truth: True values in the same units (NaN where unknown), or None. Shape (P,).
+
+    Returns:
+        PNG bytes.
+    """
+    v, s = np.asarray(values, float), np.asarray(sigmas, float)
+    is_len = np.asarray(is_length, dtype=bool)
+    groups = [(m, lab) for m, lab in ((is_len, "length error (µm)"),
+                                      (~is_len, "angle error (mdeg)")) if m.any()]  # fmt: skip
+    heights = [max(int(m.sum()), 1) for m, _ in groups] or [1]
+    fig = _figure(8.6, 1.0 + 0.28 * sum(heights) + 0.6 * len(groups))
+    axes = fig.subplots(len(groups) or 1, 1, squeeze=False, height_ratios=heights).ravel()
+    for ax, (mask, label) in zip(axes, groups, strict=False):
+        idx = np.flatnonzero(mask)
+        y = np.arange(len(idx))[::-1]
+        ax.axvline(0.0, color="black", linewidth=0.8)
+        ax.errorbar(v[idx], y, xerr=1.96 * s[idx], fmt="o", color=AFTER, ecolor=AFTER,
+                    markersize=4, capsize=3, label="estimate ± 1.96 σ")  # fmt: skip
+        if truth is not None:
+            t = np.asarray(truth, float)[idx]
+            ok = np.isfinite(t)
+            if ok.any():
+                ax.plot(t[ok], y[ok], "x", color=OUTLIER, markersize=7, mew=2, label="truth")
+        ax.set_yticks(y, [names[i] for i in idx], fontsize=8)
+        ax.set_ylim(-0.7, len(idx) - 0.3)
+        ax.set_xlabel(label, fontsize=9)
+        _style(ax)
+    if groups:
+        axes[0].legend(fontsize=8, frameon=False, loc="lower center", bbox_to_anchor=(0.5, 1.0),
+                       ncol=2)  # fmt: skip
     return _png(fig)

@@ -1,13 +1,19 @@
-"""Readable text summaries of calibration results (value ± sigma in µm and millidegrees)."""
+"""Readable text summaries of calibration results (value ± sigma in µm and millidegrees).
+
+Generic over the mechanism like the HTML report: parameter names, units and held parameters
+are read from the result (:mod:`.view`), never from the five-bar's list, except where a caller
+hands bare vectors of the five-bar's 14 errors to :func:`parameter_table`.
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
+from spherical_calib.report import view
 
 
 def format_value(value: float, is_length: bool, sigma: float | None = None) -> str:
@@ -25,55 +31,135 @@ def format_value(value: float, is_length: bool, sigma: float | None = None) -> s
 
 
 def parameter_table(
-    columns: Sequence[tuple[str, np.ndarray, np.ndarray | None]], fixed: Sequence[str] = ()
+    columns: Sequence[tuple[str, np.ndarray, np.ndarray | None]],
+    fixed: Sequence[str] | Mapping[str, str | None] = (),
+    names: Sequence[str] | None = None,
+    is_length: Sequence[bool] | None = None,
 ) -> str:
-    """A table of the 14 errors: one (title, values (14,), sigmas (14,) or None) per column."""
+    """A table of error parameters: one (title, values (P,), sigmas (P,) or None) per column.
+
+    Args:
+        columns: Per column its title, the values (m, rad) and optionally their sigmas, in the
+            order of ``names``. Shape (P,) each.
+        fixed: Names of the held parameters, or name -> reason; they are tagged.
+        names: The P parameter names (default: the five-bar's 14, SPEC §1.2).
+        is_length: Per parameter, a length (m) rather than an angle (rad) (default: from the
+            five-bar's table when ``names`` is the default, else from the names' prefixes).
+
+    Returns:
+        The table text, one line per parameter.
+    """
+    if names is None:
+        names = PARAMETER_NAMES
+        is_length = IS_LENGTH if is_length is None else is_length
+    elif is_length is None:
+        is_length = [view.parameter_is_length(n) for n in names]
+    for title, vals, sig in columns:
+        if len(vals) != len(names) or (sig is not None and len(sig) != len(names)):
+            raise ValueError(f"column {title!r} has {len(vals)} values for {len(names)} names")
+    reasons = dict(fixed) if isinstance(fixed, Mapping) else dict.fromkeys(fixed)
+    width = max([10, *(len(n) + 1 for n in names)])
     widths = [max(len(t), 30 if s is not None else 16) for t, _, s in columns]
-    head = f"{'parameter':<10}" + "".join(
+    head = f"{'parameter':<{width}}" + "".join(
         f"  {t:>{w}}" for (t, _, _), w in zip(columns, widths, strict=True)
     )
     lines = [head, "-" * len(head)]
-    for k, name in enumerate(PARAMETER_NAMES):
+    for k, name in enumerate(names):
+        held = name in reasons
         cells = []
         for (_, vals, sig), w in zip(columns, widths, strict=True):
-            cell = format_value(vals[k], IS_LENGTH[k], None if sig is None else sig[k])
-            cells.append(f"  {cell:>{w}}")
-        tag = "  (fixed)" if name in fixed else ""
-        lines.append(f"{name:<10}" + "".join(cells) + tag)
+            s = None if sig is None or held else sig[k]
+            cells.append(f"  {format_value(vals[k], bool(is_length[k]), s):>{w}}")
+        tag = ""
+        if held:
+            tag = "  (held" + (f": {reasons[name]}" if reasons[name] else "") + ")"
+        lines.append(f"{name:<{width}}" + "".join(cells) + tag)
     return "\n".join(lines)
 
 
+def _pose_lines(data: Mapping) -> list[str]:
+    lines = [f"{'pose':<12} {'translation (mm)':>30}   {'rotation vector (deg)':>30}"]
+    for key in ("T_cam_base", "T_M_target"):
+        if key not in data:
+            continue
+        from spherical_calib.kinematics.lie import so3_log
+
+        T = np.asarray(data[key]["matrix"], dtype=float)
+        t = " ".join(f"{v:+9.3f}" for v in T[:3, 3] * 1e3)
+        w = " ".join(f"{v:+9.4f}" for v in np.degrees(so3_log(T[:3, :3])))
+        lines.append(f"{key:<12} {t:>30}   {w:>30}")
+    return lines
+
+
 def result_summary(result, title: str | None = None, images: Sequence[str] | None = None) -> str:
-    """The summary the calibrate command prints."""
-    info = result.info
-    head = title or f"Calibration ({result.method})"
-    state = "converged" if result.converged else "DID NOT CONVERGE"
+    """The summary the calibrate command prints.
+
+    Args:
+        result: A :class:`~spherical_calib.calibration.result.CalibrationResult` or its
+            result.json dict (anything with ``to_json_dict()``, or a mapping).
+        title: First words of the first line (default "Calibration (<method>)").
+        images: The picture of each row, to name the outliers (default: ``info.rows.image``).
+
+    Returns:
+        The text: state, noise model, parameter table (or the poses, for a device without
+        parameters), residuals before/after and the outliers with their rule.
+    """
+    data = result if isinstance(result, Mapping) else result.to_json_dict()
+    info = data.get("info") or {}
+    mech = view.mechanism_view(data)
+    head = title or f"Calibration ({view.method(data)})"
+    state = "converged" if data.get("converged") else "DID NOT CONVERGE"
+    reason = view.convergence_reason(data)
+    n = view.n_rows(data)
+    noise, source = view.noise_description(data)
     lines = [
-        f"{head}: {state} after {result.iterations} iterations on "
-        f"{info.get('n_observations', '?')} observations",
-        f"  noise: {info.get('noise', '?')}; robust kernel: {result.robust}",
+        f"{head}: {state} after {data.get('iterations', '?')} iterations on "
+        f"{n if n is not None else '?'} observations" + (f" ({reason})" if reason else ""),
+        f"  device: {mech.name}",
+        f"  noise: {noise or '?'}" + (f" ({source})" if source else "")
+        + f"; robust kernel: {data.get('robust', '?')}",
         "",
-        parameter_table([("estimate ± sigma", result.errors.vector, result.sigma)], result.fixed),
-        "",
-    ]
-    b, a = result.residuals_before, result.residuals_after
-    inl = np.setdiff1d(np.arange(len(a.r)), result.outliers)
+    ]  # fmt: skip
+    params = view.parameters(data)
+    if params:
+        lines.append(
+            parameter_table(
+                [("estimate ± sigma", [p.value for p in params], [p.sigma for p in params])],
+                {p.name: p.reason for p in params if p.fixed},
+                names=[p.name for p in params],
+                is_length=[p.is_length for p in params],
+            )
+        )
+    else:
+        lines += _pose_lines(data)
+    lines.append("")
+    res = data.get("residuals") or {}
+    b, a = res.get("before") or {}, res.get("after") or {}
+
+    def num(d: Mapping, key: str) -> float:
+        return view.to_float(d.get(key))
+
     lines += [
         f"{'residuals (RMS over inliers)':<30} {'before':>12} {'after':>12}",
-        f"{'  position':<30} {b.rms_position_um(inl):9.2f} µm {a.rms_position_um(inl):9.2f} µm",
-        f"{'  rotation':<30} {b.rms_rotation_arcsec(inl):7.2f} arcsec "
-        f"{a.rms_rotation_arcsec(inl):6.2f} arcsec",
+        f"{'  position':<30} {num(b, 'rms_position_um'):9.2f} µm "
+        f"{num(a, 'rms_position_um'):9.2f} µm",
+        f"{'  rotation':<30} {num(b, 'rms_rotation_arcsec'):7.2f} arcsec "
+        f"{num(a, 'rms_rotation_arcsec'):6.2f} arcsec",
     ]
     if "chi2_per_dof" in info:
         lines.append(
-            f"  chi2 / dof after: {info['chi2_per_dof']:.3f} (1 when the noise model fits)"
+            f"  chi2 / dof after: {view.to_float(info['chi2_per_dof']):.3f} "
+            "(1 when the noise model fits)"
         )
-    if result.outliers:
+    out = view.outliers(data)
+    images = images if images is not None else view.images(data)
+    if out:
         where = [
-            f"row {i + 1}" + (f" ({images[i]})" if images is not None else "")
-            for i in result.outliers
+            f"row {i + 1}" + (f" ({images[i]})" if images is not None and i < len(images) else "")
+            for i in out
         ]
         lines.append(f"  outliers ({len(where)}): " + ", ".join(where))
     else:
         lines.append("  outliers: none")
+    lines.append(f"  outlier rule: {view.outlier_rule(data)}")
     return "\n".join(lines)
