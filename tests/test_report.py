@@ -117,8 +117,7 @@ def _common(rng: np.random.Generator, rows: dict, n: int, names: list[str], scal
     }  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def serial_result() -> dict:
+def make_serial_result() -> dict:
     """A two-joint serial positioner: 8 parameters, 6 held at zero with reasons."""
     rng = np.random.default_rng(5)
     n = 12
@@ -160,8 +159,7 @@ def serial_result() -> dict:
     return json.loads(json.dumps(result))
 
 
-@pytest.fixture(scope="module")
-def known_poses_result() -> dict:
+def make_known_poses_result() -> dict:
     """Hand-eye calibration from known platform poses: no error parameters."""
     rng = np.random.default_rng(6)
     n = 10
@@ -174,6 +172,16 @@ def known_poses_result() -> dict:
     result.update(method="factor-graph", mechanism={"type": "known-poses"}, error_parameters={},
                   fixed=[])  # fmt: skip
     return json.loads(json.dumps(result))
+
+
+@pytest.fixture(scope="module")
+def serial_result() -> dict:
+    return make_serial_result()
+
+
+@pytest.fixture(scope="module")
+def known_poses_result() -> dict:
+    return make_known_poses_result()
 
 
 # --------------------------------------------------------------------------- all mechanisms
@@ -219,7 +227,8 @@ def test_serial_chain_sections(serial_result):
     params = _section(html, "parameters")
     p = serial_result["error_parameters"]
     assert f"{math.degrees(p['dalpha1']['value']) * 1e3:+.3f}" in params  # rad -> mdeg
-    assert f"{p['da2']['value'] * 1e6:+.2f}" in params and f"{p['da2']['sigma'] * 1e6:.2f}" in params
+    assert f"{p['da2']['value'] * 1e6:+.2f}" in params
+    assert f"{p['da2']['sigma'] * 1e6:.2f}" in params
     held = params.split("Held parameters")[1]
     assert "Held parameters (6)" in params
     for entry in serial_result["fixed"]:
