@@ -253,7 +253,8 @@ def test_serial_chain_sections(serial_result):
 def test_known_poses_sections(known_poses_result):
     html = build_report(known_poses_result)
     anchors = _anchors(html)
-    assert "parameters" not in anchors and "pointing" not in anchors and "maps" not in anchors
+    for absent in ("parameters", "identifiability", "pointing", "maps"):
+        assert absent not in anchors and f'href="#{absent}"' not in html
     assert {"summary", "poses", "residuals"} <= set(anchors)
     assert "Hand-eye calibration" in html
     poses = _section(html, "poses")

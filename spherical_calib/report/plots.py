@@ -131,6 +131,7 @@ def residuals_per_pose(
     before_arcsec: np.ndarray,
     after_arcsec: np.ndarray,
     outliers: Sequence[int] = (),
+    before_label: str = "before (nominal model)",
 ) -> bytes:
     """Position and rotation residual per pose, before and after, on log axes.
 
@@ -139,6 +140,7 @@ def residuals_per_pose(
             None when absent).
         before_arcsec, after_arcsec: Rotation residual angles, arcsec. Shape (N,) each.
         outliers: 0-based rows to highlight.
+        before_label: Legend of the "before" points (what the starting model was).
 
     Returns:
         PNG bytes.
@@ -156,7 +158,7 @@ def residuals_per_pose(
         for k in out:
             ax.axvspan(k + 0.5, k + 1.5, color=OUTLIER, alpha=0.12, linewidth=0)
         if before is not None:
-            ax.plot(x, before, "o", color=BEFORE, markersize=4, label="before (nominal model)")
+            ax.plot(x, before, "o", color=BEFORE, markersize=4, label=before_label)
         ax.plot(x, after, "o", color=AFTER, markersize=4, label="after calibration")
         if out.size:
             ax.plot(out + 1, after[out], "x", color=OUTLIER, markersize=8, mew=2,

@@ -410,7 +410,9 @@ def build_residuals(ctx: Context) -> dict | Note:
 
     from spherical_calib.report import plots
 
-    png = plots.residuals_per_pose(b_um, a_um, b_as, a_as, out)
+    has_params = ctx.mechanism.has_parameters
+    before_label = "before (nominal model)" if has_params else "before (initial poses)"
+    png = plots.residuals_per_pose(b_um, a_um, b_as, a_as, out, before_label=before_label)
     caption = (
         "Residual of each pose observation: position |t_pred − t_meas| in µm (top) and "
         "rotation angle |Log(R_pred R_measᵀ)| in arcsec (bottom), camera frame, log "
@@ -746,7 +748,9 @@ SECTIONS: tuple[Section, ...] = (
     Section("parameters", "Error parameters", build_parameters, lambda m: m.has_parameters),
     Section("poses", "Camera and target poses", build_poses),
     Section("correlation", "Correlations", build_correlation),
-    Section("identifiability", "Identifiability", build_identifiability),
+    Section(
+        "identifiability", "Identifiability", build_identifiability, lambda m: m.has_parameters
+    ),
     Section("residuals", "Residuals per pose", build_residuals),
     Section("maps", "Residual maps over the joints", build_maps, lambda m: len(m.joint_names) == 2),
     Section("pointing", "Pointing accuracy", build_pointing, lambda m: m.is_pointing),
