@@ -266,6 +266,16 @@ def test_known_poses_sections(known_poses_result):
     assert "bx (mm)" in _section(html, "outliers") and "bqw" not in _section(html, "outliers")
 
 
+def test_mechanism_as_written_by_to_toml_dict(full_result):
+    """result["mechanism"] may be the [mechanism] table or the whole TOML content."""
+    from spherical_calib.kinematics.mechanism import FiveBar
+
+    toml = FiveBar().to_toml_dict()
+    for mechanism in (toml, toml["mechanism"]):
+        result = dict(full_result, mechanism=json.loads(json.dumps(mechanism)))
+        assert _anchors(build_report(result)) == ANCHORS
+
+
 def test_parameter_table_numbers_match_the_result(full_result, full_html):
     table = _section(full_html, "parameters")
     p = full_result["error_parameters"]

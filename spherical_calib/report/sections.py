@@ -120,7 +120,7 @@ def build_summary(ctx: Context) -> dict:
         _card("χ² / dof (after)", fmt(chi2, ".3f"), chi2_cls),
         _card("position RMS", before_after("rms_position_um", "µm")),
         _card("rotation RMS", before_after("rms_rotation_arcsec", "arcsec")),
-        _card("solve time", fmt(view.time_s(r), ".3g") + " s"),
+        _card("solve time", fmt(view.time_s(r), ".3g") + " s" if view.time_s(r) > 0 else "—"),
     ]
     if "input" in r:
         cards.append(_card("input", str(r["input"])))
