@@ -90,6 +90,7 @@ def _yes_no(flag: object) -> dict:
 
 
 def build_summary(ctx: Context) -> dict:
+    """Cards (mechanism, method, convergence, noise, RMS before → after) and the stop reason."""
     r, mech = ctx.result, ctx.mechanism
     info = r.get("info") or {}
     res = r.get("residuals") or {}
@@ -137,6 +138,9 @@ def build_summary(ctx: Context) -> dict:
 
 
 def build_parameters(ctx: Context) -> dict | Note:
+    """The estimated parameters (µm, mdeg) with σ, 95% interval, truth and z; the held ones with
+    reasons.
+    """
     r = ctx.result
     params = view.parameters(r)
     if not params:
@@ -245,6 +249,7 @@ def _rotation_vector(R: np.ndarray) -> np.ndarray:
 
 
 def build_poses(ctx: Context) -> dict | Note:
+    """T_cam_base and T_M_target: translation (mm), rotation vector (deg), their σ."""
     r = ctx.result
     cov = _covariance(r)
     sig = {}
@@ -295,6 +300,7 @@ def _group(name: str) -> str:
 
 
 def build_correlation(ctx: Context) -> dict | Note:
+    """Heat map and strongest pairs of the correlations of the estimated unknowns."""
     cov = _covariance(ctx.result)
     if cov is None:
         return Note("The result has no covariance matrix.")
@@ -337,6 +343,7 @@ def build_correlation(ctx: Context) -> dict | Note:
 
 
 def build_identifiability(ctx: Context) -> dict | Note:
+    """Singular values of the whitened Jacobian and the weakest combinations."""
     from spherical_calib.kinematics.identifiability import WEAK_SINGULAR_VALUE
 
     ident = (ctx.result.get("info") or {}).get("identifiability")
@@ -388,6 +395,7 @@ def build_identifiability(ctx: Context) -> dict | Note:
 
 
 def build_residuals(ctx: Context) -> dict | Note:
+    """Pose residuals per row before and after, with their RMS over the inliers."""
     r = ctx.result
     a_um, a_as = (
         view.per_row(r, "after", "position_um"),
@@ -434,6 +442,7 @@ def build_residuals(ctx: Context) -> dict | Note:
 
 
 def build_maps(ctx: Context) -> dict | Note:
+    """Residuals over the space of a two-joint mechanism's joints."""
     r, mech = ctx.result, ctx.mechanism
     rows = (r.get("info") or {}).get("rows") or {}
     (j1, a1), (j2, a2) = zip(mech.joint_names, mech.joint_is_angle, strict=True)
@@ -476,6 +485,7 @@ def build_maps(ctx: Context) -> dict | Note:
 
 
 def build_pointing(ctx: Context) -> dict | Note:
+    """Pointing error of a pointing device: held-out poses and compensated directions."""
     r = ctx.result
     v = r.get("validation") or {}
     point = v.get("pointing_arcmin") or {}
@@ -541,6 +551,7 @@ def build_pointing(ctx: Context) -> dict | Note:
 
 
 def build_outliers(ctx: Context) -> dict:
+    """The outlier rule and the outlier rows (joints, picture, residuals, χ²)."""
     r, mech = ctx.result, ctx.mechanism
     out = view.outliers(r)
     info = r.get("info") or {}
@@ -594,6 +605,7 @@ def build_outliers(ctx: Context) -> dict:
 
 
 def build_comparison(ctx: Context) -> dict | Note:
+    """Side by side with a second result (another method on the same data)."""
     r = ctx.result
     other = ctx.comparison if ctx.comparison is not None else r.get("comparison")
     if not other:
@@ -660,6 +672,7 @@ def build_comparison(ctx: Context) -> dict | Note:
 
 
 def build_measurement(ctx: Context) -> dict | Note:
+    """The measurement system: corner RMS, pictures used and rejected."""
     m = ctx.result.get("measurement")
     if not m:
         return Note(
@@ -699,6 +712,7 @@ def build_measurement(ctx: Context) -> dict | Note:
 
 
 def build_validation(ctx: Context) -> dict | Note:
+    """Position and rotation RMS on held-out poses, before and after."""
     v = ctx.result.get("validation")
     if not v:
         return Note("No validation on held-out poses in this result.")
