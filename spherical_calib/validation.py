@@ -36,9 +36,9 @@ from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.ik import pointing_direction
-from spherical_calib.measurements import Observations
 from spherical_calib.kinematics.lie import pose_inverse
 from spherical_calib.kinematics.observation import angle_between, pose_residual, predict
+from spherical_calib.measurements import Observations
 
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
