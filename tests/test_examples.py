@@ -95,3 +95,19 @@ def test_real_charuco_hand_eye_meets_the_issue_targets():
     assert out["mean_position_mm"] <= 3.5
     assert out["mean_rotation_deg"] <= 0.75
     assert -0.2 < out["k1"] < -0.05
+
+
+def test_real_positioner_meets_the_issue_targets():
+    """Real positioner, checkerboard split: only dalpha1 and da1 estimated (the others held
+    with their reasons), noise from the data, and the held-out targets of issue 9. The same
+    figures come from the independent scipy study (benchmarks/real_positioner_study.py:
+    0.3677 mm, 0.0474 deg, 9.5%)."""
+    out = load("real_positioner").main()
+    assert out["estimated"] == ["dalpha1", "da1"]
+    assert set(out["held"]) == {"dtheta1", "dd1", "dtheta2", "dd2", "dalpha2", "da2"}
+    assert out["held"]["dtheta1"] == "absorbed by T_cam_base"
+    assert out["held"]["da2"] == "absorbed by T_M_target"
+    assert "estimated from the residuals" in out["noise"]
+    assert out["position_mm"] <= 0.40
+    assert out["rotation_deg"] <= 0.05
+    assert out["gain"] >= 0.05

@@ -8,12 +8,13 @@ import os
 import sys
 from pathlib import Path
 
+from spherical_calib.cli.common import add_mechanism_options, mechanism_from_args
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
 
 
-def parse_prior_sigma(text: str | None) -> dict[str, float]:
-    """'dd1=1e-4,dd5=2e-4' -> {name: sigma}; a bare number applies to all 14 (m or rad)."""
+def parse_prior_sigma(text: str | None, names=PARAMETER_NAMES) -> dict[str, float]:
+    """'dd1=1e-4,dd5=2e-4' -> {name: sigma}; a bare number applies to all ``names``."""
     if not text:
         return {}
     out: dict[str, float] = {}
@@ -28,7 +29,7 @@ def parse_prior_sigma(text: str | None) -> dict[str, float]:
             sigma = float(value)
         except ValueError:
             raise InputError(f"--prior-sigma: {part!r} is not NAME=SIGMA or SIGMA") from None
-        for n in [name.strip()] if name.strip() else PARAMETER_NAMES:
+        for n in [name.strip()] if name.strip() else names:
             out[n] = sigma
     return out
 
@@ -64,7 +65,7 @@ def add_calibration_options(p: argparse.ArgumentParser) -> None:
         "--prior-sigma",
         metavar="NAME=S,...",
         help="Gaussian priors (mean 0) in m or rad, e.g. dd1=1e-4,dd5=1e-4; "
-        "a bare number applies to all 14",
+        "a bare number applies to every parameter",
     )
     g.add_argument(
         "--fix",
@@ -72,13 +73,13 @@ def add_calibration_options(p: argparse.ArgumentParser) -> None:
         default="",
         help="errors held at zero, comma separated, e.g. dd1,dd5",
     )
-    g.add_argument("--geometry", metavar="TOML", help="nominal geometry (default built-in)")
+    add_mechanism_options(g)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
-        help="estimate the 14 errors, T_cam_base and T_M_target",
+        help="estimate the mechanism's errors, T_cam_base and T_M_target",
         description="Calibrate from an observations.csv (SPEC §2.1) or a DATASET folder.",
     )
     p.add_argument("input", metavar="OBSERVATIONS.csv|DATASET")
@@ -176,8 +177,8 @@ def run(args: argparse.Namespace) -> int:
     from spherical_calib.api import calibrate
     from spherical_calib.io.observations import read_observations
     from spherical_calib.io.outputs import StagedOutputs, check_outputs
+    from spherical_calib.calibration.problem import as_mechanism
     from spherical_calib.io.result_json import dumps_json
-    from spherical_calib.kinematics.geometry import load_geometry
     from spherical_calib.report.text import result_summary
 
     source = Path(args.input)
@@ -196,9 +197,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             inputs += found
     check_outputs(outputs, inputs)
-    geometry = load_geometry(args.geometry) if args.geometry else None
+    mechanism = as_mechanism(mechanism_from_args(args))
+    joints = mechanism.joint_names
     fix = [n for n in args.fix.split(",") if n.strip()]
-    priors = parse_prior_sigma(args.prior_sigma)
+    priors = parse_prior_sigma(args.prior_sigma, mechanism.parameter_names)
     if is_dataset:
         from spherical_calib.api import calibrate_dataset
 
@@ -207,20 +209,21 @@ def run(args: argparse.Namespace) -> int:
 
             if not args.quiet:
                 print(f"no detections in {source} yet: detecting first", file=sys.stderr)
-            detected = detect_dataset(source, workers=args.workers, progress=sys.stderr.isatty())
+            detected = detect_dataset(source, workers=args.workers, progress=sys.stderr.isatty(),
+                                      joint_names=joints)  # fmt: skip
             if not args.quiet:
                 print(detected.summary(), file=sys.stderr)
         result = calibrate_dataset(
-            source, args.method, level=level, geometry=geometry, sigma_px=args.sigma_px,
+            source, args.method, level=level, mechanism=mechanism, sigma_px=args.sigma_px,
             refine_intrinsics=args.refine_intrinsics, robust=args.robust, prior_sigma=priors,
             fix=fix,
         )  # fmt: skip
-        obs = read_observations(source / "observations.csv")
+        obs = read_observations(source / "observations.csv", joints)
     else:
-        obs = read_observations(source)
+        obs = read_observations(source, joints)
         check_noise_options(obs, args.sigma_t, args.sigma_r)
         result = calibrate(
-            obs, args.method, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+            obs, args.method, mechanism=mechanism, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
             robust=args.robust, prior_sigma=priors, fix=fix,
         )  # fmt: skip
     data = result.to_json_dict()

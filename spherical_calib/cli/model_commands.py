@@ -290,8 +290,7 @@ def run_validate(args: argparse.Namespace) -> int:
             )
         source = csv_path
     model = read_result(args.model)
-    model.five_bar("validate")
-    obs = read_observations(source)
+    obs = read_observations(source, model.mechanism.joint_names)
     check_noise_options(obs, args.sigma_t, args.sigma_r)
     result = validate(model, obs, sigma_t=args.sigma_t, sigma_r=args.sigma_r)
     data = result.to_json_dict()

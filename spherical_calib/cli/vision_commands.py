@@ -84,6 +84,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     group.add_argument(
         "--min-pictures", type=int, default=3, help="fewest usable pictures (default 3)"
     )
+    detect.add_argument("--mechanism", metavar="FILE",
+                        help="mechanism TOML whose joint columns joints.csv has (SPEC §5; "
+                        "default the five-bar's q1,q5)")  # fmt: skip
     detect.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     detect.set_defaults(func=run_detect)
 
@@ -164,7 +167,12 @@ def run_detect(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    dataset = read_dataset(args.dataset)
+    joint_names = ("q1", "q5")
+    if args.mechanism:
+        from spherical_calib.kinematics.mechanism import load_mechanism
+
+        joint_names = load_mechanism(args.mechanism).joint_names
+    dataset = read_dataset(args.dataset, joint_names)
     check_outputs(
         [(dataset.root / OBSERVATIONS_FILE, "the observations"),
          (dataset.root / DETECTIONS_FILE, "the detections")],

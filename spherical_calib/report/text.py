@@ -146,6 +146,11 @@ def result_summary(result, title: str | None = None, images: Sequence[str] | Non
         f"{'  rotation':<30} {num(b, 'rms_rotation_arcsec'):7.2f} arcsec "
         f"{num(a, 'rms_rotation_arcsec'):6.2f} arcsec",
     ]
+    if info.get("level") == "corner" and "pixel_rms_after" in info:
+        lines.append(
+            f"  corners: {view.to_float(info['pixel_rms_after']):.4f} px RMS per axis after "
+            f"(the pose residuals compare with the PnP poses of the data set's camera)"
+        )
     if "chi2_per_dof" in info:
         lines.append(
             f"  chi2 / dof after: {view.to_float(info['chi2_per_dof']):.3f} "
