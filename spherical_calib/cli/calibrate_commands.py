@@ -175,9 +175,9 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.api import calibrate
+    from spherical_calib.calibration.problem import as_mechanism
     from spherical_calib.io.observations import read_observations
     from spherical_calib.io.outputs import StagedOutputs, check_outputs
-    from spherical_calib.calibration.problem import as_mechanism
     from spherical_calib.io.result_json import dumps_json
     from spherical_calib.report.text import result_summary
 
