@@ -743,5 +743,5 @@ def test_identifiability_refuses_what_does_not_apply(capsys, tmp_path, good_csv,
     assert_refused(
         capsys,
         ["identifiability", "--model", result_path, "--geometry", geometry],
-        "--geometry does not apply with --model",
+        "--mechanism do not apply with --model",
     )

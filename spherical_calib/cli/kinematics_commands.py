@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from spherical_calib.cli.common import add_mechanism_options, mechanism_from_args
 from spherical_calib.exceptions import InputError
-from spherical_calib.kinematics import identifiability, load_geometry
+from spherical_calib.kinematics import identifiability
+from spherical_calib.kinematics.mechanism import FiveBar
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 
 DEFAULT_GRID = 8
@@ -70,26 +72,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="RAD",
         help="rotation noise std in rad (default 1e-4)",
     )
-    p.add_argument("--geometry", metavar="TOML", help="nominal geometry (default: built-in)")
+    add_mechanism_options(p)
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
     p.set_defaults(func=run)
 
 
-def placement(args: argparse.Namespace, geometry):
-    """(T_cam_base, T_M_target, errors, geometry, description, dataset observations or None)."""
+def placement(args: argparse.Namespace, mechanism):
+    """(T_cam_base, T_M_target, parameters, mechanism, description, dataset observations)."""
     from spherical_calib.io.result_json import read_pose_file, read_result
 
     if args.model:
-        if args.geometry:
-            raise InputError("--geometry does not apply with --model: the result's nominal "
-                             "geometry is used")  # fmt: skip
+        if args.geometry or args.mechanism:
+            raise InputError("--geometry / --mechanism do not apply with --model: the result's "
+                             "mechanism is used")  # fmt: skip
         model = read_result(args.model)
-        model.five_bar("identifiability")
-        return (model.T_cam_base, model.T_M_target, model.errors, model.geometry,
+        return (model.T_cam_base, model.T_M_target, model.parameters, model.mechanism,
                 f"the calibration result {args.model}", None)  # fmt: skip
     if args.scene:
         X, Y = read_pose_file(args.scene)
-        return X, Y, None, geometry, f"the scene {args.scene}", None
+        return X, Y, None, mechanism, f"the scene {args.scene}", None
     if args.dataset:
         from spherical_calib.calibration import prepare
         from spherical_calib.io.observations import read_observations
@@ -101,12 +102,15 @@ def placement(args: argparse.Namespace, geometry):
         if not csv_path.exists():
             raise InputError("DATASET has no observations.csv; run 'spherical-calib detect' "
                              "first", str(root))  # fmt: skip
-        obs = read_observations(csv_path)
-        problem = prepare(obs, geometry, check_identifiability=False)
-        return (problem.T_cam_base0, problem.T_M_target0, None, geometry,
+        obs = read_observations(csv_path, mechanism.joint_names)
+        problem = prepare(obs, mechanism, check_identifiability=False)
+        return (problem.T_cam_base0, problem.T_M_target0, None, mechanism,
                 f"the detections of {root} (closed-form hand-eye start, nominal model)",
                 obs)  # fmt: skip
-    return (default_T_cam_base(), default_T_M_target(), None, geometry,
+    if not isinstance(mechanism, FiveBar):
+        raise InputError(f"a {mechanism.kind} mechanism has no built-in scene: give its placement "
+                         f"with --dataset, --scene or --model")  # fmt: skip
+    return (default_T_cam_base(), default_T_M_target(), None, mechanism,
             "the built-in default scene (camera 0.25 m from the device); give --dataset, "
             "--scene or --model for your own", None)  # fmt: skip
 
@@ -114,20 +118,31 @@ def placement(args: argparse.Namespace, geometry):
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.io.joints import read_joint_columns
 
-    geometry = load_geometry(args.geometry) if args.geometry else None
-    X, Y, errors, geometry, where, obs = placement(args, geometry)
+    mechanism = mechanism_from_args(args) or FiveBar()
+    X, Y, errors, mechanism, where, obs = placement(args, mechanism)
     grid_given = [f for f, v in (("--grid", args.grid), ("--range-deg", args.range_deg))
                   if v is not None]  # fmt: skip
     if args.poses:
-        q, poses = read_joint_columns(args.poses), f"{args.poses}"
+        q = read_joint_columns(args.poses, columns=mechanism.joint_names)
+        poses = f"{args.poses}"
     elif obs is not None:
         q, poses = obs.q, f"the {len(obs)} detected pictures of {args.dataset}"
+    elif mechanism.joint_limits is None:
+        raise InputError(f"a {mechanism.kind} mechanism has no joint space to grid: give --poses "
+                         f"or --dataset")  # fmt: skip
     else:
         n = DEFAULT_GRID if args.grid is None else args.grid
-        half = DEFAULT_RANGE_DEG if args.range_deg is None else args.range_deg
         if n < 2:
             raise InputError(f"--grid must be at least 2, got {n}")
-        q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
+        if isinstance(mechanism, FiveBar):
+            half = DEFAULT_RANGE_DEG if args.range_deg is None else args.range_deg
+            q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
+        else:
+            if args.range_deg is not None:
+                raise InputError("--range-deg applies to the five-bar's grid; a "
+                                 f"{mechanism.kind} mechanism's grid spans its joint limits")
+            q = mechanism.workspace_grid(n)
+            poses = f"a grid of {n} per joint over the joint limits ({len(q)} poses)"
         grid_given = []
     if grid_given:
         raise InputError(
@@ -135,10 +150,15 @@ def run(args: argparse.Namespace) -> int:
             f"{'does' if len(grid_given) == 1 else 'do'} not apply: the poses are {poses}"
         )
     report = identifiability(
-        q, X, Y, errors=errors, geometry=geometry, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+        q, X, Y, errors=errors, mechanism=mechanism, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
     )  # fmt: skip
+    from spherical_calib.kinematics.identifiable import identifiable_for
+
+    base = identifiable_for(mechanism, q, X, Y, args.sigma_t, args.sigma_r, params=errors)
     if args.json:
         print(json.dumps({
+            "base_parameters": list(base.kept),
+            "dependent": base.fixed,
             "placement": {"source": where, "T_cam_base": {"matrix": np.asarray(X).tolist()},
                           "T_M_target": {"matrix": np.asarray(Y).tolist()}},
             "poses": {"source": poses, "n": int(len(q))},
@@ -155,4 +175,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"placement (T_cam_base, T_M_target): {where}")
         print(f"poses: {poses}")
         print(report.table())
+        if base.fixed:
+            print("parameters these poses cannot tell from the poses or each other (calibrate "
+                  "holds them if no pose set could, else refuses the data):")  # fmt: skip
+            for name, why in base.fixed.items():
+                print(f"    {name:<8} {why}")
     return 0
