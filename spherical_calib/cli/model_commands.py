@@ -27,7 +27,8 @@ DIRECTION_COLUMNS = ("x", "y", "z")
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export-geometry",
-        help="write the calibrated D-H table as a geometry TOML (for --geometry)",
+        help="write the calibrated D-H table (five-bar: a geometry TOML for --geometry; other "
+        "mechanisms: a mechanism TOML for --mechanism)",
         description="Write the calibrated geometry (nominal D-H table + estimated errors) of a "
         "result.json as a geometry TOML that --geometry and the device controller accept.",
     )
@@ -104,12 +105,20 @@ def run_export(args: argparse.Namespace) -> int:
     from spherical_calib.io.result_json import read_result
 
     out = check_outputs([(args.output, "the geometry")], [args.model])[0]
+    from spherical_calib.kinematics.mechanism import FiveBar
+
     model = read_result(args.model)
-    model.five_bar("export-geometry")
+    five_bar = isinstance(model.mechanism, FiveBar)
     data = model.data
+    what = (
+        "Calibrated geometry of a spherical five-bar (for --geometry)"
+        if five_bar
+        else f"Calibrated {model.mechanism.kind} mechanism '{model.mechanism.name}' (for "
+        f"--mechanism)"
+    )
     comment = "\n".join(
         [
-            "Calibrated geometry of a spherical five-bar: nominal D-H table + estimated errors.",
+            f"{what}: nominal D-H table + estimated errors.",
             f"source: {os.path.abspath(args.model)}",
             f"date: {datetime.now(UTC).isoformat(timespec='seconds')}",
             f"method: {data.get('method', '?')} (converged: {data.get('converged', '?')}, "
@@ -119,7 +128,9 @@ def run_export(args: argparse.Namespace) -> int:
     )
     # The text of kinematics.geometry.save_geometry, written through the one atomic writer.
     header = "".join(f"# {line}\n" for line in comment.splitlines())
-    text = header + tomli_w.dumps(model.calibrated_geometry.to_toml_dict())
+    calibrated = model.mechanism.with_parameters(model.parameters)
+    table = calibrated.geometry.to_toml_dict() if five_bar else calibrated.to_toml_dict()
+    text = header + tomli_w.dumps(table)
     write_text_atomic(out, text, "the geometry")
     if not args.quiet:
         print(f"wrote {out}")
