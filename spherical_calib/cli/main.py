@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "report_commands",
     "model_commands",
     "kinematics_commands",
+    "plan_commands",
 )
 
 

@@ -1,0 +1,191 @@
+"""Predicted accuracy from the pictures: corner-level Fisher information and the criteria.
+
+**Information of a picture.** A picture at joints q shows the M board corners P_j at pixels
+u_j = pi(T_C_0 T_0_M(q; params) T_M_T P_j) + n_j with n_j ~ N(0, sigma_px^2 I). Its
+Fisher information about the unknowns x (free mechanism parameters, then T_cam_base and
+T_M_target tangents [dt; dr]) is F(q) = A^T A / sigma_px^2, with A (2M, n) the Jacobian
+d u / d x — taken from :func:`factors.corner_factor.corner_residuals`, the same Jacobians the
+corner-level solve linearises. The Jacobian does not depend on the measurement, so the
+predicted pixels stand in for it. Pictures are independent: the information of a set is the
+sum of its pictures' plus the prior (a first calibration's inverted covariance, parameter
+priors). Its inverse is the Cramér–Rao bound, the covariance a corner-level calibration attains
+to first order.
+
+**Pointing error.** The calibrated axis z_M at joints g moves by d z = dphi x z, dphi the
+rotation rows of the mechanism Jacobian times the parameter error. So the expected squared
+angle between the calibrated and the true axis is trace(S_g C S_g^T) with S_g = -[z_g]x
+J_rot(g) and C the parameters' covariance; averaged over a uniform grid of the joint limits it
+is trace(W C), W = mean_g S_g^T S_g. The pointing RMS is its square root (an L-optimality
+criterion, linear in C).
+
+**Criteria** (all minimised; computed in scaled units, lengths in mm and angles in mrad):
+
+- ``"pointing"``: the pointing RMS, rad (the default for a pointing device);
+- ``"pose"``: RMS over the grid of the platform pose error, sqrt(mean trace(J C J^T)), mm and
+  mrad mixed (a serial chain's alternative);
+- ``"D"``: (det C)^(1/(2 P)), the geometric mean parameter sigma (D-optimality on the
+  parameters, the default for other mechanisms);
+- ``"A"``: sqrt(trace C / P), the RMS parameter sigma (A-optimality).
+
+A vague prior (:data:`RIDGE`, i.e. 1 m or 1 rad on every unknown) keeps the information of a
+few pictures invertible during the greedy start; on a determined unknown (sigma of microns or
+microradians) it changes the prediction by less than one part in 10^9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.camera import intrinsics_vector
+from factors.corner_factor import corner_residuals
+from factors.pose_factor import TO_GTSAM
+from spherical_calib.kinematics.lie import skew
+from spherical_calib.planning.scene import PlanningScene
+
+#: Vague prior information in scaled units (unknowns in mm / mrad): sigma 1000 mm or mrad.
+RIDGE = 1e-6
+CRITERIA = ("pointing", "pose", "D", "A")
+RAD_TO_ARCMIN = 60.0 * 180.0 / np.pi
+
+
+class _Free:
+    """The mechanism with its held parameters fixed at the scene's values (a MechanismModel)."""
+
+    def __init__(self, scene: PlanningScene) -> None:
+        self.mechanism = scene.mechanism
+        self.values = np.array(scene.params, dtype=float)
+        self.free = np.asarray(scene.free)
+
+    @property
+    def n_params(self) -> int:
+        return int(np.count_nonzero(self.free))
+
+    def pose_and_jacobian(self, params, joints):
+        full = self.values.copy()
+        full[self.free] = params
+        T, J = self.mechanism.pose_and_jacobian(full, joints)
+        return T, J[..., self.free]
+
+
+def board_points(scene: PlanningScene) -> np.ndarray:
+    """The board's corners in {T}, m. Shape (M, 3)."""
+    return np.asarray(scene.target.chessboard_corners, dtype=float)
+
+
+def corner_jacobians(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
+    """d pixel / d unknowns of every corner of every picture, SI units. Shape (N, 2M, n).
+
+    Args:
+        scene: The set-up (placement, camera, board, mechanism at its parameter values).
+        joints: Joint values of the pictures (N, J), rad or m.
+    """
+    q = np.asarray(joints, dtype=float).reshape(-1, len(scene.mechanism.joint_names))
+    P = board_points(scene)
+    M = len(P)
+    N = len(q)
+    picture = np.repeat(np.arange(N), M)
+    points = np.tile(P, (N, 1))
+    k = intrinsics_vector(scene.camera.K, scene.camera.dist)
+    model = _Free(scene)
+    params = np.asarray(scene.params)[scene.free]
+    # The residual's Jacobian does not depend on the measured pixels; zeros stand in for them.
+    _, D_p, D_c, D_h, _ = corner_residuals(
+        model, params, np.asarray(scene.T_cam_base), np.asarray(scene.T_M_target), k, q,
+        picture, points, np.zeros((N * M, 2)),
+    )  # fmt: skip
+    A = np.concatenate([D_p, D_c[..., TO_GTSAM], D_h[..., TO_GTSAM]], axis=-1)  # [dt; dr]
+    return A.reshape(N, M, 2, -1).reshape(N, 2 * M, -1)
+
+
+def picture_information(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
+    """Corner-level Fisher information of each picture, SI units. Shape (N, n, n)."""
+    A = corner_jacobians(scene, joints)
+    return np.einsum("kri,krj->kij", A, A) / scene.sigma_px**2
+
+
+def grid_weights(scene: PlanningScene, n_grid: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """The pointing and pose weights over a uniform n_grid-per-joint grid of the limits.
+
+    Returns:
+        (W_pointing (P_free, P_free) in rad^2 per (unit^2), W_pose (P_free, P_free) in scaled
+        units: translation in mm, rotation in mrad), both SI-parameter based.
+    """
+    grid = scene.mechanism.workspace_grid(n_grid)
+    grid = grid[scene.mechanism.within_limits(grid)]
+    S, J = pointing_rows(scene, grid)
+    W_point = np.einsum("gri,grj->ij", S, S) / len(grid)
+    D = np.array([1e3] * 3 + [1e3] * 3)  # m -> mm, rad -> mrad
+    Js = J * D[:, None]
+    W_pose = np.einsum("gri,grj->ij", Js, Js) / len(grid)
+    return W_point, W_pose
+
+
+def pointing_rows(scene: PlanningScene, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """S = d z_M / d params = -[z_M]x J_rot (G, 3, P_free) and J (G, 6, P_free) at joints."""
+    T, J = _Free(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
+    z = T[:, :3, 2]
+    return -skew(z) @ J[:, 3:, :], J
+
+
+def pointing_sigma(scene: PlanningScene, joints: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """Predicted std of the angle between the calibrated and the true z_M, rad. Shape (G,).
+
+    Args:
+        joints: Where to evaluate (G, J). covariance: covariance of the unknowns (n, n), SI
+            (its leading free-parameter block is used).
+    """
+    S, _ = pointing_rows(scene, joints)
+    p = S.shape[-1]
+    C = np.asarray(covariance)[:p, :p]
+    return np.sqrt(np.maximum(np.einsum("gri,ij,grj->g", S, C, S), 0.0))
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """A design criterion on scaled information matrices (unknowns in mm / mrad).
+
+    Attributes:
+        name: One of :data:`CRITERIA`.
+        n_params: Number of free mechanism parameters (the leading block).
+        weight: (P, P) weight of the linear criteria in scaled units (None for D and A).
+    """
+
+    name: str
+    n_params: int
+    weight: np.ndarray | None = None
+
+    def __call__(self, M: np.ndarray) -> np.ndarray:
+        """Criterion value of scaled information matrices (..., n, n) -> (...)."""
+        C = np.linalg.inv(M)[..., : self.n_params, : self.n_params]
+        if self.name in ("pointing", "pose"):
+            v = np.einsum("...ij,ji->...", C, self.weight)
+            return np.sqrt(np.maximum(v, 0.0))
+        if self.name == "A":
+            return np.sqrt(np.maximum(np.trace(C, axis1=-2, axis2=-1), 0.0) / self.n_params)
+        if self.name == "D":
+            sign, logdet = np.linalg.slogdet(C)
+            return np.where(sign > 0, np.exp(logdet / (2 * self.n_params)), np.inf)
+        raise ValueError(f"unknown criterion {self.name!r}")
+
+    @property
+    def unit(self) -> str:
+        return {"pointing": "arcmin", "pose": "mm|mrad", "D": "mm|mrad", "A": "mm|mrad"}[self.name]
+
+    def display(self, value: float) -> float:
+        """The value in its display unit (arcmin for pointing)."""
+        return float(value) * RAD_TO_ARCMIN if self.name == "pointing" else float(value)
+
+
+def make_criterion(scene: PlanningScene, name: str, n_grid: int = 15) -> Criterion:
+    """The criterion ``name`` for a scene, its weights in scaled units."""
+    if name not in CRITERIA:
+        raise ValueError(f"unknown criterion {name!r}; choose from {', '.join(CRITERIA)}")
+    p = int(np.count_nonzero(scene.free))
+    if name in ("D", "A"):
+        return Criterion(name, p)
+    W_point, W_pose = grid_weights(scene, n_grid)
+    s = scene.unknown_scale()[:p]
+    W = W_point if name == "pointing" else W_pose
+    return Criterion(name, p, W * np.outer(s, s))  # C_SI = s C_scaled s

@@ -1,0 +1,281 @@
+"""What the planner knows before the pictures: camera, board, mechanism and expected placement.
+
+A :class:`PlanningScene` holds everything the prediction needs: the camera model (camera.json),
+the board (target.json), the mechanism (through the protocol of
+:mod:`spherical_calib.kinematics.mechanism` only), the parameter values to linearise at (zero
+errors for a new device, the estimate of a first calibration for sequential planning), the
+expected placement T_cam_base, T_M_target, and optionally the information already in hand.
+
+The unknowns are the mechanism's estimated parameters (``free``) then the 12 pose tangents,
+``T_cam_base.tx .. rz`` and ``T_M_target.tx .. rz`` ([dt; dr], body frame: R = R_hat Exp(dr),
+t = t_hat + R_hat dt), the order and convention of result.json's covariance (SPEC §2.3, §5.3).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from spherical_calib.exceptions import InputError
+from spherical_calib.io.result_json import read_json_file
+from spherical_calib.kinematics.geometry import Geometry
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
+from spherical_calib.kinematics.observation import POSE_TANGENT
+from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
+from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.target import CharucoTarget
+
+#: Names of the 12 pose tangents, after the mechanism parameters (result.json's order).
+POSE_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
+    f"T_M_target.{c}" for c in POSE_TANGENT
+)
+POSE_IS_LENGTH = np.array([True] * 3 + [False] * 3 + [True] * 3 + [False] * 3)
+
+#: Default corner noise per image axis, px (the renderer's measured corner noise, issue 10).
+DEFAULT_SIGMA_PX = 0.0185
+
+
+@dataclass(frozen=True)
+class PlanningScene:
+    """The set-up a plan is made for.
+
+    Attributes:
+        camera: Intrinsics and image size.
+        target: The ChArUco board.
+        mechanism: The device (protocol only).
+        T_cam_base: Expected T_C_0 (camera from base), m. Shape (4, 4).
+        T_M_target: Expected T_M_T (platform from board), m. Shape (4, 4).
+        params: Mechanism parameters to linearise at (rad, m). Shape (P,).
+        free: True where a parameter is estimated; fixed ones are held. Shape (P,).
+        sigma_px: Corner noise std per image axis, px.
+        prior_information: Information already known about the unknowns (free parameters then
+            12 pose tangents), SI units, or None. Shape (n, n).
+        prior_sigma: Gaussian priors (mean at params) on parameters: name -> std (rad or m).
+        source: Where the placement came from (for reports).
+    """
+
+    camera: Camera
+    target: CharucoTarget
+    mechanism: Mechanism
+    T_cam_base: np.ndarray
+    T_M_target: np.ndarray
+    params: np.ndarray
+    free: np.ndarray
+    sigma_px: float = DEFAULT_SIGMA_PX
+    prior_information: np.ndarray | None = None
+    prior_sigma: dict = field(default_factory=dict)
+    source: str = "default scene"
+
+    def __post_init__(self) -> None:
+        for name in ("T_cam_base", "T_M_target", "params", "free"):
+            arr = np.array(getattr(self, name), dtype=bool if name == "free" else float)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        P = self.mechanism.n_params
+        if self.params.shape != (P,) or self.free.shape != (P,):
+            raise ValueError(f"params and free must have shape ({P},)")
+        if not (self.sigma_px > 0):
+            raise InputError(f"the corner noise sigma_px must be positive, got {self.sigma_px}")
+        if self.prior_information is not None:
+            n = self.n_unknowns
+            if np.shape(self.prior_information) != (n, n):
+                raise ValueError(f"prior_information must have shape ({n}, {n})")
+        unknown = sorted(set(self.prior_sigma) - set(self.mechanism.parameter_names))
+        if unknown:
+            raise InputError(f"prior on unknown parameter(s) {', '.join(unknown)}")
+
+    # -- unknowns -------------------------------------------------------------------------------
+
+    @property
+    def free_names(self) -> tuple[str, ...]:
+        """Names of the estimated mechanism parameters, in vector order."""
+        return tuple(n for n, f in zip(self.mechanism.parameter_names, self.free, strict=True) if f)
+
+    @property
+    def unknown_names(self) -> tuple[str, ...]:
+        """The free parameters, then the 12 pose tangents (result.json's covariance order)."""
+        return self.free_names + POSE_NAMES
+
+    @property
+    def n_unknowns(self) -> int:
+        return int(np.count_nonzero(self.free)) + 12
+
+    @property
+    def unknown_is_length(self) -> np.ndarray:
+        """True where an unknown is a length (m), else an angle (rad). Shape (n,)."""
+        return np.concatenate([np.asarray(self.mechanism.parameter_is_length)[self.free],
+                               POSE_IS_LENGTH])  # fmt: skip
+
+    def unknown_scale(self, length_m: float = 1e-3, angle_rad: float = 1e-3) -> np.ndarray:
+        """Unit of each unknown for scaling (mm for lengths, mrad for angles). Shape (n,)."""
+        return np.where(self.unknown_is_length, length_m, angle_rad)
+
+    def prior(self) -> np.ndarray:
+        """Prior information over the unknowns, SI units: the given matrix plus the priors."""
+        n = self.n_unknowns
+        M = np.zeros((n, n)) if self.prior_information is None else np.array(
+            self.prior_information, dtype=float)  # fmt: skip
+        names = self.unknown_names
+        for name, sigma in self.prior_sigma.items():
+            if name in names:
+                k = names.index(name)
+                M[k, k] += 1.0 / float(sigma) ** 2
+        return M
+
+    # -- variants (for the set-up comparison) ---------------------------------------------------
+
+    def with_camera_distance(self, factor: float) -> PlanningScene:
+        """The camera moved along its optical axis so that its distance to the base origin O
+        is ``factor`` times the current one."""
+        X = np.array(self.T_cam_base)
+        X[2, 3] *= factor  # O's depth in {C}; the camera stays pointed the same way
+        X[:2, 3] *= factor
+        return replace(self, T_cam_base=X, prior_information=None, source=self.source)
+
+    def with_focal_length(self, factor: float) -> PlanningScene:
+        """The same camera with its focal lengths scaled by ``factor``."""
+        K = np.array(self.camera.K)
+        K[0, 0] *= factor
+        K[1, 1] *= factor
+        cam = Camera(self.camera.image_size, K, self.camera.dist)
+        return replace(self, camera=cam, prior_information=None)
+
+    def with_square_length(self, factor: float) -> PlanningScene:
+        """The board printed ``factor`` times larger (same squares), its centre kept in place."""
+        t = self.target
+        new = CharucoTarget(t.squares_x, t.squares_y, t.square_length * factor,
+                            t.marker_length * factor, t.dictionary, t.legacy_pattern)  # fmt: skip
+        Y = np.array(self.T_M_target)
+        old_c = np.array([t.size[0] / 2, t.size[1] / 2, 0.0])
+        new_c = np.array([new.size[0] / 2, new.size[1] / 2, 0.0])
+        Y[:3, 3] += Y[:3, :3] @ (old_c - new_c)
+        return replace(self, target=new, T_M_target=Y, prior_information=None)
+
+
+def default_scene(
+    camera: Camera,
+    target: CharucoTarget,
+    mechanism: Mechanism | None = None,
+    sigma_px: float = DEFAULT_SIGMA_PX,
+    distance_m: float = 0.25,
+) -> PlanningScene:
+    """The package's default placement (:mod:`spherical_calib.kinematics.scene`): the camera
+    ``distance_m`` from O on the home axis, the board centred on the platform axis."""
+    mechanism = mechanism or FiveBar(Geometry.nominal())
+    P = mechanism.n_params
+    return PlanningScene(camera, target, mechanism, default_T_cam_base(distance_m),
+                         default_T_M_target(target.size), np.zeros(P), np.ones(P, bool),
+                         sigma_px, source="default scene")  # fmt: skip
+
+
+def _pose(data: dict, key: str, path: str) -> np.ndarray:
+    try:
+        T = np.array(data[key]["matrix"], dtype=float)
+    except KeyError:
+        raise InputError(f"lacks {key}.matrix", path) from None
+    except (TypeError, ValueError):
+        raise InputError(f"{key}.matrix must be a 4x4 array of numbers", path) from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{key}.matrix must be a finite 4x4 array", path)
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise InputError(f"{key}.matrix is not a rigid transform (rotation not orthonormal)", path)
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(f"{key}.matrix must have last row [0, 0, 0, 1]", path)
+    return T
+
+
+def load_scene(
+    path: str | os.PathLike,
+    camera: Camera,
+    target: CharucoTarget,
+    mechanism: Mechanism | None = None,
+    sigma_px: float = DEFAULT_SIGMA_PX,
+) -> PlanningScene:
+    """A scene from ``scene.json``: ``{"T_cam_base": {"matrix": ...}, "T_M_target": {...}}``.
+
+    Raises:
+        InputError: a missing or malformed file or pose.
+    """
+    path = str(path)
+    data = read_json_file(path)
+    base = default_scene(camera, target, mechanism, sigma_px)
+    return replace(base, T_cam_base=_pose(data, "T_cam_base", path),
+                   T_M_target=_pose(data, "T_M_target", path), source=path)  # fmt: skip
+
+
+def mechanism_of_result(data: dict, path: str) -> Mechanism:
+    """The mechanism a result.json describes: its ``"mechanism"`` entry, else the five-bar of
+    its ``nominal_geometry`` (SPEC §5)."""
+    if "mechanism" in data:
+        return mechanism_from_dict(data["mechanism"], path)
+    if "nominal_geometry" in data:
+        try:
+            return FiveBar(Geometry.from_toml_dict(data["nominal_geometry"], path))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed nominal_geometry ({exc})", path) from None
+    return FiveBar(Geometry.nominal())
+
+
+def scene_from_result(
+    path: str | os.PathLike,
+    camera: Camera,
+    target: CharucoTarget,
+    mechanism: Mechanism | None = None,
+    sigma_px: float = DEFAULT_SIGMA_PX,
+) -> PlanningScene:
+    """Sequential planning: the placement, parameters and information of a first calibration.
+
+    The covariance of result.json (``covariance.order`` names its rows) is inverted over the
+    estimated unknowns to give the prior information; parameters marked ``"fixed"`` (or with a
+    zero variance) stay held. The mechanism comes from the result unless given.
+
+    Raises:
+        InputError: not a calibration result, a covariance that is not positive definite, or
+            one that does not name the mechanism's parameters.
+    """
+    path = str(path)
+    data = read_json_file(path)
+    mechanism = mechanism or mechanism_of_result(data, path)
+    names = mechanism.parameter_names
+    try:
+        entries = data["error_parameters"]
+        missing = [n for n in names if n not in entries]
+        if missing:
+            raise InputError(f"error_parameters lacks {', '.join(missing)}", path)
+        params = np.array([float(entries[n]["value"]) for n in names])
+        held = {n for n in names if entries[n].get("fixed", False)}
+        held |= set(data.get("fixed", []) or [])
+        cov = np.array(data["covariance"]["matrix"], dtype=float)
+        order = list(data["covariance"].get("order", list(names) + list(POSE_NAMES)))
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise InputError(f"not a calibration result ({type(exc).__name__}: {exc})", path) from None
+    if cov.ndim != 2 or cov.shape != (len(order), len(order)) or not np.all(np.isfinite(cov)):
+        raise InputError("covariance.matrix must be a finite square matrix matching its order",
+                         path)  # fmt: skip
+    unknown = [n for n in order if n not in names and n not in POSE_NAMES]
+    if unknown:
+        raise InputError(f"covariance.order names unknown {', '.join(unknown[:3])}", path)
+    if any(p not in order for p in POSE_NAMES):
+        raise InputError("covariance.order lacks the pose tangents", path)
+    var = {n: cov[order.index(n), order.index(n)] for n in names if n in order}
+    free = np.array([n in order and n not in held and var[n] > 0 for n in names])
+    scene = PlanningScene(camera, target, mechanism, _pose(data, "T_cam_base", path),
+                          _pose(data, "T_M_target", path), params, free, sigma_px,
+                          source=path)  # fmt: skip
+    idx = [order.index(n) for n in scene.unknown_names]
+    C = cov[np.ix_(idx, idx)]
+    C = 0.5 * (C + C.T)
+    s = scene.unknown_scale()
+    Cs = C / np.outer(s, s)
+    try:
+        L = np.linalg.cholesky(Cs)
+    except np.linalg.LinAlgError:
+        raise InputError("the covariance is not positive definite", path) from None
+    Linv = np.linalg.inv(L)
+    prior = (Linv.T @ Linv) / np.outer(s, s)
+    return replace(scene, prior_information=0.5 * (prior + prior.T))
