@@ -18,7 +18,8 @@ Exp(delta) T_C_0: a camera turned about its centre shifts the whole image by f *
 board on the platform (T_M_T -> T_M_T Exp(delta)), by ``placement_m`` along and
 ``placement_deg`` about each axis, both signs, plus a few seeded random combinations: for each
 of the two poses a translation of norm ``placement_m`` and a rotation of norm
-``placement_deg`` in random directions. A pose is kept only if the board stays fully visible in all of them.
+``placement_deg`` in random directions. A pose is kept only if the board stays fully visible
+in all of them.
 """
 
 from __future__ import annotations
@@ -133,8 +134,9 @@ def visibility(scene: PlanningScene, joints: np.ndarray, c: Constraints) -> Visi
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = pixel_from_camera_point(p, k)
         w, h = scene.camera.image_size
-        d = np.minimum.reduce([uv[..., 0] + 0.5, w - 0.5 - uv[..., 0],
-                               uv[..., 1] + 0.5, h - 0.5 - uv[..., 1]])  # fmt: skip
+        d = np.minimum.reduce(
+            [uv[..., 0] + 0.5, w - 0.5 - uv[..., 0], uv[..., 1] + 0.5, h - 0.5 - uv[..., 1]]
+        )
         d = np.where((Z > 1e-3) & np.isfinite(d), d, -np.inf)
         # Distortion folds back far outside the image; also require the undistorted normalised
         # point inside a generous field of view so that a folded projection is not accepted.
@@ -165,8 +167,9 @@ def visibility(scene: PlanningScene, joints: np.ndarray, c: Constraints) -> Visi
         if not in_limits[i]:
             reasons.append("outside the joint limits")
         elif not inside[i]:
-            reasons.append(f"board not inside the image with {c.margin_px:g} px margin under "
-                           "every placement")  # fmt: skip
+            reasons.append(
+                f"board not inside the image with {c.margin_px:g} px margin under every placement"
+            )
         elif not facing[i]:
             reasons.append(f"board more oblique than {c.max_obliqueness_deg:g} deg")
         elif not focus[i]:

@@ -85,6 +85,8 @@ def corner_jacobians(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
     P = board_points(scene)
     M = len(P)
     N = len(q)
+    if N == 0:
+        return np.zeros((0, 2 * M, scene.n_unknowns))
     picture = np.repeat(np.arange(N), M)
     points = np.tile(P, (N, 1))
     k = intrinsics_vector(scene.camera.K, scene.camera.dist)
@@ -92,9 +94,16 @@ def corner_jacobians(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
     params = np.asarray(scene.params)[scene.free]
     # The residual's Jacobian does not depend on the measured pixels; zeros stand in for them.
     _, D_p, D_c, D_h, _ = corner_residuals(
-        model, params, np.asarray(scene.T_cam_base), np.asarray(scene.T_M_target), k, q,
-        picture, points, np.zeros((N * M, 2)),
-    )  # fmt: skip
+        model,
+        params,
+        np.asarray(scene.T_cam_base),
+        np.asarray(scene.T_M_target),
+        k,
+        q,
+        picture,
+        points,
+        np.zeros((N * M, 2)),
+    )
     A = np.concatenate([D_p, D_c[..., TO_GTSAM], D_h[..., TO_GTSAM]], axis=-1)  # [dt; dr]
     return A.reshape(N, M, 2, -1).reshape(N, 2 * M, -1)
 

@@ -97,7 +97,7 @@ def _prior_scaled(scene: PlanningScene) -> np.ndarray:
     return _scaled(scene, scene.prior()) + RIDGE * np.eye(scene.n_unknowns)
 
 
-def _eval_grid(scene: PlanningScene, n: int) -> np.ndarray:
+def evaluation_grid(scene: PlanningScene, n: int) -> np.ndarray:
     g = scene.mechanism.workspace_grid(n)
     return g[scene.mechanism.within_limits(g)]
 
@@ -113,11 +113,12 @@ def prediction_from_information(
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     sigma = {n: 0.0 for n in scene.mechanism.parameter_names}
     sigma.update(dict(zip(names, sd.tolist(), strict=True)))
-    fixed = tuple(n for n, f in zip(scene.mechanism.parameter_names, scene.free, strict=True)
-                  if not f)  # fmt: skip
+    fixed = tuple(
+        n for n, f in zip(scene.mechanism.parameter_names, scene.free, strict=True) if not f
+    )
     rms = mx = None
     if scene.mechanism.is_pointing:
-        sp = pointing_sigma(scene, _eval_grid(scene, n_grid), cov)
+        sp = pointing_sigma(scene, evaluation_grid(scene, n_grid), cov)
         rms, mx = float(np.sqrt(np.mean(sp**2))), float(sp.max())
     criteria = {}
     for name in ("pointing", "pose", "D", "A"):
@@ -128,7 +129,9 @@ def prediction_from_information(
     return Prediction(np.asarray(joints, float), names, cov, sigma, fixed, rms, mx, criteria)
 
 
-def predict(scene: PlanningScene, joints: np.ndarray, n_grid: int = DEFAULT_EVAL_GRID) -> Prediction:
+def predict(
+    scene: PlanningScene, joints: np.ndarray, n_grid: int = DEFAULT_EVAL_GRID
+) -> Prediction:
     """Predicted accuracy of a calibration from pictures at ``joints`` (N, J) in ``scene``
     (corner-level information plus the scene's prior; see :mod:`.information`)."""
     q = np.asarray(joints, dtype=float).reshape(-1, len(scene.mechanism.joint_names))
@@ -158,7 +161,7 @@ def identifiable_subset(scene: PlanningScene, F_total: np.ndarray) -> np.ndarray
     Mpp, Mpx, Mxx = M[:p, :p], M[:p, p:], M[p:, p:]
     S = Mpp - Mpx @ np.linalg.solve(Mxx + RIDGE * np.eye(12), Mpx.T)
     w, V = np.linalg.eigh(0.5 * (S + S.T))
-    A = (np.sqrt(np.maximum(w, 0.0))[:, None] * V.T)  # A^T A = S
+    A = np.sqrt(np.maximum(w, 0.0))[:, None] * V.T  # A^T A = S
     _, R, piv = scipy.linalg.qr(A, pivoting=True)
     d = np.abs(np.diag(R))
     rank = int(np.count_nonzero(d > math.sqrt(RANK_RCOND) * d[0])) if d.size and d[0] > 0 else 0
@@ -225,12 +228,18 @@ class Plan:
                 "criteria": p.criteria,
                 "covariance": {"order": list(p.names), "matrix": p.covariance.tolist()},
             },
-            "criterion": {"name": self.criterion, "value": self.value,
-                          "greedy_value": self.greedy_value, "swaps": self.swaps},  # fmt: skip
+            "criterion": {
+                "name": self.criterion,
+                "value": self.value,
+                "greedy_value": self.greedy_value,
+                "swaps": self.swaps,
+            },
             "sigma_px": self.scene.sigma_px,
             "placement": self.scene.source,
-            "candidates": {"n": int(len(self.candidates)),
-                           "usable": int(np.count_nonzero(self.visibility.ok))},  # fmt: skip
+            "candidates": {
+                "n": int(len(self.candidates)),
+                "usable": int(np.count_nonzero(self.visibility.ok)),
+            },
             "joint_travel": self.travel,
             "seconds": self.seconds,
         }
@@ -269,8 +278,11 @@ def plan_pictures(
     name = criterion or default_criterion(scene)
     if n < 1:
         raise InputError(f"the number of pictures must be at least 1, got {n}")
-    cand = candidate_grid(scene, n_candidates) if candidates is None else np.asarray(
-        candidates, float).reshape(-1, len(scene.mechanism.joint_names))  # fmt: skip
+    cand = (
+        candidate_grid(scene, n_candidates)
+        if candidates is None
+        else np.asarray(candidates, float).reshape(-1, len(scene.mechanism.joint_names))
+    )
     vis = visibility(scene, cand, c)
     ok = np.flatnonzero(vis.ok)
     if ok.size < n:
@@ -308,9 +320,23 @@ def plan_pictures(
     chosen_idx = ok[np.asarray(chosen)[order]]
     pred = prediction_from_information(scene, q, M, n_grid)
     map_q, map_s = _pointing_map(scene, pred) if with_map else (np.zeros((0, 2)), np.zeros(0))
-    return Plan(q, pred, name, crit.display(value), crit.display(g_value), swaps,
-                path_length(q), cand, vis, chosen_idx, map_q, map_s, scene, c,
-                time.perf_counter() - t0)  # fmt: skip
+    return Plan(
+        q,
+        pred,
+        name,
+        crit.display(value),
+        crit.display(g_value),
+        swaps,
+        path_length(q),
+        cand,
+        vis,
+        chosen_idx,
+        map_q,
+        map_s,
+        scene,
+        c,
+        time.perf_counter() - t0,
+    )
 
 
 def _reduce_prior(scene: PlanningScene, free: np.ndarray) -> np.ndarray | None:
@@ -324,7 +350,7 @@ def _reduce_prior(scene: PlanningScene, free: np.ndarray) -> np.ndarray | None:
 def _pointing_map(scene: PlanningScene, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
     if not scene.mechanism.is_pointing or len(scene.mechanism.joint_names) != 2:
         return np.zeros((0, 2)), np.zeros(0)
-    g = _eval_grid(scene, MAP_GRID)
+    g = evaluation_grid(scene, MAP_GRID)
     return g, pointing_sigma(scene, g, pred.covariance)
 
 
@@ -353,10 +379,14 @@ def pictures_needed(
         raise InputError("--target-arcmin needs a pointing device")
     if not (target_arcmin > 0):
         raise InputError(f"the target accuracy must be positive, got {target_arcmin}")
-    kw = dict(criterion="pointing", constraints=constraints, n_candidates=n_candidates,
-              with_map=False)  # fmt: skip
-    usable = int(np.count_nonzero(visibility(scene, candidate_grid(scene, n_candidates),
-                                             constraints or Constraints()).ok))  # fmt: skip
+    kw = dict(
+        criterion="pointing", constraints=constraints, n_candidates=n_candidates, with_map=False
+    )
+    usable = int(
+        np.count_nonzero(
+            visibility(scene, candidate_grid(scene, n_candidates), constraints or Constraints()).ok
+        )
+    )
     hi_cap = min(max_pictures, usable)
     plans: dict[int, Plan] = {}
 
@@ -417,23 +447,32 @@ class Comparison:
     def table(self) -> str:
         """A readable table."""
         unit = "arcmin" if self.criterion == "pointing" else "mm|mrad"
-        lines = [f"{'set-up':<52} {'pictures':>9} {'pointing RMS':>13} {'max':>7} "
-                 f"{self.criterion + ' (' + unit + ')':>18}"]  # fmt: skip
+        lines = [
+            f"{'set-up':<52} {'pictures':>9} {'pointing RMS':>13} {'max':>7} "
+            f"{self.criterion + ' (' + unit + ')':>18}"
+        ]
         group = None
         for r in self.rows:
             if r.group != group:
                 lines.append(f"-- {r.group}")
                 group = r.group
-            pics = f"{r.n_pictures}" if r.n_pictures == r.n_requested else \
-                f"{r.n_pictures}/{r.n_requested}"  # fmt: skip
+            pics = (
+                f"{r.n_pictures}"
+                if r.n_pictures == r.n_requested
+                else f"{r.n_pictures}/{r.n_requested}"
+            )
             rms = "-" if r.pointing_rms_arcmin is None else f"{r.pointing_rms_arcmin:.3f}"
             mx = "-" if r.pointing_max_arcmin is None else f"{r.pointing_max_arcmin:.3f}"
             lines.append(f"{r.label:<52} {pics:>9} {rms:>13} {mx:>7} {r.criterion:18.4g}")
         if self.target_arcmin is not None:
-            lines.append(f"pictures needed for a pointing RMS <= {self.target_arcmin:g} arcmin: "
-                         + ("not reachable" if self.needed is None else str(self.needed)))
-        lines.append("grid pictures whose board leaves the image (at the expected placement) "
-                     "count as lost: n/N.")  # fmt: skip
+            lines.append(
+                f"pictures needed for a pointing RMS <= {self.target_arcmin:g} arcmin: "
+                + ("not reachable" if self.needed is None else str(self.needed))
+            )
+        lines.append(
+            "grid pictures whose board leaves the image (at the expected placement) "
+            "count as lost: n/N."
+        )
         return "\n".join(lines)
 
 
@@ -446,18 +485,33 @@ def _range_label(scene: PlanningScene, fraction: float) -> str:
 
 
 def _grid_row(scene: PlanningScene, q: np.ndarray, label: str, crit_name: str) -> SetupRow:
-    loose = Constraints(margin_px=0.0, placement_m=0.0, placement_deg=0.0, n_random=0,
-                        max_obliqueness_deg=89.0)  # fmt: skip
+    loose = Constraints(
+        margin_px=0.0, placement_m=0.0, placement_deg=0.0, n_random=0, max_obliqueness_deg=89.0
+    )
     seen = q[visibility(scene, q, loose).ok]
     p = predict(scene, seen)
-    return SetupRow("poses", label, len(seen), len(q), p.pointing_rms_arcmin,
-                    p.pointing_max_arcmin, p.criteria[crit_name])  # fmt: skip
+    return SetupRow(
+        "poses",
+        label,
+        len(seen),
+        len(q),
+        p.pointing_rms_arcmin,
+        p.pointing_max_arcmin,
+        p.criteria[crit_name],
+    )
 
 
 def _plan_row(group: str, label: str, plan: Plan) -> SetupRow:
     p = plan.prediction
-    return SetupRow(group, label, len(plan.joints), len(plan.joints), p.pointing_rms_arcmin,
-                    p.pointing_max_arcmin, plan.value)  # fmt: skip
+    return SetupRow(
+        group,
+        label,
+        len(plan.joints),
+        len(plan.joints),
+        p.pointing_rms_arcmin,
+        p.pointing_max_arcmin,
+        plan.value,
+    )
 
 
 def compare_setups(
@@ -478,8 +532,7 @@ def compare_setups(
     """The set-up table (see the module docstring). Grids count only the pictures whose board
     is inside the image at the expected placement; plans obey ``constraints``."""
     name = criterion or default_criterion(scene)
-    kw = dict(criterion=name, constraints=constraints, n_candidates=n_candidates,
-              with_map=False)  # fmt: skip
+    kw = dict(criterion=name, constraints=constraints, n_candidates=n_candidates, with_map=False)
     jobs = [("grid", g, f) for g in grids for f in fractions]
     jobs += [("plan", None, None)]
     jobs += [("distance", k, None) for k in distance_factors]
@@ -497,12 +550,12 @@ def compare_setups(
     for kind, a, b in it:
         if kind == "grid":
             q = grid_over(scene, a, b)
-            rows.append(_grid_row(scene, q, f"{a}^{len(q[0])} grid over {_range_label(scene, b)}",
-                                  name))  # fmt: skip
+            rows.append(
+                _grid_row(scene, q, f"{a}^{len(q[0])} grid over {_range_label(scene, b)}", name)
+            )
             continue
         if kind == "plan":
-            rows.append(_plan_row("poses", f"plan of {n} ({name})",
-                                  plan_pictures(scene, n, **kw)))  # fmt: skip
+            rows.append(_plan_row("poses", f"plan of {n} ({name})", plan_pictures(scene, n, **kw)))
             continue
         if kind == "distance":
             s, label = scene.with_camera_distance(a), f"camera {d0 * a * 1e3:.0f} mm from O"
@@ -511,14 +564,24 @@ def compare_setups(
         else:
             s, label = scene.with_square_length(a), f"board squares {s0 * a * 1e3:.1f} mm"
         try:
-            rows.append(_plan_row("set-up (plan of %d)" % n, label, plan_pictures(s, n, **kw)))
+            rows.append(_plan_row(f"set-up (plan of {n})", label, plan_pictures(s, n, **kw)))
         except InputError:
-            rows.append(SetupRow("set-up (plan of %d)" % n, label + " (too few usable poses)",
-                                 0, n, None, None, math.inf))  # fmt: skip
+            rows.append(
+                SetupRow(
+                    f"set-up (plan of {n})",
+                    label + " (too few usable poses)",
+                    0,
+                    n,
+                    None,
+                    None,
+                    math.inf,
+                )
+            )
     needed = None
     if target_arcmin is not None:
-        needed, _ = pictures_needed(scene, target_arcmin, constraints=constraints,
-                                    n_candidates=n_candidates)  # fmt: skip
+        needed, _ = pictures_needed(
+            scene, target_arcmin, constraints=constraints, n_candidates=n_candidates
+        )
     return Comparison(tuple(rows), name, needed, target_arcmin)
 
 

@@ -42,8 +42,9 @@ def _axis_values(plan: Plan, q: np.ndarray) -> tuple[np.ndarray, list[str]]:
     mech = plan.scene.mechanism
     is_angle = np.asarray(mech.joint_is_angle)
     scale = np.where(is_angle, 180.0 / math.pi, 1e3)
-    labels = [f"{n} ({'deg' if a else 'mm'})" for n, a in zip(mech.joint_names, is_angle,
-                                                               strict=True)]  # fmt: skip
+    labels = [
+        f"{n} ({'deg' if a else 'mm'})" for n, a in zip(mech.joint_names, is_angle, strict=True)
+    ]
     return np.asarray(q, float) * scale, labels
 
 
@@ -65,11 +66,13 @@ def plan_figure(plan: Plan) -> bytes:
     cand, _ = _axis_values(plan, plan.candidates)
     if cand.shape[1] >= 2:
         ok = plan.visibility.ok
-        ax.plot(cand[ok, 0], cand[ok, 1], ".", color="white", ms=3, alpha=0.7,
-                label="usable candidates")  # fmt: skip
+        ax.plot(
+            cand[ok, 0], cand[ok, 1], ".", color="white", ms=3, alpha=0.7, label="usable candidates"
+        )
         if (~ok).any():
-            ax.plot(cand[~ok, 0], cand[~ok, 1], "x", color="#d62728", ms=4,
-                    label="rejected candidates")  # fmt: skip
+            ax.plot(
+                cand[~ok, 0], cand[~ok, 1], "x", color="#d62728", ms=4, label="rejected candidates"
+            )
         ax.plot(q[:, 0], q[:, 1], "-", color="#f5a623", lw=1.2, label="path")
         ax.plot(q[:, 0], q[:, 1], "o", mfc="#f5a623", mec="black", ms=8, label="planned")
         for k, (x, y) in enumerate(q[:, :2]):
@@ -80,8 +83,10 @@ def plan_figure(plan: Plan) -> bytes:
     p = plan.prediction
     title = f"{len(q)} planned pictures"
     if p.pointing_rms_arcmin is not None:
-        title += (f": predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, "
-                  f"max {p.pointing_max_arcmin:.3f}")  # fmt: skip
+        title += (
+            f": predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, "
+            f"max {p.pointing_max_arcmin:.3f}"
+        )
     ax.set_title(title, fontsize=11, loc="left")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", metadata={"Software": None})
@@ -108,9 +113,13 @@ def plan_html(plan: Plan, comparison: Comparison | None = None) -> str:
         rows.append(f"<tr><td>{e(name)}</td><td class=num>{e(text)}</td></tr>")
     q, labels = _axis_values(plan, plan.joints)
     joint_rows = "".join(
-        "<tr><td>" + str(k + 1) + "</td>" + "".join(f"<td class=num>{v:.3f}</td>" for v in r)
-        + "</tr>" for k, r in enumerate(q)
-    )  # fmt: skip
+        "<tr><td>"
+        + str(k + 1)
+        + "</td>"
+        + "".join(f"<td class=num>{v:.3f}</td>" for v in r)
+        + "</tr>"
+        for k, r in enumerate(q)
+    )
     summary = [
         f"mechanism: {e(mech.name)}; placement: {e(plan.scene.source)}",
         f"corner noise {plan.scene.sigma_px:g} px per axis; criterion {e(plan.criterion)}: "
@@ -122,8 +131,11 @@ def plan_html(plan: Plan, comparison: Comparison | None = None) -> str:
         f"joint travel {plan.travel:.3f}; planned in {plan.seconds:.2f} s",
     ]
     if p.pointing_rms_arcmin is not None:
-        summary.insert(0, f"<b>predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, "
-                          f"max {p.pointing_max_arcmin:.3f} arcmin</b>")  # fmt: skip
+        summary.insert(
+            0,
+            f"<b>predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, "
+            f"max {p.pointing_max_arcmin:.3f} arcmin</b>",
+        )
     compare = ""
     if comparison is not None:
         compare = "<h2>Set-ups compared</h2><pre>" + e(comparison.table()) + "</pre>"
@@ -150,8 +162,9 @@ predicted pointing std of the calibration they give.</figcaption></figure>
 """
 
 
-def write_plan_report(plan: Plan, path: str | os.PathLike,
-                      comparison: Comparison | None = None) -> None:  # fmt: skip
+def write_plan_report(
+    plan: Plan, path: str | os.PathLike, comparison: Comparison | None = None
+) -> None:
     """Write plan.html atomically."""
     path = Path(path)
     tmp = path.with_name(path.name + ".part")

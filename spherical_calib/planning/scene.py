@@ -105,8 +105,9 @@ class PlanningScene:
     @property
     def unknown_is_length(self) -> np.ndarray:
         """True where an unknown is a length (m), else an angle (rad). Shape (n,)."""
-        return np.concatenate([np.asarray(self.mechanism.parameter_is_length)[self.free],
-                               POSE_IS_LENGTH])  # fmt: skip
+        return np.concatenate(
+            [np.asarray(self.mechanism.parameter_is_length)[self.free], POSE_IS_LENGTH]
+        )
 
     def unknown_scale(self, length_m: float = 1e-3, angle_rad: float = 1e-3) -> np.ndarray:
         """Unit of each unknown for scaling (mm for lengths, mrad for angles). Shape (n,)."""
@@ -115,8 +116,11 @@ class PlanningScene:
     def prior(self) -> np.ndarray:
         """Prior information over the unknowns, SI units: the given matrix plus the priors."""
         n = self.n_unknowns
-        M = np.zeros((n, n)) if self.prior_information is None else np.array(
-            self.prior_information, dtype=float)  # fmt: skip
+        M = (
+            np.zeros((n, n))
+            if self.prior_information is None
+            else np.array(self.prior_information, dtype=float)
+        )
         names = self.unknown_names
         for name, sigma in self.prior_sigma.items():
             if name in names:
@@ -145,8 +149,14 @@ class PlanningScene:
     def with_square_length(self, factor: float) -> PlanningScene:
         """The board printed ``factor`` times larger (same squares), its centre kept in place."""
         t = self.target
-        new = CharucoTarget(t.squares_x, t.squares_y, t.square_length * factor,
-                            t.marker_length * factor, t.dictionary, t.legacy_pattern)  # fmt: skip
+        new = CharucoTarget(
+            t.squares_x,
+            t.squares_y,
+            t.square_length * factor,
+            t.marker_length * factor,
+            t.dictionary,
+            t.legacy_pattern,
+        )
         Y = np.array(self.T_M_target)
         old_c = np.array([t.size[0] / 2, t.size[1] / 2, 0.0])
         new_c = np.array([new.size[0] / 2, new.size[1] / 2, 0.0])
@@ -165,9 +175,17 @@ def default_scene(
     ``distance_m`` from O on the home axis, the board centred on the platform axis."""
     mechanism = mechanism or FiveBar(Geometry.nominal())
     P = mechanism.n_params
-    return PlanningScene(camera, target, mechanism, default_T_cam_base(distance_m),
-                         default_T_M_target(target.size), np.zeros(P), np.ones(P, bool),
-                         sigma_px, source="default scene")  # fmt: skip
+    return PlanningScene(
+        camera,
+        target,
+        mechanism,
+        default_T_cam_base(distance_m),
+        default_T_M_target(target.size),
+        np.zeros(P),
+        np.ones(P, bool),
+        sigma_px,
+        source="default scene",
+    )
 
 
 def _pose(data: dict, key: str, path: str) -> np.ndarray:
@@ -202,8 +220,12 @@ def load_scene(
     path = str(path)
     data = read_json_file(path)
     base = default_scene(camera, target, mechanism, sigma_px)
-    return replace(base, T_cam_base=_pose(data, "T_cam_base", path),
-                   T_M_target=_pose(data, "T_M_target", path), source=path)  # fmt: skip
+    return replace(
+        base,
+        T_cam_base=_pose(data, "T_cam_base", path),
+        T_M_target=_pose(data, "T_M_target", path),
+        source=path,
+    )
 
 
 def mechanism_of_result(data: dict, path: str) -> Mechanism:
@@ -255,8 +277,9 @@ def scene_from_result(
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InputError(f"not a calibration result ({type(exc).__name__}: {exc})", path) from None
     if cov.ndim != 2 or cov.shape != (len(order), len(order)) or not np.all(np.isfinite(cov)):
-        raise InputError("covariance.matrix must be a finite square matrix matching its order",
-                         path)  # fmt: skip
+        raise InputError(
+            "covariance.matrix must be a finite square matrix matching its order", path
+        )
     unknown = [n for n in order if n not in names and n not in POSE_NAMES]
     if unknown:
         raise InputError(f"covariance.order names unknown {', '.join(unknown[:3])}", path)
@@ -264,9 +287,17 @@ def scene_from_result(
         raise InputError("covariance.order lacks the pose tangents", path)
     var = {n: cov[order.index(n), order.index(n)] for n in names if n in order}
     free = np.array([n in order and n not in held and var[n] > 0 for n in names])
-    scene = PlanningScene(camera, target, mechanism, _pose(data, "T_cam_base", path),
-                          _pose(data, "T_M_target", path), params, free, sigma_px,
-                          source=path)  # fmt: skip
+    scene = PlanningScene(
+        camera,
+        target,
+        mechanism,
+        _pose(data, "T_cam_base", path),
+        _pose(data, "T_M_target", path),
+        params,
+        free,
+        sigma_px,
+        source=path,
+    )
     idx = [order.index(n) for n in scene.unknown_names]
     C = cov[np.ix_(idx, idx)]
     C = 0.5 * (C + C.T)
