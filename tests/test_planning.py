@@ -488,3 +488,19 @@ def test_prediction_is_honest_full(plan, tmp_path):
     assert abs(np.mean(h.sigma_ratio) - 1.0) < 0.15 + 3 * se / np.sqrt(len(h.names))
     assert np.all(np.abs(h.sigma_ratio - 1.0) < 0.15 + 3 * se)
     assert abs(h.pointing_ratio - 1.0) < 0.15 + 3 * h.pointing_ratio_se
+
+
+def test_low_rank_updates_match_the_direct_criteria(scene):
+    """A picture's information has rank 6 (pixels depend on the unknowns only through the
+    board pose), and the Woodbury / determinant-lemma evaluation equals the direct one."""
+    from spherical_calib.planning.information import low_rank_factors
+
+    s = scene.unknown_scale()
+    F = picture_information(scene, grid_over(scene, 5)) * np.outer(s, s)
+    B = low_rank_factors(F)
+    assert B.shape[-1] == 6
+    np.testing.assert_allclose(B @ np.swapaxes(B, -1, -2), F, atol=1e-12 * np.abs(F).max())
+    N = 1e-6 * np.eye(26) + F[::3].sum(0)
+    for name in ("pointing", "pose", "D", "A"):
+        c = make_criterion(scene, name)
+        np.testing.assert_allclose(c.updated(N, B), c(N[None] + F), rtol=1e-9)

@@ -17,28 +17,30 @@ nearest-neighbour tour from the pose nearest the middle of the joint ranges, imp
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
+from spherical_calib.planning.information import Criterion, low_rank_factors
 
-def greedy(F: np.ndarray, M0: np.ndarray, n: int, criterion: Callable, progress=None) -> list[int]:
+
+def greedy(F: np.ndarray, M0: np.ndarray, n: int, criterion: Criterion, progress=None) -> list[int]:
     """Indices of ``n`` candidates chosen one at a time (see the module docstring).
 
     Args:
         F: Candidate information matrices (K, d, d). M0: prior information (d, d).
-        n: Number to choose (<= K). criterion: scaled information (..., d, d) -> (...).
+        n: Number to choose (<= K). criterion: a :class:`~.information.Criterion` (its
+            ``updated`` evaluates M + F_j for all j by low-rank updates).
         progress: Optional callable(step) for a progress bar.
     """
     K = len(F)
     if n > K:
         raise ValueError(f"cannot choose {n} of {K} candidates")
+    B = low_rank_factors(F)
     chosen: list[int] = []
     M = M0.copy()
     free = np.ones(K, dtype=bool)
     for _ in range(n):
         idx = np.flatnonzero(free)
-        values = criterion(M[None] + F[idx])
+        values = criterion.updated(M, B[idx])
         j = int(idx[int(np.argmin(values))])
         chosen.append(j)
         free[j] = False
@@ -52,7 +54,7 @@ def exchange(
     F: np.ndarray,
     M0: np.ndarray,
     start: list[int],
-    criterion: Callable,
+    criterion: Criterion,
     tol: float = 1e-9,
     max_iterations: int = 500,
     progress=None,
@@ -63,6 +65,7 @@ def exchange(
         (chosen indices, number of swaps made).
     """
     chosen = list(start)
+    B = low_rank_factors(F)
     M = M0 + F[chosen].sum(axis=0)
     value = float(criterion(M))
     swaps = 0
@@ -74,7 +77,7 @@ def exchange(
             break
         best = (value, -1, -1)
         for pos, i in enumerate(chosen):
-            values = criterion((M - F[i])[None] + F[idx])
+            values = criterion.updated(M - F[i], B[idx])
             k = int(np.argmin(values))
             if values[k] < best[0]:
                 best = (float(values[k]), pos, int(idx[k]))

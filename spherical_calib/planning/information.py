@@ -166,17 +166,89 @@ class Criterion:
     weight: np.ndarray | None = None
 
     def __call__(self, M: np.ndarray) -> np.ndarray:
-        """Criterion value of scaled information matrices (..., n, n) -> (...)."""
-        C = np.linalg.inv(M)[..., : self.n_params, : self.n_params]
-        if self.name in ("pointing", "pose"):
-            v = np.einsum("...ij,ji->...", C, self.weight)
-            return np.sqrt(np.maximum(v, 0.0))
-        if self.name == "A":
-            return np.sqrt(np.maximum(np.trace(C, axis1=-2, axis2=-1), 0.0) / self.n_params)
+        """Criterion value of scaled information matrices (..., n, n) -> (...).
+
+        By Cholesky factors, M = L L^T, without forming the inverse: the linear criteria are
+        trace(G^T M^-1 G) = ||L^-1 G||^2 with W = G G^T (A: G = [I; 0]); D uses
+        det(C_pp) = det(M_xx) / det(M), M_xx the pose block. Non-positive-definite: inf.
+        """
+        M = np.asarray(M, dtype=float)
+        p = self.n_params
+        try:
+            L = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            return self._fallback(M)
         if self.name == "D":
-            sign, logdet = np.linalg.slogdet(C)
-            return np.where(sign > 0, np.exp(logdet / (2 * self.n_params)), np.inf)
-        raise ValueError(f"unknown criterion {self.name!r}")
+            try:
+                Lx = np.linalg.cholesky(M[..., p:, p:])
+            except np.linalg.LinAlgError:
+                return self._fallback(M)
+            logdet_c = 2.0 * (
+                np.log(np.diagonal(Lx, axis1=-2, axis2=-1)).sum(-1)
+                - np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(-1)
+            )
+            return np.exp(logdet_c / (2 * p))
+        if self.name in ("pointing", "pose"):
+            G = self._factor()
+        elif self.name == "A":
+            G = np.eye(p)
+        else:
+            raise ValueError(f"unknown criterion {self.name!r}")
+        Y = _forward_substitution(L, G)
+        v = np.sum(Y**2, axis=(-2, -1))
+        return np.sqrt(np.maximum(v, 0.0) / (p if self.name == "A" else 1))
+
+    def updated(self, N: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """Values at N + B_k B_k^T for every k, by low-rank updates (Woodbury, determinant
+        lemma): N (n, n) positive definite, B (K, n, r) -> (K,). A picture's information has
+        rank <= 6 (its pixels depend on the unknowns only through the board pose T_C_T), so
+        this costs r x r solves instead of n x n ones.
+        """
+        p = self.n_params
+        Ninv = np.linalg.inv(N)
+        Ninv = 0.5 * (Ninv + Ninv.T)
+        I_r = np.eye(B.shape[-1])
+        Bt = np.swapaxes(B, -1, -2)
+        P = Ninv @ B  # N^-1 B (matmul: BLAS, unlike einsum)
+        K = Bt @ P  # B^T N^-1 B
+        if self.name == "D":
+            _, ld_n = np.linalg.slogdet(N)
+            _, ld_k = np.linalg.slogdet(I_r + K)
+            Nx = N[p:, p:]
+            Bx = B[:, p:, :]
+            Nx_inv = np.linalg.inv(Nx)
+            Kx = np.swapaxes(Bx, -1, -2) @ (Nx_inv @ Bx)
+            _, ld_nx = np.linalg.slogdet(Nx)
+            _, ld_kx = np.linalg.slogdet(I_r + Kx)
+            logdet_c = (ld_nx + ld_kx) - (ld_n + ld_k)
+            return np.exp(logdet_c / (2 * p))
+        G = self._factor() if self.name in ("pointing", "pose") else np.eye(p)
+        G = np.concatenate([G, np.zeros((N.shape[0] - p, G.shape[1]))])
+        base = np.sum(G * (Ninv @ G))
+        H = np.swapaxes(P, -1, -2) @ G  # B^T N^-1 G
+        X = np.linalg.solve(I_r + K, H)
+        v = base - np.einsum("krc,krc->k", X, H)
+        return np.sqrt(np.maximum(v, 0.0) / (p if self.name == "A" else 1))
+
+    def _factor(self) -> np.ndarray:
+        """G with W = G G^T (cached)."""
+        G = self.__dict__.get("_G")
+        if G is None:
+            w, U = np.linalg.eigh(0.5 * (self.weight + self.weight.T))
+            G = U * np.sqrt(np.maximum(w, 0.0))
+            object.__setattr__(self, "_G", G)
+        return G
+
+    def _fallback(self, M: np.ndarray) -> np.ndarray:
+        """Matrix by matrix, inf where one is not positive definite."""
+        flat = M.reshape(-1, *M.shape[-2:])
+        out = np.empty(len(flat))
+        for k, m in enumerate(flat):
+            try:
+                out[k] = float(self(m[None])[0]) if np.all(np.linalg.eigvalsh(m) > 0) else np.inf
+            except np.linalg.LinAlgError:
+                out[k] = np.inf
+        return out.reshape(M.shape[:-2])
 
     @property
     def unit(self) -> str:
@@ -185,6 +257,28 @@ class Criterion:
     def display(self, value: float) -> float:
         """The value in its display unit (arcmin for pointing)."""
         return float(value) * RAD_TO_ARCMIN if self.name == "pointing" else float(value)
+
+
+def low_rank_factors(F: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
+    """B (K, n, r) with F_k = B_k B_k^T for PSD matrices F (K, n, n); r the largest numerical
+    rank (eigenvalues above ``rcond`` times each matrix's largest), smaller ones zero-padded."""
+    w, U = np.linalg.eigh(0.5 * (F + np.swapaxes(F, -1, -2)))
+    keep = w > rcond * w[..., -1:]
+    r = max(int(keep.sum(axis=-1).max()), 1)
+    w, U, keep = w[..., -r:], U[..., -r:], keep[..., -r:]
+    return U * np.sqrt(np.where(keep, w, 0.0))[..., None, :]
+
+
+def _forward_substitution(L: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """Y = L^-1 [G; 0] for lower-triangular L (..., n, n) and G (p, k), p <= n. (..., n, k)."""
+    n = L.shape[-1]
+    p, k = G.shape
+    Y = np.zeros(L.shape[:-2] + (n, k))
+    for r in range(n):
+        rhs = G[r] if r < p else 0.0
+        acc = np.einsum("...j,...jk->...k", L[..., r, :r], Y[..., :r, :]) if r else 0.0
+        Y[..., r, :] = (rhs - acc) / L[..., r, r, None]
+    return Y
 
 
 def make_criterion(scene: PlanningScene, name: str, n_grid: int = 15) -> Criterion:

@@ -8,9 +8,9 @@ and the pointing-error RMS and maximum over a uniform grid of the joint limits.
 satisfy the :class:`~.constraints.Constraints` under every perturbed placement, holds parameters
 that no candidate set could determine (a serial chain's redundant ones), chooses N by a greedy
 start and Fedorov exchange on the criterion (pointing RMS for a pointing device, D-optimality
-otherwise), and orders them for short joint travel. With a scene from a first calibration
-(:func:`~.scene.scene_from_result`) the prior information is that result's, so the plan is
-the *next* N pictures.
+otherwise; a few exchanges from random starts too, the best kept), and orders them for short
+joint travel. With a scene from a first calibration (:func:`~.scene.scene_from_result`) the
+prior information is that result's, so the plan is the *next* N pictures.
 
 :func:`compare_setups` answers the set-up question: grids of several sizes and ranges against
 the plan, alternative camera distances, focal lengths and board sizes, and the number of
@@ -180,8 +180,9 @@ class Plan:
         joints: The pictures' joint values in the order to take them (N, J), rad or m.
         prediction: The predicted accuracy of the calibration from them (plus any prior).
         criterion: Name of the criterion minimised; value and greedy_value: its value
-            (display units) after the exchange and after the greedy start.
-        swaps: Exchanges made. travel: joint travel of the ordered path (sum |dq|).
+            (display units) of the plan and after the greedy start (the exchange from the greedy
+            start, and random restarts, only lower it).
+        swaps: Exchanges made in the run kept. travel: joint travel of the ordered path (sum |dq|).
         candidates: The candidate grid (K, J). visibility: its constraint outcome.
         chosen: Indices of the planned pictures into ``candidates``, in order.
         map_joints, map_sigma_rad: the predicted pointing std over a fine grid of the joint
@@ -255,6 +256,8 @@ def plan_pictures(
     candidates: np.ndarray | None = None,
     n_grid: int = DEFAULT_EVAL_GRID,
     with_map: bool = True,
+    restarts: int = 3,
+    seed: int = 0,
     progress: bool = False,
 ) -> Plan:
     """Choose ``n`` pictures (see the module docstring).
@@ -268,6 +271,9 @@ def plan_pictures(
         candidates: Explicit candidate joint poses (K, J).
         n_grid: Grid per joint of the pointing / pose criteria.
         with_map: Compute the pointing-error map for the report.
+        restarts: Extra exchange runs from seeded random starts; the best result is kept (the
+            greedy-started one unless a restart beats it).
+        seed: Seeds those starts.
         progress: Show a tqdm bar on stderr.
 
     Raises:
@@ -309,6 +315,14 @@ def plan_pictures(
         start = greedy(F, M0, n, crit, bar.update if bar else None)
         g_value = float(crit(M0 + F[start].sum(axis=0)))
         chosen, swaps = exchange(F, M0, start, crit, progress=bar.update if bar else None)
+        best = float(crit(M0 + F[chosen].sum(axis=0)))
+        # Exchange finds a local optimum; a few random starts sometimes find a better one.
+        rng = np.random.default_rng(seed)
+        for _ in range(restarts):
+            other, k = exchange(F, M0, list(rng.choice(len(F), n, replace=False)), crit)
+            v = float(crit(M0 + F[other].sum(axis=0)))
+            if v < best:
+                chosen, swaps, best = other, k, v
     finally:
         if bar is not None:
             bar.close()
