@@ -27,36 +27,90 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--mechanism", metavar="FILE", help="mechanism TOML (SPEC §5)")
     m.add_argument("--geometry", metavar="FILE", help="nominal five-bar geometry TOML")
     s = g.add_mutually_exclusive_group()
-    s.add_argument("--scene", metavar="JSON",
-                   help="expected placement: {T_cam_base, T_M_target} (default: built-in)")
-    s.add_argument("--model", metavar="JSON",
-                   help="a first result.json: its placement and information (plan the next N)")
-    g.add_argument("--sigma-px", type=float, default=None, metavar="PX",
-                   help="corner noise std per image axis, px (default 0.0185)")
+    s.add_argument(
+        "--scene",
+        metavar="JSON",
+        help="expected placement: {T_cam_base, T_M_target} (default: built-in)",
+    )
+    s.add_argument(
+        "--model",
+        metavar="JSON",
+        help="a first result.json: its placement and information (plan the next N)",
+    )
+    g.add_argument(
+        "--sigma-px",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="corner noise std per image axis, px (default 0.0185)",
+    )
     d = p.add_argument_group("plan")
     d.add_argument("--pictures", type=int, default=16, metavar="N", help="pictures (default 16)")
-    d.add_argument("--criterion", choices=("pointing", "pose", "D", "A"), default=None,
-                   help="default: pointing for a pointing device, else D")
-    d.add_argument("--candidates", type=int, default=200, metavar="K",
-                   help="candidate poses on the joint-limit grid (default 200)")
-    d.add_argument("--margin-px", type=float, default=20.0, metavar="PX",
-                   help="free image border around the board (default 20)")
-    d.add_argument("--max-obliqueness-deg", type=float, default=60.0, metavar="DEG",
-                   help="largest board tilt against the line of sight (default 60)")
-    d.add_argument("--depth-of-field", type=float, nargs=2, default=None,
-                   metavar=("NEAR_M", "FAR_M"), help="depth range in focus, m (default: any)")
-    d.add_argument("--placement-mm", type=float, default=3.0, metavar="MM",
-                   help="placement uncertainty per axis, mm (default 3)")
-    d.add_argument("--placement-deg", type=float, default=0.5, metavar="DEG",
-                   help="placement uncertainty per axis, deg (default 0.5)")
+    d.add_argument(
+        "--criterion",
+        choices=("pointing", "pose", "D", "A"),
+        default=None,
+        help="default: pointing for a pointing device, else D",
+    )
+    d.add_argument(
+        "--candidates",
+        type=int,
+        default=200,
+        metavar="K",
+        help="candidate poses on the joint-limit grid (default 200)",
+    )
+    d.add_argument(
+        "--margin-px",
+        type=float,
+        default=20.0,
+        metavar="PX",
+        help="free image border around the board (default 20)",
+    )
+    d.add_argument(
+        "--max-obliqueness-deg",
+        type=float,
+        default=60.0,
+        metavar="DEG",
+        help="largest board tilt against the line of sight (default 60)",
+    )
+    d.add_argument(
+        "--depth-of-field",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("NEAR_M", "FAR_M"),
+        help="depth range in focus, m (default: any)",
+    )
+    d.add_argument(
+        "--placement-mm",
+        type=float,
+        default=3.0,
+        metavar="MM",
+        help="placement uncertainty per axis, mm (default 3)",
+    )
+    d.add_argument(
+        "--placement-deg",
+        type=float,
+        default=0.5,
+        metavar="DEG",
+        help="placement uncertainty per axis, deg (default 0.5)",
+    )
     o = p.add_argument_group("output")
     o.add_argument("-o", "--output", metavar="CSV", help="write plan.csv (joint columns)")
     o.add_argument("--json", action="store_true", help="print machine-readable JSON")
     o.add_argument("--report", metavar="HTML", help="write a self-contained plan.html")
-    o.add_argument("--compare", action="store_true",
-                   help="also compare grids and set-up alternatives with the plan")
-    o.add_argument("--target-arcmin", type=float, default=None, metavar="X",
-                   help="print the number of pictures needed for a pointing RMS <= X")
+    o.add_argument(
+        "--compare",
+        action="store_true",
+        help="also compare grids and set-up alternatives with the plan",
+    )
+    o.add_argument(
+        "--target-arcmin",
+        type=float,
+        default=None,
+        metavar="X",
+        help="print the number of pictures needed for a pointing RMS <= X",
+    )
     p.set_defaults(func=run)
 
 
@@ -66,8 +120,9 @@ def _check(args: argparse.Namespace) -> None:
     if args.sigma_px is not None and not (math.isfinite(args.sigma_px) and args.sigma_px > 0):
         raise InputError(f"--sigma-px must be a positive number, got {args.sigma_px}")
     if args.candidates < args.pictures:
-        raise InputError(f"--candidates ({args.candidates}) must be at least --pictures "
-                         f"({args.pictures})")  # fmt: skip
+        raise InputError(
+            f"--candidates ({args.candidates}) must be at least --pictures ({args.pictures})"
+        )
     for name in ("margin_px", "placement_mm", "placement_deg"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0):
@@ -108,8 +163,9 @@ def run(args: argparse.Namespace) -> int:
     elif args.geometry:
         mechanism = FiveBar(load_geometry(args.geometry))
     if mechanism is not None and mechanism.joint_limits is None:
-        raise InputError("a mechanism without joint limits (known poses) cannot be planned",
-                         args.mechanism)  # fmt: skip
+        raise InputError(
+            "a mechanism without joint limits (known poses) cannot be planned", args.mechanism
+        )
     sigma = DEFAULT_SIGMA_PX if args.sigma_px is None else args.sigma_px
     if args.model:
         scene = scene_from_result(args.model, camera, target, mechanism, sigma)
@@ -119,26 +175,39 @@ def run(args: argparse.Namespace) -> int:
         scene = default_scene(camera, target, mechanism, sigma)
     if args.target_arcmin is not None and not scene.mechanism.is_pointing:
         raise InputError("--target-arcmin needs a pointing device")
-    constraints = Constraints(margin_px=args.margin_px,
-                              max_obliqueness_deg=args.max_obliqueness_deg,
-                              depth_of_field_m=tuple(args.depth_of_field)
-                              if args.depth_of_field else None,
-                              placement_m=args.placement_mm * 1e-3,
-                              placement_deg=args.placement_deg)  # fmt: skip
+    constraints = Constraints(
+        margin_px=args.margin_px,
+        max_obliqueness_deg=args.max_obliqueness_deg,
+        depth_of_field_m=tuple(args.depth_of_field) if args.depth_of_field else None,
+        placement_m=args.placement_mm * 1e-3,
+        placement_deg=args.placement_deg,
+    )
     progress = not args.json and sys.stderr.isatty()
-    plan = plan_pictures(scene, args.pictures, criterion=args.criterion, constraints=constraints,
-                         n_candidates=args.candidates, progress=progress)  # fmt: skip
+    plan = plan_pictures(
+        scene,
+        args.pictures,
+        criterion=args.criterion,
+        constraints=constraints,
+        n_candidates=args.candidates,
+        progress=progress,
+    )
     comparison = None
     needed = None
     if args.compare:
-        comparison = compare_setups(scene, args.pictures, criterion=args.criterion,
-                                    constraints=constraints, n_candidates=args.candidates,
-                                    target_arcmin=args.target_arcmin,
-                                    progress=progress)  # fmt: skip
+        comparison = compare_setups(
+            scene,
+            args.pictures,
+            criterion=args.criterion,
+            constraints=constraints,
+            n_candidates=args.candidates,
+            target_arcmin=args.target_arcmin,
+            progress=progress,
+        )
         needed = comparison.needed
     elif args.target_arcmin is not None:
-        needed, _ = pictures_needed(scene, args.target_arcmin, constraints=constraints,
-                                    n_candidates=args.candidates)  # fmt: skip
+        needed, _ = pictures_needed(
+            scene, args.target_arcmin, constraints=constraints, n_candidates=args.candidates
+        )
     if args.output:
         write_plan_csv(plan, args.output)
     if args.report:
@@ -146,8 +215,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         data = plan.to_json_dict()
         if comparison is not None:
-            data["compare"] = [vars(r) | {"criterion": _finite(r.criterion)}
-                               for r in comparison.rows]  # fmt: skip
+            data["compare"] = [
+                vars(r) | {"criterion": _finite(r.criterion)} for r in comparison.rows
+            ]
         if args.target_arcmin is not None:
             data["pictures_needed"] = {"target_arcmin": args.target_arcmin, "n": needed}
         print(json.dumps(data, indent=2))
@@ -157,8 +227,10 @@ def run(args: argparse.Namespace) -> int:
         print()
         print(comparison.table())
     elif args.target_arcmin is not None:
-        print(f"pictures needed for a pointing RMS <= {args.target_arcmin:g} arcmin: "
-              + ("not reachable" if needed is None else str(needed)))  # fmt: skip
+        print(
+            f"pictures needed for a pointing RMS <= {args.target_arcmin:g} arcmin: "
+            + ("not reachable" if needed is None else str(needed))
+        )
     for path in (args.output, args.report):
         if path:
             print(f"wrote {path}")
@@ -176,26 +248,36 @@ def _summary(plan) -> str:
     p = plan.prediction
     scale = np.where(np.asarray(mech.joint_is_angle), 180.0 / math.pi, 1e3)
     units = ["deg" if a else "mm" for a in mech.joint_is_angle]
-    head = "  #  " + "".join(f"{n + ' (' + u + ')':>12}" for n, u in
-                             zip(mech.joint_names, units, strict=True))  # fmt: skip
-    lines = [f"{len(plan.joints)} pictures, in the order to take them "
-             f"({int(plan.visibility.ok.sum())} of {len(plan.candidates)} candidates usable):",
-             head]  # fmt: skip
+    head = "  #  " + "".join(
+        f"{n + ' (' + u + ')':>12}" for n, u in zip(mech.joint_names, units, strict=True)
+    )
+    lines = [
+        f"{len(plan.joints)} pictures, in the order to take them "
+        f"({int(plan.visibility.ok.sum())} of {len(plan.candidates)} candidates usable):",
+        head,
+    ]
     for k, row in enumerate(plan.joints * scale):
         lines.append(f"{k + 1:>3}  " + "".join(f"{v:12.2f}" for v in row))
     lines.append("")
     lines.append(f"{'parameter':<12}{'predicted sigma':>18}")
     for name, is_len in zip(mech.parameter_names, mech.parameter_is_length, strict=True):
         s = p.sigma[name]
-        text = "held" if name in p.fixed else (
-            f"{s * 1e6:.3f} um" if is_len else f"{math.degrees(s) * 3600:.3f} arcsec")
+        text = (
+            "held"
+            if name in p.fixed
+            else (f"{s * 1e6:.3f} um" if is_len else f"{math.degrees(s) * 3600:.3f} arcsec")
+        )
         lines.append(f"{name:<12}{text:>18}")
     lines.append("")
     if p.pointing_rms_arcmin is not None:
-        lines.append(f"predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, max "
-                     f"{p.pointing_max_arcmin:.3f} arcmin (corner noise {plan.scene.sigma_px:g} "
-                     "px)")  # fmt: skip
-    lines.append(f"criterion {plan.criterion}: {plan.value:.4g} (greedy start "
-                 f"{plan.greedy_value:.4g}, {plan.swaps} exchanges); planned in "
-                 f"{plan.seconds:.2f} s")  # fmt: skip
+        lines.append(
+            f"predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, max "
+            f"{p.pointing_max_arcmin:.3f} arcmin (corner noise {plan.scene.sigma_px:g} "
+            "px)"
+        )
+    lines.append(
+        f"criterion {plan.criterion}: {plan.value:.4g} (greedy start "
+        f"{plan.greedy_value:.4g}, {plan.swaps} exchanges); planned in "
+        f"{plan.seconds:.2f} s"
+    )
     return "\n".join(lines)
