@@ -122,8 +122,8 @@ def main(draws: int = 40, mc_scene: str = "default", detect: bool = True) -> Non
         )
         print(
             f"planning 16 of {len(plan.candidates)} candidates ({int(plan.visibility.ok.sum())}"
-            f" usable): {dt:.2f} s (target <= 10 s); greedy {plan.greedy_value:.4f} -> "
-            f"exchange {plan.value:.4f} arcmin in {plan.swaps} swaps"
+            f" usable): {dt:.2f} s (target <= 10 s); greedy start {plan.greedy_value:.4f} -> "
+            f"plan {plan.value:.4f} arcmin (exchange, best of 4 starts)"
         )
         if detect:
             n_ok, m = detection_check(plan)

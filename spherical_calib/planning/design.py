@@ -7,7 +7,10 @@ one whose information F_j lowers the criterion most (a candidate is used at most
 evaluate every swap of a chosen picture i for an unused candidate j, M - F_i + F_j, and make
 the best one if it lowers the criterion by more than a relative ``tol``; stop when no swap
 does. Each pass evaluates N x (candidates) matrices, batched; the criterion only ever
-decreases, so the result is never worse than the greedy start.
+decreases, so the result is never worse than the greedy start. A picture's information has rank
+6 (its pixels depend on the unknowns only through the board pose T_C_T), so every candidate
+matrix M - F_i + F_j is evaluated by a rank-6 update of (M - F_i)
+(:meth:`~.information.Criterion.updated`: Woodbury and the matrix determinant lemma).
 
 **Order.** The pictures are taken in the order that makes the joint travel short: a
 nearest-neighbour tour from the pose nearest the middle of the joint ranges, improved by 2-opt

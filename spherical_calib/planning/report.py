@@ -73,10 +73,14 @@ def plan_figure(plan: Plan) -> bytes:
             ax.plot(
                 cand[~ok, 0], cand[~ok, 1], "x", color="#d62728", ms=4, label="rejected candidates"
             )
-        ax.plot(q[:, 0], q[:, 1], "-", color="#f5a623", lw=1.2, label="path")
+        ax.plot(q[:, 0], q[:, 1], "-", color="#d62728", lw=1.5, label="path (order)")
         ax.plot(q[:, 0], q[:, 1], "o", mfc="#f5a623", mec="black", ms=8, label="planned")
         for k, (x, y) in enumerate(q[:, :2]):
             ax.annotate(str(k + 1), (x, y), fontsize=7, ha="center", va="center")
+        lo, hi = cand[:, :2].min(axis=0), cand[:, :2].max(axis=0)
+        pad = 0.05 * (hi - lo)
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
         ax.set_xlabel(labels[0])
         ax.set_ylabel(labels[1])
     ax.legend(fontsize=8, loc="upper right", framealpha=0.8)
