@@ -504,3 +504,28 @@ def test_low_rank_updates_match_the_direct_criteria(scene):
     for name in ("pointing", "pose", "D", "A"):
         c = make_criterion(scene, name)
         np.testing.assert_allclose(c.updated(N, B), c(N[None] + F), rtol=1e-9)
+
+
+def test_depth_of_field_is_respected(scene):
+    c = Constraints(depth_of_field_m=(0.226, 0.252))
+    p = plan_pictures(scene, 8, constraints=c, n_candidates=100, with_map=False)
+    rejected = [r for r, ok in zip(p.visibility.reason, p.visibility.ok, strict=True) if not ok]
+    assert rejected and all("depth of field" in r for r in rejected)
+    corners = np.asarray(scene.target.chessboard_corners)
+    for qk in p.joints:
+        T = scene.T_cam_base @ oracle.platform_pose(qk) @ scene.T_M_target
+        z = (corners @ T[:3, :3].T + T[:3, 3])[:, 2]
+        assert np.all((z > 0.226) & (z < 0.252))
+
+
+def test_cli_compare_json(files, capsys):
+    argv = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--pictures", "6", "--candidates", "50", "--compare",
+            "--target-arcmin", "1.0", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    rows = {r["label"]: r for r in data["compare"]}
+    assert any(k.startswith("plan of 6") for k in rows)
+    assert any("focal length" in k for k in rows) and any("from O" in k for k in rows)
+    n = data["pictures_needed"]["n"]
+    assert isinstance(n, int) and n >= 1

@@ -269,7 +269,8 @@ def scene_from_result(
             raise InputError(f"error_parameters lacks {', '.join(missing)}", path)
         params = np.array([float(entries[n]["value"]) for n in names])
         held = {n for n in names if entries[n].get("fixed", False)}
-        held |= set(data.get("fixed", []) or [])
+        for item in data.get("fixed", []) or []:  # names, or {"name": ..., "reason": ...}
+            held.add(item.get("name") if isinstance(item, dict) else str(item))
         cov = np.array(data["covariance"]["matrix"], dtype=float)
         order = list(data["covariance"].get("order", list(names) + list(POSE_NAMES)))
     except InputError:
