@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "report_commands",
     "model_commands",
     "kinematics_commands",
+    "plan_commands",
 )
 
 
