@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.kinematics.scene import workspace_grid
+from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.simulation import random_device
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spherical_calib.calibration import calibrate
+from spherical_calib.api import calibrate
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.mechanism import load_mechanism
 from spherical_calib.validation import validate

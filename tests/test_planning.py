@@ -223,7 +223,7 @@ def test_order_shortens_joint_travel(plan):
 
 
 def test_sequential_plan_from_a_first_result(tmp_path, files):
-    from spherical_calib.calibration import calibrate
+    from spherical_calib.api import calibrate
     from spherical_calib.compensation import pointing_sigma
     from spherical_calib.io.result_json import write_json
     from spherical_calib.simulation import simulate_observations

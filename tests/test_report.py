@@ -407,7 +407,7 @@ def test_text_summary_is_generic(serial_result, known_poses_result):
 
 
 def test_text_summary_of_a_calibration_object():
-    from spherical_calib.calibration import calibrate
+    from spherical_calib.api import calibrate
     from spherical_calib.simulation import random_device, simulate_observations
 
     rng = np.random.default_rng(2)

@@ -142,7 +142,7 @@ def honesty_check(
         workers: Rendering / detection threads.
         progress: A tqdm bar over the draws.
     """
-    from spherical_calib.calibration import calibrate_dataset
+    from spherical_calib.api import calibrate_dataset
     from spherical_calib.kinematics.geometry import ErrorParameters
     from spherical_calib.simulation import Device, random_errors
     from spherical_calib.vision.pipeline import detect_dataset

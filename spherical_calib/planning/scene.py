@@ -21,7 +21,7 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.result_json import read_json_file
 from spherical_calib.kinematics.geometry import Geometry
-from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.vision.camera import Camera
@@ -228,19 +228,6 @@ def load_scene(
     )
 
 
-def mechanism_of_result(data: dict, path: str) -> Mechanism:
-    """The mechanism a result.json describes: its ``"mechanism"`` entry, else the five-bar of
-    its ``nominal_geometry`` (SPEC §5)."""
-    if "mechanism" in data:
-        return mechanism_from_dict(data["mechanism"], path)
-    if "nominal_geometry" in data:
-        try:
-            return FiveBar(Geometry.from_toml_dict(data["nominal_geometry"], path))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"malformed nominal_geometry ({exc})", path) from None
-    return FiveBar(Geometry.nominal())
-
-
 def scene_from_result(
     path: str | os.PathLike,
     camera: Camera,
@@ -258,43 +245,28 @@ def scene_from_result(
         InputError: not a calibration result, a covariance that is not positive definite, or
             one that does not name the mechanism's parameters.
     """
+    from spherical_calib.io.result_json import read_result
+
     path = str(path)
-    data = read_json_file(path)
-    mechanism = mechanism or mechanism_of_result(data, path)
-    names = mechanism.parameter_names
-    try:
-        entries = data["error_parameters"]
-        missing = [n for n in names if n not in entries]
-        if missing:
-            raise InputError(f"error_parameters lacks {', '.join(missing)}", path)
-        params = np.array([float(entries[n]["value"]) for n in names])
-        held = {n for n in names if entries[n].get("fixed", False)}
-        for item in data.get("fixed", []) or []:  # names, or {"name": ..., "reason": ...}
-            held.add(item.get("name") if isinstance(item, dict) else str(item))
-        cov = np.array(data["covariance"]["matrix"], dtype=float)
-        order = list(data["covariance"].get("order", list(names) + list(POSE_NAMES)))
-    except InputError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(f"not a calibration result ({type(exc).__name__}: {exc})", path) from None
-    if cov.ndim != 2 or cov.shape != (len(order), len(order)) or not np.all(np.isfinite(cov)):
+    model = read_result(path)  # validated: keys, SE(3) poses, a symmetric PSD covariance
+    if mechanism is not None and tuple(mechanism.parameter_names) != model.parameter_names:
         raise InputError(
-            "covariance.matrix must be a finite square matrix matching its order", path
+            f"the result is of a {model.mechanism.kind} mechanism with other parameters than "
+            f"the given one",
+            path,
         )
-    unknown = [n for n in order if n not in names and n not in POSE_NAMES]
-    if unknown:
-        raise InputError(f"covariance.order names unknown {', '.join(unknown[:3])}", path)
-    if any(p not in order for p in POSE_NAMES):
-        raise InputError("covariance.order lacks the pose tangents", path)
-    var = {n: cov[order.index(n), order.index(n)] for n in names if n in order}
-    free = np.array([n in order and n not in held and var[n] > 0 for n in names])
+    mechanism = mechanism or model.mechanism
+    names = mechanism.parameter_names
+    cov = model.covariance
+    order = list(model.covariance_names)
+    free = np.array([n not in model.fixed and cov[k, k] > 0 for k, n in enumerate(names)])
     scene = PlanningScene(
         camera,
         target,
         mechanism,
-        _pose(data, "T_cam_base", path),
-        _pose(data, "T_M_target", path),
-        params,
+        model.T_cam_base,
+        model.T_M_target,
+        model.parameters,
         free,
         sigma_px,
         source=path,
