@@ -484,3 +484,217 @@ def random_errors(
     )
     bound = np.where(is_length, max_length, max_angle)
     return rng.uniform(-1.0, 1.0, 14) * bound
+
+
+# --- Cramér–Rao bound of the pose-level calibration --------------------------------------------
+
+POSE_TANGENT_CONVENTION = (
+    "body-frame tangent [dt; dr] of a pose (R_hat, t_hat): R = R_hat Exp(dr), t = t_hat + R_hat dt"
+)
+"""The package's pose-tangent convention, which :func:`crb_covariance` uses for its poses.
+
+The package's ``result.covariance`` (and result.json's ``covariance``) is over the 14 errors,
+then the 6-vector tangents of T_cam_base and of T_M_target, each ``[dt; dr]`` in this chart.
+"""
+
+UNKNOWN_NAMES: tuple[str, ...] = (
+    *ERROR_NAMES,
+    *(f"T_cam_base.{c}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")),
+    *(f"T_M_target.{c}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")),
+)
+"""Order of the 26 unknowns of :func:`crb_covariance`: 14 errors, T_cam_base, T_M_target."""
+
+POSE_FD_STEP = 1e-6
+"""Central-difference step (m, rad) of the pose-tangent columns of :func:`observation_jacobian`."""
+
+
+def perturb_pose_body(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """The pose ``(R Exp(dr), t + R dt)`` for ``xi = [dt; dr]`` (see POSE_TANGENT_CONVENTION).
+
+    Args:
+        T: Shape (4, 4), the pose (R, t).
+        xi: Shape (6,), [dt (m); dr (rad)], both in the pose's own (body) frame.
+
+    Returns:
+        Shape (4, 4).
+    """
+    xi = np.asarray(xi, dtype=float)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3] @ matrix_from_rotvec(xi[3:])
+    out[:3, 3] = T[:3, 3] + T[:3, :3] @ xi[:3]
+    return out
+
+
+def pose_tangent_between(T_hat: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """The body tangent ``xi = [dt; dr]`` with ``T = perturb_pose_body(T_hat, xi)``, shape (6,).
+
+    ``dt = R_hat^T (t - t_hat)`` and ``dr = Log(R_hat^T R)``: the error of an estimate T_hat
+    against the truth T in the package's covariance chart.
+    """
+    dt = T_hat[:3, :3].T @ (T[:3, 3] - T_hat[:3, 3])
+    dr = rotvec_from_matrix(T_hat[:3, :3].T @ T[:3, :3])
+    return np.concatenate([dt, dr])
+
+
+def measurement_difference(T_pred: np.ndarray, T_meas: np.ndarray) -> np.ndarray:
+    """``[t_pred - t_meas; Log(R_pred R_meas^T)]`` (m, rad) in the camera frame, shape (6,).
+
+    For the SPEC §2.1 noise model (``t_meas = t + n_t``, ``R_meas = Exp(n_r) R``) this is
+    ``-[n_t; n_r]`` at the truth, so whitening it by (sigma_t, sigma_r) gives unit noise.
+    """
+    return np.concatenate(
+        [T_pred[:3, 3] - T_meas[:3, 3], rotvec_from_matrix(T_pred[:3, :3] @ T_meas[:3, :3].T)]
+    )
+
+
+def observation_jacobian(
+    q: Sequence[float],
+    errors: Sequence[float] | Mapping[str, float] | None,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    step: float = FD_STEP,
+    pose_step: float = POSE_FD_STEP,
+) -> np.ndarray:
+    """Derivative of one observation T_C_T with respect to the 26 unknowns, by central differences.
+
+    Rows are the spatial (camera-frame) change ``[t - t0; Log(R R0^T)]`` of the observed pose
+    (the derivative of :func:`measurement_difference` against a fixed measurement); columns the
+    14 errors (step ``step``), then T_cam_base and T_M_target perturbed in their body tangents
+    ``[dt; dr]`` (:func:`perturb_pose_body`, step ``pose_step``). The perturbed loops are solved
+    by a chord iteration (Newton with the Jacobian frozen at the unperturbed passive solution).
+
+    Args:
+        q: (q1, q5), actuated joint readings (rad).
+        errors: Error parameters at which the derivative is taken.
+        T_cam_base: Shape (4, 4), T_C_0. T_M_target: shape (4, 4), T_M_T.
+        step: Difference step of the error columns (rad, m).
+        pose_step: Difference step of the pose columns (m, rad).
+
+    Returns:
+        Shape (6, 26), columns in :data:`UNKNOWN_NAMES` order.
+    """
+    q = np.asarray(q, dtype=float).reshape(2)
+    e = errors_as_vector(errors)
+    x0 = solve_passive_vector(q, e)
+    t_base_m = _pose_from_passive(q, e, x0)
+    t0 = T_cam_base @ t_base_m @ T_M_target
+    closure_jac = _closure_jacobian(q, e, x0)
+    jac = np.empty((6, 26))
+    for k in range(14):
+        de = np.zeros(14)
+        de[k] = step
+        cols = []
+        for sign in (1.0, -1.0):
+            e_k = e + sign * de
+            x_k = _chord(q, e_k, x0, closure_jac)
+            t_k = T_cam_base @ _pose_from_passive(q, e_k, x_k) @ T_M_target
+            cols.append(measurement_difference(t_k, t0))
+        jac[:, k] = (cols[0] - cols[1]) / (2 * step)
+    for j in range(6):
+        xi = np.zeros(6)
+        xi[j] = pose_step
+        for offset, observe_with in (
+            (14, lambda d: perturb_pose_body(T_cam_base, d) @ t_base_m @ T_M_target),
+            (20, lambda d: T_cam_base @ t_base_m @ perturb_pose_body(T_M_target, d)),
+        ):
+            plus = measurement_difference(observe_with(xi), t0)
+            minus = measurement_difference(observe_with(-xi), t0)
+            jac[:, offset + j] = (plus - minus) / (2 * pose_step)
+    return jac
+
+
+def _closure_jacobian(q: np.ndarray, errors: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """d(closure error)/d(passive) at x by central differences (step 1e-7), shape (6, 6)."""
+    step = 1e-7
+    jac = np.empty((6, 6))
+    for k in range(6):
+        dx = np.zeros(6)
+        dx[k] = step
+        jac[:, k] = (_closure_error(q, errors, x + dx) - _closure_error(q, errors, x - dx)) / (
+            2 * step
+        )
+    return jac
+
+
+def _chord(
+    q: np.ndarray, errors: np.ndarray, x0: np.ndarray, jac: np.ndarray, max_iter: int = 20
+) -> np.ndarray:
+    """Chord iteration (Newton with the Jacobian frozen at x0) for a loop near x0.
+
+    Used for the tiny error perturbations of :func:`observation_jacobian`: from a solution of a
+    loop that differs by ~1e-6, each step shrinks the residual by about that factor.
+    """
+    x = np.array(x0, dtype=float)
+    for _ in range(max_iter):
+        r = _closure_error(q, errors, x)
+        if np.linalg.norm(r) < NEWTON_TOL:
+            return x
+        x = x - np.linalg.solve(jac, r)
+    raise RuntimeError(f"chord iteration did not converge at q={q}: |residual|={np.linalg.norm(r)}")
+
+
+def fisher_information(
+    q: np.ndarray,
+    errors: Sequence[float] | Mapping[str, float] | None,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    sigma_t: float | np.ndarray,
+    sigma_r: float | np.ndarray,
+) -> np.ndarray:
+    """Fisher information of N pose observations about the 26 unknowns, shape (26, 26).
+
+    ``sum_k A_k^T W_k A_k`` with ``A_k`` from :func:`observation_jacobian` and
+    ``W_k = diag(1/sigma_t[k]^2 (x3), 1/sigma_r[k]^2 (x3))``: the exact information of the
+    Gaussian model of SPEC §2.1 linearised at the given point.
+
+    Args:
+        q: Shape (N, 2), joint readings (rad).
+        errors: Error parameters (rad, m), usually the truth.
+        T_cam_base, T_M_target: Shape (4, 4) each, usually the truth.
+        sigma_t: Scalar or shape (N,), translation noise std (m).
+        sigma_r: Scalar or shape (N,), rotation noise std (rad).
+    """
+    q = np.asarray(q, dtype=float).reshape(-1, 2)
+    n = q.shape[0]
+    sig_t = np.broadcast_to(np.asarray(sigma_t, dtype=float), (n,))
+    sig_r = np.broadcast_to(np.asarray(sigma_r, dtype=float), (n,))
+    info = np.zeros((26, 26))
+    for k in range(n):
+        a = observation_jacobian(q[k], errors, T_cam_base, T_M_target)
+        w = np.concatenate([np.full(3, sig_t[k] ** -2), np.full(3, sig_r[k] ** -2)])
+        info += a.T @ (w[:, None] * a)
+    return info
+
+
+def crb_covariance(
+    q: np.ndarray,
+    errors: Sequence[float] | Mapping[str, float] | None,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    sigma_t: float | np.ndarray,
+    sigma_r: float | np.ndarray,
+    free: Sequence[bool] | np.ndarray | None = None,
+) -> np.ndarray:
+    """Cramér–Rao bound on the 26 unknowns (SPEC §1.3) from pose observations, shape (26, 26).
+
+    The inverse of :func:`fisher_information`, in :data:`UNKNOWN_NAMES` order: the 14 errors
+    (rad, m), then the body tangents ``[dt; dr]`` of T_cam_base and of T_M_target (m, rad; see
+    :data:`POSE_TANGENT_CONVENTION`). Unknowns not in ``free`` are held known: their rows and
+    columns are zero and the rest is the inverse of the free block.
+
+    Args:
+        q, errors, T_cam_base, T_M_target, sigma_t, sigma_r: As :func:`fisher_information`.
+        free: Shape (26,) booleans, True where estimated; default all.
+
+    Returns:
+        Shape (26, 26), symmetric.
+    """
+    info = fisher_information(q, errors, T_cam_base, T_M_target, sigma_t, sigma_r)
+    mask = np.ones(26, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+    # Scale to unit diagonal before inverting: lengths (m) and angles (rad) differ by 1e3.
+    sub = info[np.ix_(mask, mask)]
+    d = 1.0 / np.sqrt(np.diag(sub))
+    inv = d[:, None] * np.linalg.inv(d[:, None] * sub * d[None, :]) * d[None, :]
+    out = np.zeros((26, 26))
+    out[np.ix_(mask, mask)] = 0.5 * (inv + inv.T)
+    return out

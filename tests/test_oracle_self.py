@@ -313,3 +313,80 @@ def test_simulated_csv_noise_follows_spec(tmp_path) -> None:
     # normalised noise has unit variance (loose: 40 rows x 3 components)
     z_t = (rows[:, 2:5] - truth.T_cam_target[:, :3, 3]) / sigma_t[:, None]
     assert 0.6 < z_t.std() < 1.4
+
+
+# --- Cramér–Rao bound -------------------------------------------------------------------------
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _scene(seed: int):
+    rng = np.random.default_rng(seed)
+    q, errors = _random_case(seed)
+    return q, errors, oracle.random_pose(rng), oracle.random_pose(rng, 0.01)
+
+
+def test_pose_chart_round_trip() -> None:
+    rng = np.random.default_rng(30)
+    t_hat = oracle.random_pose(rng)
+    xi = np.concatenate([rng.normal(0, 0.01, 3), rng.normal(0, 0.3, 3)])
+    moved = oracle.perturb_pose_body(t_hat, xi)
+    np.testing.assert_allclose(oracle.pose_tangent_between(t_hat, moved), xi, atol=1e-14)
+    # body frame: dt is expressed in the pose's own axes
+    np.testing.assert_allclose(moved[:3, 3], t_hat[:3, 3] + t_hat[:3, :3] @ xi[:3], atol=1e-15)
+
+
+def test_observation_jacobian_pose_columns_closed_form() -> None:
+    """T_C_T = X T_0_M Y with X, Y perturbed in their body tangents [dt; dr]:
+    dX: dt -> R_C0 dt, dr -> translation -R_C0 [p]x dr (p: target origin in {0}), rotation R_C0;
+    dY: dt -> R_CT dt, dr -> rotation R_CT dr, no translation."""
+    q, errors, x, y = _scene(31)
+    jac = oracle.observation_jacobian(q, errors, x, y)
+    t_base_m = oracle.platform_pose(q, errors)
+    p_target_base = (t_base_m @ y)[:3, 3]
+    r_c0, r_ct = x[:3, :3], (x @ t_base_m @ y)[:3, :3]
+    expected_x = np.block([[r_c0, -r_c0 @ _skew(p_target_base)], [np.zeros((3, 3)), r_c0]])
+    expected_y = np.block([[r_ct, np.zeros((3, 3))], [np.zeros((3, 3)), r_ct]])
+    np.testing.assert_allclose(jac[:, 14:20], expected_x, atol=1e-9)
+    np.testing.assert_allclose(jac[:, 20:], expected_y, atol=1e-9)
+
+
+def test_observation_jacobian_error_columns_are_the_sensitivity_moved_to_the_camera() -> None:
+    """de = [dp; dphi] of the platform (base frame, SPEC §1.4) moves the target origin by
+    dp + dphi x (p_T - p_M) and turns it by dphi; the camera sees both rotated by R_C0."""
+    q, errors, x, y = _scene(32)
+    jac = oracle.observation_jacobian(q, errors, x, y)
+    sens = oracle.sensitivity_fd(q, errors)
+    t_base_m = oracle.platform_pose(q, errors)
+    lever = (t_base_m @ y)[:3, 3] - t_base_m[:3, 3]
+    r_c0 = x[:3, :3]
+    expected = np.vstack([r_c0 @ (sens[:3] - _skew(lever) @ sens[3:]), r_c0 @ sens[3:]])
+    np.testing.assert_allclose(jac[:, :14], expected, atol=1e-8)
+
+
+def test_observation_jacobian_step_size_stability() -> None:
+    q, errors, x, y = _scene(33)
+    coarse = oracle.observation_jacobian(q, errors, x, y, step=1e-5, pose_step=1e-5)
+    fine = oracle.observation_jacobian(q, errors, x, y)
+    np.testing.assert_allclose(coarse, fine, atol=1e-8)
+
+
+def test_crb_scales_with_the_noise_and_holds_known_unknowns() -> None:
+    rng = np.random.default_rng(34)
+    q = rng.uniform(-WORKSPACE, WORKSPACE, (12, 2))
+    errors = oracle.random_errors(rng)
+    x, y = oracle.random_pose(rng), oracle.random_pose(rng, 0.01)
+    crb = oracle.crb_covariance(q, errors, x, y, 2e-5, 1e-4)
+    assert crb.shape == (26, 26) and len(oracle.UNKNOWN_NAMES) == 26
+    np.testing.assert_allclose(crb, crb.T, atol=0)
+    assert np.all(np.linalg.eigvalsh(crb) > 0)
+    half = oracle.crb_covariance(q, errors, x, y, 1e-5, 5e-5)
+    np.testing.assert_allclose(half, crb / 4, rtol=1e-6, atol=1e-6 * np.abs(crb).max())
+    # Holding an unknown known can only shrink the others' variances.
+    free = np.ones(26, bool)
+    free[[1, 11]] = False
+    held = oracle.crb_covariance(q, errors, x, y, 2e-5, 1e-4, free=free)
+    assert np.all(held[~free] == 0.0)
+    assert np.all(np.diag(held)[free] <= np.diag(crb)[free] * (1 + 1e-9))
