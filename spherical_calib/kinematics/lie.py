@@ -11,6 +11,9 @@ import numpy as np
 
 _EPS = 1e-9
 
+#: Angle (rad) beyond which :func:`so3_log` takes the axis from the symmetric part of R.
+NEAR_PI_LOG = 0.75 * np.pi
+
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis, broadcast (a lean np.cross for small vectors)."""
@@ -42,30 +45,35 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors Log(R), (..., 3, 3) -> (..., 3), valid for angles in [0, pi)."""
+    """Rotation vectors Log(R), (..., 3, 3) -> (..., 3), angle in [0, pi].
+
+    The angle is ``atan2(|w| / 2, (tr R - 1) / 2)`` with ``w`` the axial vector of R - R^T
+    (= 2 sin(theta) axis): unlike ``arccos`` of the trace it keeps full precision near 0 and
+    near pi. Up to ``NEAR_PI_LOG`` the vector is ``theta / (2 sin theta) w``; beyond it, where
+    ``w`` shrinks like ``pi - theta`` and its rounding would tilt the axis, the axis comes from
+    the symmetric part (R + R^T) / 2 - cos(theta) I = (1 - cos theta) axis axis^T (its largest
+    column, normalised) with the sign of ``w``. At exactly pi both signs are the same rotation.
+    """
     R = np.asarray(R, dtype=float)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     w = np.stack(
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
         axis=-1,
     )
-    sin = np.sin(theta)
+    sin = 0.5 * np.linalg.norm(w, axis=-1)
+    theta = np.arctan2(sin, cos)
     small = theta < 1e-6
     scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
     out = scale[..., None] * w
-    # Near pi the antisymmetric part vanishes; recover the axis from the symmetric part.
-    near_pi = theta > np.pi - 1e-4
+    near_pi = theta > NEAR_PI_LOG
     if np.any(near_pi):
         Rn = R[near_pi]
-        th = theta[near_pi]
-        B = (Rn + np.swapaxes(Rn, -1, -2)) / 2.0 - np.cos(th)[:, None, None] * np.eye(3)
-        B = B / (1.0 - np.cos(th))[:, None, None]
+        B = (Rn + np.swapaxes(Rn, -1, -2)) / 2.0 - cos[near_pi][:, None, None] * np.eye(3)
         idx = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
-        axis = B[np.arange(len(idx)), idx] / np.sqrt(B[np.arange(len(idx)), idx, idx])[:, None]
-        wn = w[near_pi]
-        sign = np.where(np.sum(axis * wn, axis=-1) < 0, -1.0, 1.0)
-        out[near_pi] = axis * (th * sign)[:, None]
+        column = B[np.arange(len(idx)), :, idx]
+        axis = column / np.linalg.norm(column, axis=-1, keepdims=True)
+        sign = np.where(np.sum(axis * w[near_pi], axis=-1) < 0, -1.0, 1.0)
+        out[near_pi] = axis * (theta[near_pi] * sign)[:, None]
     return out
 
 
