@@ -547,6 +547,64 @@ def measurement_difference(T_pred: np.ndarray, T_meas: np.ndarray) -> np.ndarray
     )
 
 
+def observation_derivative(
+    q: Sequence[float],
+    errors: Sequence[float] | Mapping[str, float] | None,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    function,
+    step: float = FD_STEP,
+    pose_step: float = POSE_FD_STEP,
+) -> np.ndarray:
+    """Central differences of ``function(T_C_T)`` with respect to the 26 unknowns.
+
+    ``T_C_T = T_C_0 . T_0_M(q; errors) . T_M_T`` (:func:`observe`); the columns are the 14 errors
+    (step ``step``), then T_cam_base and T_M_target perturbed in their body tangents ``[dt; dr]``
+    (:func:`perturb_pose_body`, step ``pose_step``). The loops of the perturbed errors are
+    solved by a chord iteration (Newton with the Jacobian frozen at the unperturbed passive
+    solution), which stays on the branch of :func:`solve_passive_vector`.
+
+    Args:
+        q: (q1, q5), actuated joint readings (rad).
+        errors: Error parameters at which the derivative is taken.
+        T_cam_base: Shape (4, 4), T_C_0. T_M_target: shape (4, 4), T_M_T.
+        function: Maps a (4, 4) T_C_T to a 1-D array (M,), e.g. a residual.
+        step: Difference step of the error columns (rad, m).
+        pose_step: Difference step of the pose columns (m, rad).
+
+    Returns:
+        Shape (M, 26), columns in :data:`UNKNOWN_NAMES` order.
+    """
+    q = np.asarray(q, dtype=float).reshape(2)
+    e = errors_as_vector(errors)
+    x0 = solve_passive_vector(q, e)
+    t_base_m = _pose_from_passive(q, e, x0)
+    closure_jac = _closure_jacobian(q, e, x0)
+    columns = []
+    for k in range(14):
+        de = np.zeros(14)
+        de[k] = step
+        values = []
+        for sign in (1.0, -1.0):
+            e_k = e + sign * de
+            x_k = _chord(q, e_k, x0, closure_jac)
+            values.append(function(T_cam_base @ _pose_from_passive(q, e_k, x_k) @ T_M_target))
+        columns.append((values[0] - values[1]) / (2 * step))
+    for which in ("cam_base", "M_target"):
+        for j in range(6):
+            xi = np.zeros(6)
+            xi[j] = pose_step
+            values = []
+            for d in (xi, -xi):
+                if which == "cam_base":
+                    t_ct = perturb_pose_body(T_cam_base, d) @ t_base_m @ T_M_target
+                else:
+                    t_ct = T_cam_base @ t_base_m @ perturb_pose_body(T_M_target, d)
+                values.append(function(t_ct))
+            columns.append((values[0] - values[1]) / (2 * pose_step))
+    return np.stack(columns, axis=-1)
+
+
 def observation_jacobian(
     q: Sequence[float],
     errors: Sequence[float] | Mapping[str, float] | None,
@@ -554,53 +612,25 @@ def observation_jacobian(
     T_M_target: np.ndarray,
     step: float = FD_STEP,
     pose_step: float = POSE_FD_STEP,
+    T_meas: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Derivative of one observation T_C_T with respect to the 26 unknowns, by central differences.
+    """Derivative of :func:`measurement_difference` of one observation, shape (6, 26).
 
-    Rows are the spatial (camera-frame) change ``[t - t0; Log(R R0^T)]`` of the observed pose
-    (the derivative of :func:`measurement_difference` against a fixed measurement); columns the
-    14 errors (step ``step``), then T_cam_base and T_M_target perturbed in their body tangents
-    ``[dt; dr]`` (:func:`perturb_pose_body`, step ``pose_step``). The perturbed loops are solved
-    by a chord iteration (Newton with the Jacobian frozen at the unperturbed passive solution).
+    Rows are ``[t_pred - t_meas; Log(R_pred R_meas^T)]`` (camera frame); with ``T_meas``
+    omitted the measurement is the unperturbed prediction itself, so the rows are the spatial
+    change ``[t - t0; Log(R R0^T)]`` of the observed pose. Columns as in
+    :func:`observation_derivative` (:data:`UNKNOWN_NAMES` order).
 
     Args:
-        q: (q1, q5), actuated joint readings (rad).
-        errors: Error parameters at which the derivative is taken.
-        T_cam_base: Shape (4, 4), T_C_0. T_M_target: shape (4, 4), T_M_T.
-        step: Difference step of the error columns (rad, m).
-        pose_step: Difference step of the pose columns (m, rad).
-
-    Returns:
-        Shape (6, 26), columns in :data:`UNKNOWN_NAMES` order.
+        q, errors, T_cam_base, T_M_target, step, pose_step: As :func:`observation_derivative`.
+        T_meas: Shape (4, 4), a measured T_C_T; default the prediction at the given point.
     """
-    q = np.asarray(q, dtype=float).reshape(2)
-    e = errors_as_vector(errors)
-    x0 = solve_passive_vector(q, e)
-    t_base_m = _pose_from_passive(q, e, x0)
-    t0 = T_cam_base @ t_base_m @ T_M_target
-    closure_jac = _closure_jacobian(q, e, x0)
-    jac = np.empty((6, 26))
-    for k in range(14):
-        de = np.zeros(14)
-        de[k] = step
-        cols = []
-        for sign in (1.0, -1.0):
-            e_k = e + sign * de
-            x_k = _chord(q, e_k, x0, closure_jac)
-            t_k = T_cam_base @ _pose_from_passive(q, e_k, x_k) @ T_M_target
-            cols.append(measurement_difference(t_k, t0))
-        jac[:, k] = (cols[0] - cols[1]) / (2 * step)
-    for j in range(6):
-        xi = np.zeros(6)
-        xi[j] = pose_step
-        for offset, observe_with in (
-            (14, lambda d: perturb_pose_body(T_cam_base, d) @ t_base_m @ T_M_target),
-            (20, lambda d: T_cam_base @ t_base_m @ perturb_pose_body(T_M_target, d)),
-        ):
-            plus = measurement_difference(observe_with(xi), t0)
-            minus = measurement_difference(observe_with(-xi), t0)
-            jac[:, offset + j] = (plus - minus) / (2 * pose_step)
-    return jac
+    if T_meas is None:
+        T_meas = observe(q, errors, T_cam_base, T_M_target)
+    return observation_derivative(
+        q, errors, T_cam_base, T_M_target, lambda t: measurement_difference(t, T_meas), step,
+        pose_step,
+    )  # fmt: skip
 
 
 def _closure_jacobian(q: np.ndarray, errors: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -1,9 +1,11 @@
-"""Factors: analytic Jacobians against central differences on the manifold (issue 3)."""
+"""Pose factors against the independent oracle (tests/oracle.py): its noise-free measurements,
+and its central differences on the manifold for the analytic Jacobians (issue 3)."""
 
 from __future__ import annotations
 
 import gtsam
 import numpy as np
+import oracle
 import pytest
 from conftest import analytic_jacobian, numerical_jacobian, random_errors
 
@@ -12,44 +14,63 @@ from factors import keys
 from factors.mechanism import FreeSubset, MechanismModel
 from factors.noise import gaussian, robust, robust_weight
 from factors.pose_factor import PoseBatch, parameter_prior, pose_factor, pose_residuals
-from spherical_calib.calibration.model import FiveBarModel
+from spherical_calib.kinematics.mechanism import FiveBar
 from spherical_calib.kinematics.observation import predict
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 
+#: Oracle columns [errors (14), T_cam_base [dt; dr], T_M_target [dt; dr]] -> GTSAM's order
+#: [errors, T_cam_base [dr; dt], T_M_target [dr; dt]] (Pose3 tangent: rotation first).
+ORACLE_TO_GTSAM = np.r_[np.arange(14), 14 + np.r_[3:6, 0:3], 20 + np.r_[3:6, 0:3]]
 
-@pytest.mark.parametrize("perturbation", [0.2, 1e-7], ids=["random point", "near identity"])
-def test_pose_factor_jacobians_match_numerical(rng, perturbation):
-    q = rng.uniform(-0.7, 0.7, (4, 2))
+
+def _oracle_poses(q, e, X, Y):
+    return np.array([oracle.observe(qk, e, X, Y) for qk in q])
+
+
+@pytest.mark.parametrize(
+    "perturbation", [0.2, 1e-7], ids=["random point", "near-zero residual (Log's 0/0 branch)"]
+)
+def test_pose_factor_jacobians_match_oracle_differences(rng, perturbation):
+    """The factor's analytic Jacobian against central differences of the oracle's residual
+    [t_pred - t_meas; Log(R_pred R_meas^T)] (its own kinematics, SciPy's log), poses perturbed
+    in the body chart that GTSAM's Pose3 retract uses along each tangent axis."""
+    q = rng.uniform(-0.7, 0.7, (3, 2))
     e = random_errors(rng)
     X, Y = default_T_cam_base(), default_T_M_target()
-    meas = predict(X, sc.platform_pose(q, e), Y)
-    batch = PoseBatch(FiveBarModel(), q, meas)
+    meas = _oracle_poses(q, e, X, Y)
+    batch = PoseBatch(FiveBar(), q, meas)
+    e_lin = e + perturbation * random_errors(rng)
+    X_lin = gtsam.Pose3(X).retract(rng.normal(0, perturbation, 6)).matrix()
+    Y_lin = gtsam.Pose3(Y).retract(rng.normal(0, perturbation, 6)).matrix()
     values = gtsam.Values()
-    values.insert(keys.ERRORS, e + perturbation * random_errors(rng))
-    values.insert(keys.CAM_BASE, gtsam.Pose3(X).retract(rng.normal(0, perturbation, 6)))
-    values.insert(keys.M_TARGET, gtsam.Pose3(Y).retract(rng.normal(0, perturbation, 6)))
-    # Unit noise so that the linearised Jacobian is the unwhitened one.
-    unit = gtsam.noiseModel.Unit.Create(6)
+    values.insert(keys.ERRORS, e_lin)
+    values.insert(keys.CAM_BASE, gtsam.Pose3(X_lin))
+    values.insert(keys.M_TARGET, gtsam.Pose3(Y_lin))
+    unit = gtsam.noiseModel.Unit.Create(6)  # so the linearised Jacobian is the unwhitened one
     for k in range(len(q)):
-        f = pose_factor(batch, k, unit)
-        Ja, Jn = analytic_jacobian(f, values), numerical_jacobian(f, values)
+        Ja = analytic_jacobian(pose_factor(batch, k, unit), values)
+        Jn = oracle.observation_jacobian(q[k], e_lin, X_lin, Y_lin, T_meas=meas[k])
         assert Ja.shape == (6, 26)
-        np.testing.assert_allclose(Ja, Jn, atol=1e-7 * np.abs(Jn).max())
+        np.testing.assert_allclose(Ja, Jn[:, ORACLE_TO_GTSAM], atol=1e-7 * np.abs(Jn).max())
 
 
 def test_pure_residual_is_zero_at_truth(rng):
+    """Noise-free measurements from the oracle: the residual at the truth is rounding only."""
     q = rng.uniform(-0.7, 0.7, (6, 2))
     e = random_errors(rng)
     X, Y = default_T_cam_base(), default_T_M_target()
-    meas = predict(X, sc.platform_pose(q, e), Y)
-    r = pose_residuals(FiveBarModel(), e, X, Y, q, meas, jacobians=False)
-    np.testing.assert_allclose(r, 0.0, atol=1e-14)
+    r = pose_residuals(FiveBar(), e, X, Y, q, _oracle_poses(q, e, X, Y), jacobians=False)
+    assert r.shape == (6, 6)
+    np.testing.assert_allclose(r, 0.0, atol=1e-9)
+    # ... and it sees a 1 µm / 1 µrad change of the truth.
+    r = pose_residuals(FiveBar(), e, X, Y, q, _oracle_poses(q, e + 1e-6, X, Y), jacobians=False)
+    assert np.max(np.abs(r)) > 1e-7
 
 
 def test_batch_cache_evaluates_once_per_point(rng):
     q = rng.uniform(-0.7, 0.7, (5, 2))
     X, Y = default_T_cam_base(), default_T_M_target()
-    batch = PoseBatch(FiveBarModel(), q, predict(X, sc.platform_pose(q), Y))
+    batch = PoseBatch(FiveBar(), q, predict(X, sc.platform_pose(q), Y))
     graph = gtsam.NonlinearFactorGraph()
     for k in range(5):
         graph.add(pose_factor(batch, k, gaussian(1e-5, 1e-4)))
@@ -66,20 +87,30 @@ def test_free_subset_model(rng):
     e = random_errors(rng)
     free = np.ones(14, bool)
     free[[1, 11]] = False
-    model = FreeSubset(FiveBarModel(), free, e)
+    model = FreeSubset(FiveBar(), free, e)
     assert isinstance(model, MechanismModel) and model.n_params == 12
     q = rng.uniform(-0.7, 0.7, (3, 2))
     T, J = model.pose_and_jacobian(e[free], q)
-    np.testing.assert_allclose(T, sc.platform_pose(q, e), atol=1e-15)
-    np.testing.assert_allclose(J, sc.sensitivity(q, e)[..., free], atol=1e-15)
+    assert T.shape == (3, 4, 4) and J.shape == (3, 6, 12)
+    for k in range(3):
+        np.testing.assert_allclose(T[k], oracle.platform_pose(q[k], e), atol=1e-12)
+        np.testing.assert_allclose(J[k], oracle.sensitivity_fd(q[k], e)[:, free], atol=1e-7)
 
 
 def test_prior_factor_jacobian(rng):
+    """The prior e[[2, 5]] ~ N(0, (1e-3, 2e-3)): whitened error and Jacobian in closed form."""
     f = parameter_prior([2, 5], [0.0, 0.0], [1e-3, 2e-3], 14)
+    e = rng.normal(0, 1e-3, 14)
     values = gtsam.Values()
-    values.insert(keys.ERRORS, rng.normal(0, 1e-3, 14))
-    np.testing.assert_allclose(analytic_jacobian(f, values) * [[1e-3], [2e-3]],
-                               numerical_jacobian(f, values), atol=1e-9)  # fmt: skip
+    values.insert(keys.ERRORS, e)
+    expected = np.zeros((2, 14))
+    expected[0, 2], expected[1, 5] = 1 / 1e-3, 1 / 2e-3
+    A, b = f.linearize(values).jacobian()
+    np.testing.assert_allclose(A, expected, rtol=1e-12)
+    np.testing.assert_allclose(-b, [e[2] / 1e-3, e[5] / 2e-3], rtol=1e-12)
+    np.testing.assert_allclose(
+        analytic_jacobian(f, values), numerical_jacobian(f, values) * [[1e3], [5e2]], rtol=1e-6
+    )
 
 
 def test_noise_models_whiten_as_documented():
