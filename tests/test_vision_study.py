@@ -6,6 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.lie import make_pose, so3_exp
@@ -74,7 +75,21 @@ def test_repeatability_from_a_folder_of_a_static_target(tmp_path):
     (tmp_path / "empty.png").write_bytes(b"")
     result = repeatability_from_images(tmp_path, target, scene.camera)
     assert len(result.images) == 4 and result.rejected == (("empty.png", "unreadable image"),)
-    assert result.spread == pose_spread(result.T_cam_target)
+    # The spread recomputed independently (NumPy's sample std, SciPy's rotation mean and log).
+    T = result.T_cam_target
+    sd_t_um = np.std(T[:, :3, 3], axis=0, ddof=1) * 1e6
+    rotations = Rotation.from_matrix(T[:, :3, :3])
+    dr = (rotations * rotations.mean().inv()).as_rotvec()
+    sd_r_arcsec = np.std(dr, axis=0, ddof=1) * np.degrees(3600.0)
+    expected = {
+        "t_lateral_um": np.sqrt(np.mean(sd_t_um[:2] ** 2)),
+        "t_depth_um": sd_t_um[2],
+        "r_tilt_arcsec": np.sqrt(np.mean(sd_r_arcsec[:2] ** 2)),
+        "r_roll_arcsec": sd_r_arcsec[2],
+    }
+    assert set(result.spread) == set(expected) == set(METRICS)
+    for m in METRICS:
+        assert result.spread[m] == pytest.approx(expected[m], rel=1e-6), m
     for m in METRICS:
         assert 0 < result.spread[m] < 3 * result.predicted[m]
     assert "t_depth_um" in result.summary()
