@@ -1,4 +1,4 @@
-"""Independent test oracle for SPEC §1 (kinematics) and §2.1 (observations.csv).
+"""Independent test oracle for SPEC §1 (kinematics), §2.1 (observations.csv) and the bound.
 
 Written from ``/work/shared/SPEC.md`` only, without reading or importing
 ``spherical_calib.kinematics``, so that it can serve as a reference the package is checked
@@ -12,7 +12,12 @@ against. It deliberately uses different, plain methods:
   ``s -> (s q, s dlambda)``, ``s`` in ``[0, 1]`` (SPEC §1.1, "continuation from home");
 - the 6x14 sensitivity by central finite differences of the platform pose (SPEC §1.4);
 - rotations <-> rotation vectors / quaternions via ``scipy.spatial.transform.Rotation``;
-- its own ``observations.csv`` writer (SPEC §2.1).
+- its own ``observations.csv`` writer (SPEC §2.1);
+- the Cramér–Rao bound of a pose-level calibration (:func:`crb_covariance`): the Fisher
+  information of the SPEC §2.1 Gaussian model from central-difference Jacobians of its own
+  observation model, over the 26 unknowns in the package's covariance order — the 14 errors,
+  then the T_cam_base and T_M_target tangents ``[dt; dr]`` in the body frame,
+  ``R = R_hat Exp(dr)``, ``t = t_hat + R_hat dt`` (:data:`POSE_TANGENT_CONVENTION`).
 
 Only the package's built-in default nominal device is modelled: every nominal alpha is
 90 degrees, every nominal a, d and theta offset is 0.

@@ -95,10 +95,15 @@ def test_recovers_truth_within_reported_sigmas(simulated, results, method):
     assert np.max(np.abs(z)) < 4.0, dict(zip(oracle.UNKNOWN_NAMES, z.round(2), strict=True))
     # The joint NEES is chi2(26); its 99.9 % quantile is 54.1.
     assert x @ np.linalg.solve(res.covariance, x) < 54.1
-    # The calibration explains the data to the noise level (chi2 of 64 x 6 - 26 = 358 dof:
-    # sd of chi2/dof is sqrt(2/358) = 0.075).
-    assert abs(res.info["chi2_per_dof"] - 1.0) < 4 * math.sqrt(2 / 358)
-    assert res.residuals_after.rms_position_um() < res.residuals_before.rms_position_um()
+    # The estimate explains the data to the noise level: the oracle's residuals at the estimate
+    # give chi2 / dof with 64 x 6 - 26 = 358 dof, standard deviation sqrt(2 / 358) = 0.075.
+    whiten = np.r_[np.full(3, 1 / SIGMA_T), np.full(3, 1 / SIGMA_R)]
+    chi2 = sum(
+        np.sum((whiten * oracle.measurement_difference(
+            oracle.observe(qk, res.errors.vector, res.T_cam_base, res.T_M_target), meas)) ** 2)
+        for qk, meas in zip(truth.q, truth.T_cam_target_measured, strict=True)
+    )  # fmt: skip
+    assert abs(chi2 / 358 - 1.0) < 4 * math.sqrt(2 / 358), chi2 / 358
 
 
 @pytest.mark.parametrize("method", METHODS)
