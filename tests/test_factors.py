@@ -27,14 +27,21 @@ def _oracle_poses(q, e, X, Y):
     return np.array([oracle.observe(qk, e, X, Y) for qk in q])
 
 
+#: Near the five-bar's singularity (joint axes z1 and z3 nearly parallel at q1 = q5 = 90 deg):
+#: at 85 deg the sensitivity is about 8 times its size inside the workspace.
+NEAR_SINGULAR_Q = np.radians([[85.0, 85.0], [84.0, 86.0], [86.0, 84.5]])
+
+
 @pytest.mark.parametrize(
-    "perturbation", [0.2, 1e-7], ids=["random point", "near-zero residual (Log's 0/0 branch)"]
+    ("perturbation", "near_singular"),
+    [(0.2, False), (1e-7, False), (0.01, True)],
+    ids=["random point", "near-zero residual (Log's 0/0 branch)", "near-singular configuration"],
 )
-def test_pose_factor_jacobians_match_oracle_differences(rng, perturbation):
+def test_pose_factor_jacobians_match_oracle_differences(rng, perturbation, near_singular):
     """The factor's analytic Jacobian against central differences of the oracle's residual
     [t_pred - t_meas; Log(R_pred R_meas^T)] (its own kinematics, SciPy's log), poses perturbed
     in the body chart that GTSAM's Pose3 retract uses along each tangent axis."""
-    q = rng.uniform(-0.7, 0.7, (3, 2))
+    q = NEAR_SINGULAR_Q if near_singular else rng.uniform(-0.7, 0.7, (3, 2))
     e = random_errors(rng)
     X, Y = default_T_cam_base(), default_T_M_target()
     meas = _oracle_poses(q, e, X, Y)
