@@ -283,14 +283,21 @@ def build_result(
     dof = np.full(len(chi2), 6) if row_dof is None else np.asarray(row_dof, int)
     n_unknowns = problem.n_free + 12 + n_unknowns_extra
     used = np.arange(len(chi2)) if rows_used is None else np.asarray(rows_used, int)
+    thresholds = np.atleast_1d(chi2_quantile(dof, OUTLIER_PROBABILITY))
+    if np.all(dof == dof[0]):
+        rule = (f"squared whitened residual of a row above {thresholds[0]:.2f}, the 99.9% "
+                f"quantile of chi2({int(dof[0])})")  # fmt: skip
+    else:
+        rule = (f"squared whitened residual of a picture above the 99.9% quantile of chi2(2 M), "
+                f"M its corners ({thresholds.min():.1f}–{thresholds.max():.1f} here)")  # fmt: skip
     full_info = {
         "n_observations": len(problem.observations),
         "n_rows_fitted": int(used.size),
         "level": "pose",
         "noise": problem.noise_source,
-        "outlier_rule": OUTLIER_RULE,
+        "outlier_rule": rule,
         "row_chi2": chi2.tolist(),
-        "row_chi2_threshold": np.atleast_1d(chi2_quantile(dof, OUTLIER_PROBABILITY)).tolist(),
+        "row_chi2_threshold": thresholds.tolist(),
         "chi2_per_dof": float(chi2[used].sum() / max(int(dof[used].sum()) - n_unknowns, 1)),
     }
     full_info.update(info or {})
