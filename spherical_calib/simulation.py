@@ -13,6 +13,7 @@ import numpy as np
 from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geometry
 from spherical_calib.kinematics.lie import make_pose, so3_exp
+from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.observation import predict
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.measurements import Observations
@@ -23,26 +24,44 @@ class Device:
     """A simulated device and scene: the truth.
 
     Attributes:
-        errors: True errors. geometry: nominal geometry.
+        errors: True errors (the five-bar's ErrorParameters, or any mechanism's Parameters).
         T_cam_base: True T_C_0 (4, 4). T_M_target: true T_M_T (4, 4).
+        geometry: The five-bar's nominal geometry (when ``mechanism`` is None).
+        mechanism: Another mechanism (SPEC §5) whose parameters ``errors`` are.
     """
 
-    errors: ErrorParameters
+    errors: ErrorParameters | Parameters
     T_cam_base: np.ndarray = field(default_factory=default_T_cam_base)
     T_M_target: np.ndarray = field(default_factory=default_T_M_target)
     geometry: Geometry = field(default_factory=Geometry.nominal)
+    mechanism: Mechanism | None = None
+
+    @property
+    def model(self) -> Mechanism:
+        """The nominal mechanism (the five-bar of ``geometry`` unless another is given)."""
+        return FiveBar(self.geometry) if self.mechanism is None else self.mechanism
 
     def T_cam_target(self, q: np.ndarray) -> np.ndarray:
-        """Noise-free T_C_T at joints q (..., 2) -> (..., 4, 4)."""
-        return predict(
-            self.T_cam_base, platform_pose(q, self.errors, self.geometry), self.T_M_target
-        )
+        """Noise-free T_C_T at joints q (N, J) -> (N, 4, 4)."""
+        if self.mechanism is None:
+            T_base_M = platform_pose(q, self.errors, self.geometry)
+        else:
+            T_base_M = self.mechanism.pose_and_jacobian(self.errors.vector, np.asarray(q))[0]
+        return predict(self.T_cam_base, T_base_M, self.T_M_target)
 
 
 def random_errors(rng: np.random.Generator, length_m: float = 3e-4, angle_deg: float = 0.3):
     """Realistic manufacturing errors: normal with std length_m / angle_deg (SPEC order)."""
     scale = np.where(IS_LENGTH, length_m, np.radians(angle_deg))
     return ErrorParameters(rng.normal(0.0, 1.0, 14) * scale)
+
+
+def random_parameters(mechanism: Mechanism, rng: np.random.Generator, length_m: float = 3e-4,
+                      angle_deg: float = 0.3) -> Parameters:  # fmt: skip
+    """Errors of any mechanism: normal with std length_m / angle_deg."""
+    scale = np.where(mechanism.parameter_is_length, length_m, np.radians(angle_deg))
+    names = tuple(mechanism.parameter_names)
+    return Parameters(names, rng.normal(0.0, 1.0, len(names)) * scale)
 
 
 def random_device(rng: np.random.Generator, length_m: float = 3e-4, angle_deg: float = 0.3,

@@ -62,23 +62,61 @@ def default_device(seed: int = 0, length_m: float = 3e-4, angle_deg: float = 0.3
     )
 
 
+def mechanism_device(
+    mechanism,
+    q: np.ndarray,
+    seed: int = 0,
+    length_m: float = 3e-4,
+    angle_deg: float = 0.3,
+    camera: Camera | None = None,
+) -> tuple[Device, CharucoTarget]:
+    """A device of any mechanism with seeded random errors, and a board, in a scene that sees
+    the board at the poses ``q`` (:func:`~spherical_calib.kinematics.scene.scene_facing`).
+
+    The board is the default 8 x 6 one, its squares scaled so that it spans at least a third of
+    the reach of its centre over the poses (a long arm needs a bigger board to be seen)."""
+    from spherical_calib.kinematics.scene import scene_facing
+    from spherical_calib.simulation import random_parameters
+
+    camera = camera or default_camera()
+    errors = random_parameters(mechanism, np.random.default_rng(seed), length_m, angle_deg)
+    T_base_M = mechanism.pose_and_jacobian(np.zeros(mechanism.n_params), np.asarray(q))[0]
+    p = T_base_M[:, :3, 3]
+    reach = float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=-1)))
+    base = default_target().as_dict()
+    scale = max(1.0, reach / 3 / default_target().size[0])
+    target = CharucoTarget.from_dict(
+        base | {"square_length": base["square_length"] * scale,
+                "marker_length": base["marker_length"] * scale}
+    )  # fmt: skip
+    X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    return Device(errors=errors, T_cam_base=X, T_M_target=Y, mechanism=mechanism), target
+
+
 def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Camera,
                target: CharucoTarget, render: dict) -> dict:  # fmt: skip
     """The content of ``truth.json``."""
-    return {
-        "error_parameters": dict(zip(PARAMETER_NAMES, device.errors.vector.tolist(), strict=True)),
+    mech = device.model
+    names = mech.joint_names
+    out = {
+        "error_parameters": dict(zip(mech.parameter_names, device.errors.vector.tolist(),
+                                     strict=True)),  # fmt: skip
         "units": "rad and m",
+        "mechanism": mech.to_toml_dict()["mechanism"],
         "T_cam_base": {"matrix": device.T_cam_base.tolist()},
         "T_M_target": {"matrix": device.T_M_target.tolist()},
-        "nominal_geometry": device.geometry.to_toml_dict(),
         "camera": camera.as_dict(),
         "target": target.as_dict(),
         "render": render,
         "pictures": [
-            {"image": im, "q1": float(qk[0]), "q5": float(qk[1]), "T_cam_target": T.tolist()}
+            {"image": im, **dict(zip(names, map(float, qk), strict=True)),
+             "T_cam_target": T.tolist()}
             for im, qk, T in zip(images, q, T_cam_target, strict=True)
         ],
-    }
+    }  # fmt: skip
+    if device.mechanism is None:
+        out["nominal_geometry"] = device.geometry.to_toml_dict()
+    return out
 
 
 def check_simulate_outputs(outdir: str | Path) -> Path:
@@ -129,6 +167,9 @@ def simulate_dataset(
 ) -> SimulatedDataset:
     """Render a synthetic DATASET of a device and write its truth (see the module docstring).
 
+    For a mechanism other than the five-bar, give a ``device`` built with
+    :func:`mechanism_device` and its joint poses ``q``.
+
     Args:
         outdir: Folder to write (created).
         device: The truth (default: :func:`default_device` with ``seed``).
@@ -143,13 +184,19 @@ def simulate_dataset(
 
     check_simulate_outputs(outdir)
     device = device or default_device(seed)
-    q = workspace_grid(grid, range_deg) if q is None else np.asarray(q, float).reshape(-1, 2)
+    names = device.model.joint_names
+    if q is None:
+        if device.mechanism is not None:
+            raise ValueError("give the joint poses q for a mechanism other than the five-bar")
+        q = workspace_grid(grid, range_deg)
+    q = np.asarray(q, float).reshape(-1, len(names))
     camera = camera or default_camera()
     target = target or default_target()
     render = render or RenderOptions()
     T = device.T_cam_target(q)
     rng = np.random.default_rng([seed, 1])
-    written = write_dataset(outdir, q, T, camera, target, render, rng, progress, workers)
+    written = write_dataset(outdir, q, T, camera, target, render, rng, progress, workers,
+                            joint_names=names)  # fmt: skip
     render_dict = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                    for k, v in vars(render).items()}  # fmt: skip
     write_json(truth_dict(device, q, written.images, T, camera, target, render_dict),

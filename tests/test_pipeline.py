@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,3 +130,31 @@ def test_report_of_a_dataset_with_its_measurement_and_validation(detected, tmp_p
     assert main(["report", str(out), "--validation", str(val), "-o", str(html), "-q"]) == 0
     text = html.read_text()
     assert "0007.png" in text and "held-out" in text
+
+
+def test_serial_chain_end_to_end_from_rendered_pictures(tmp_path):
+    """simulate --mechanism, detect, calibrate at the corner level: the positioner's two base
+    parameters land within 3 sigma of the truth, the six others are held with their reasons,
+    and validate and report run on the result."""
+    from spherical_calib.cli.main import main
+
+    toml = Path(__file__).parent / "data" / "real_positioner" / "mechanism.toml"
+    root = tmp_path / "ds"
+    mech = ["--mechanism", str(toml)]
+    argv = ["simulate", str(root), "--grid", "4", "--range-deg", "20", "--seed", "3", "-q"]
+    assert main(argv + mech) == 0
+    assert main(["detect", str(root), "-q", *mech]) == 0
+    result_path = tmp_path / "r.json"
+    assert main(["calibrate", str(root), "-o", str(result_path), "-q", *mech]) == 0
+    data = json.loads(result_path.read_text())
+    truth = json.loads((root / "truth.json").read_text())["error_parameters"]
+    est = [n for n, e in data["error_parameters"].items() if not e.get("fixed")]
+    assert est == ["dalpha1", "da1"]
+    for n in est:
+        e = data["error_parameters"][n]
+        assert abs(e["value"] - truth[n]) < 3 * e["sigma"], (n, e, truth[n])
+    reasons = {f["name"]: f["reason"] for f in data["fixed"]}
+    assert reasons["dd1"] == "absorbed by T_cam_base" and reasons["da2"] == "absorbed by T_M_target"
+    assert data["mechanism"]["type"] == "serial"
+    assert main(["validate", "--model", str(result_path), str(root), "-q"]) == 0
+    assert main(["report", str(result_path), "-o", str(tmp_path / "r.html"), "-q"]) == 0

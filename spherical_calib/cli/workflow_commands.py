@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--error-mm", type=float, default=0.3, help="std of the length errors, mm")
     p.add_argument("--error-deg", type=float, default=0.3, help="std of the angle errors, deg")
     p.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+    p.add_argument("--mechanism", metavar="FILE",
+                   help="simulate this mechanism (SPEC §5; a serial chain: N per joint over "
+                   "+-range-deg around zero, within the joint limits)")  # fmt: skip
     p.set_defaults(func=run_simulate)
 
     p = sub.add_parser(
@@ -51,15 +54,31 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.grid < 2:
         raise InputError("--grid must be at least 2")
     check_simulate_outputs(args.outdir)
-    device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
+    q = target = None
+    if args.mechanism:
+        from spherical_calib.kinematics.mechanism import load_mechanism
+        from spherical_calib.kinematics.scene import joint_grid
+        from spherical_calib.workflow import mechanism_device
+
+        mechanism = load_mechanism(args.mechanism)
+        if mechanism.joint_limits is None:
+            raise InputError(f"a {mechanism.kind} mechanism has no joints to simulate; simulate "
+                             f"a five-bar or a serial chain")  # fmt: skip
+        q = joint_grid(mechanism, args.grid, args.range_deg)
+        device, target = mechanism_device(mechanism, q, args.seed, args.error_mm * 1e-3,
+                                          args.error_deg)  # fmt: skip
+    else:
+        device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
     sim = simulate_dataset(
-        args.outdir, device=device, grid=args.grid, range_deg=args.range_deg, seed=args.seed,
-        progress=_progress(args), workers=args.workers,
+        args.outdir, device=device, q=q, grid=args.grid, range_deg=args.range_deg,
+        seed=args.seed, progress=_progress(args), workers=args.workers, target=target,
     )  # fmt: skip
     if not args.quiet:
         print(f"wrote {len(sim.images)} pictures, joints.csv, camera.json, target.json and "
               f"truth.json to {sim.root}")  # fmt: skip
-        print(f"next: spherical-calib detect {sim.root} && spherical-calib calibrate {sim.root}")
+        mech = f" --mechanism {args.mechanism}" if args.mechanism else ""
+        print(f"next: spherical-calib detect {sim.root}{mech} && spherical-calib calibrate "
+              f"{sim.root}{mech}")  # fmt: skip
     return 0
 
 

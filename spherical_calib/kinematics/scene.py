@@ -42,3 +42,54 @@ def workspace_grid(n: int = 8, half_range_deg: float = 40.0) -> np.ndarray:
     """An n x n grid of (q1, q5) over +-half_range_deg, rad. Shape (n * n, 2)."""
     g = np.radians(np.linspace(-half_range_deg, half_range_deg, n))
     return np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def joint_grid(mechanism, n: int, half_range_deg: float = 30.0, half_range_m: float = 0.05):
+    """An n-per-joint grid around the zero reading: +-half_range_deg on revolute joints,
+    +-half_range_m on prismatic ones, clipped to the joint limits. Shape (n**J, J)."""
+    limits = mechanism.joint_limits
+    half = np.where(mechanism.joint_is_angle, np.radians(half_range_deg), half_range_m)
+    lo = np.maximum(-half, limits[:, 0])
+    hi = np.minimum(half, limits[:, 1])
+    axes = [np.linspace(a, b, n) for a, b in zip(lo, hi, strict=True)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(limits))
+
+
+def scene_facing(
+    T_base_M: np.ndarray,
+    board_size_m: tuple[float, float],
+    focal_px: float,
+    image_width_px: float,
+    fill: float = 0.35,
+    standoff_m: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A placement that sees a board carried by any mechanism: (T_cam_base, T_M_target).
+
+    The board is centred on the platform's z axis, ``standoff_m`` out, facing along +z_M (as in
+    the five-bar's default scene); the camera looks at the mean board centre over the poses,
+    from along the mean platform axis, at the distance where the board spans ``fill`` of the
+    image width, or farther where the boards' spread over the poses needs it (every board
+    within 80% of the half width from the image centre).
+
+    Args:
+        T_base_M: The platform poses the pictures will be taken at (N, 4, 4).
+        board_size_m: Board width and height, m. focal_px, image_width_px: the camera.
+    """
+    R_M_T = np.diag([1.0, -1.0, -1.0])
+    centre_T = np.array([board_size_m[0] / 2, board_size_m[1] / 2, 0.0])
+    T_M_target = make_pose(R_M_T, np.array([0.0, 0.0, standoff_m]) - R_M_T @ centre_T)
+    centres = T_base_M[:, :3, :3] @ np.array([0.0, 0.0, standoff_m]) + T_base_M[:, :3, 3]
+    c = centres.mean(axis=0)
+    z = T_base_M[:, :3, 2].mean(axis=0)
+    z /= np.linalg.norm(z)
+    lateral = centres - c - np.outer((centres - c) @ z, z)
+    reach = np.max(np.linalg.norm(lateral, axis=-1)) + 0.5 * np.hypot(*board_size_m)
+    distance = max(focal_px * board_size_m[0] / (fill * image_width_px),
+                   focal_px * reach / (0.8 * image_width_px / 2))  # fmt: skip
+    z_cam = -z
+    helper = np.array([0.0, 0.0, 1.0]) if abs(z_cam[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x_cam = np.cross(helper, z_cam)
+    x_cam /= np.linalg.norm(x_cam)
+    y_cam = np.cross(z_cam, x_cam)
+    T_base_cam = make_pose(np.stack([x_cam, y_cam, z_cam], axis=1), c + distance * z)
+    return pose_inverse(T_base_cam), T_M_target

@@ -277,6 +277,7 @@ def write_dataset(
     progress: bool = True,
     workers: int = 2,
     backend: str = "thread",
+    joint_names: Sequence[str] = ("q1", "q5"),
 ) -> WrittenDataset:
     """Render one picture per pose and write a DATASET folder (SPEC §2.2).
 
@@ -295,11 +296,12 @@ def write_dataset(
         progress: Show a progress bar on stderr when it is a terminal.
         workers: Parallel workers to render with.
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
+        joint_names: The joint columns of joints.csv (the mechanism's; SPEC §5).
 
     Returns:
         A :class:`WrittenDataset`.
     """
-    q = np.asarray(q, dtype=float).reshape(-1, 2)
+    q = np.asarray(q, dtype=float).reshape(-1, len(joint_names))
     T_cam_target = np.asarray(T_cam_target, dtype=float).reshape(-1, 4, 4)
     if len(q) != len(T_cam_target):
         raise ValueError("need one pose per joint pair")
@@ -325,7 +327,7 @@ def write_dataset(
             progress=progress,
             desc="render",
         )
-        write_dataset_files(root, images, q, camera, target)
+        write_dataset_files(root, images, q, camera, target, joint_names)
     except BaseException:
         for name in images:
             for p in (root / name, Path(str(root / name) + ".part.png")):
