@@ -50,6 +50,18 @@ def test_dataset_calibration_lands_within_sigmas_of_truth(detected, level):
     assert np.max(np.abs(z)) < 4.0, dict(zip(PARAMETER_NAMES, z.round(2), strict=True))
 
 
+@pytest.mark.parametrize("level", ["corner", "pose"])
+def test_robust_kernels_keep_the_gaussian_sigmas_on_clean_pictures(detected, level):
+    """Issue 8.1 at both levels: with no outlier named, huber and cauchy report the Gaussian
+    solve's sigmas (target: within 1%), because the estimate is the Gaussian refit."""
+    root, _ = detected
+    gauss = calibrate_dataset(root, level=level)
+    for kernel in ("huber", "cauchy"):
+        res = calibrate_dataset(root, level=level, robust=kernel)
+        assert res.outliers == gauss.outliers == ()
+        np.testing.assert_allclose(res.sigma, gauss.sigma, rtol=0.01)
+
+
 def test_refined_intrinsics_stay_consistent_with_the_truth(detected):
     root, _ = detected
     res = calibrate_dataset(root, refine_intrinsics=True)

@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Read the result(s), write the report; bad input raises InputError (exit status 2)."""
+    from spherical_calib.exceptions import InputError
     from spherical_calib.io.outputs import check_outputs, write_text_atomic
     from spherical_calib.io.result_json import read_json_file, read_result
     from spherical_calib.report.html import build_report
@@ -44,7 +45,12 @@ def run(args: argparse.Namespace) -> int:
     comparison = read_result(args.compare).data if args.compare else None
     if args.validation:
         result = dict(result, validation=read_json_file(args.validation))
-    text = build_report(result, comparison=comparison, title=args.title)
+    try:
+        text = build_report(result, comparison=comparison, title=args.title)
+    except (KeyError, ValueError) as exc:  # content the readers' checks do not cover
+        where = args.validation if args.validation else args.result
+        raise InputError(f"the report cannot be built from it ({type(exc).__name__}: {exc})",
+                         where) from None  # fmt: skip
     write_text_atomic(path, text, "the report")
     if not getattr(args, "quiet", False):
         print(f"wrote {path}")
