@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.io.result_json import read_json_file
+from spherical_calib.io.result_json import read_pose_file
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT
@@ -188,23 +188,6 @@ def default_scene(
     )
 
 
-def _pose(data: dict, key: str, path: str) -> np.ndarray:
-    try:
-        T = np.array(data[key]["matrix"], dtype=float)
-    except KeyError:
-        raise InputError(f"lacks {key}.matrix", path) from None
-    except (TypeError, ValueError):
-        raise InputError(f"{key}.matrix must be a 4x4 array of numbers", path) from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"{key}.matrix must be a finite 4x4 array", path)
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise InputError(f"{key}.matrix is not a rigid transform (rotation not orthonormal)", path)
-    if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError(f"{key}.matrix must have last row [0, 0, 0, 1]", path)
-    return T
-
-
 def load_scene(
     path: str | os.PathLike,
     camera: Camera,
@@ -218,14 +201,9 @@ def load_scene(
         InputError: a missing or malformed file or pose.
     """
     path = str(path)
-    data = read_json_file(path)
+    X, Y = read_pose_file(path)  # validated SE(3) poses
     base = default_scene(camera, target, mechanism, sigma_px)
-    return replace(
-        base,
-        T_cam_base=_pose(data, "T_cam_base", path),
-        T_M_target=_pose(data, "T_M_target", path),
-        source=path,
-    )
+    return replace(base, T_cam_base=X, T_M_target=Y, source=path)
 
 
 def scene_from_result(
