@@ -174,3 +174,39 @@ def test_bad_geometry_file(tmp_path):
     path.write_text("joints = [ { joint = 1 } ]\n")
     with pytest.raises(sc.InputError, match="bad.toml"):
         sc.load_geometry(path)
+
+
+def test_identifiability_table_units_follow_the_free_mask():
+    """Issue 8.5 bug: with ``free`` given, each printed sigma has its own parameter's unit
+    (dalpha1 in mdeg, da1 in µm), not that of the parameter at the same position of the 14."""
+    from spherical_calib.kinematics.identifiability import identifiability
+    from spherical_calib.kinematics.scene import (
+        default_T_cam_base,
+        default_T_M_target,
+        workspace_grid,
+    )
+
+    free = np.ones(26, bool)
+    free[[0, 1]] = False  # dtheta1, dd1 held: dalpha1 moves to position 0
+    report = identifiability(workspace_grid(5), default_T_cam_base(), default_T_M_target(),
+                             free=free)  # fmt: skip
+    table = report.table().split("Cramér–Rao sigma of the parameters:")[1]
+    table = table.split("strongest correlations:")[0]
+    lines = {ln.split()[0]: ln for ln in table.strip().splitlines()}
+    assert "dtheta1" not in lines and "dd1" not in lines
+    assert lines["dalpha1"].endswith("mdeg") and lines["da1"].endswith("µm")
+
+
+def test_weakest_combinations_are_scaled_to_their_largest_term():
+    """Issue 8.5 bug: the normalisation makes the largest coefficient of each weak direction
+    +-1 (it did nothing before)."""
+    from spherical_calib.kinematics.identifiability import identifiability
+    from spherical_calib.kinematics.scene import (
+        default_T_cam_base,
+        default_T_M_target,
+        workspace_grid,
+    )
+
+    report = identifiability(workspace_grid(4), default_T_cam_base(), default_T_M_target())
+    for comb in report.weakest:
+        assert abs(abs(comb.terms[0][1]) - 1.0) < 1e-12
