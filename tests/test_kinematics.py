@@ -187,14 +187,15 @@ def test_identifiability_table_units_follow_the_free_mask():
     )
 
     free = np.ones(26, bool)
-    free[[0, 1]] = False  # dtheta1, dd1 held: dalpha1 moves to position 0
+    free[0] = False  # dtheta1 held: every later parameter moves up one position
     report = identifiability(workspace_grid(5), default_T_cam_base(), default_T_M_target(),
                              free=free)  # fmt: skip
     table = report.table().split("Cramér–Rao sigma of the parameters:")[1]
     table = table.split("strongest correlations:")[0]
     lines = {ln.split()[0]: ln for ln in table.strip().splitlines()}
-    assert "dtheta1" not in lines and "dd1" not in lines
-    assert lines["dalpha1"].endswith("mdeg") and lines["da1"].endswith("µm")
+    assert "dtheta1" not in lines
+    assert lines["dd1"].endswith("µm") and lines["dalpha1"].endswith("mdeg")
+    assert lines["da1"].endswith("µm") and lines["dtheta5"].endswith("mdeg")
 
 
 def test_weakest_combinations_are_scaled_to_their_largest_term():
