@@ -8,11 +8,23 @@ marker cells inside their black border. The refined corner q minimises
 
     sum_j w(|j|) [I(q + j) - I(q - j)]^2      over the integer offsets j of a disc of radius r
 
-by Gauss-Newton, with I the bilinear interpolant of the picture (its fractional phase is the
-same at q + j and q - j, so interpolation adds no bias). This is the symmetry criterion of
+by Gauss-Newton, with I an interpolant of the picture. This is the symmetry criterion of
 Schöps et al., "Why having 10,000 parameters in your camera model is better than twelve"
-(CVPR 2020), here in a compact form. On rendered pictures it locates corners with ~0.01 px
-RMS where ``cornerSubPix`` (OpenCV's ChArUco refinement) gives ~0.04 px (tests/benchmark).
+(CVPR 2020), here in a compact form.
+
+The interpolant matters. All the points q + j and q - j share the fractional phase t of q, so
+an interpolation error that is even under the point reflection cancels in the difference, but
+an odd one does not: bilinear interpolation's error has a third-order term
+t (1 - t) (1 - 2 t) I'''(x) / 6, and I''' is odd about the corner. Where a board's edges run
+along the pixel rows or columns, every pixel along an edge has the same phase, the term is
+coherent along the whole edge, and bilinear interpolation moves the corner by up to ~0.013 px
+(for a 0.7 px blur), the same for every corner of a fronto-parallel board (it vanishes at
+t = 0 and 1/2, and averages out along a tilted edge). The default interpolant is therefore the
+cardinal cubic spline (``interpolation="spline"``: the cubic B-spline through the pixel
+values; it reproduces cubics, so the third-order term is gone; its kernel is truncated to
+2 x 6 taps, where it has decayed below 1e-3), which leaves ~0.003 px: the aliasing that the
+lens' blur lets through. ``"bilinear"`` keeps the former interpolant
+(``benchmarks/detector_bias.py`` compares them).
 
 The radius r is set per corner from the distance d to the nearest detected marker corner (the
 marker corner next to the chessboard corner, at gap * sqrt(2) on the board): the symmetric
@@ -21,7 +33,15 @@ zone reaches the marker's inner cells at (gap + cell) * sqrt(2), i.e. d (1 + cel
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+#: Interpolants of :func:`refine_corners_symmetric`.
+INTERPOLATIONS = ("spline", "bilinear")
+#: Half-width of the truncated cardinal-spline kernel, taps.
+SPLINE_HALF_WIDTH = 6
+_Z = math.sqrt(3.0) - 2.0  # pole of the cubic B-spline's interpolation filter
 
 
 def symmetric_radius(
@@ -54,12 +74,56 @@ def symmetric_radius(
     return np.clip(factor * zone_ratio * d - margin_px, *limits)
 
 
+def _bspline3(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic B-spline and its derivative at x."""
+    a = np.abs(x)
+    inner = a < 1
+    outer = (a >= 1) & (a < 2)
+    value = np.where(inner, 2 / 3 - a**2 + a**3 / 2, np.where(outer, (2 - a) ** 3 / 6, 0.0))
+    slope = np.where(inner, -2 * a + 1.5 * a**2, np.where(outer, -((2 - a) ** 2) / 2, 0.0))
+    return value, np.sign(x) * slope
+
+
+def interpolation_weights(frac: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """1-D interpolation weights of the pixels around positions with fractional part ``frac``.
+
+    The value at ``base + frac`` (base an integer) is ``sum_k w[k] I[base + k - L + 1]`` over
+    k = 0 .. 2L - 1; its derivative the same with ``dw``.
+
+    Args:
+        frac: Fractional parts, in [0, 1). Shape (M,).
+        method: ``"spline"`` (cardinal cubic spline, L = :data:`SPLINE_HALF_WIDTH`) or
+            ``"bilinear"`` (L = 1).
+
+    Returns:
+        (w, dw, L): weights and derivative weights (per px), shape (M, 2L); the half-width L.
+    """
+    frac = np.asarray(frac, dtype=np.float64).reshape(-1)
+    if method == "bilinear":
+        w = np.stack([1.0 - frac, frac], axis=-1)
+        dw = np.broadcast_to(np.array([-1.0, 1.0]), w.shape).copy()
+        return w, dw, 1
+    if method != "spline":
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {method!r}")
+    L = SPLINE_HALF_WIDTH
+    # eta(t - o) = sum_k c_k beta3(t - o - k), c_k = sqrt(3) z^|k| (the inverse of the
+    # B-spline's [1, 4, 1] / 6 sampling); for t in [0, 1) only a = o + k in -1 .. 2 count.
+    a = np.arange(-1, 3)
+    b, db = _bspline3(frac[:, None] - a[None, :])  # (M, 4)
+    taps = np.arange(-L + 1, L + 1)
+    c = math.sqrt(3.0) * _Z ** np.abs(a[:, None] - taps[None, :])  # (4, 2L)
+    w, dw = b @ c, db @ c
+    # Renormalise the truncated kernel: constants exactly, slopes of a ramp exactly.
+    return w / w.sum(-1, keepdims=True), dw - dw.mean(-1, keepdims=True), L
+
+
 def refine_corners_symmetric(
     gray: np.ndarray,
     corners_px: np.ndarray,
     radius_px: np.ndarray | float,
     max_iterations: int = 12,
     tol_px: float = 1e-4,
+    interpolation: str = "spline",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine corners to the centre of point symmetry of the picture (see the module doc).
 
@@ -69,6 +133,9 @@ def refine_corners_symmetric(
         radius_px: Window radius per corner (or one for all), px. Shape (M,) or ().
         max_iterations: Gauss-Newton iterations at most.
         tol_px: Converged when the last step is below this, px.
+        interpolation: ``"spline"`` (cardinal cubic spline) or ``"bilinear"`` (the former
+            interpolant, biased by up to ~0.013 px for edges along the pixel rows; see the
+            module doc).
 
     Returns:
         (refined, ok): refined corners, shape (M, 2), and whether each converged (last step
@@ -80,45 +147,50 @@ def refine_corners_symmetric(
     q = np.array(corners_px, dtype=np.float64).reshape(-1, 2)
     start = q.copy()
     m = len(q)
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
     if m == 0:
         return q, np.zeros(0, dtype=bool)
     radius = np.broadcast_to(np.asarray(radius_px, dtype=float), (m,))
     R = int(np.ceil(radius.max()))
-    offsets = np.arange(-R, R + 2)  # patch rows/cols relative to floor(q)
     jx, jy = np.meshgrid(np.arange(-R, R + 1), np.arange(-R, R + 1))
     rho = np.hypot(jx, jy)
     taper = np.clip(1.0 - (rho[None] / radius[:, None, None]) ** 2, 0.0, None)
     flip = (slice(None), slice(None, None, -1), slice(None, None, -1))
+    window = np.lib.stride_tricks.sliding_window_view
     conditioned = np.ones(m, dtype=bool)
     last_step = np.full(m, np.inf)
     active = np.ones(m, dtype=bool)
     for _ in range(max_iterations):
         base = np.floor(q).astype(np.intp)
-        frac = q - base
+        wx, dwx, L = interpolation_weights(q[:, 0] - base[:, 0], interpolation)
+        wy, dwy, _ = interpolation_weights(q[:, 1] - base[:, 1], interpolation)
+        offsets = np.arange(-R - L + 1, R + L + 1)  # patch rows/cols relative to base
         cols = base[:, 0, None] + offsets[None]
         rows = base[:, 1, None] + offsets[None]
-        inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+        # A sample is valid when its whole stencil lies inside the picture.
+        row_in = window((rows >= 0) & (rows < h), 2 * L, axis=1).all(-1)  # (M, 2R + 1)
+        col_in = window((cols >= 0) & (cols < w), 2 * L, axis=1).all(-1)
+        valid = row_in[:, :, None] & col_in[:, None, :]
         patch = img[np.clip(rows, 0, h - 1)[:, :, None], np.clip(cols, 0, w - 1)[:, None, :]]
-        patch = patch.astype(np.float64)
-        valid = inside[:, :-1, :-1] & inside[:, 1:, :-1] & inside[:, :-1, 1:] & inside[:, 1:, 1:]
-        fx = frac[:, 0, None, None]
-        fy = frac[:, 1, None, None]
-        p00, p01 = patch[:, :-1, :-1], patch[:, :-1, 1:]
-        p10, p11 = patch[:, 1:, :-1], patch[:, 1:, 1:]
-        top = p00 + fx * (p01 - p00)
-        bottom = p10 + fx * (p11 - p10)
-        value = top + fy * (bottom - top)  # I(q + j)
-        gx = (1.0 - fy) * (p01 - p00) + fy * (p11 - p10)  # dI/dx at q + j
-        gy = bottom - top
+        # Separable: along y with (w, dw), then along x with (w, dw); matmul over the taps.
+        stencil = window(patch.astype(np.float64), 2 * L, axis=1)  # (M, 2R+1, 2R+2L, 2L)
+        along_y = stencil @ np.stack([wy, dwy], axis=-1)[:, None]  # (M, y, x, [I, dI/dy])
+        along_y = np.ascontiguousarray(along_y.transpose(0, 3, 2, 1))  # (M, 2, x, y)
+        both = window(along_y, 2 * L, axis=2) @ np.stack([wx, dwx], axis=-1)[:, None, None]
+        value = both[:, 0, :, :, 0].transpose(0, 2, 1)  # I(q + j), shape (M, 2R+1, 2R+1)
+        gx = both[:, 0, :, :, 1].transpose(0, 2, 1)  # dI/dx at q + j
+        gy = both[:, 1, :, :, 0].transpose(0, 2, 1)  # dI/dy at q + j
         weight = taper * (valid & valid[flip])
         r = value - value[flip]
         Jx = gx - gx[flip]
         Jy = gy - gy[flip]
-        a = np.einsum("mij,mij,mij->m", weight, Jx, Jx)
-        b = np.einsum("mij,mij,mij->m", weight, Jx, Jy)
-        c = np.einsum("mij,mij,mij->m", weight, Jy, Jy)
-        ux = np.einsum("mij,mij,mij->m", weight, Jx, r)
-        uy = np.einsum("mij,mij,mij->m", weight, Jy, r)
+        wJx, wJy = weight * Jx, weight * Jy
+        a = np.sum(wJx * Jx, axis=(1, 2))
+        b = np.sum(wJx * Jy, axis=(1, 2))
+        c = np.sum(wJy * Jy, axis=(1, 2))
+        ux = np.sum(wJx * r, axis=(1, 2))
+        uy = np.sum(wJy * r, axis=(1, 2))
         det = a * c - b * b
         good = det > 1e-9 * (a + c) ** 2
         safe = np.where(good, det, 1.0)

@@ -8,10 +8,13 @@ Pipeline (:class:`Detector`):
    distance to the nearest marker corner). OpenCV 5 returns the corners as (M, 2) float32 and
    the ids as (M,) int32 (OpenCV 4 used (M, 1, 2) and (M, 1)); both are accepted. Then (by
    default) each corner is refined again to the picture's centre of point symmetry
-   (:mod:`spherical_calib.vision.corners`), about 4x more accurate than ``cornerSubPix``.
+   (:mod:`spherical_calib.vision.corners`, cardinal-spline interpolation), about 4x more
+   accurate than ``cornerSubPix`` and unbiased for boards aligned with the pixel rows.
 3. At least ``min_corners`` corners (default 6), not all on one line.
 4. PnP: ``solvePnPGeneric(SOLVEPNP_IPPE)`` gives the two planar solutions, each refined by
    ``solvePnPRefineLM`` with the lens distortion; the one with the smaller residual is kept.
+   If OpenCV fails on either (IPPE or the LM refinement) the picture is rejected: a pose left
+   unrefined would be used, and its covariance computed, at the wrong place.
    Corners far off that pose (``outlier_sigmas`` robust sigmas, at least ``outlier_min_px``)
    are dropped and the pose solved again.
 5. Rejections: *ambiguous* when the other solution fits almost as well (RMS ratio below
@@ -26,6 +29,11 @@ Pipeline (:class:`Detector`):
    to (dt, dr), d pixel/d t = d pixel/d p_cam and d pixel/d r = -d pixel/d p_cam [R p_target]x,
    and ``sigma^2 = SSR / (2M - 6)`` (the residual variance per pixel coordinate) or, when
    ``corner_sigma_px`` is given, that fixed value squared.
+
+Failures: :meth:`Detector.detect` turns only the expected ones into a rejected
+:class:`Detection` with its reason: an unreadable picture, an OpenCV error (``cv2.error``), a
+degenerate detection (too few corners, collinear corners, a singular pose information matrix).
+Anything else is a programming error and propagates.
 """
 
 from __future__ import annotations
@@ -43,7 +51,11 @@ import numpy as np
 from spherical_calib.kinematics.lie import make_pose, pose_inverse, skew, so3_exp, so3_log
 from spherical_calib.vision.board import charuco_board
 from spherical_calib.vision.camera import Camera, pixel_from_camera_point
-from spherical_calib.vision.corners import refine_corners_symmetric, symmetric_radius
+from spherical_calib.vision.corners import (
+    INTERPOLATIONS,
+    refine_corners_symmetric,
+    symmetric_radius,
+)
 from spherical_calib.vision.target import CharucoTarget
 
 STATUS_OK = "ok"
@@ -72,6 +84,9 @@ class DetectionOptions:
         aruco3: Use OpenCV's faster "ArUco 3" marker search (downscaled thresholding).
         refinement: ``"symmetric"`` (point-symmetry refinement after OpenCV's) or ``"opencv"``
             (OpenCV's ``cornerSubPix`` only).
+        interpolation: Interpolant of the symmetric refinement: ``"spline"`` (cardinal cubic
+            spline) or ``"bilinear"`` (the former one, biased by up to ~0.013 px for a board
+            aligned with the pixel rows; see :mod:`spherical_calib.vision.corners`).
         fast_threshold_window: Try the marker search with this single threshold window first
             (px; None: always OpenCV's full sweep). See :class:`CornerFinder`.
         outlier_sigmas, outlier_min_px: After a first PnP, corners whose reprojection error
@@ -90,6 +105,7 @@ class DetectionOptions:
     min_markers: int = 2
     aruco3: bool = False
     refinement: str = "symmetric"
+    interpolation: str = "spline"
     fast_threshold_window: int | None = 13
     outlier_sigmas: float = 6.0
     outlier_min_px: float = 1.0
@@ -99,6 +115,10 @@ class DetectionOptions:
             raise ValueError("min_corners must be at least 4 (PnP)")
         if self.refinement not in ("symmetric", "opencv"):
             raise ValueError(f"refinement must be 'symmetric' or 'opencv', got {self.refinement!r}")
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -121,6 +141,9 @@ class Detection:
         residuals_px: Reprojection residuals (projected - detected), px. Shape (M, 2), or None.
         second_rms_px: RMS of the other IPPE solution after refinement, px (NaN if none).
         outlier_ids: Corners found but dropped as outliers after a first PnP. Shape (K,).
+
+    ``dof`` (a property) is the residual's degrees of freedom, 2M - 6, for a per-picture noise
+    model (``rms_px**2 * 2M / dof`` is the unbiased residual variance per coordinate).
     """
 
     image: str
@@ -142,6 +165,14 @@ class Detection:
         """Whether the picture gave a usable pose."""
         return self.status == STATUS_OK
 
+    @property
+    def dof(self) -> int | None:
+        """Degrees of freedom of the reprojection residual, 2M - 6 over the M corners used
+        (None when no pose was computed)."""
+        if self.T_cam_target is None:
+            return None
+        return 2 * len(self.corner_ids) - 6
+
     def as_json(self) -> dict[str, Any]:
         """A JSON-ready summary (the per-picture entry of ``detections.json``)."""
 
@@ -156,6 +187,7 @@ class Detection:
             "corner_ids": [int(i) for i in self.corner_ids],
             "corners_px": np.asarray(self.corners_px, float).round(6).tolist(),
             "rms_px": finite(self.rms_px),
+            "dof": self.dof,
             "sigma_px": finite(self.sigma_px),
             "second_rms_px": finite(self.second_rms_px),
             "outlier_ids": [int(i) for i in self.outlier_ids],
@@ -191,7 +223,11 @@ class Detector:
             name: The name to report (default: the path, or ``"<array>"``).
 
         Returns:
-            A :class:`Detection`, ok or rejected with its reason.
+            A :class:`Detection`, ok or rejected with its reason: the picture unreadable, an
+            OpenCV error, or a degenerate detection (see the module doc).
+
+        Raises:
+            Any other exception: a programming error, not a bad picture.
         """
         if isinstance(image, np.ndarray):
             name = "<array>" if name is None else name
@@ -209,10 +245,20 @@ class Detector:
             return Detection(
                 name, STATUS_REJECTED, f"image is {w}x{h} px, the camera's is {cw}x{ch} px"
             )
-        return self.detect_gray(gray, name)
+        try:
+            return self.detect_gray(gray, name)
+        except cv2.error as exc:
+            return Detection(name, STATUS_REJECTED, f"OpenCV error: {_cv_message(exc)}")
+        except np.linalg.LinAlgError as exc:
+            return Detection(name, STATUS_REJECTED, f"degenerate detection: {exc}")
 
     def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
-        """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`)."""
+        """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`).
+
+        Raises:
+            cv2.error: OpenCV failed in the marker search; np.linalg.LinAlgError: a singular
+                pose information matrix (:meth:`detect` turns both into rejections).
+        """
         opts = self.options
         corners, ids, n_markers = self._finder.find(gray)
         base = Detection(
@@ -229,16 +275,16 @@ class Detector:
         if collinear(p_target[:, :2]):
             return replace(base, reason="the corners found lie on one line")
         solutions = self._pnp(p_target, corners)
-        if not solutions:
-            return replace(base, reason="PnP failed")
+        if isinstance(solutions, str):
+            return replace(base, reason=solutions)
         outliers = _outliers(solutions[0][1], opts)
         if outliers.any() and np.count_nonzero(~outliers) >= opts.min_corners:
             base = replace(base, outlier_ids=ids[outliers], corner_ids=ids[~outliers],
                            corners_px=corners[~outliers])  # fmt: skip
             ids, corners, p_target = ids[~outliers], corners[~outliers], p_target[~outliers]
             solutions = self._pnp(p_target, corners)
-            if not solutions:
-                return replace(base, reason="PnP failed")
+            if isinstance(solutions, str):
+                return replace(base, reason=solutions)
         T, residuals, ssr = solutions[0]
         dof = 2 * len(ids) - 6
         rms = math.sqrt(ssr / (2 * len(ids)))
@@ -295,16 +341,17 @@ class Detector:
 
     def _pnp(
         self, p_target: np.ndarray, corners: np.ndarray
-    ) -> list[tuple[np.ndarray, np.ndarray, float]]:
-        """IPPE's solutions refined by LM, sorted by residual: [(T_cam_target, residuals, SSR)]."""
+    ) -> list[tuple[np.ndarray, np.ndarray, float]] | str:
+        """IPPE's solutions refined by LM, sorted by residual: [(T_cam_target, residuals, SSR)],
+        or why there is no pose (OpenCV failed, or no solution in front of the camera)."""
         obj = np.ascontiguousarray(p_target, dtype=np.float64)
         img = np.ascontiguousarray(corners, dtype=np.float64)
         try:
             n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
                 obj, img, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE
             )
-        except cv2.error:
-            return []
+        except cv2.error as exc:
+            return f"PnP failed (IPPE: {_cv_message(exc)})"
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
         out = []
         for k in range(int(n)):
@@ -313,8 +360,10 @@ class Detector:
                 rvec, tvec = cv2.solvePnPRefineLM(
                     obj, img, self._K, self._dist, rvec, tvec, criteria
                 )
-            except cv2.error:
-                pass
+            except cv2.error as exc:
+                # Never keep an unrefined pose: its residual, the ambiguity test and the
+                # covariance would all be evaluated at the wrong place.
+                return f"PnP failed (LM refinement of IPPE solution {k + 1}: {_cv_message(exc)})"
             T = make_pose(so3_exp(rvec.ravel()), tvec.ravel())
             if not np.all(np.isfinite(T)):
                 continue
@@ -327,7 +376,14 @@ class Detector:
                 ssr = float(np.sum(residuals**2))
             out.append((T, residuals, ssr))
         out.sort(key=lambda s: s[2])
-        return [s for s in out if math.isfinite(s[2])]
+        out = [s for s in out if math.isfinite(s[2])]
+        return out if out else "PnP failed (no solution in front of the camera)"
+
+
+def _cv_message(exc: cv2.error) -> str:
+    """The useful part of an OpenCV error message (its last non-empty line)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
 
 
 def pose_covariance(
@@ -459,7 +515,9 @@ class CornerFinder:
         if self.options.refinement == "symmetric" and len(ids):
             zone = _symmetric_zone(self.target)
             radius = symmetric_radius(corners, marker_xy.reshape(-1, 2), zone)
-            corners, _ = refine_corners_symmetric(gray, corners, radius)
+            corners, _ = refine_corners_symmetric(
+                gray, corners, radius, interpolation=self.options.interpolation
+            )
         return corners, ids, len(marker_ids)
 
 

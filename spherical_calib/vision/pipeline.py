@@ -111,11 +111,11 @@ class DetectDatasetResult:
 
 
 def _detect_one(detector: Detector, task: tuple[str, str]) -> Detection:
+    """Detect one picture. :meth:`Detector.detect` already turns the expected failures (an
+    unreadable picture, an OpenCV error, a degenerate detection) into a rejection with its
+    reason; anything else is a programming error and stops the run."""
     path, name = task
-    try:
-        return detector.detect(path, name)
-    except Exception as exc:  # a picture must never stop the data set
-        return Detection(name, "rejected", f"detection failed ({type(exc).__name__}: {exc})")
+    return detector.detect(path, name)
 
 
 def detect_dataset(
@@ -133,7 +133,8 @@ def detect_dataset(
     Writes ``DATASET/observations.csv`` (SPEC §2.1: joints, T_cam_target, per-row isotropic
     summaries ``sigma_t = sqrt(tr(Sigma_t) / 3)`` and ``sigma_r = sqrt(tr(Sigma_r) / 3)``, the
     image, and the full 6x6 covariance in ``cov_ij`` columns) and ``DATASET/detections.json``
-    (per picture: status, reason, corner ids and pixels, reprojection RMS, pose, covariance).
+    (per picture: status, reason, corner ids and pixels, reprojection RMS and its degrees of
+    freedom 2M - 6, pose, covariance).
     Both are written atomically and only when enough pictures are usable.
 
     Args:

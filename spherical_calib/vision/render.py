@@ -1,18 +1,29 @@
 """A synthetic camera: unbiased pictures of the ChArUco board at a known pose.
 
-Inverse mapping with supersampling: each output pixel (centre at integer (u, v), area [u - 1/2,
-u + 1/2] x [v - 1/2, v + 1/2], OpenCV's convention) is sampled at S^2 points of a lattice
-centred on the pixel (:func:`sample_pattern`); each sample is undistorted to a ray of {C},
-intersected with the board plane z = 0 of {T}, and the board's exact texture
-(:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there; the samples are averaged
-(box filter = the pixel's area). Then uneven light (a smooth multiplicative field), a Gaussian
-blur (the lens' PSF), additive Gaussian noise and 8-bit quantisation.
+The picture is the board's radiance (texture x uneven light) blurred by the lens' PSF (a
+Gaussian), integrated over each pixel's area and sampled, in that physical order; then additive
+Gaussian noise and 8-bit quantisation. The optics blur the scene *before* the pixels sample it,
+so a pixel-aligned edge is not aliased more than the lens allows. (Blurring the already sampled
+pixels instead, ``blur_stage="sampled"``, the renderer's former model, keeps the aliasing of the
+bare pixel box: pictures of a board aligned with the pixel rows are then no longer samples of a
+point-symmetric image about the true corner, and any corner detector is biased by up to 0.03 px
+depending on the sub-pixel phase; see ``benchmarks/detector_bias.py``.)
+
+Inverse mapping with supersampling: the board's bounding box is rendered on a grid B times finer
+than the pixels (B = ``psf_oversample``, from the blur), each fine cell (area
+[u - 1/2, u + 1/2] x [v - 1/2, v + 1/2] / B, OpenCV's convention) averaged over the points of a
+lattice (:func:`sample_pattern`) shifted per cell by an equidistributed offset (so the lattice's
+1/n steps do not line up along a pixel-aligned edge and bias it); each sample is undistorted to a
+ray of {C}, intersected with the board plane z = 0 of {T}, and the board's exact texture
+(:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there. The fine grid is lit,
+blurred (sigma B px on the fine grid, a well-sampled Gaussian) and averaged B x B into pixels
+(B fine box filters side by side are the pixel's box filter).
 
 The undistortion is exact (Newton) at the pixel corners and bilinearly interpolated inside a
 pixel, an error below 1e-5 px for any sane lens; it is cached per camera. Only the board's
 bounding box is rendered (the rest is the flat background), and within it only the pixels near
-an edge are supersampled (``adaptive``); a 1280 x 1024 picture takes ~0.1 s (board of the
-default scene) to ~0.3 s (board filling the picture).
+an edge are supersampled (``adaptive``); a 1280 x 1024 picture takes ~0.2 s (board of the
+default scene) to ~0.6 s (board filling the picture).
 """
 
 from __future__ import annotations
@@ -45,6 +56,8 @@ class RenderOptions:
         background_level: Grey level of everything that is not the board or its margin.
         margin_squares: Width of the white paper margin around the board, in squares.
         adaptive: Supersample only near edges (see :func:`render_target`).
+        blur_stage: ``"optical"`` (blur the scene before the pixels sample it, the physical
+            order) or ``"sampled"`` (blur the sampled picture: the former, aliased model).
     """
 
     supersample: int = 6
@@ -56,6 +69,21 @@ class RenderOptions:
     background_level: float = 80.0
     margin_squares: float = 1.0
     adaptive: bool = True
+    blur_stage: str = "optical"
+
+
+#: Fine-grid factor per unit of blur: B = ceil(PSF_SAMPLES_PER_SIGMA / blur_sigma_px), so the
+#: Gaussian spans >= 2 fine cells per sigma (its discrete version is then the continuous one).
+PSF_SAMPLES_PER_SIGMA = 2.0
+#: Largest fine-grid factor (a blur below 0.5 px is rendered with B = 4).
+MAX_PSF_OVERSAMPLE = 4
+
+
+def psf_oversample(blur_sigma_px: float) -> int:
+    """Fine-grid factor B for a blur: 1 without blur, else ceil(2 / sigma) in [2, 4]."""
+    if blur_sigma_px <= 0:
+        return 1
+    return int(min(max(math.ceil(PSF_SAMPLES_PER_SIGMA / blur_sigma_px), 2), MAX_PSF_OVERSAMPLE))
 
 
 def render_target(
@@ -73,6 +101,7 @@ def render_target(
     background_level: float = 80.0,
     margin_squares: float = 1.0,
     adaptive: bool = True,
+    blur_stage: str = "optical",
 ) -> np.ndarray:
     """Render a grayscale picture of the board seen by the camera.
 
@@ -91,16 +120,27 @@ def render_target(
         adaptive: Supersample only pixels near an edge (where the texture differs between
             the corners of the pixel or of a neighbour); exact as long as every texture feature
             spans >= 3 px, else (automatically) every pixel is supersampled.
+        blur_stage: ``"optical"``: light, blur and pixel integration in the physical order on
+            a fine grid (see the module doc); S^2 samples per pixel in all, i.e.
+            ceil(S^2 / B^2) per fine cell. ``"sampled"``: the former model, each pixel averaged
+            over its own S x S lattice, then light and blur applied to the sampled pixels.
 
     Returns:
         uint8 image. Shape (height, width).
     """
     if supersample < 1:
         raise ValueError("supersample must be >= 1")
+    if blur_stage not in ("optical", "sampled"):
+        raise ValueError(f"blur_stage must be 'optical' or 'sampled', got {blur_stage!r}")
     rng = np.random.default_rng() if rng is None else rng
     w, h = camera.image_size
     T = np.asarray(T_cam_target, dtype=float)
+    optical = blur_stage == "optical"
+    angle = rng.uniform(0.0, 2.0 * math.pi) if illumination else 0.0
+    light = _light(_centres(0, w, 1), _centres(0, h, 1), w, h, illumination, angle)
     image = np.full((h, w), background_level, dtype=np.float64)
+    if optical:
+        image *= light
 
     texture = BoardTexture.of(target)
     margin = margin_squares * target.square_length
@@ -118,20 +158,28 @@ def render_target(
             G = np.linalg.inv(np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]))
             g = grid @ G[:, :2].T + G[:, 2]
             levels = (black_level, white_level, background_level)
-            image[v0:v1, u0:u1] = _supersample(
-                texture,
-                g,
-                lo,
-                hi,
-                levels,
-                supersample,
-                adaptive and _smallest_feature_px(T, target, camera) >= 3.0,
-            )
+            feature_px = _smallest_feature_px(T, target, camera)
+            if not optical:
+                image[v0:v1, u0:u1] = _supersample(texture, g, lo, hi, levels,
+                                                   sample_pattern(supersample**2),
+                                                   adaptive and feature_px >= 3.0)  # fmt: skip
+            else:
+                B = psf_oversample(blur_sigma_px)
+                n = max(1, math.ceil(supersample**2 / B**2))
+                fine = _supersample(texture, _refine_grid(g, B), lo, hi, levels,
+                                    sample_pattern(n), adaptive and B * feature_px >= 3.0,
+                                    shift_origin=(B * v0, B * u0))  # fmt: skip
+                fine *= _light(_centres(u0, u1, B), _centres(v0, v1, B), w, h, illumination,
+                               angle)  # fmt: skip
+                if blur_sigma_px > 0:
+                    fine = cv2.GaussianBlur(fine, (0, 0), B * blur_sigma_px,
+                                            borderType=cv2.BORDER_REFLECT)  # fmt: skip
+                image[v0:v1, u0:u1] = fine.reshape(v1 - v0, B, u1 - u0, B).mean(axis=(1, 3))
 
-    if illumination:
-        image *= _light_field(w, h, illumination, rng)
-    if blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    if not optical:
+        image *= light
+        if blur_sigma_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REFLECT)
     if noise_std > 0:
         image += rng.normal(0.0, noise_std, size=image.shape)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
@@ -154,15 +202,18 @@ def _supersample(
     lo: np.ndarray,
     hi: np.ndarray,
     levels: tuple[float, float, float],
-    n: int,
+    pattern: np.ndarray,
     adaptive: bool,
+    shift_origin: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """Box-filtered grey levels of the pixels whose corners have homogeneous board points g.
+    """Box-filtered grey levels of the cells whose corners have homogeneous board points g.
 
     Args:
-        g: Board-plane points (homogeneous) of the pixel corners. Shape (h + 1, w + 1, 3).
-        n: Sub-pixels per axis.
-        adaptive: Supersample only pixels near an edge.
+        g: Board-plane points (homogeneous) of the cell corners. Shape (h + 1, w + 1, 3).
+        pattern: Sample positions in a cell, in [0, 1)^2 (x, y). Shape (n, 2).
+        adaptive: Supersample only cells near an edge.
+        shift_origin: (row, col) of cell (0, 0) on the whole grid: the pattern is shifted per
+            cell by :func:`cell_shifts` of its grid position (None: no shift).
 
     Returns:
         Grey levels. Shape (h, w).
@@ -181,13 +232,62 @@ def _supersample(
     g00, g01 = g[rows, cols], g[rows, cols + 1]
     g10, g11 = g[rows + 1, cols], g[rows + 1, cols + 1]
     acc = np.zeros(len(rows))
-    pattern = sample_pattern(n * n)
-    for a, b in pattern:
+    if shift_origin is None:
+        shift = np.zeros((len(rows), 2))
+    else:
+        shift = cell_shifts(rows + shift_origin[0], cols + shift_origin[1])
+    for a0, b0 in pattern:
+        a = (a0 + shift[:, 0, None]) % 1.0
+        b = (b0 + shift[:, 1, None]) % 1.0
         left = g00 + b * (g10 - g00)
         right = g01 + b * (g11 - g01)
         acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
     out[rows, cols] = acc / len(pattern)
     return out
+
+
+def cell_shifts(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per-cell offsets of the sample lattice (a Cranley-Patterson rotation), in [0, 1)^2.
+
+    A Kronecker sequence in the cell's column and in its row (irrational steps), so along any
+    row or column of cells the offsets are equidistributed in both axes: the lattice's 1/n
+    steps do not line up along a pixel-aligned edge (which would move it by up to 1/(2n)
+    cell), and the box filter is unbiased on average along the edge. Shape (..., 2).
+    """
+    rows = np.asarray(rows, dtype=np.float64)
+    cols = np.asarray(cols, dtype=np.float64)
+    x = (cols * _KRONECKER[0] + rows * _KRONECKER[2]) % 1.0
+    y = (cols * _KRONECKER[1] + rows * _KRONECKER[3]) % 1.0
+    return np.stack([x, y], axis=-1)
+
+
+#: Kronecker steps: the R2 sequence's (1 / p, 1 / p^2), p the plastic number, along a row of
+#: cells, and (sqrt 2 - 1, sqrt 3 - 1) along a column.
+_KRONECKER = (0.7548776662466927, 0.5698402909980532, math.sqrt(2) - 1, math.sqrt(3) - 1)
+
+
+def _refine_grid(g: np.ndarray, factor: int) -> np.ndarray:
+    """Cell-corner points of a grid ``factor`` times finer, interpolated bilinearly (exact for
+    the projective map; the lens distortion is smooth over a pixel). Shape
+    (factor h + 1, factor w + 1, 3) from g of shape (h + 1, w + 1, 3)."""
+    if factor == 1:
+        return g
+
+    def along(a: np.ndarray, axis: int) -> np.ndarray:
+        n = a.shape[axis] - 1
+        pos = np.arange(factor * n + 1) / factor
+        i0 = np.minimum(np.floor(pos).astype(np.intp), n - 1)
+        f = (pos - i0).reshape([-1 if k == axis else 1 for k in range(a.ndim)])
+        a0 = np.take(a, i0, axis=axis)
+        return a0 + f * (np.take(a, i0 + 1, axis=axis) - a0)
+
+    return along(along(g, 0), 1)
+
+
+def _centres(a: int, b: int, factor: int) -> np.ndarray:
+    """Centres of the cells of pixels a .. b - 1 divided ``factor`` times, px. Shape
+    ((b - a) factor,)."""
+    return a - 0.5 + (np.arange((b - a) * factor) + 0.5) / factor
 
 
 @functools.lru_cache(maxsize=8)
@@ -293,11 +393,15 @@ def _pixel_corner_rays(camera: Camera) -> np.ndarray:
     return xy
 
 
-def _light_field(w: int, h: int, strength: float, rng: np.random.Generator) -> np.ndarray:
-    """Smooth multiplicative light: a gradient in a random direction and a vignetting."""
-    angle = rng.uniform(0.0, 2.0 * math.pi)
-    x = (np.arange(w) - (w - 1) / 2) / (w / 2)
-    y = (np.arange(h) - (h - 1) / 2) / (h / 2)
+def _light(
+    u: np.ndarray, v: np.ndarray, w: int, h: int, strength: float, angle: float
+) -> np.ndarray | float:
+    """Smooth multiplicative light at pixel positions (u columns, v rows): a gradient in the
+    direction ``angle`` and a vignetting. Shape (len(v), len(u)) (1.0 when strength is 0)."""
+    if not strength:
+        return 1.0
+    x = (u - (w - 1) / 2) / (w / 2)
+    y = (v - (h - 1) / 2) / (h / 2)
     X, Y = np.meshgrid(x, y)
     field = 1.0 + strength * (math.cos(angle) * X + math.sin(angle) * Y) / math.sqrt(2)
     field -= 0.5 * strength * (X * X + Y * Y) / 2
