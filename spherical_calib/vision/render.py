@@ -10,20 +10,21 @@ point-symmetric image about the true corner, and any corner detector is biased b
 depending on the sub-pixel phase; see ``benchmarks/detector_bias.py``.)
 
 Inverse mapping with supersampling: the board's bounding box is rendered on a grid B times finer
-than the pixels (B = ``psf_oversample``, from the blur), each fine cell (area
-[u - 1/2, u + 1/2] x [v - 1/2, v + 1/2] / B, OpenCV's convention) averaged over the points of a
-lattice (:func:`sample_pattern`) shifted per cell by an equidistributed offset (so the lattice's
-1/n steps do not line up along a pixel-aligned edge and bias it); each sample is undistorted to a
-ray of {C}, intersected with the board plane z = 0 of {T}, and the board's exact texture
+than the pixels (B = :func:`psf_oversample` of the blur, 3 for 0.7 px). Each fine cell (a
+B x B part of a pixel; the pixel (u, v) covers [u - 1/2, u + 1/2] x [v - 1/2, v + 1/2], OpenCV's
+convention) is averaged over the points of a lattice (:func:`sample_pattern`) shifted per cell
+by an equidistributed offset (:func:`cell_shifts`, so the lattice's 1/n steps do not line up
+along a pixel-aligned edge and move it); each sample is undistorted to a ray of {C}, intersected
+with the board plane z = 0 of {T}, and the board's exact texture
 (:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there. The fine grid is lit,
-blurred (sigma B px on the fine grid, a well-sampled Gaussian) and averaged B x B into pixels
-(B fine box filters side by side are the pixel's box filter).
+blurred (sigma B cells: a well-sampled Gaussian) and averaged B x B into pixels (B fine box
+filters side by side are the pixel's box filter).
 
 The undistortion is exact (Newton) at the pixel corners and bilinearly interpolated inside a
 pixel, an error below 1e-5 px for any sane lens; it is cached per camera. Only the board's
 bounding box is rendered (the rest is the flat background), and within it only the pixels near
-an edge are supersampled (``adaptive``); a 1280 x 1024 picture takes ~0.2 s (board of the
-default scene) to ~0.6 s (board filling the picture).
+an edge are supersampled (``adaptive``; the others are uniform, cells included); a
+1280 x 1024 picture takes ~0.3 s (board of the default scene) to ~1 s (board filling it).
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ class RenderOptions:
 
 
 #: Fine-grid factor per unit of blur: B = ceil(PSF_SAMPLES_PER_SIGMA / blur_sigma_px), so the
-#: Gaussian spans >= 2 fine cells per sigma (its discrete version is then the continuous one).
+#: Gaussian spans >= 2 fine cells per sigma: the profile of a straight edge is then the
+#: continuous box x Gaussian one to 0.004 of the contrast (0.5 grey level; B = 2 leaves 0.01).
 PSF_SAMPLES_PER_SIGMA = 2.0
 #: Largest fine-grid factor (a blur below 0.5 px is rendered with B = 4).
 MAX_PSF_OVERSAMPLE = 4
@@ -166,8 +168,8 @@ def render_target(
             else:
                 B = psf_oversample(blur_sigma_px)
                 n = max(1, math.ceil(supersample**2 / B**2))
-                fine = _supersample(texture, _refine_grid(g, B), lo, hi, levels,
-                                    sample_pattern(n), adaptive and B * feature_px >= 3.0,
+                fine = _supersample(texture, g, lo, hi, levels, sample_pattern(n),
+                                    adaptive and feature_px >= 3.0, factor=B,
                                     shift_origin=(B * v0, B * u0))  # fmt: skip
                 fine *= _light(_centres(u0, u1, B), _centres(v0, v1, B), w, h, illumination,
                                angle)  # fmt: skip
@@ -204,19 +206,22 @@ def _supersample(
     levels: tuple[float, float, float],
     pattern: np.ndarray,
     adaptive: bool,
+    factor: int = 1,
     shift_origin: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """Box-filtered grey levels of the cells whose corners have homogeneous board points g.
+    """Box-filtered grey levels of the pixels whose corners have homogeneous board points g,
+    each pixel divided into factor x factor cells.
 
     Args:
-        g: Board-plane points (homogeneous) of the cell corners. Shape (h + 1, w + 1, 3).
+        g: Board-plane points (homogeneous) of the pixel corners. Shape (h + 1, w + 1, 3).
         pattern: Sample positions in a cell, in [0, 1)^2 (x, y). Shape (n, 2).
-        adaptive: Supersample only cells near an edge.
-        shift_origin: (row, col) of cell (0, 0) on the whole grid: the pattern is shifted per
-            cell by :func:`cell_shifts` of its grid position (None: no shift).
+        adaptive: Supersample only pixels near an edge (the others are uniform).
+        factor: Cells per pixel and axis, F.
+        shift_origin: (row, col) of cell (0, 0) on the whole cell grid: the pattern is shifted
+            per cell by :func:`cell_shifts` of its grid position (None: no shift).
 
     Returns:
-        Grey levels. Shape (h, w).
+        Grey level of every cell. Shape (F h, F w).
     """
     h, w = g.shape[0] - 1, g.shape[1] - 1
     if adaptive:
@@ -224,25 +229,28 @@ def _supersample(
         c00 = corner[:-1, :-1]
         edge = (c00 != corner[:-1, 1:]) | (c00 != corner[1:, :-1]) | (c00 != corner[1:, 1:])
         edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        out = c00.copy()
+        out = np.repeat(np.repeat(c00, factor, axis=0), factor, axis=1)
         rows, cols = np.nonzero(edge)
     else:
-        out = np.empty((h, w))
+        out = np.empty((factor * h, factor * w))
         rows, cols = (a.ravel() for a in np.indices((h, w)))
     g00, g01 = g[rows, cols], g[rows, cols + 1]
     g10, g11 = g[rows + 1, cols], g[rows + 1, cols + 1]
-    acc = np.zeros(len(rows))
-    if shift_origin is None:
-        shift = np.zeros((len(rows), 2))
-    else:
-        shift = cell_shifts(rows + shift_origin[0], cols + shift_origin[1])
-    for a0, b0 in pattern:
-        a = (a0 + shift[:, 0, None]) % 1.0
-        b = (b0 + shift[:, 1, None]) % 1.0
-        left = g00 + b * (g10 - g00)
-        right = g01 + b * (g11 - g01)
-        acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
-    out[rows, cols] = acc / len(pattern)
+    for p in range(factor):  # cell row in the pixel
+        for k in range(factor):  # cell column in the pixel
+            cell_rows, cell_cols = factor * rows + p, factor * cols + k
+            if shift_origin is None:
+                shift = np.zeros((len(rows), 2))
+            else:
+                shift = cell_shifts(cell_rows + shift_origin[0], cell_cols + shift_origin[1])
+            acc = np.zeros(len(rows))
+            for a0, b0 in pattern:
+                a = ((a0 + shift[:, 0, None]) % 1.0 + k) / factor  # in the pixel, x
+                b = ((b0 + shift[:, 1, None]) % 1.0 + p) / factor  # in the pixel, y
+                left = g00 + b * (g10 - g00)
+                right = g01 + b * (g11 - g01)
+                acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
+            out[cell_rows, cell_cols] = acc / len(pattern)
     return out
 
 
@@ -264,24 +272,6 @@ def cell_shifts(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
 #: Kronecker steps: the R2 sequence's (1 / p, 1 / p^2), p the plastic number, along a row of
 #: cells, and (sqrt 2 - 1, sqrt 3 - 1) along a column.
 _KRONECKER = (0.7548776662466927, 0.5698402909980532, math.sqrt(2) - 1, math.sqrt(3) - 1)
-
-
-def _refine_grid(g: np.ndarray, factor: int) -> np.ndarray:
-    """Cell-corner points of a grid ``factor`` times finer, interpolated bilinearly (exact for
-    the projective map; the lens distortion is smooth over a pixel). Shape
-    (factor h + 1, factor w + 1, 3) from g of shape (h + 1, w + 1, 3)."""
-    if factor == 1:
-        return g
-
-    def along(a: np.ndarray, axis: int) -> np.ndarray:
-        n = a.shape[axis] - 1
-        pos = np.arange(factor * n + 1) / factor
-        i0 = np.minimum(np.floor(pos).astype(np.intp), n - 1)
-        f = (pos - i0).reshape([-1 if k == axis else 1 for k in range(a.ndim)])
-        a0 = np.take(a, i0, axis=axis)
-        return a0 + f * (np.take(a, i0 + 1, axis=axis) - a0)
-
-    return along(along(g, 0), 1)
 
 
 def _centres(a: int, b: int, factor: int) -> np.ndarray:
@@ -402,7 +392,7 @@ def _light(
         return 1.0
     x = (u - (w - 1) / 2) / (w / 2)
     y = (v - (h - 1) / 2) / (h / 2)
-    X, Y = np.meshgrid(x, y)
-    field = 1.0 + strength * (math.cos(angle) * X + math.sin(angle) * Y) / math.sqrt(2)
-    field -= 0.5 * strength * (X * X + Y * Y) / 2
-    return np.maximum(field, 0.05)
+    # 1 + s (cos a X + sin a Y) / sqrt 2 - s (X^2 + Y^2) / 4: a sum of a row and a column term.
+    fx = strength * (math.cos(angle) * x / math.sqrt(2) - 0.25 * x * x)
+    fy = 1.0 + strength * (math.sin(angle) * y / math.sqrt(2) - 0.25 * y * y)
+    return np.maximum(np.add.outer(fy, fx), 0.05)
