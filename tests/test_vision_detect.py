@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import cv2
@@ -9,9 +10,11 @@ import numpy as np
 import pytest
 
 from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
+from spherical_calib.vision import detect as detect_module
 from spherical_calib.vision.camera import Camera, default_camera
 from spherical_calib.vision.corners import refine_corners_symmetric
 from spherical_calib.vision.detect import (
+    CornerFinder,
     Detection,
     DetectionOptions,
     Detector,
@@ -213,3 +216,77 @@ def test_a_wrong_corner_is_dropped_as_an_outlier(rendered):
     assert len(d.corner_ids) == len(ids) - 1
     np.testing.assert_allclose(d.T_cam_target[:3, 3], clean.T_cam_target[:3, 3], atol=5e-6)
     assert d.as_json()["outlier_ids"] == [int(ids[10])]
+
+
+# -- failure handling (issue 8, part 4) ------------------------------------------------------
+
+
+def test_a_programming_error_stops_the_run(tmp_path, monkeypatch):
+    """Only expected failures become rejections: a bug (here a TypeError in the corner search)
+    propagates out of detect() and out of detect_dataset(), whatever the workers, and nothing
+    is written. Before that, the same data set's detections.json records each picture's
+    degrees of freedom."""
+    from spherical_calib.vision.pipeline import detect_dataset, write_dataset
+
+    rng = np.random.default_rng(5)
+    T = np.stack([pose(*rng.normal(0, 0.3, 2), rng.uniform(-3, 3)) for _ in range(3)])
+    root = tmp_path / "ds"
+    write_dataset(root, np.zeros((3, 2)), T, CAMERA, TARGET, rng=rng, progress=False, workers=1)
+    result = detect_dataset(root, workers=1, progress=False)
+    pictures = json.loads((root / "detections.json").read_text())["pictures"]
+    for d, entry in zip(result.detections, pictures, strict=True):
+        assert d.ok and d.dof == 2 * len(d.corner_ids) - 6 == entry["dof"] == 64
+    (root / "detections.json").unlink()
+    (root / "observations.csv").unlink()
+
+    def broken(self, gray):
+        raise TypeError("a bug, not a bad picture")
+
+    monkeypatch.setattr(CornerFinder, "find", broken)
+    with pytest.raises(TypeError, match="a bug"):
+        Detector(TARGET, CAMERA).detect(np.zeros((1024, 1280), np.uint8))
+    for workers in (1, 2):
+        with pytest.raises(TypeError, match="a bug"):
+            detect_dataset(root, workers=workers, progress=False, backend="thread")
+    assert not (root / "detections.json").exists() and not (root / "observations.csv").exists()
+
+
+def test_opencv_errors_and_degenerate_detections_are_rejections(rendered, monkeypatch):
+    _, image = rendered[0]
+
+    def cv_failure(self, gray):
+        raise cv2.error("OpenCV(5.1.0) detect.cpp:1: error: (-215:Assertion failed) x")
+
+    with monkeypatch.context() as m:
+        m.setattr(CornerFinder, "find", cv_failure)
+        d = Detector(TARGET, CAMERA).detect(image, "a.png")
+    assert not d.ok and d.reason.startswith("OpenCV error: OpenCV(5.1.0) detect.cpp:1")
+
+    def singular(*args):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(detect_module, "pose_covariance", singular)
+    d = Detector(TARGET, CAMERA).detect(image, "b.png")
+    assert not d.ok and d.reason == "degenerate detection: Singular matrix"
+    assert d.dof is None and d.as_json()["dof"] is None
+
+
+def test_a_failed_pose_refinement_rejects_the_picture(rendered, monkeypatch):
+    """IPPE's pose is not kept unrefined when solvePnPRefineLM fails: the picture is rejected
+    with the reason, and no pose or covariance is reported."""
+    _, image = rendered[1]
+    real = cv2.solvePnPRefineLM
+    calls = []
+
+    def refine(*args):
+        calls.append(1)
+        if len(calls) == 2:  # the second IPPE solution's refinement fails
+            raise cv2.error("OpenCV(5.1.0) solvepnp.cpp:635: error: (-215:Assertion failed)")
+        return real(*args)
+
+    monkeypatch.setattr(detect_module.cv2, "solvePnPRefineLM", refine)
+    d = Detector(TARGET, CAMERA).detect(image, "c.png")
+    assert not d.ok
+    assert d.reason.startswith("PnP failed (LM refinement of IPPE solution 2: OpenCV(5.1.0)")
+    assert d.T_cam_target is None and d.covariance is None and math.isnan(d.rms_px)
+    assert len(d.corner_ids) == TARGET.n_corners  # the corners are still reported
