@@ -20,11 +20,12 @@ Two causes, each switchable, so both behaviours appear side by side in one run:
 Tables (no pixel noise): per orientation, the coherent error (the mean corner error vector of
 a picture; its largest norm over the shifts, px), the RMS error, for the four combinations.
 Then a diagnosis for the worst head-on picture (start from the truth instead of OpenCV's
-marker-interpolated corners; halve the window), and the RMS at the issue's noise level
-(~0.0185 px per axis, ``--noise-std 9`` grey levels), head-on against tilted, with a new
-shift and noise per draw. Not a timed test.
+marker-interpolated corners; halve the window), and the RMS at the issue's noise level, head-on
+against tilted, with a new shift, distance and noise per draw: ``--noise-std 5`` grey levels
+reproduces the issue's figures with the former code (~0.024 px head-on, ~0.015 px tilted,
+~0.0185 px overall). Not a timed test.
 
-    python benchmarks/detector_bias.py [--shifts 8] [--draws 8] [--noise-std 9] [--seed 0]
+    python benchmarks/detector_bias.py [--shifts 8] [--draws 8] [--noise-std 5] [--seed 0]
 """
 
 from __future__ import annotations
@@ -205,7 +206,7 @@ def render_speed(camera: Camera) -> dict[str, float]:
     return out
 
 
-def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 9.0, seed: int = 0) -> None:
+def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 5.0, seed: int = 0) -> None:
     """Run the sweeps and print the tables."""
     camera = default_camera()
     t0 = time.perf_counter()
@@ -254,7 +255,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shifts", type=int, default=8)
     parser.add_argument("--draws", type=int, default=8)
-    parser.add_argument("--noise-std", type=float, default=9.0)
+    parser.add_argument("--noise-std", type=float, default=5.0)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     main(args.shifts, args.draws, args.noise_std, args.seed)

@@ -99,7 +99,9 @@ def test_render_is_reproducible_and_the_back_is_blank():
 
 
 def test_detected_corners_sit_on_the_true_projections():
-    """Unbiased renderer + detector: mean corner error < 0.01 px, RMS ~0.01 px."""
+    """Unbiased renderer + detector: mean corner error < 0.002 px (6 sigma of the mean of 350
+    errors), RMS ~0.005 px at 2 grey levels of noise (the bilinear refinement on the former,
+    aliased renderer: 0.008 px)."""
     camera = default_camera()
     rng = np.random.default_rng(7)
     detector = Detector(TARGET, camera)
@@ -121,6 +123,6 @@ def test_detected_corners_sit_on_the_true_projections():
     rms_cv = float(np.sqrt(np.mean(e_cv**2)))
     print(f"corner error: mean {e.mean(0)} px, RMS {rms:.4f} px (OpenCV cornerSubPix {rms_cv:.4f})")
     assert len(e) == 350
-    assert np.all(np.abs(e.mean(axis=0)) < 0.01)
-    assert rms < 0.02
+    assert np.all(np.abs(e.mean(axis=0)) < 0.002)
+    assert rms < 0.008
     assert rms < 0.5 * rms_cv

@@ -24,7 +24,8 @@ The undistortion is exact (Newton) at the pixel corners and bilinearly interpola
 pixel, an error below 1e-5 px for any sane lens; it is cached per camera. Only the board's
 bounding box is rendered (the rest is the flat background), and within it only the pixels near
 an edge are supersampled (``adaptive``; the others are uniform, cells included); a
-1280 x 1024 picture takes ~0.3 s (board of the default scene) to ~1 s (board filling it).
+1280 x 1024 picture takes ~0.3-0.5 s (board of the default scene) to ~1.5 s (board filling
+it).
 """
 
 from __future__ import annotations
@@ -77,6 +78,9 @@ class RenderOptions:
 #: Gaussian spans >= 2 fine cells per sigma: the profile of a straight edge is then the
 #: continuous box x Gaussian one to 0.004 of the contrast (0.5 grey level; B = 2 leaves 0.01).
 PSF_SAMPLES_PER_SIGMA = 2.0
+#: Fewest lattice points per fine cell: a rank-1 lattice of a few points lies on few lines (4 on
+#: one), and an edge along them is sampled in coarse steps (0.03 px corner noise seen at 56 deg).
+MIN_CELL_SAMPLES = 8
 #: Largest fine-grid factor (a blur below 0.5 px is rendered with B = 4).
 MAX_PSF_OVERSAMPLE = 4
 
@@ -123,8 +127,8 @@ def render_target(
             the corners of the pixel or of a neighbour); exact as long as every texture feature
             spans >= 3 px, else (automatically) every pixel is supersampled.
         blur_stage: ``"optical"``: light, blur and pixel integration in the physical order on
-            a fine grid (see the module doc); S^2 samples per pixel in all, i.e.
-            ceil(S^2 / B^2) per fine cell. ``"sampled"``: the former model, each pixel averaged
+            a fine grid (see the module doc), max(ceil(S^2 / B^2), 8) samples per fine cell
+            (:data:`MIN_CELL_SAMPLES`). ``"sampled"``: the former model, each pixel averaged
             over its own S x S lattice, then light and blur applied to the sampled pixels.
 
     Returns:
@@ -167,7 +171,7 @@ def render_target(
                                                    adaptive and feature_px >= 3.0)  # fmt: skip
             else:
                 B = psf_oversample(blur_sigma_px)
-                n = max(1, math.ceil(supersample**2 / B**2))
+                n = max(MIN_CELL_SAMPLES, math.ceil(supersample**2 / B**2))
                 fine = _supersample(texture, g, lo, hi, levels, sample_pattern(n),
                                     adaptive and feature_px >= 3.0, factor=B,
                                     shift_origin=(B * v0, B * u0))  # fmt: skip
