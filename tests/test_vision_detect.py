@@ -115,8 +115,9 @@ def test_symmetric_refinement_beats_cornersubpix(rendered):
 
 def test_symmetric_refinement_finds_the_centre_of_a_saddle():
     """A smooth saddle I = tanh(x') tanh(y') (sheared, rotated) is exactly point-symmetric;
-    the refinement finds its centre to < 0.01 px whatever the sub-pixel phase (the residual is
-    bilinear interpolation's odd-order error), and without bias on average."""
+    the refinement finds its centre to < 0.002 px whatever the sub-pixel phase (measured
+    0.0005 px; bilinear interpolation's odd-order error gave 0.007 px), and without bias on
+    average."""
     rng = np.random.default_rng(8)
     v, u = np.indices((40, 40), dtype=float)
     errors = []
@@ -131,8 +132,8 @@ def test_symmetric_refinement_finds_the_centre_of_a_saddle():
         assert ok[0]
         errors.append(refined[0] - c)
     errors = np.array(errors)
-    assert np.max(np.abs(errors)) < 0.01
-    assert np.all(np.abs(errors.mean(axis=0)) < 0.002)
+    assert np.max(np.abs(errors)) < 0.002
+    assert np.all(np.abs(errors.mean(axis=0)) < 0.0005)
 
 
 def test_opencv4_shapes_are_accepted():
