@@ -5,7 +5,9 @@ about 0.25 m, f = 2700 px, mild distortion, blur 0.7 px, noise 2 grey levels, un
 into a temporary DATASET, then times, on the same pictures:
 
 - ``detect_dataset`` (reading, detection, symmetric refinement, IPPE + LM, covariance, and
-  writing observations.csv + detections.json) with 2 workers (threads, then processes) and 1;
+  writing observations.csv + detections.json) with 2 workers (threads, then processes) and 1,
+  and with 1 worker and the former bilinear interpolation in the refinement (the cost of the
+  cardinal spline);
 - a plain OpenCV loop in one process: ``imread`` (grayscale), ``CharucoDetector.detectBoard``,
   ``matchImagePoints``, ``solvePnPGeneric(SOLVEPNP_IPPE)``, ``solvePnPRefineLM``.
 
@@ -28,6 +30,7 @@ import numpy as np
 from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
 from spherical_calib.vision.board import charuco_board
 from spherical_calib.vision.camera import default_camera
+from spherical_calib.vision.detect import DetectionOptions
 from spherical_calib.vision.pipeline import detect_dataset, write_dataset
 from spherical_calib.vision.target import CharucoTarget
 
@@ -100,6 +103,10 @@ def main(pictures: int = 60, seed: int = 0) -> None:
             ("detect, 2 workers (threads)", {"workers": 2, "backend": "thread"}),
             ("detect, 2 workers (processes)", {"workers": 2, "backend": "process"}),
             ("detect, 1 worker", {"workers": 1}),
+            (
+                "detect, 1 worker, bilinear",
+                {"workers": 1, "options": DetectionOptions(interpolation="bilinear")},
+            ),
             ("plain OpenCV loop, 1 process", None),
         ):
             best = np.inf
