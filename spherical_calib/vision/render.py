@@ -239,7 +239,7 @@ def _supersample(
         out = np.empty((factor * h, factor * w))
         rows, cols = (a.ravel() for a in np.indices((h, w)))
     g00, g01 = g[rows, cols], g[rows, cols + 1]
-    g10, g11 = g[rows + 1, cols], g[rows + 1, cols + 1]
+    down0, down1 = g[rows + 1, cols] - g00, g[rows + 1, cols + 1] - g01
     for p in range(factor):  # cell row in the pixel
         for k in range(factor):  # cell column in the pixel
             cell_rows, cell_cols = factor * rows + p, factor * cols + k
@@ -251,9 +251,12 @@ def _supersample(
             for a0, b0 in pattern:
                 a = ((a0 + shift[:, 0, None]) % 1.0 + k) / factor  # in the pixel, x
                 b = ((b0 + shift[:, 1, None]) % 1.0 + p) / factor  # in the pixel, y
-                left = g00 + b * (g10 - g00)
-                right = g01 + b * (g11 - g01)
-                acc += _sample(texture, left + a * (right - left), lo, hi, *levels)
+                left = g00 + b * down0
+                right = g01 + b * down1
+                right -= left
+                right *= a
+                right += left
+                acc += _sample(texture, right, lo, hi, *levels)
             out[cell_rows, cell_cols] = acc / len(pattern)
     return out
 
