@@ -28,10 +28,10 @@ import cv2
 import numpy as np
 
 from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
+from spherical_calib.pipeline import detect_dataset, write_dataset
 from spherical_calib.vision.board import charuco_board
 from spherical_calib.vision.camera import default_camera
 from spherical_calib.vision.detect import DetectionOptions
-from spherical_calib.vision.pipeline import detect_dataset, write_dataset
 from spherical_calib.vision.target import CharucoTarget
 
 

@@ -65,7 +65,8 @@ def main(devices: int = 20, seed: int = 0) -> None:
             best = min((o.cost_final for o in out.values() if o is not None), default=np.inf)
             for d, o in out.items():
                 rows[(name, d)].append(
-                    (np.nan, False, False) if o is None
+                    (np.nan, False, False)
+                    if o is None
                     else (o.iterations, o.converged, o.cost_final <= best * (1 + 1e-6) + 1e-9)
                 )
     print(f"LM damping over {devices} independent devices (36 poses each), side by side\n")

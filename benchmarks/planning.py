@@ -51,8 +51,8 @@ def scenes() -> dict:
 def detection_check(plan, seed: int = 0) -> tuple[int, int]:
     """Render the plan once on a random device with a placement error; (detected, min corners)."""
     from spherical_calib.kinematics.geometry import ErrorParameters
+    from spherical_calib.pipeline import detect_dataset
     from spherical_calib.simulation import Device, random_errors
-    from spherical_calib.vision.pipeline import detect_dataset
     from spherical_calib.workflow import simulate_dataset
 
     rng = np.random.default_rng(seed)

@@ -22,8 +22,8 @@ import numpy as np
 from spherical_calib.api import calibrate_dataset
 from spherical_calib.calibration import CalibrationResult
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+from spherical_calib.pipeline import detect_dataset
 from spherical_calib.report.text import parameter_table
-from spherical_calib.vision.pipeline import detect_dataset
 from spherical_calib.workflow import TRUTH_FILE, simulate_dataset
 
 

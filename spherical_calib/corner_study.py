@@ -98,8 +98,8 @@ def corner_study(
     from spherical_calib.calibration.corners import corner_fisher, solve_corner_level
     from spherical_calib.io.detections import read_corner_data
     from spherical_calib.kinematics.scene import workspace_grid
+    from spherical_calib.pipeline import detect_dataset
     from spherical_calib.simulation import random_device
-    from spherical_calib.vision.pipeline import detect_dataset
     from spherical_calib.workflow import simulate_dataset
 
     q = workspace_grid(grid, range_deg)

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from spherical_calib.io.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.io.result_json import dumps_json, write_json
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
+from spherical_calib.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.simulation import Device, random_errors
 from spherical_calib.vision.camera import Camera, default_camera
 from spherical_calib.vision.target import CharucoTarget
@@ -179,7 +179,7 @@ def simulate_dataset(
             :func:`default_target`) and :class:`~spherical_calib.vision.render.RenderOptions`.
         progress: Progress bar. workers: rendering processes.
     """
-    from spherical_calib.vision.pipeline import write_dataset
+    from spherical_calib.pipeline import write_dataset
     from spherical_calib.vision.render import RenderOptions
 
     check_simulate_outputs(outdir)
@@ -274,8 +274,8 @@ def run_demo(
 
     from spherical_calib.api import calibrate_dataset
     from spherical_calib.compensation import pointing_study, workspace_directions
+    from spherical_calib.pipeline import detect_dataset
     from spherical_calib.validation import validate
-    from spherical_calib.vision.pipeline import detect_dataset
 
     out = check_demo_outputs(outdir)
     out.mkdir(parents=True, exist_ok=True)
@@ -415,7 +415,7 @@ def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: i
     from spherical_calib.calibration import prepare, solve
     from spherical_calib.calibration.corners import corner_fisher, solve_corner_level
     from spherical_calib.io.detections import read_corner_data
-    from spherical_calib.vision.pipeline import detect_dataset
+    from spherical_calib.pipeline import detect_dataset
 
     device = default_device(seed)
     q = workspace_grid(grid, 40.0)

@@ -19,9 +19,9 @@ import numpy as np
 import oracle
 import pytest
 
+from spherical_calib import outputs
 from spherical_calib.cli.main import main
 from spherical_calib.exceptions import InputError
-from spherical_calib.io import outputs
 from spherical_calib.io.dataset import write_dataset_files
 from spherical_calib.io.result_json import read_result
 from spherical_calib.kinematics.lie import make_pose, so3_exp

@@ -23,7 +23,7 @@ def _truth(root) -> np.ndarray:
 @pytest.fixture(scope="module")
 def detected(tmp_path_factory):
     """A 5 x 5 grid of rendered pictures, one of them broken, detected."""
-    from spherical_calib.vision.pipeline import detect_dataset
+    from spherical_calib.pipeline import detect_dataset
 
     root = tmp_path_factory.mktemp("pipeline") / "ds"
     sim = simulate_dataset(root, grid=5, seed=4, progress=False)

@@ -10,8 +10,8 @@ import pytest
 
 import spherical_calib.cli.main as cli
 from spherical_calib.kinematics.lie import make_pose, so3_exp
+from spherical_calib.pipeline import write_dataset
 from spherical_calib.vision.camera import Camera, load_camera
-from spherical_calib.vision.pipeline import write_dataset
 from spherical_calib.vision.render import render_target
 from spherical_calib.vision.target import CharucoTarget, save_target
 

@@ -8,13 +8,13 @@ import shutil
 import numpy as np
 import pytest
 
+from spherical_calib import pipeline
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.dataset import read_dataset, write_joints
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
-from spherical_calib.vision import pipeline
+from spherical_calib.pipeline import detect_dataset, write_dataset
 from spherical_calib.vision.camera import Camera
-from spherical_calib.vision.pipeline import detect_dataset, write_dataset
 from spherical_calib.vision.render import RenderOptions
 from spherical_calib.vision.target import CharucoTarget
 

@@ -227,7 +227,7 @@ def test_a_programming_error_stops_the_run(tmp_path, monkeypatch):
     propagates out of detect() and out of detect_dataset(), whatever the workers, and nothing
     is written. Before that, the same data set's detections.json records each picture's
     degrees of freedom."""
-    from spherical_calib.vision.pipeline import detect_dataset, write_dataset
+    from spherical_calib.pipeline import detect_dataset, write_dataset
 
     rng = np.random.default_rng(5)
     T = np.stack([pose(*rng.normal(0, 0.3, 2), rng.uniform(-3, 3)) for _ in range(3)])

@@ -99,9 +99,12 @@ def run_lm(
         and (decrease <= ABSOLUTE_TOLERANCE or decrease <= RELATIVE_TOLERANCE * abs(before))
     )
     if lam >= LAMBDA_UPPER_BOUND:
-        converged, reason = False, (
-            f"stopped: the damping reached its upper bound ({LAMBDA_UPPER_BOUND:g}) with no "
-            f"step lowering the cost"
+        converged, reason = (
+            False,
+            (
+                f"stopped: the damping reached its upper bound ({LAMBDA_UPPER_BOUND:g}) with no "
+                f"step lowering the cost"
+            ),
         )
     elif met:
         converged = True

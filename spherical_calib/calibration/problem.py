@@ -60,6 +60,8 @@ def fewest_rows(mechanism) -> int:
     """Fewest rows for P + 12 unknowns at 6 equations a row, and never fewer than three
     (the closed-form hand-eye start needs motions about two axes)."""
     return max(3, math.ceil((mechanism.n_params + 12) / 6))
+
+
 DEFAULT_SIGMA_T = 20e-6
 DEFAULT_SIGMA_R = 1e-4
 #: Poses per joint of the generic grid that tells structural from data dependencies.

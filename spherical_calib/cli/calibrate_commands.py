@@ -177,8 +177,8 @@ def run(args: argparse.Namespace) -> int:
     from spherical_calib.api import calibrate
     from spherical_calib.calibration.problem import as_mechanism
     from spherical_calib.io.observations import read_observations
-    from spherical_calib.io.outputs import StagedOutputs, check_outputs
     from spherical_calib.io.result_json import dumps_json
+    from spherical_calib.outputs import StagedOutputs, check_outputs
     from spherical_calib.report.text import result_summary
 
     source = Path(args.input)
@@ -188,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     inputs = [source]
     detect_first = False
     if is_dataset:
-        from spherical_calib.vision.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE
+        from spherical_calib.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE
 
         found = [source / OBSERVATIONS_FILE, source / DETECTIONS_FILE]
         detect_first = not all(p.exists() for p in found)
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         from spherical_calib.api import calibrate_dataset
 
         if detect_first:
-            from spherical_calib.vision.pipeline import detect_dataset
+            from spherical_calib.pipeline import detect_dataset
 
             if not args.quiet:
                 print(f"no detections in {source} yet: detecting first", file=sys.stderr)

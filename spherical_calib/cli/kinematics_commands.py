@@ -139,8 +139,10 @@ def run(args: argparse.Namespace) -> int:
             q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
         else:
             if args.range_deg is not None:
-                raise InputError("--range-deg applies to the five-bar's grid; a "
-                                 f"{mechanism.kind} mechanism's grid spans its joint limits")
+                raise InputError(
+                    "--range-deg applies to the five-bar's grid; a "
+                    f"{mechanism.kind} mechanism's grid spans its joint limits"
+                )
             q = mechanism.workspace_grid(n)
             poses = f"a grid of {n} per joint over the joint limits ({len(q)} poses)"
         grid_given = []

@@ -101,8 +101,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_export(args: argparse.Namespace) -> int:
     import tomli_w
 
-    from spherical_calib.io.outputs import check_outputs, write_text_atomic
     from spherical_calib.io.result_json import read_result
+    from spherical_calib.outputs import check_outputs, write_text_atomic
 
     out = check_outputs([(args.output, "the geometry")], [args.model])[0]
     from spherical_calib.kinematics.mechanism import FiveBar
@@ -174,8 +174,8 @@ def _kinematics_input_error(exc: KinematicsError, source: str | None) -> InputEr
 
 def run_compensate(args: argparse.Namespace) -> int:
     from spherical_calib.compensation import RAD_TO_ARCMIN, compensate, pointing_sigma
-    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.io.result_json import read_result
+    from spherical_calib.outputs import check_outputs
 
     if args.direction is not None and args.output:
         raise InputError("-o/--output goes with --directions (a CSV of directions)")
@@ -269,7 +269,7 @@ def _write_commands(output, result, sigma, directions) -> None:
     if output is None:
         write(sys.stdout)
         return
-    from spherical_calib.io.outputs import atomic_open
+    from spherical_calib.outputs import atomic_open
 
     with atomic_open(output, "the joint commands", newline="") as f:
         write(f)
@@ -279,8 +279,8 @@ def _write_commands(output, result, sigma, directions) -> None:
 def run_validate(args: argparse.Namespace) -> int:
     from spherical_calib.cli.calibrate_commands import _verb, check_noise_options
     from spherical_calib.io.observations import read_observations
-    from spherical_calib.io.outputs import check_outputs
     from spherical_calib.io.result_json import read_result, write_json
+    from spherical_calib.outputs import check_outputs
     from spherical_calib.validation import validate
 
     source = Path(args.input)

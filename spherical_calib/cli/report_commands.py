@@ -35,8 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Read the result(s), write the report; bad input raises InputError (exit status 2)."""
     from spherical_calib.exceptions import InputError
-    from spherical_calib.io.outputs import check_outputs, write_text_atomic
     from spherical_calib.io.result_json import read_json_file, read_result
+    from spherical_calib.outputs import check_outputs, write_text_atomic
     from spherical_calib.report.html import build_report
 
     inputs = [p for p in (args.result, args.compare, args.validation) if p]

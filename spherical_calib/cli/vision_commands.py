@@ -98,7 +98,7 @@ def _quiet(args: argparse.Namespace) -> bool:
 def run_board(args: argparse.Namespace) -> int:
     """``spherical-calib board``."""
     from spherical_calib.exceptions import InputError
-    from spherical_calib.io.outputs import check_outputs
+    from spherical_calib.outputs import check_outputs
     from spherical_calib.vision.board import write_board
     from spherical_calib.vision.target import load_target
 
@@ -123,7 +123,7 @@ def run_board(args: argparse.Namespace) -> int:
 
 def run_camera(args: argparse.Namespace) -> int:
     """``spherical-calib camera``."""
-    from spherical_calib.io.outputs import check_outputs
+    from spherical_calib.outputs import check_outputs
     from spherical_calib.vision.camera import save_camera
     from spherical_calib.vision.intrinsics import calibrate_intrinsics
     from spherical_calib.vision.target import load_target
@@ -155,9 +155,9 @@ def run_detect(args: argparse.Namespace) -> int:
     """``spherical-calib detect``."""
     from spherical_calib.exceptions import InputError
     from spherical_calib.io.dataset import read_dataset
-    from spherical_calib.io.outputs import check_outputs
+    from spherical_calib.outputs import check_outputs
+    from spherical_calib.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE, detect_dataset
     from spherical_calib.vision.detect import DetectionOptions
-    from spherical_calib.vision.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE, detect_dataset
 
     try:
         options = DetectionOptions(

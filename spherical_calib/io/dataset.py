@@ -68,9 +68,7 @@ class Dataset:
         return self.root / JOINTS_FILE
 
 
-def read_dataset(
-    path: str | os.PathLike, joint_names: Sequence[str] = FIVE_BAR_JOINTS
-) -> Dataset:
+def read_dataset(path: str | os.PathLike, joint_names: Sequence[str] = FIVE_BAR_JOINTS) -> Dataset:
     """Read and validate a DATASET folder (SPEC §2.2), joints in the columns ``joint_names``.
 
     Raises:

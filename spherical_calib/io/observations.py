@@ -15,10 +15,10 @@ Units m^2, m*rad, rad^2. Extra columns are kept verbatim.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from spherical_calib.exceptions import InputError
 from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.kinematics.lie import make_pose, matrix_to_quat, quat_to_matrix
 from spherical_calib.measurements import FIVE_BAR_JOINTS, Observations
+from spherical_calib.outputs import write_text_atomic
 
 POSE_COLUMNS = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
 REQUIRED_COLUMNS = FIVE_BAR_JOINTS + POSE_COLUMNS
@@ -93,10 +94,7 @@ def read_observations(
                 "pose covariance (cov_ij) is not positive definite", path, int(bad[0]) + 1
             )
     known = (
-        set(required)
-        | set(SIGMA_COLUMNS)
-        | {"image"}
-        | (set(COV_COLUMNS) if has_cov else set())
+        set(required) | set(SIGMA_COLUMNS) | {"image"} | (set(COV_COLUMNS) if has_cov else set())
     )
     extra = {h: tuple(cells[col[h]] for cells in data) for h in header if h not in known}
     nan = np.full(n, math.nan)
@@ -115,7 +113,11 @@ def read_observations(
 
 def write_observations(obs: Observations, path: str | os.PathLike) -> None:
     """Write observations as SPEC §2.1 CSV (atomically: no partial file on failure)."""
-    path = Path(path)
+    write_text_atomic(path, format_observations(obs), "the observations")
+
+
+def format_observations(obs: Observations) -> str:
+    """The SPEC §2.1 CSV text of observations (full float precision)."""
     header = list(obs.joint_names) + list(POSE_COLUMNS)
     has_sigma = bool(np.any(np.isfinite(obs.sigma_t)) or np.any(np.isfinite(obs.sigma_r)))
     if has_sigma:
@@ -131,18 +133,17 @@ def write_observations(obs: Observations, path: str | os.PathLike) -> None:
     def fmt(v: float) -> str:
         return "" if not math.isfinite(v) else repr(float(v))
 
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        for k in range(len(obs)):
-            row = [*map(fmt, obs.joints[k]), *map(fmt, t[k]), *map(fmt, quat[k])]
-            if has_sigma:
-                row += [fmt(obs.sigma_t[k]), fmt(obs.sigma_r[k])]
-            if obs.image is not None:
-                row.append(obs.image[k])
-            if obs.covariance is not None:
-                row += [fmt(obs.covariance[k, i, j]) for i, j in COV_INDEX]
-            row += [obs.extra[h][k] for h in obs.extra]
-            w.writerow(row)
-    os.replace(tmp, path)
+    f = io.StringIO(newline="")
+    w = csv.writer(f)
+    w.writerow(header)
+    for k in range(len(obs)):
+        row = [*map(fmt, obs.joints[k]), *map(fmt, t[k]), *map(fmt, quat[k])]
+        if has_sigma:
+            row += [fmt(obs.sigma_t[k]), fmt(obs.sigma_r[k])]
+        if obs.image is not None:
+            row.append(obs.image[k])
+        if obs.covariance is not None:
+            row += [fmt(obs.covariance[k, i, j]) for i, j in COV_INDEX]
+        row += [obs.extra[h][k] for h in obs.extra]
+        w.writerow(row)
+    return f.getvalue()

@@ -36,10 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.io.outputs import atomic_open
 from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
 from spherical_calib.kinematics.observation import POSE_TANGENT
+from spherical_calib.outputs import atomic_open
 
 #: Names of the pose tangent coordinates in ``covariance.order``, after the parameters.
 POSE_TANGENT_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(

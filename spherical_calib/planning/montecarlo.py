@@ -144,8 +144,8 @@ def honesty_check(
     """
     from spherical_calib.api import calibrate_dataset
     from spherical_calib.kinematics.geometry import ErrorParameters
+    from spherical_calib.pipeline import detect_dataset
     from spherical_calib.simulation import Device, random_errors
-    from spherical_calib.vision.pipeline import detect_dataset
     from spherical_calib.workflow import simulate_dataset
 
     scene = plan.scene

@@ -7,7 +7,7 @@ import os
 from typing import Any
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.io.outputs import atomic_open
+from spherical_calib.outputs import atomic_open
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -27,7 +27,7 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 def write_json(data: Any, path: str | os.PathLike, what: str = "the JSON file") -> None:
-    """Write ``data`` as indented JSON atomically (see :mod:`spherical_calib.io.outputs`)."""
+    """Write ``data`` as indented JSON atomically (see :mod:`spherical_calib.outputs`)."""
     text = json.dumps(data, indent=2) + "\n"
     with atomic_open(path, what) as f:
         f.write(text)

@@ -31,7 +31,7 @@ R = TypeVar("R")
 C = TypeVar("C")
 
 BACKENDS = ("thread", "process")
-_PRELOAD = ["numpy", "cv2", "spherical_calib.vision.pipeline"]
+_PRELOAD = ["numpy", "cv2", "spherical_calib.pipeline"]
 _worker = threading.local()  # the worker's context, per thread (and so per process)
 _context: multiprocessing.context.BaseContext | None = None
 

@@ -403,3 +403,14 @@ def _light(
     fx = strength * (math.cos(angle) * x / math.sqrt(2) - 0.25 * x * x)
     fy = 1.0 + strength * (math.sin(angle) * y / math.sqrt(2) - 0.25 * y * y)
     return np.maximum(np.add.outer(fy, fx), 0.05)
+
+
+def write_image(path: str, image: np.ndarray) -> None:
+    """Write a rendered picture (any format OpenCV writes, by the name's ending) atomically:
+    to ``path + ".part.png"`` first, then renamed; OSError when OpenCV cannot write it."""
+    import os
+
+    tmp = path + ".part.png"
+    if not cv2.imwrite(tmp, image):
+        raise OSError(f"could not write {path}")
+    os.replace(tmp, path)

@@ -16,7 +16,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from spherical_calib.exceptions import InputError
@@ -29,7 +28,9 @@ from spherical_calib.io.dataset import (
     read_dataset,
     write_dataset_files,
 )
-from spherical_calib.io.observations import Observations, write_observations
+from spherical_calib.io.observations import Observations, format_observations
+from spherical_calib.io.result_json import dumps_json
+from spherical_calib.outputs import StagedOutputs
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import (
     Detection,
@@ -37,9 +38,8 @@ from spherical_calib.vision.detect import (
     Detector,
     format_rejections,
 )
-from spherical_calib.vision.jsonfile import write_json
 from spherical_calib.vision.parallel import parallel_map
-from spherical_calib.vision.render import RenderOptions, render_with_options
+from spherical_calib.vision.render import RenderOptions, render_with_options, write_image
 from spherical_calib.vision.target import CharucoTarget
 
 OBSERVATIONS_FILE = "observations.csv"
@@ -197,7 +197,7 @@ def detect_dataset(
     if write:
         obs_path = ds.root / OBSERVATIONS_FILE
         det_path = ds.root / DETECTIONS_FILE
-        write_json(
+        detections_text = dumps_json(
             {
                 "dataset": str(ds.root),
                 "camera": ds.camera.as_dict(),
@@ -206,10 +206,11 @@ def detect_dataset(
                 "n_pictures": len(detections),
                 "n_ok": len(ok),
                 "pictures": [d.as_json() for d in detections],
-            },
-            det_path,
+            }
         )
-        write_observations(observations, obs_path)
+        with StagedOutputs() as out:  # both files or neither
+            out.write_text(det_path, detections_text, "the detections")
+            out.write_text(obs_path, format_observations(observations), "the observations")
     return DetectDatasetResult(
         dataset=ds,
         detections=tuple(detections),
@@ -260,10 +261,7 @@ def _render_one(
     target, camera, options = setup
     T, seed, path = task
     image = render_with_options(T, target, camera, options, np.random.default_rng(seed))
-    tmp = path + ".part.png"
-    if not cv2.imwrite(tmp, image):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
+    write_image(path, image)
     return path
 
 
