@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -379,71 +378,3 @@ def demo_table(demo: DemoResult) -> str:
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]
     return "\n".join(lines)
-
-
-@dataclass(frozen=True)
-class LevelStudy:
-    """Errors of three solves of the same rendered pictures against the corner-level bound.
-
-    Attributes:
-        nse: solve -> (D,) NSE per draw, e^T CRB^-1 e / 14 with the corner-level bound.
-        nees: solve -> (D,) against the solve's own covariance.
-        sigma_px: pooled corner noise per draw (D,). crb: corner-level bound (14, 14).
-    """
-
-    nse: dict
-    nees: dict
-    sigma_px: np.ndarray
-    crb: np.ndarray
-
-    def table(self) -> str:
-        lines = [f"{'solve':<32} {'mean NSE':>9} {'mean NEES':>10}"]
-        for k in self.nse:
-            lines.append(f"{k:<32} {np.mean(self.nse[k]):9.2f} {np.mean(self.nees[k]):10.2f}")
-        lines.append(
-            f"corner noise (pooled PnP estimate): {np.mean(self.sigma_px):.3f} px; "
-            f"{len(self.sigma_px)} draws; NSE against the corner-level Cramér–Rao bound"
-        )
-        return "\n".join(lines)
-
-
-def level_study(workdir: str | Path, *, n_draws: int = 4, grid: int = 4, seed: int = 0,
-                render=None, progress: bool = False, workers: int = 2) -> LevelStudy:  # fmt: skip
-    """Render the same device and poses ``n_draws`` times (fresh picture noise), detect, and
-    calibrate each draw three ways: pose level with isotropic weights, pose level with the full
-    PnP covariances, and corner level. Scores against the corner-level Cramér–Rao bound."""
-    from spherical_calib.calibration import prepare, solve
-    from spherical_calib.calibration.corners import corner_fisher, solve_corner_level
-    from spherical_calib.io.detections import read_corner_data
-    from spherical_calib.pipeline import detect_dataset
-
-    device = default_device(seed)
-    q = workspace_grid(grid, 40.0)
-    truth = device.errors.vector
-    keys = ("pose level, isotropic weights", "pose level, full PnP covariance", "corner level")
-    nse = {k: [] for k in keys}
-    nees = {k: [] for k in keys}
-    sig, fishers = [], []
-    for d in range(n_draws):
-        root = Path(workdir) / f"draw{d}"
-        simulate_dataset(root, device=device, q=q, seed=seed * 1000 + d, render=render,
-                         progress=progress, workers=workers)  # fmt: skip
-        det = detect_dataset(root, workers=workers, progress=progress)
-        obs = det.observations
-        iso = solve(prepare(obs, use_covariance=False), "factor-graph")
-        problem = prepare(obs)
-        full = solve(problem, "factor-graph")
-        corners = read_corner_data(root, obs)
-        corner = solve_corner_level(problem, corners, full)
-        sig.append(corners.pooled_sigma_px)
-        fishers.append(corner_fisher(problem, corners, truth, device.T_cam_base,
-                                     device.T_M_target, corners.pooled_sigma_px))  # fmt: skip
-        for k, res in zip(keys, (iso, full, corner), strict=True):
-            e = res.errors.vector - truth
-            nees[k].append(float(e @ np.linalg.solve(res.covariance[:14, :14], e)) / 14)
-            nse[k].append(e)
-        shutil.rmtree(root, ignore_errors=True)  # a scored draw's pictures are not kept
-    crb = np.linalg.inv(np.mean(fishers, axis=0))[:14, :14]
-    crb_inv = np.linalg.inv(crb)
-    nse = {k: np.array([e @ crb_inv @ e / 14 for e in v]) for k, v in nse.items()}
-    return LevelStudy(nse, {k: np.array(v) for k, v in nees.items()}, np.array(sig), crb)

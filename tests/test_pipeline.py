@@ -114,21 +114,20 @@ def test_demo_small(tmp_path):
     shutil.rmtree(tmp_path / "demo")
 
 
-def test_corner_level_reaches_the_bound_where_isotropic_poses_do_not(tmp_path):
-    """Issue 4's target at a small size (benchmarks/corner_level.py runs it at full size)."""
-    from spherical_calib.vision.render import RenderOptions
-    from spherical_calib.workflow import level_study
+def test_corner_level_noise_model_is_honest_small(tmp_path):
+    """Issue 8.2's study at a small size (benchmarks/corner_level.py runs >= 30 devices): three
+    independent devices and placements of 16 rendered pictures. The mean of D draws of
+    NSE/14 or NEES/14 has a standard error of about sqrt(2 / (14 D)) = 0.22 when efficient and
+    honest; the bounds are 3 standard errors. A 99.9% test names 0.05 of 48 clean pictures."""
+    from spherical_calib.corner_study import SOLVES, corner_study
 
-    s = level_study(tmp_path, n_draws=3, grid=4, seed=1, render=RenderOptions(noise_std=14.0))
-    assert 0.02 < np.mean(s.sigma_px) < 0.1  # "about 0.05 px corner noise"
-    corner = s.nse["corner level"]
-    iso = s.nse["pose level, isotropic weights"]
-    full = s.nse["pose level, full PnP covariance"]
-    # Mean of 3 draws of NSE/14: std about 0.2 around 1 for an efficient estimator.
-    assert np.mean(corner) <= 1.3 + 0.6
-    assert np.mean(full) <= 2.5
-    assert np.mean(iso) > 3 * np.mean(corner)
-    assert 0.3 < np.mean(s.nees["corner level"]) < 2.0  # honest sigmas
+    s = corner_study(tmp_path, n_draws=3, grid=4, seed=2)
+    per_picture = SOLVES[0]
+    assert np.mean(s.nse[per_picture]) <= 1.2 + 0.66
+    assert 1.0 - 0.66 <= np.mean(s.nees[per_picture]) <= 1.0 + 0.66
+    assert np.sum(s.false_outliers[per_picture]) <= 1
+    assert np.mean(s.nse[SOLVES[2]]) > np.mean(s.nse[per_picture])  # poses lose information
+    assert 0.003 < np.mean(s.detector_sigma_px) < 0.05
 
 
 def test_report_of_a_dataset_with_its_measurement_and_validation(detected, tmp_path):
