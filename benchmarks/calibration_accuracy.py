@@ -29,6 +29,10 @@ def main(draws: int = 400, jobs: int = 2, seed: int = 1) -> dict:
     few, some = max(draws // 8, 10), max(draws // 4, 10)
     scenarios = (
         ("clean data", {"methods": both, "n_draws": draws}),
+        ("clean data, Huber (sigma/CRB must stay 1.00: issue 8)",
+         {"methods": both, "robust": "huber", "n_draws": some}),
+        ("clean data, Cauchy (was 1.13 before the Gaussian refit always ran)",
+         {"methods": both, "robust": "cauchy", "n_draws": some}),
         ("literal first-order update", {"methods": ("first-order-plain",), "n_draws": few}),
         ("4 gross outliers, Huber", {"methods": both, "robust": "huber", "n_outliers": 4,
                                      "n_draws": some}),

@@ -23,6 +23,15 @@ with the priors :data:`INTRINSICS_PRIOR` around the given camera.
   sigma^2 = SSR / (2 C - n_unknowns).
 - a given ``sigma_px``: that sigma for every corner, nothing estimated.
 
+**Per-picture pose errors.** Corner errors that are coherent within a picture (what is left of
+the detector's sub-pixel bias, a lens or robot error the model lacks) reach the estimate as a
+pose error of that picture, which no per-corner noise level shows: they barely change the
+pooled corner misfit, but make each picture's PnP pose disagree with the calibrated model more
+than the corner noise predicts. The ratio of that disagreement to its expectation,
+:func:`pose_variance_factor` kappa (6 N - n_unknowns dof), scales the reported covariance by
+max(kappa, 1) (never down: with few pictures kappa is noisy). On independent rendered devices
+this is what brings the NEES to 1 (``benchmarks/corner_level.py``).
+
 **Outliers** follow the package's rule (:mod:`.result`): a picture whose chi-square under the
 fitted noise model exceeds the 99.9% quantile of chi2(2 M_k). ``benchmarks/corner_level.py``
 measures the NEES and the false-outlier rate of each noise model on independent rendered
@@ -219,6 +228,26 @@ def solve_corner_level(
     return with_context(problem, result)
 
 
+def pose_variance_factor(
+    corners: CornerData, ssr: np.ndarray, sigma_px: np.ndarray, rows: np.ndarray, n_unknowns: int
+) -> tuple[float, int]:
+    """kappa = sum_k (SSR_k - SSR_pnp,k) / sigma_k^2 / (6 N - n_unknowns), and its dof.
+
+    SSR_k - SSR_pnp,k is how much worse the calibrated model fits picture k than the picture's
+    own PnP pose: the squared distance between the two poses in that picture's information
+    metric. With independent corner errors its sum is chi2 with 6 N - n_unknowns dof; errors
+    that are coherent within a picture (the detector's residual sub-pixel bias, a lens or robot
+    error the model lacks) make it larger, and they reach the estimate as per-picture pose
+    errors the per-corner noise does not show. NaN (and no scaling) without PnP residuals.
+    """
+    rows = np.asarray(rows, int)
+    pnp = corners.pnp_ssr_px2[rows]
+    dof = 6 * rows.size - n_unknowns
+    if dof <= 0 or not np.all(np.isfinite(pnp)):
+        return float("nan"), max(dof, 0)
+    return float(np.sum((ssr[rows] - pnp) / sigma_px[rows] ** 2) / dof), dof
+
+
 def _describe(model: str, var: np.ndarray, tau2: float, phi: float) -> str:
     s = np.sqrt(var)
     if model == "pooled":
@@ -273,11 +302,17 @@ def _fit(
     r = batch.evaluate(free, X, Y, kk)[0]
     ssr = np.bincount(corners.picture, weights=np.sum(r**2, axis=-1), minlength=corners.n_rows)
     chi2 = ssr / noise.sigma_px**2
+    kappa, kappa_dof = pose_variance_factor(
+        corners, ssr, noise.sigma_px, rows, problem.n_free + 12 + (9 if refine_intrinsics else 0)
+    )
+    cov = cov * max(kappa, 1.0)
     info = {
         "level": "corner",
         "noise": "corner noise " + noise.description,
         "corner_noise": {"model": noise.model, "sigma_px": noise.sigma_px.tolist(),
-                         "tau_px": noise.tau_px, "phi": noise.phi},
+                         "tau_px": noise.tau_px, "phi": noise.phi,
+                         "pose_variance_factor": kappa, "pose_variance_dof": kappa_dof,
+                         "covariance_scaled_by": max(kappa, 1.0)},
         "sigma_px": float(np.sqrt(np.mean(noise.sigma_px**2))),
         "picture_ssr_px2": ssr.tolist(),
         "pnp_ssr_px2": corners.pnp_ssr_px2.tolist(),
