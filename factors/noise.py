@@ -26,8 +26,6 @@ from spherical_calib.stats import chi2_quantile
 ROBUST_PROBABILITY = 0.99
 #: sqrt(chi2_6 0.99): the robust threshold of a 6-D pose residual.
 ROBUST_K = 4.10
-#: chi2_6 0.999: a row whose squared whitened residual exceeds this is named an outlier.
-OUTLIER_CHI2 = 22.458
 ROBUST_KERNELS = ("none", "huber", "cauchy")
 
 

@@ -99,6 +99,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="corner noise std in px (default: pooled from the PnP residuals)",
     )
     g.add_argument(
+        "--corner-noise",
+        choices=("per-picture", "pooled"),
+        default=None,
+        help="corner noise model when --sigma-px is not given: each picture's own PnP "
+        "residual level (default) or one pooled level, both scaled to the calibration misfit",
+    )
+    g.add_argument(
         "--refine-intrinsics",
         action="store_true",
         help="also estimate the camera intrinsics (weak priors around camera.json)",
@@ -155,6 +162,7 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
             level = args.level or "corner"
         if level == "pose":
             for flag, v in (("--sigma-px", args.sigma_px is not None),
+                            ("--corner-noise", args.corner_noise is not None),
                             ("--refine-intrinsics", args.refine_intrinsics)):  # fmt: skip
                 if v:
                     raise InputError(f"{flag} applies to the corner level only (--level corner "
@@ -162,6 +170,7 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
         return level
     given = [f for f, v in (("--level", args.level is not None),
                             ("--sigma-px", args.sigma_px is not None),
+                            ("--corner-noise", args.corner_noise is not None),
                             ("--refine-intrinsics", args.refine_intrinsics)) if v]  # fmt: skip
     if given:
         raise InputError(
@@ -216,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
         result = calibrate_dataset(
             source, args.method, level=level, mechanism=mechanism, sigma_px=args.sigma_px,
             refine_intrinsics=args.refine_intrinsics, robust=args.robust, prior_sigma=priors,
-            fix=fix,
+            fix=fix, noise_model=args.corner_noise or "per-picture",
         )  # fmt: skip
         obs = read_observations(source / "observations.csv", joints)
     else:
