@@ -40,6 +40,7 @@ devices.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -175,37 +176,33 @@ def solve_corner_level(
         raise InputError("the corner data and the observations have different rows",
                          corners.source)  # fmt: skip
     m = corners.corners_per_picture()
-    if sigma_px is not None:
-        if not (float(sigma_px) > 0):
-            raise InputError("the corner noise sigma_px must be positive (pass --sigma-px)")
-        noise = CornerNoise(np.full(corners.n_rows, float(sigma_px)),
-                            f"given: sigma_px = {float(sigma_px):.4g} px", "given")  # fmt: skip
-        result = robust_refit(
-            lambda rows, kernel, s: _fit(problem, corners, s or start, noise, rows, kernel,
+
+    def solve_at(noise: CornerNoise, first: CalibrationResult) -> CalibrationResult:
+        """The robust path at a fixed noise, every stage starting from ``first``."""
+        return robust_refit(
+            lambda rows, kernel, s: _fit(problem, corners, s or first, noise, rows, kernel,
                                          max_iterations, refine_intrinsics),
             corners.n_rows, robust_kernel, refit_inliers,
         )  # fmt: skip
-        return with_context(problem, result)
+
+    if sigma_px is not None:
+        if not (float(sigma_px) > 0):
+            raise InputError("the corner noise sigma_px must be positive (pass --sigma-px)")
+        given = CornerNoise(np.full(corners.n_rows, float(sigma_px)),
+                            f"given: sigma_px = {float(sigma_px):.4g} px", "given")  # fmt: skip
+        return with_context(problem, solve_at(given, start))
 
     s2 = _pnp_variance(corners)
     model = noise_model if np.all(np.isfinite(s2)) else "pooled"
-    pooled = corners.pooled_sigma_px
-    var = s2 if model == "per-picture" else np.full(corners.n_rows, pooled**2)
+    var = s2 if model == "per-picture" else np.full(corners.n_rows, corners.pooled_sigma_px**2)
     if not np.all(np.isfinite(var) & (var > 0)):
         raise InputError("no per-picture PnP residuals to start the corner noise from; pass "
                          "--sigma-px", corners.source)  # fmt: skip
     noise = CornerNoise(np.sqrt(var), "PnP residuals (start)", model)
     n_unknowns = problem.n_free + 12 + (9 if refine_intrinsics else 0)
-    current = start
-    history = []
+    result, history = start, []
     for _ in range(NOISE_ROUNDS):
-        result = robust_refit(
-            lambda rows, kernel, s, noise=noise, current=current: _fit(
-                problem, corners, s or current, noise, rows, kernel, max_iterations,
-                refine_intrinsics),
-            corners.n_rows, robust_kernel, refit_inliers,
-        )  # fmt: skip
-        current = result
+        result = solve_at(noise, result)
         ssr = np.asarray(result.info["picture_ssr_px2"])
         # The noise is fitted to the rows the estimate is fitted to.
         rows = np.arange(corners.n_rows)
@@ -219,12 +216,8 @@ def solve_corner_level(
         if change < NOISE_TOLERANCE:
             break
     # The final solve at the settled noise (changes below tolerance: the estimate is the same).
-    result = robust_refit(
-        lambda rows, kernel, s: _fit(problem, corners, s or current, noise, rows, kernel,
-                                     max_iterations, refine_intrinsics),
-        corners.n_rows, robust_kernel, refit_inliers,
-    )  # fmt: skip
-    result.info["noise_rounds"] = history
+    result = solve_at(noise, result)
+    result = dataclasses.replace(result, info=dict(result.info, noise_rounds=history))
     return with_context(problem, result)
 
 
