@@ -107,7 +107,7 @@ def test_target_file_problems(tmp_path):
     with pytest.raises(InputError, match="file not found"):
         load_target(tmp_path / "missing.json")
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(InputError, match="invalid JSON"):
+    with pytest.raises(InputError, match="not a valid JSON file"):
         load_target(tmp_path / "bad.json")
     (tmp_path / "list.json").write_text("[1, 2]")
     with pytest.raises(InputError, match="JSON object"):

@@ -40,6 +40,7 @@ from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
 from spherical_calib.kinematics.observation import POSE_TANGENT
 from spherical_calib.outputs import atomic_open
+from spherical_calib.vision.jsonfile import read_json
 
 #: Names of the pose tangent coordinates in ``covariance.order``, after the parameters.
 POSE_TANGENT_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
@@ -94,10 +95,6 @@ def write_json(data: dict, path: str | os.PathLike, what: str = "the JSON file")
         f.write(text)
 
 
-def _refuse_constant(name: str):
-    raise ValueError(f"non-finite number {name} (not valid JSON)")
-
-
 def read_json_file(path: str | os.PathLike, *, finite: bool = False) -> dict:
     """A JSON object from a file (InputError naming the file when missing or malformed).
 
@@ -107,20 +104,7 @@ def read_json_file(path: str | os.PathLike, *, finite: bool = False) -> dict:
             accepts.
     """
     path = str(path)
-    hook = {"parse_constant": _refuse_constant} if finite else {}
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f, **hook)
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a JSON file", path) from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not a valid JSON file ({exc.msg} at line {exc.lineno})", path) from None
-    except ValueError as exc:  # _refuse_constant
-        raise InputError(str(exc), path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a readable JSON file ({exc})", path) from None
+    data = read_json(path, finite=finite)
     if not isinstance(data, dict):
         raise InputError("expected a JSON object", path)
     return data
