@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,6 +129,7 @@ def detect_dataset(
     write: bool = True,
     backend: str = "thread",
     joint_names: Sequence[str] | None = None,
+    camera: Camera | None = None,
 ) -> DetectDatasetResult:
     """Detect the board in every picture of a DATASET and write its observations.
 
@@ -148,6 +149,7 @@ def detect_dataset(
         write: Write the two files (False: only return the result).
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
         joint_names: The mechanism's joint columns of joints.csv (default the five-bar's).
+        camera: Use this camera instead of camera.json (e.g. a calibration's refined one).
 
     Returns:
         A :class:`DetectDatasetResult`.
@@ -160,6 +162,8 @@ def detect_dataset(
         ds = dataset
     else:
         ds = read_dataset(dataset, *(() if joint_names is None else (joint_names,)))
+    if camera is not None:
+        ds = replace(ds, camera=camera)
     options = options or DetectionOptions()
     start = time.perf_counter()
     tasks = [(str(ds.image_path(i)), name) for i, name in enumerate(ds.images)]
@@ -193,6 +197,7 @@ def detect_dataset(
         image=[ds.images[i] for i in ok],
         joint_names=ds.joint_names,
     )
+    observations = replace(observations, source=str(ds.root / OBSERVATIONS_FILE))
     obs_path = det_path = None
     if write:
         obs_path = ds.root / OBSERVATIONS_FILE

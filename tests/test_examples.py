@@ -111,3 +111,25 @@ def test_real_positioner_meets_the_issue_targets():
     assert out["position_mm"] <= 0.40
     assert out["rotation_deg"] <= 0.05
     assert out["gain"] >= 0.05
+
+
+def test_validate_re_solves_the_poses_with_a_refined_camera(tmp_path, capsys):
+    """A result that refined the intrinsics is validated on PnP poses solved with its camera,
+    not with camera.json (whose missing distortion would be blamed on the calibration): on
+    the real hand-eye set the agreement is then sub-millimetre, as examples/ shows."""
+    from spherical_calib.cli.main import main
+
+    example = load("real_charuco_hand_eye")
+    root = example.make_dataset(example.DATA, tmp_path / "ds")
+    toml = tmp_path / "kp.toml"
+    toml.write_text('[mechanism]\ntype = "known-poses"\n')
+    mech = ["--mechanism", str(toml)]
+    result, out = tmp_path / "r.json", tmp_path / "v.json"
+    assert (
+        main(["calibrate", str(root), "--refine-intrinsics", "-o", str(result), "-q", *mech]) == 0
+    )
+    assert main(["validate", "--model", str(result), str(root), "-o", str(out), "-q"]) == 0
+    v = json.loads(out.read_text())
+    assert (
+        v["position_mean_um"]["after"] < 3500 and v["rotation_mean_arcsec"]["after"] < 0.75 * 3600
+    )

@@ -301,7 +301,26 @@ def run_validate(args: argparse.Namespace) -> int:
             )
         source = csv_path
     model = read_result(args.model)
-    obs = read_observations(source, model.mechanism.joint_names)
+    joints = model.mechanism.joint_names
+    refined = (model.data.get("info") or {}).get("intrinsics")
+    if refined and Path(args.input).is_dir():
+        # The result refined the camera: the data set's PnP poses (made with camera.json)
+        # would blame the calibration for the intrinsics' change. Re-solve them with its camera.
+        from spherical_calib.pipeline import detect_dataset
+        from spherical_calib.vision.camera import Camera, load_camera
+
+        k = refined
+        cam = load_camera(Path(args.input) / "camera.json")
+        cam = Camera(image_size=cam.image_size,
+                     K=np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1.0]]),
+                     dist=np.array([k["k1"], k["k2"], k["p1"], k["p2"], k["k3"]]))  # fmt: skip
+        obs = detect_dataset(args.input, progress=False, write=False, joint_names=joints,
+                             camera=cam).observations  # fmt: skip
+        if not args.quiet:
+            print("the result refined the intrinsics: the pictures' poses are re-solved with "
+                  "its camera", file=sys.stderr)  # fmt: skip
+    else:
+        obs = read_observations(source, joints)
     check_noise_options(obs, args.sigma_t, args.sigma_r)
     result = validate(model, obs, sigma_t=args.sigma_t, sigma_r=args.sigma_r)
     data = result.to_json_dict()
