@@ -64,6 +64,12 @@ class CornerStudy:
                 f"{k:<28} {np.mean(self.nees[k]):9.3f} {np.mean(self.nse[k]):8.3f} "
                 f"{np.mean(self.false_outliers[k]):21.2f}"
             )
+        k0 = SOLVES[0]
+        lines.append(
+            f"{k0}: NEES/14 median {np.median(self.nees[k0]):.3f}, largest "
+            f"{np.max(self.nees[k0]):.2f}; the same without the largest draw "
+            f"{np.mean(np.sort(self.nees[k0])[:-1]):.3f}"
+        )
         lines.append(
             f"a mean NEES/14 or NSE/14 of D draws has standard error {se:.3f} when honest "
             f"(efficient); targets: NEES/14 in 0.9–1.1, NSE/14 <= 1.2, <= 0.2 false outliers"
