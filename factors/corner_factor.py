@@ -76,6 +76,26 @@ def corner_residuals(
     return uv - pixels, D_params, D_cb[..., TO_GTSAM], D_mt[..., TO_GTSAM], D_k
 
 
+def corner_jacobian(
+    model: MechanismModel,
+    params: np.ndarray,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    intrinsics: np.ndarray,
+    joints: np.ndarray,
+    picture: np.ndarray,
+    points_target: np.ndarray,
+) -> np.ndarray:
+    """d pixel / d [params, T_cam_base, T_M_target] of every corner, pose columns in the
+    package's [dt; dr] order (the Fisher information's rows; the Jacobian does not depend on
+    the measured pixels). Shape (C, 2, P + 12)."""
+    _, D_p, D_c, D_h, _ = corner_residuals(
+        model, params, T_cam_base, T_M_target, intrinsics, joints, picture, points_target,
+        np.zeros((len(picture), 2)),
+    )  # fmt: skip
+    return np.concatenate([D_p, D_c[..., TO_GTSAM], D_h[..., TO_GTSAM]], axis=-1)
+
+
 class CornerBatch:
     """All corners of all pictures, evaluated together and cached per linearisation point."""
 

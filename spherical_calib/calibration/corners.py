@@ -49,10 +49,9 @@ import gtsam
 import numpy as np
 
 from factors import keys
-from factors.corner_factor import CornerBatch, corner_factor, corner_residuals
+from factors.corner_factor import CornerBatch, corner_factor, corner_jacobian
 from factors.noise import robust
 from spherical_calib.calibration.graph import (
-    FROM_GTSAM,
     add_parameter_priors,
     free_parameters,
     initial_values,
@@ -103,12 +102,10 @@ def corner_fisher(problem: Problem, corners: CornerData, errors, T_cam_base, T_M
 
     ``sigma_px`` is a scalar or one std per picture (N,).
     """
-    b = _batch(problem, corners, False)
-    _, D_p, D_c, D_h, _ = corner_residuals(
-        problem.mechanism, np.asarray(errors, float), T_cam_base, T_M_target, b.intrinsics,
-        b.joints, b.picture, b.points_target, b.pixels,
+    A = corner_jacobian(
+        problem.mechanism, np.asarray(errors, float), T_cam_base, T_M_target,
+        corners.intrinsics, problem.q, corners.picture, corners.points_target,
     )  # fmt: skip
-    A = np.concatenate([D_p, D_c[..., FROM_GTSAM], D_h[..., FROM_GTSAM]], axis=-1)
     s = np.broadcast_to(np.asarray(sigma_px, float), (corners.n_rows,))[corners.picture]
     return information(A / s[:, None, None])
 

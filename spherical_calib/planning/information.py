@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from factors.camera import intrinsics_vector
-from factors.corner_factor import corner_residuals
-from factors.pose_factor import TO_GTSAM
+from factors.corner_factor import corner_jacobian
+from factors.mechanism import FreeSubset
 from spherical_calib.kinematics.lie import skew
 from spherical_calib.planning.scene import PlanningScene
 
@@ -50,23 +50,9 @@ CRITERIA = ("pointing", "pose", "D", "A")
 RAD_TO_ARCMIN = 60.0 * 180.0 / np.pi
 
 
-class _Free:
-    """The mechanism with its held parameters fixed at the scene's values (a MechanismModel)."""
-
-    def __init__(self, scene: PlanningScene) -> None:
-        self.mechanism = scene.mechanism
-        self.values = np.array(scene.params, dtype=float)
-        self.free = np.asarray(scene.free)
-
-    @property
-    def n_params(self) -> int:
-        return int(np.count_nonzero(self.free))
-
-    def pose_and_jacobian(self, params, joints):
-        full = self.values.copy()
-        full[self.free] = params
-        T, J = self.mechanism.pose_and_jacobian(full, joints)
-        return T, J[..., self.free]
+def free_model(scene: PlanningScene) -> FreeSubset:
+    """The mechanism over its free parameters, the held ones at the scene's values."""
+    return FreeSubset(scene.mechanism, np.asarray(scene.free), np.array(scene.params, float))
 
 
 def board_points(scene: PlanningScene) -> np.ndarray:
@@ -90,21 +76,11 @@ def corner_jacobians(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
     picture = np.repeat(np.arange(N), M)
     points = np.tile(P, (N, 1))
     k = intrinsics_vector(scene.camera.K, scene.camera.dist)
-    model = _Free(scene)
     params = np.asarray(scene.params)[scene.free]
-    # The residual's Jacobian does not depend on the measured pixels; zeros stand in for them.
-    _, D_p, D_c, D_h, _ = corner_residuals(
-        model,
-        params,
-        np.asarray(scene.T_cam_base),
-        np.asarray(scene.T_M_target),
-        k,
-        q,
-        picture,
-        points,
-        np.zeros((N * M, 2)),
-    )
-    A = np.concatenate([D_p, D_c[..., TO_GTSAM], D_h[..., TO_GTSAM]], axis=-1)  # [dt; dr]
+    A = corner_jacobian(
+        free_model(scene), params, np.asarray(scene.T_cam_base), np.asarray(scene.T_M_target),
+        k, q, picture, points,
+    )  # fmt: skip
     return A.reshape(N, M, 2, -1).reshape(N, 2 * M, -1)
 
 
@@ -133,7 +109,7 @@ def grid_weights(scene: PlanningScene, n_grid: int = 15) -> tuple[np.ndarray, np
 
 def pointing_rows(scene: PlanningScene, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """S = d z_M / d params = -[z_M]x J_rot (G, 3, P_free) and J (G, 6, P_free) at joints."""
-    T, J = _Free(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
+    T, J = free_model(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
     z = T[:, :3, 2]
     return -skew(z) @ J[:, 3:, :], J
 
