@@ -32,7 +32,7 @@ from spherical_calib.kinematics.closure import platform_pose
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES, Geometry
 from spherical_calib.kinematics.ik import check_joint_limits, inverse_kinematics, pointing_direction
 from spherical_calib.kinematics.lie import cross
-from spherical_calib.kinematics.observation import angle_between
+from spherical_calib.kinematics.observation import angle_between, axis_sigma
 from spherical_calib.kinematics.sensitivity import pose_and_sensitivity
 
 #: Columns of the sensitivity J that are the derivatives with respect to q1 and q5.
@@ -226,13 +226,8 @@ def pointing_sigma(q, model_geometry: Geometry, covariance: np.ndarray) -> np.nd
     Returns:
         RMS pointing error, rad. Shape (...,).
     """
-    C = np.asarray(covariance, dtype=float)[: len(PARAMETER_NAMES), : len(PARAMETER_NAMES)]
     T_base_M, J = pose_and_sensitivity(q, None, model_geometry)
-    u = pointing_direction(T_base_M)
-    J_rot = J[..., 3:, :]
-    P = np.eye(3) - u[..., :, None] * u[..., None, :]
-    cov_u = P @ J_rot @ C @ np.swapaxes(J_rot, -1, -2) @ P
-    return np.sqrt(np.maximum(np.trace(cov_u, axis1=-2, axis2=-1), 0.0))
+    return axis_sigma(T_base_M, J, covariance)
 
 
 def workspace_directions(

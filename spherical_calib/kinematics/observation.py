@@ -87,3 +87,28 @@ def residual_jacobians(
     D_mt[..., :3, :3] = R_ct
     D_mt[..., 3:, 3:] = Jl @ R_ct
     return D_err, D_cb, D_mt
+
+
+def axis_sigma(T_base_M: np.ndarray, J_platform: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """RMS angle error of the platform axis z_M from the parameters' covariance (first order).
+
+    With de = J dlambda the platform turns by dphi = J_rot dlambda (SPEC §1.4) and its axis u
+    by ``dphi x u``: only dphi's part across u moves it, so the axis error covariance is
+    ``P J_rot C J_rot^T P`` with ``P = I - u u^T`` and the RMS angle is the square root of its
+    trace.
+
+    Args:
+        T_base_M: Platform poses (..., 4, 4). J_platform: their parameter Jacobians (..., 6, P).
+        covariance: Covariance of the P parameters (rad, m), or a larger joint one whose
+            leading P x P block is theirs.
+
+    Returns:
+        RMS angle, rad. Shape (...,).
+    """
+    P_ = J_platform.shape[-1]
+    C = np.asarray(covariance, dtype=float)[:P_, :P_]
+    u = T_base_M[..., :3, 2]
+    J_rot = J_platform[..., 3:, :]
+    proj = np.eye(3) - u[..., :, None] * u[..., None, :]
+    cov_u = proj @ J_rot @ C @ np.swapaxes(J_rot, -1, -2) @ proj
+    return np.sqrt(np.maximum(np.trace(cov_u, axis1=-2, axis2=-1), 0.0))

@@ -42,6 +42,7 @@ from factors.camera import intrinsics_vector
 from factors.corner_factor import corner_jacobian
 from factors.mechanism import FreeSubset
 from spherical_calib.kinematics.lie import skew
+from spherical_calib.kinematics.observation import axis_sigma
 from spherical_calib.planning.scene import PlanningScene
 
 #: Vague prior information in scaled units (unknowns in mm / mrad): sigma 1000 mm or mrad.
@@ -121,10 +122,8 @@ def pointing_sigma(scene: PlanningScene, joints: np.ndarray, covariance: np.ndar
         joints: Where to evaluate (G, J). covariance: covariance of the unknowns (n, n), SI
             (its leading free-parameter block is used).
     """
-    S, _ = pointing_rows(scene, joints)
-    p = S.shape[-1]
-    C = np.asarray(covariance)[:p, :p]
-    return np.sqrt(np.maximum(np.einsum("gri,ij,grj->g", S, C, S), 0.0))
+    T, J = free_model(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
+    return axis_sigma(T, J, covariance)
 
 
 @dataclass(frozen=True)
