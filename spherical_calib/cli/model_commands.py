@@ -99,9 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---- export-geometry --------------------------------------------------------------------------
 def run_export(args: argparse.Namespace) -> int:
-    import tomli_w
-
     from spherical_calib.io.result_json import read_result
+    from spherical_calib.kinematics.geometry import toml_text
     from spherical_calib.outputs import check_outputs, write_text_atomic
 
     out = check_outputs([(args.output, "the geometry")], [args.model])[0]
@@ -126,12 +125,9 @@ def run_export(args: argparse.Namespace) -> int:
             "written by: spherical-calib export-geometry",
         ]
     )
-    # The text of kinematics.geometry.save_geometry, written through the one atomic writer.
-    header = "".join(f"# {line}\n" for line in comment.splitlines())
     calibrated = model.mechanism.with_parameters(model.parameters)
     table = calibrated.geometry.to_toml_dict() if five_bar else calibrated.to_toml_dict()
-    text = header + tomli_w.dumps(table)
-    write_text_atomic(out, text, "the geometry")
+    write_text_atomic(out, toml_text(table, comment), "the geometry")
     if not args.quiet:
         print(f"wrote {out}")
     return 0

@@ -224,26 +224,33 @@ class Geometry:
             raise InputError(f"malformed geometry ({type(exc).__name__}: {exc})", source) from None
 
 
-def load_geometry(path: str | os.PathLike) -> Geometry:
-    """Read a geometry TOML file (raises InputError naming the file on any problem)."""
+def read_toml(path: str | os.PathLike) -> dict:
+    """A TOML file's content (InputError naming the file when missing or malformed)."""
     path = str(path)
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return tomllib.load(f)
     except FileNotFoundError:
         raise InputError("file not found", path) from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read TOML ({exc})", path) from None
-    return Geometry.from_toml_dict(data, path)
+
+
+def toml_text(table: Mapping, comment: str = "") -> str:
+    """TOML text of a table, with ``comment`` as leading ``#`` lines."""
+    import tomli_w
+
+    header = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
+    return header + tomli_w.dumps(dict(table))
+
+
+def load_geometry(path: str | os.PathLike) -> Geometry:
+    """Read a geometry TOML file (raises InputError naming the file on any problem)."""
+    return Geometry.from_toml_dict(read_toml(path), str(path))
 
 
 def save_geometry(geometry: Geometry, path: str | os.PathLike, comment: str = "") -> None:
     """Write a geometry TOML file that :func:`load_geometry` (and ``--geometry``) accepts."""
-    import tomli_w
+    from spherical_calib.outputs import write_text_atomic
 
-    text = tomli_w.dumps(geometry.to_toml_dict())
-    header = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
-    tmp = f"{path}.part"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(header + text)
-    os.replace(tmp, path)
+    write_text_atomic(path, toml_text(geometry.to_toml_dict(), comment), "the geometry")

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -31,7 +30,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from spherical_calib.exceptions import InputError, KinematicsError
-from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, Geometry
+from spherical_calib.kinematics.geometry import (
+    IS_LENGTH,
+    PARAMETER_NAMES,
+    Geometry,
+    read_toml,
+    toml_text,
+)
 from spherical_calib.kinematics.lie import make_pose, quat_to_matrix
 
 #: Tolerance on |q| - 1 for the quaternions of known platform poses (as for observations.csv).
@@ -296,27 +301,14 @@ def mechanism_from_dict(data: Mapping, source: str = "<mechanism>") -> Mechanism
 
 def load_mechanism(path: str | os.PathLike) -> Mechanism:
     """Read a mechanism TOML file (``--mechanism FILE``); InputError naming the file."""
-    path = str(path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read TOML ({exc})", path) from None
-    return mechanism_from_dict(data, path)
+    return mechanism_from_dict(read_toml(path), str(path))
 
 
 def save_mechanism(mechanism: Mechanism, path: str | os.PathLike, comment: str = "") -> None:
     """Write a mechanism TOML file that :func:`load_mechanism` reads back exactly."""
-    import tomli_w
+    from spherical_calib.outputs import write_text_atomic
 
-    text = tomli_w.dumps(mechanism.to_toml_dict())
-    header = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
-    tmp = f"{path}.part"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(header + text)
-    os.replace(tmp, path)
+    write_text_atomic(path, toml_text(mechanism.to_toml_dict(), comment), "the mechanism")
 
 
 def parameter_unit_scale(mechanism: Mechanism, length_m: float = 1e-3, angle_rad: float = 1e-3):
