@@ -312,3 +312,15 @@ def test_protocol_conformance():
         chain.pose_and_jacobian(np.zeros(8), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="joints"):
         chain.pose_and_jacobian(None, np.zeros((1, 2)))
+
+
+def test_save_mechanism_round_trips_through_a_file(tmp_path):
+    """save_mechanism writes what load_mechanism reads back to the same mechanism."""
+    from spherical_calib.kinematics.mechanism import load_mechanism, save_mechanism
+
+    chain = load_mechanism(Path(__file__).parent / "data" / "real_positioner" / "mechanism.toml")
+    calibrated = chain.with_parameters(np.arange(chain.n_params) * 1e-4)
+    path = tmp_path / "calibrated.toml"
+    save_mechanism(calibrated, path, comment="a test")
+    assert path.read_text().startswith("# a test\n")
+    assert load_mechanism(path) == calibrated

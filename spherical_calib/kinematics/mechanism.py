@@ -21,7 +21,6 @@ round trip is exact), and result.json stores that dict under ``"mechanism"``.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from spherical_calib.exceptions import InputError, KinematicsError
+from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import (
     IS_LENGTH,
     PARAMETER_NAMES,
@@ -114,23 +113,6 @@ class Mechanism(Protocol):
     def to_toml_dict(self) -> dict:
         """``{"mechanism": {...}}``: the TOML content that :func:`mechanism_from_dict` reads."""
         ...
-
-
-def check_joint_rows(mechanism: Mechanism, joints: np.ndarray) -> np.ndarray:
-    """Joints as float (N, J), or KinematicsError naming the first invalid / out-of-limit row."""
-    q = np.asarray(joints, dtype=float)
-    J = len(mechanism.joint_names)
-    if q.ndim != 2 or q.shape[1] != J:
-        raise ValueError(f"joints must have shape (N, {J}), got {q.shape}")
-    bad = np.flatnonzero(~mechanism.within_limits(q))
-    if bad.size:
-        raise KinematicsError(
-            "out_of_limits",
-            f"{bad.size} joint row(s) outside the limits or invalid (first: row index "
-            f"{int(bad[0])})",
-            bad,
-        )
-    return q
 
 
 def _grid(limits: np.ndarray, n: int) -> np.ndarray:
@@ -265,11 +247,6 @@ class KnownPoses:
 MECHANISM_TYPES = ("five-bar", "serial", "known-poses")
 
 
-def default_mechanism() -> FiveBar:
-    """The built-in device: the SPEC's nominal five-bar."""
-    return FiveBar(Geometry.nominal())
-
-
 def mechanism_from_dict(data: Mapping, source: str = "<mechanism>") -> Mechanism:
     """Parse ``{"mechanism": {"type": ..., ...}}`` (a mechanism TOML's content, or the
     ``"mechanism"`` entry of result.json).
@@ -311,18 +288,6 @@ def save_mechanism(mechanism: Mechanism, path: str | os.PathLike, comment: str =
     write_text_atomic(path, toml_text(mechanism.to_toml_dict(), comment), "the mechanism")
 
 
-def parameter_unit_scale(mechanism: Mechanism, length_m: float = 1e-3, angle_rad: float = 1e-3):
-    """Per-parameter display / scaling unit (P,): ``length_m`` for lengths, else ``angle_rad``."""
-    return np.where(mechanism.parameter_is_length, length_m, angle_rad)
-
-
-def format_parameter(mechanism: Mechanism, index: int, value: float) -> str:
-    """A parameter value with its unit: µm for lengths, millidegrees for angles."""
-    if mechanism.parameter_is_length[index]:
-        return f"{value * 1e6:.2f} µm"
-    return f"{math.degrees(value) * 1e3:.3f} mdeg"
-
-
 __all__ = [
     "FiveBar",
     "KNOWN_POSE_COLUMNS",
@@ -330,12 +295,8 @@ __all__ = [
     "MECHANISM_TYPES",
     "Mechanism",
     "Parameters",
-    "check_joint_rows",
-    "default_mechanism",
-    "format_parameter",
     "load_mechanism",
     "mechanism_from_dict",
-    "parameter_unit_scale",
     "save_mechanism",
 ]
 
