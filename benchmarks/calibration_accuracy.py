@@ -17,8 +17,8 @@ import time
 import numpy as np
 
 from spherical_calib.kinematics.scene import workspace_grid
-from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.simulation import random_device
+from spherical_calib.validation.montecarlo import monte_carlo
 
 
 def main(draws: int = 400, jobs: int = 2, seed: int = 1) -> dict:

@@ -1,6 +1,7 @@
 """The corner noise model on rendered pictures: NEES, efficiency and false outliers (issue 8).
 
-Runs :func:`spherical_calib.corner_study.corner_study`: ``--draws`` independent devices and
+Runs :func:`spherical_calib.validation.corner_study.corner_study`: ``--draws`` independent
+devices and
 placements (a new device, camera/board placement and so new sub-pixel corner positions per
 draw), a 7x7 grid of 49 clean pictures each, rendered, detected and calibrated at the corner
 level with each corner noise model, and at the pose level for reference. Prints mean NEES/14,
@@ -17,7 +18,7 @@ import argparse
 import tempfile
 import time
 
-from spherical_calib.corner_study import corner_study
+from spherical_calib.validation.corner_study import corner_study
 from spherical_calib.vision.render import RenderOptions
 
 

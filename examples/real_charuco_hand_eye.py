@@ -22,7 +22,7 @@ import numpy as np
 from spherical_calib.api import calibrate_dataset
 from spherical_calib.kinematics.mechanism import KnownPoses
 from spherical_calib.pipeline import detect_dataset
-from spherical_calib.pnp_check import pnp_agreement
+from spherical_calib.validation.pnp_check import pnp_agreement
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data" / "real_charuco"
 

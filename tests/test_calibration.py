@@ -27,8 +27,8 @@ from spherical_calib.io.observations import Observations, read_observations
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES, ErrorParameters
 from spherical_calib.kinematics.lie import pose_inverse
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
-from spherical_calib.montecarlo import monte_carlo
 from spherical_calib.simulation import Device
+from spherical_calib.validation.montecarlo import monte_carlo
 
 SIGMA_T, SIGMA_R = 20e-6, 1e-4
 METHODS = ("factor-graph", "first-order")

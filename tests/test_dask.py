@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from spherical_calib.kinematics.scene import workspace_grid
-from spherical_calib.montecarlo import monte_carlo
+from spherical_calib.validation.montecarlo import monte_carlo
 from spherical_calib.workflow import default_device
 
 distributed = pytest.importorskip("distributed")

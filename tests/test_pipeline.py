@@ -119,7 +119,7 @@ def test_corner_level_noise_model_is_honest_small(tmp_path):
     independent devices and placements of 16 rendered pictures. The mean of D draws of
     NSE/14 or NEES/14 has a standard error of about sqrt(2 / (14 D)) = 0.22 when efficient and
     honest; the bounds are 3 standard errors. A 99.9% test names 0.05 of 48 clean pictures."""
-    from spherical_calib.corner_study import SOLVES, corner_study
+    from spherical_calib.validation.corner_study import SOLVES, corner_study
 
     s = corner_study(tmp_path, n_draws=3, grid=4, seed=2)
     per_picture = SOLVES[0]

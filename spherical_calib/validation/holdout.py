@@ -3,13 +3,14 @@
 Given a calibrated model (14 errors, T_cam_base, T_M_target) and observations, nothing is
 re-fitted for the "after" figures: the prediction is ``T_cam_base · T_0_M(q; errors) ·
 T_M_target`` with every estimate held fixed, and the residual is the package's
-``r = [t_pred - t_meas; Log(R_pred R_meas^T)]`` (camera frame, :mod:`~.kinematics.observation`).
+``r = [t_pred - t_meas; Log(R_pred R_meas^T)]`` (camera frame,
+:mod:`spherical_calib.kinematics.observation`).
 
 "Before" is the nominal model (errors 0). Holding the calibrated T_cam_base / T_M_target fixed
 for it would blame the nominal model for pose errors it never had a chance to fit, so for the
 residuals the two poses are re-fitted to the validation data with the nominal kinematics: the
 closed-form robot-world / hand-eye solution then the weighted Gauss–Newton refinement of
-:mod:`~.calibration.handeye` (what calibrate reports as "before" too).
+:mod:`spherical_calib.calibration.handeye` (what calibrate reports as "before" too).
 
 Pointing: the measured platform pose is ``T_0_M^meas = T_cam_base^-1 · T_cam_target ·
 T_M_target^-1`` and its axis z of {M} in {0} is compared with the model's axis at the

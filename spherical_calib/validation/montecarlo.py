@@ -139,7 +139,8 @@ def monte_carlo(
         T_cam_target_true: Noise-free poses from elsewhere (e.g. an independent simulator);
             default: from the device.
         progress: Show a progress bar.
-        refit_inliers: With a robust kernel, refit the inliers (see :mod:`.solve`).
+        refit_inliers: With a robust kernel, refit the inliers (see
+            :mod:`spherical_calib.calibration.solve`).
     """
     q = np.asarray(q, dtype=float)
     T_true = device.T_cam_target(q) if T_cam_target_true is None else T_cam_target_true
