@@ -56,24 +56,58 @@ def corner_residuals(
         r (C, 2); with jacobians also D_params (C, 2, P), D_cam_base (C, 2, 6),
         D_M_target (C, 2, 6) (pose columns in GTSAM's [dr; dt]) and D_intrinsics (C, 2, 9).
     """
-    T_base_M, J = model.pose_and_jacobian(params, joints)
+    if not jacobians:
+        T_base_M, _ = model.pose_and_jacobian(params, joints)
+        p_C = _camera_points(T_cam_base, T_base_M, T_M_target, picture, points_target)[0]
+        return pixel_from_camera_point(p_C, intrinsics) - pixels
+    r, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
+        model, params, T_cam_base, T_M_target, intrinsics, joints, picture, points_target, pixels
+    )
+    return r, D_de @ J[picture], D_cb[..., TO_GTSAM], D_mt[..., TO_GTSAM], D_k
+
+
+def _camera_points(T_cam_base, T_base_M, T_M_target, picture, points_target):
+    """(p_C (C, 3), w: the corners in {0} (C, 3), p_0M: the platform origins (C, 3))."""
     R_c, t_c = T_cam_base[:3, :3], T_cam_base[:3, 3]
     R_mt, t_mt = T_M_target[:3, :3], T_M_target[:3, 3]
     R_0M, p_0M = T_base_M[picture, :3, :3], T_base_M[picture, :3, 3]
     p_M = points_target @ R_mt.T + t_mt
-    w = np.einsum("cij,cj->ci", R_0M, p_M) + p_0M  # corner in {0}
-    p_C = w @ R_c.T + t_c
-    if not jacobians:
-        return pixel_from_camera_point(p_C, intrinsics) - pixels
+    w = np.einsum("cij,cj->ci", R_0M, p_M) + p_0M
+    return w @ R_c.T + t_c, w, p_0M
+
+
+def corner_linearisation(
+    model: MechanismModel,
+    params: np.ndarray,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    intrinsics: np.ndarray,
+    joints: np.ndarray,
+    picture: np.ndarray,
+    points_target: np.ndarray,
+    pixels: np.ndarray,
+):
+    """The corner residuals and every derivative the calibration and its noise model need.
+
+    Same arguments as :func:`corner_residuals`.
+
+    Returns:
+        (r (C, 2), D_de (C, 2, 6): d pixel / d de, the platform error [dp; dphi] of the
+        corner's picture (base frame), J (N, 6, P): de / d params per picture, D_cam_base
+        (C, 2, 6) and D_M_target (C, 2, 6) in the package's [dt; dr] order, D_intrinsics
+        (C, 2, 9)).
+    """
+    T_base_M, J = model.pose_and_jacobian(params, joints)
+    p_C, w, p_0M = _camera_points(T_cam_base, T_base_M, T_M_target, picture, points_target)
     uv, D_pix, D_k = pixel_from_camera_point(p_C, intrinsics, jacobians=True)
+    R_c = T_cam_base[:3, :3]
     A = D_pix @ R_c  # d pixel / d w, (C, 2, 3)
     D_de = np.concatenate([A, -A @ skew(w - p_0M)], axis=-1)  # (C, 2, 6) over [dp; dphi]
-    D_params = D_de @ J[picture]
     D_cb = np.concatenate([A, -A @ skew(w)], axis=-1)
-    R_ct = R_c @ R_0M @ R_mt
+    R_ct = R_c @ T_base_M[picture, :3, :3] @ T_M_target[:3, :3]
     B = D_pix @ R_ct
     D_mt = np.concatenate([B, -B @ skew(points_target)], axis=-1)
-    return uv - pixels, D_params, D_cb[..., TO_GTSAM], D_mt[..., TO_GTSAM], D_k
+    return uv - pixels, D_de, J, D_cb, D_mt, D_k
 
 
 def corner_jacobian(
@@ -89,11 +123,11 @@ def corner_jacobian(
     """d pixel / d [params, T_cam_base, T_M_target] of every corner, pose columns in the
     package's [dt; dr] order (the Fisher information's rows; the Jacobian does not depend on
     the measured pixels). Shape (C, 2, P + 12)."""
-    _, D_p, D_c, D_h, _ = corner_residuals(
+    _, D_de, J, D_c, D_h, _ = corner_linearisation(
         model, params, T_cam_base, T_M_target, intrinsics, joints, picture, points_target,
         np.zeros((len(picture), 2)),
     )  # fmt: skip
-    return np.concatenate([D_p, D_c[..., TO_GTSAM], D_h[..., TO_GTSAM]], axis=-1)
+    return np.concatenate([D_de @ J[picture], D_c, D_h], axis=-1)
 
 
 class CornerBatch:

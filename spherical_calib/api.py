@@ -58,13 +58,17 @@ def calibrate_dataset(
     fix: Sequence[str] = (),
     max_iterations: int = 100,
     noise_model: str = "per-picture",
+    per_pose_error: str = "estimate",
 ) -> CalibrationResult:
     """Calibrate from a detected DATASET (``observations.csv`` and ``detections.json``).
 
     ``level="corner"`` (default, factor graph only) fits the detected corners with the camera
-    of the data set (see :mod:`spherical_calib.calibration.corners`); ``level="pose"`` fits
-    the PnP poses with their full covariances. The first-order method works on poses. The
-    pose-level solve always runs first, as the corner level's start.
+    of the data set (see :mod:`spherical_calib.calibration.corners`), starting from the
+    nominal model and the closed-form hand-eye poses; whether the pictures determine the
+    unknowns is judged from their corners. ``level="pose"`` fits the PnP poses with their
+    full covariances. The first-order method works on poses. ``per_pose_error`` is
+    ``"estimate"`` (the device's per-pose error, :mod:`spherical_calib.calibration
+    .noise_model`) or ``"none"``.
     """
     if level not in LEVELS:
         raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
@@ -73,15 +77,17 @@ def calibrate_dataset(
     mech = as_mechanism(mechanism if mechanism is not None else geometry)
     root = Path(dataset)
     obs = read_observations(root / "observations.csv", mech.joint_names)
-    problem = prepare(obs, mech, fix=fix, prior_sigma=prior_sigma)
     pose_only = level == "pose" or method == "first-order"
-    pose = solve(problem, method if pose_only else "factor-graph", robust_kernel=robust,
-                 max_iterations=max_iterations)  # fmt: skip
+    problem = prepare(obs, mech, fix=fix, prior_sigma=prior_sigma,
+                      check_identifiability=pose_only)  # fmt: skip
     if pose_only:
-        return pose
+        return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,
+                     per_pose_error=per_pose_error)  # fmt: skip
     corners = read_corner_data(root, obs)
-    return solve_corner_level(problem, corners, pose, sigma_px, robust, max_iterations,
-                              refine_intrinsics, noise_model)  # fmt: skip
+    return solve_corner_level(
+        problem, corners, None, sigma_px, robust, max_iterations, refine_intrinsics,
+        noise_model, per_pose_error=per_pose_error,
+    )  # fmt: skip
 
 
 __all__ = ["LEVELS", "calibrate", "calibrate_dataset"]

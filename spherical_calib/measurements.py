@@ -160,4 +160,95 @@ class CornerData:
         )
 
 
-__all__ = ["FIVE_BAR_JOINTS", "CornerData", "Observations"]
+@dataclass(frozen=True)
+class MeasurementNoise:
+    """The measurement noise a calibration used, as it applies to a new row (for predictions).
+
+    Attributes:
+        kind: ``"rows"`` (each row's own covariance or sigmas), ``"given"`` (one sigma_t,
+            sigma_r for every row, from the options or the defaults), ``"estimated"`` (sigma_t,
+            sigma_r estimated from the residuals, isotropic in the camera frame), ``"corners"``
+            (corner level: the corner noise prior s0_px, prior_dof; a new picture's PnP
+            covariance is rescaled from its own residual variance to the moderated one) or
+            ``"corners given"`` (one corner sigma_px for every picture).
+        sigma_t_m, sigma_r_rad: For "given" and "estimated".
+        s0_px, prior_dof: For "corners" (prior_dof inf: one common variance).
+        sigma_px: For "corners given".
+    """
+
+    kind: str
+    sigma_t_m: float = math.nan
+    sigma_r_rad: float = math.nan
+    s0_px: float = math.nan
+    prior_dof: float = math.inf
+    sigma_px: float = math.nan
+
+    def pose_covariance(
+        self,
+        n: int,
+        row_covariance: np.ndarray | None = None,
+        own_variance_px2: np.ndarray | None = None,
+        dof: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The measurement covariance (n, 6, 6) over [t; r] of n new pose rows.
+
+        Args:
+            n: Rows.
+            row_covariance: The rows' own covariance (n, 6, 6), e.g. from PnP.
+            own_variance_px2: Each picture's own corner residual variance behind it (n,).
+            dof: Its degrees of freedom, 2 M - 6 (n,).
+
+        Raises:
+            ValueError: the kind needs the rows' covariance and none is given.
+        """
+        if self.kind in ("given", "estimated"):
+            out = np.zeros((n, 6, 6))
+            out[:, [0, 1, 2], [0, 1, 2]] = self.sigma_t_m**2
+            out[:, [3, 4, 5], [3, 4, 5]] = self.sigma_r_rad**2
+            return out
+        if row_covariance is None:
+            raise ValueError(f"the measurement noise ({self.kind}) needs the rows' covariance")
+        cov = np.asarray(row_covariance, float).reshape(n, 6, 6)
+        if self.kind == "rows" or own_variance_px2 is None:
+            return cov
+        s2 = np.asarray(own_variance_px2, float)
+        if self.kind == "corners given":
+            target = np.full(n, self.sigma_px**2)
+        elif not math.isfinite(self.prior_dof):
+            target = np.full(n, self.s0_px**2)
+        else:
+            nu = np.asarray(dof, float)
+            target = (self.prior_dof * self.s0_px**2 + nu * s2) / (self.prior_dof + nu)
+        return cov * (target / s2)[:, None, None]
+
+    def to_json_dict(self) -> dict:
+        out: dict = {"kind": self.kind}
+        for key in ("sigma_t_m", "sigma_r_rad", "s0_px", "sigma_px"):
+            v = getattr(self, key)
+            if math.isfinite(v):
+                out[key] = v
+        if self.kind == "corners":
+            out["prior_dof"] = self.prior_dof if math.isfinite(self.prior_dof) else "inf"
+        return out
+
+    @staticmethod
+    def from_json_dict(data) -> MeasurementNoise:
+        """Read the result.json form (raises KeyError / ValueError / TypeError if malformed)."""
+        kind = str(data["kind"])
+        if kind not in ("rows", "given", "estimated", "corners", "corners given"):
+            raise ValueError(f"unknown measurement noise kind {kind!r}")
+
+        def num(key: str, default: float) -> float:
+            v = data.get(key, default)
+            v = math.inf if v == "inf" else float(v)
+            if math.isnan(v) or v <= 0:
+                if key in data:
+                    raise ValueError(f"{key} must be positive")
+            return v
+
+        return MeasurementNoise(kind, num("sigma_t_m", math.nan), num("sigma_r_rad", math.nan),
+                                num("s0_px", math.nan), num("prior_dof", math.inf),
+                                num("sigma_px", math.nan))  # fmt: skip
+
+
+__all__ = ["FIVE_BAR_JOINTS", "CornerData", "MeasurementNoise", "Observations"]

@@ -78,6 +78,13 @@ class DetectDatasetResult:
         """Number of usable pictures."""
         return sum(d.ok for d in self.detections)
 
+    def corner_variance(self) -> tuple[np.ndarray, np.ndarray]:
+        """(each usable picture's own PnP residual variance per coordinate, px^2, its dof
+        2 M - 6), in the rows of :attr:`observations`."""
+        ok = [d for d in self.detections if d.ok]
+        s2 = np.array([d.rms_px**2 * 2 * len(d.corner_ids) / d.dof for d in ok])
+        return s2, np.array([d.dof for d in ok], float)
+
     def summary(self) -> str:
         """A readable summary: counts, residual statistics, and the rejected pictures."""
         ok = [d for d in self.detections if d.ok]

@@ -1,8 +1,15 @@
-"""Chi-square distribution functions for integer degrees of freedom (numpy only, exact).
+"""Distribution functions the tests of the package need (numpy only; scipy is not a run-time
+dependency).
 
-The outlier tests and the robust kernels' thresholds need chi-square quantiles for the
-dimension of each residual (6 for a pose, 2 M for a picture of M corners); scipy is not a
-run-time dependency, and for integer dof the survival function has closed forms.
+- chi-square for integer degrees of freedom (:func:`chi2_sf`, :func:`chi2_quantile`): the
+  outlier tests and the robust kernels' thresholds need the quantile for the dimension of each
+  residual (6 for a pose, 1 for a joint reading, 2 M for a picture of M corners); for integer
+  dof the survival function has closed forms;
+- Fisher's F with real degrees of freedom (:func:`f_sf`, :func:`f_quantile`), through the
+  regularized incomplete beta function (:func:`betainc`, Lentz's continued fraction): the
+  test of a picture's corner noise against the other pictures' (an empirical-Bayes prior with
+  real prior dof, :mod:`spherical_calib.calibration.variance`);
+- the digamma and trigamma functions and the trigamma's inverse, for that prior's moments.
 """
 
 from __future__ import annotations
@@ -58,4 +65,132 @@ def chi2_quantile(dof, probability: float) -> np.ndarray:
     return q if np.ndim(dof) else q[0]
 
 
-__all__ = ["chi2_quantile", "chi2_sf"]
+def digamma(x) -> np.ndarray:
+    """psi(x) = d log Gamma(x) / dx for x > 0: recurrence up to x >= 8, then the asymptotic
+    series (error below 1e-12)."""
+    x = np.array(x, dtype=float)
+    out = np.zeros_like(x)
+    while np.any(small := x < 8.0):
+        out = out - np.where(small, 1.0 / np.where(small, x, 1.0), 0.0)
+        x = np.where(small, x + 1.0, x)
+    f = 1.0 / (x * x)
+    series = f * (1 / 12 - f * (1 / 120 - f * (1 / 252 - f * (1 / 240 - f / 132))))
+    return out + np.log(x) - 0.5 / x - series
+
+
+def trigamma(x) -> np.ndarray:
+    """psi'(x) for x > 0: recurrence up to x >= 8, then the asymptotic series."""
+    x = np.array(x, dtype=float)
+    out = np.zeros_like(x)
+    while np.any(small := x < 8.0):
+        out = out + np.where(small, 1.0 / np.where(small, x, 1.0) ** 2, 0.0)
+        x = np.where(small, x + 1.0, x)
+    f = 1.0 / (x * x)
+    series = (1.0 + f * (1 / 6 - f * (1 / 30 - f * (1 / 42 - f / 30)))) / x
+    return out + 0.5 * f + series
+
+
+def trigamma_inverse(y: float) -> float:
+    """x > 0 with trigamma(x) = y > 0: Newton on 1 / trigamma from x0 = 0.5 + 1 / y, which
+    converges monotonically (Smyth 2004)."""
+    if not y > 0:
+        raise ValueError("trigamma_inverse needs y > 0")
+    if y > 1e7:
+        return 1.0 / math.sqrt(y)
+    if y < 1e-6:
+        return 1.0 / y
+    x = 0.5 + 1.0 / y
+    for _ in range(50):
+        t = float(trigamma(x))
+        step = t * (1.0 - t / y) / _tetragamma(x)
+        x += step
+        if -step / x < 1e-10:
+            break
+    return x
+
+
+def _tetragamma(x: float) -> float:
+    """psi''(x) for x > 0 (the trigamma's derivative)."""
+    out = 0.0
+    while x < 8.0:
+        out -= 2.0 / x**3
+        x += 1.0
+    f = 1.0 / (x * x)
+    return out - f * (1.0 + 1.0 / x + f * (0.5 - f * (1 / 6 - f * (1 / 6 - f * 3 / 10))))
+
+
+def betainc(a, b, x) -> np.ndarray:
+    """The regularized incomplete beta function I_x(a, b) for a, b > 0, x in [0, 1].
+
+    Lentz's continued fraction for I_x(a, b) where x < (a + 1) / (a + b + 2), else
+    1 - I_{1-x}(b, a); relative accuracy about 1e-13."""
+    a, b, x = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (a, b, x)))
+    flip = x > (a + 1.0) / (a + b + 2.0)
+    aa, bb, xx = np.where(flip, b, a), np.where(flip, a, b), np.where(flip, 1.0 - x, x)
+    lbeta = _lgamma(aa + bb) - _lgamma(aa) - _lgamma(bb)
+    with np.errstate(divide="ignore"):
+        front = np.exp(lbeta + aa * np.log(xx) + bb * np.log1p(-xx)) / aa
+    tiny = 1e-300
+    c = np.ones_like(xx)
+    d = 1.0 - (aa + bb) * xx / (aa + 1.0)
+    d = 1.0 / np.where(np.abs(d) < tiny, tiny, d)
+    h = d.copy()
+    for m in range(1, 400):
+        for num in (
+            m * (bb - m) * xx / ((aa + 2 * m - 1) * (aa + 2 * m)),
+            -(aa + m) * (aa + bb + m) * xx / ((aa + 2 * m) * (aa + 2 * m + 1)),
+        ):
+            d = 1.0 + num * d
+            d = 1.0 / np.where(np.abs(d) < tiny, tiny, d)
+            c = 1.0 + num / c
+            c = np.where(np.abs(c) < tiny, tiny, c)
+            h = h * d * c
+        if np.all(np.abs(d * c - 1.0) < 1e-15):
+            break
+    value = np.where(xx <= 0.0, 0.0, front * h)
+    return np.clip(np.where(flip, 1.0 - value, value), 0.0, 1.0)
+
+
+def _lgamma(v: np.ndarray) -> np.ndarray:
+    return np.vectorize(math.lgamma, otypes=[float])(v)
+
+
+def f_sf(x, d1, d2) -> np.ndarray:
+    """Survival function P(F > x) of Fisher's F(d1, d2); d2 may be inf (then chi2(d1) / d1,
+    d1 an integer there)."""
+    x, d1, d2 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, d1, d2)))
+    out = np.empty(x.shape)
+    inf = ~np.isfinite(d2)
+    if np.any(inf):
+        out[inf] = chi2_sf(d1[inf] * np.maximum(x[inf], 0.0), np.rint(d1[inf]).astype(int))
+    fin = ~inf
+    if np.any(fin):
+        xf = np.maximum(x[fin], 0.0)
+        out[fin] = betainc(d2[fin] / 2, d1[fin] / 2, d2[fin] / (d2[fin] + d1[fin] * xf))
+    return out
+
+
+def f_quantile(probability: float, d1, d2) -> np.ndarray:
+    """The F(d1, d2) quantile (d2 may be inf), by bisection on :func:`f_sf`."""
+    d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
+    lo, hi = np.zeros(d1.shape), np.full(d1.shape, 1.0)
+    target = 1.0 - probability
+    while np.any(grow := f_sf(hi, d1, d2) > target):
+        hi = np.where(grow, 2.0 * hi, hi)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = f_sf(mid, d1, d2) > target
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+__all__ = [
+    "betainc",
+    "chi2_quantile",
+    "chi2_sf",
+    "digamma",
+    "f_quantile",
+    "f_sf",
+    "trigamma",
+    "trigamma_inverse",
+]

@@ -303,7 +303,7 @@ def run_demo(
     t["calibrate"] = time.perf_counter() - t0
     log(f"[4/5] validating on {held.n_ok} held-out poses; compensating 50 held-out directions")
     t0 = time.perf_counter()
-    val = validate(fg, held.observations)
+    val = validate(fg, held.observations, corner_variance=held.corner_variance())
     val_fo = validate(fo, held.observations)
     # Compensation: drive the TRUE device with joint commands from the calibrated model.
     wanted = workspace_directions(rng, 50, range_deg)

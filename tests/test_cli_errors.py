@@ -320,7 +320,9 @@ def test_sigma_options_apply_where_rows_give_none(capsys, good_csv, out_dir):
     )
     assert code == 0, err
     info = json.loads((out_dir / "r.json").read_text())["info"]
-    assert info["noise"] == "sigma_t = 2e-05 m, sigma_r = 0.0001 rad"
+    assert info["noise"].startswith("sigma_t = 2e-05 m, sigma_r = 0.0001 rad; per-pose error")
+    measurement = json.loads((out_dir / "r.json").read_text())["measurement_noise"]
+    assert measurement == {"kind": "given", "sigma_t_m": 2e-5, "sigma_r_rad": 1e-4}
 
 
 # ---- malformed result.json ----------------------------------------------------------------------
@@ -399,7 +401,8 @@ MALFORMED = {
 def _commands(model: Path, good_csv: Path, out: Path) -> dict[str, list]:
     return {
         "report": ["report", model, "-o", out / "report.html"],
-        "validate": ["validate", good_csv, "--model", model, "-o", out / "validation.json"],
+        "validate": ["validate", good_csv, "--model", model, "-o", out / "validation.json",
+                     "--in-sample"],  # fmt: skip
         "compensate": ["compensate", "--model", model, "--direction=-1,0.1,0"],
         "export-geometry": ["export-geometry", "--model", model, "-o", out / "geometry.toml"],
         "identifiability": ["identifiability", "--model", model, "--grid", "3"],
@@ -504,6 +507,7 @@ def test_a_result_of_another_mechanism_is_read_and_refused_where_unsupported(
     d = copy.deepcopy(good_result)
     d["mechanism"] = KnownPoses().to_toml_dict()
     d["error_parameters"] = {}
+    del d["fitted_rows"]  # the five-bar's rows (q1, q5) are not this mechanism's
     k = [i for i, n in enumerate(d["covariance"]["order"]) if n.startswith("T_")]
     C = np.array(d["covariance"]["matrix"])
     d["covariance"] = {

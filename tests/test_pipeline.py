@@ -32,6 +32,19 @@ def detected(tmp_path_factory):
     return root, result
 
 
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory, detected):
+    """Six more pictures of the same device at other poses (the same picture names), detected."""
+    from spherical_calib.pipeline import detect_dataset
+    from spherical_calib.workflow import default_device
+
+    root = tmp_path_factory.mktemp("pipeline") / "held"
+    q = np.random.default_rng(8).uniform(-0.6, 0.6, (6, 2))
+    simulate_dataset(root, device=default_device(4), q=q, seed=44, progress=False)
+    detect_dataset(root, progress=False)
+    return root
+
+
 def test_broken_picture_is_skipped_with_its_reason(detected):
     root, result = detected
     assert result.n_ok == 24
@@ -130,17 +143,36 @@ def test_corner_level_noise_model_is_honest_small(tmp_path):
     assert 0.003 < np.mean(s.detector_sigma_px) < 0.05
 
 
-def test_report_of_a_dataset_with_its_measurement_and_validation(detected, tmp_path):
+def test_report_of_a_dataset_with_its_measurement_and_validation(detected, held_out, tmp_path,
+                                                                 capsys):  # fmt: skip
+    """A result records its fitted rows: validating on them is refused (exit 2, naming them)
+    unless --in-sample, which the report then says; the held-out pictures (other poses, the
+    same file names) validate as held out, with each row's predicted covariance and chi2."""
     root, _ = detected
     out, val, html = tmp_path / "r.json", tmp_path / "v.json", tmp_path / "r.html"
     assert main(["calibrate", str(root), "-o", str(out), "-q"]) == 0
     data = json.loads(out.read_text())
     assert data["measurement"]["n_images"] == 25 and data["measurement"]["n_used"] == 24
     assert data["measurement"]["rejected"][0]["image"].endswith("0007.png")
-    assert main(["validate", "--model", str(out), str(root), "-o", str(val), "-q"]) == 0
+    assert len(data["fitted_rows"]) == 24 and set(data["fitted_rows"][0]) == {"image", "q1", "q5"}
+    capsys.readouterr()
+    assert main(["validate", "--model", str(out), str(root), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "24 of 24 rows were fitted" in err and "images/0000.png" in err and "--in-sample" in err
+    assert main(["validate", "--model", str(out), str(root), "--in-sample", "-o", str(val),
+                 "-q"]) == 0  # fmt: skip
+    assert json.loads(val.read_text())["label"] == "in-sample"
     assert main(["report", str(out), "--validation", str(val), "-o", str(html), "-q"]) == 0
     text = html.read_text()
-    assert "0007.png" in text and "held-out" in text
+    assert "0007.png" in text and "In-sample" in text
+    assert main(["validate", "--model", str(out), str(held_out), "-o", str(val), "-q"]) == 0
+    v = json.loads(val.read_text())
+    assert v["label"] == "held-out" and len(v["rows"]) == 6
+    for row in v["rows"]:
+        r, S = np.array(row["residual"]), np.array(row["predicted_covariance"])
+        assert np.isclose(row["chi2"], r @ np.linalg.solve(S, r), rtol=1e-9)
+    assert main(["report", str(out), "--validation", str(val), "-o", str(html), "-q"]) == 0
+    assert "held-out poses, not used to calibrate" in html.read_text()
 
 
 def test_serial_chain_end_to_end_from_rendered_pictures(tmp_path):
@@ -167,5 +199,6 @@ def test_serial_chain_end_to_end_from_rendered_pictures(tmp_path):
     reasons = {f["name"]: f["reason"] for f in data["fixed"]}
     assert reasons["dd1"] == "absorbed by T_cam_base" and reasons["da2"] == "absorbed by T_M_target"
     assert data["mechanism"]["type"] == "serial"
-    assert main(["validate", "--model", str(result_path), str(root), "-q"]) == 0
+    assert main(["validate", "--model", str(result_path), str(root), "-q"]) == 2  # fitted rows
+    assert main(["validate", "--model", str(result_path), str(root), "--in-sample", "-q"]) == 0
     assert main(["report", str(result_path), "-o", str(tmp_path / "r.html"), "-q"]) == 0

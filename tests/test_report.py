@@ -298,7 +298,11 @@ def test_outliers_are_named_with_their_pictures(full_result, full_html):
     assert full_result["outliers"]
     for i in full_result["outliers"]:
         assert f'<td class="n">{i + 1}</td>' in table and images[i] in table
-    assert "22.46" in table and "99.9%" in table  # the rule, with its threshold
+    # The rule with its critical values: the pose family at 99.9% jointly (a pose shift, chi2(6),
+    # and each joint reading, chi2(1), each at 0.1% / 3).
+    assert "99.9%" in table and "chi2(6) &gt; 25.06" in table and "chi2(1) &gt; 12.87" in table
+    for i in full_result["outliers"]:
+        assert "&gt;" in table.split(images[i], 1)[1].split("</tr>", 1)[0]  # what rejected it
 
 
 def test_missing_optional_data_give_notes(full_result):

@@ -38,6 +38,7 @@ def calibrate(
     max_iterations: int = 100,
     check_identifiability: bool = True,
     refit_inliers: bool = True,
+    per_pose_error: str = "estimate",
 ) -> CalibrationResult:
     """Estimate the mechanism's parameters, T_cam_base and T_M_target from pose observations.
 
@@ -56,6 +57,8 @@ def calibrate(
         max_iterations: Iteration cap of either method.
         check_identifiability: Refuse data that cannot determine the unknowns.
         refit_inliers: With a robust kernel, refit the inliers (see :mod:`.solve`).
+        per_pose_error: ``"estimate"`` the device's per-pose error where the data support it
+            (:mod:`.noise_model`), or ``"none"``.
 
     Returns:
         A :class:`CalibrationResult`.
@@ -74,7 +77,7 @@ def calibrate(
         fix=fix, prior_sigma=prior_sigma, check_identifiability=check_identifiability,
     )  # fmt: skip
     return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,
-                 refit_inliers=refit_inliers)  # fmt: skip
+                 refit_inliers=refit_inliers, per_pose_error=per_pose_error)  # fmt: skip
 
 
 __all__ = [

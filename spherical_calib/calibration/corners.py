@@ -10,31 +10,28 @@ solution is the start; then Levenberg–Marquardt on the corner factors of
 :mod:`factors.corner_factor`. With ``refine_intrinsics`` the 9 intrinsics are unknowns too,
 with the priors :data:`INTRINSICS_PRIOR` around the given camera.
 
-**The corner noise model** (``noise_model``):
+**The noise model** (:mod:`.noise_model`). Picture k's corners have the covariance
 
-- ``"per-picture"`` (the default): picture k's corners have variance
-  sigma_k^2 = phi s_k^2 + tau^2, where s_k^2 = SSR_k / (2 M_k - 6) is the picture's own PnP
-  residual variance (the detector's noise differs by 2x between head-on and tilted boards),
-  and the level is set by the calibration's own misfit: if the weighted chi-square per degree
-  of freedom exceeds 1, a common per-corner variance tau^2 >= 0 (model misfit: lens or robot
-  errors the model does not have) is added until it is 1; if it is below 1, phi < 1 scales
-  the PnP variances down. The weights and the solve are iterated until tau and phi settle.
-- ``"pooled"``: one sigma for every corner, from the calibration misfit,
-  sigma^2 = SSR / (2 C - n_unknowns).
-- a given ``sigma_px``: that sigma for every corner, nothing estimated.
+    V_k = sigma_k^2 I + D_k Sigma_de,k D_k^T
 
-**Per-picture pose errors.** Corner errors that are coherent within a picture (what is left of
-the detector's sub-pixel bias, a lens or robot error the model lacks) reach the estimate as a
-pose error of that picture, which no per-corner noise level shows: they barely change the
-pooled corner misfit, but make each picture's PnP pose disagree with the calibrated model more
-than the corner noise predicts. The ratio of that disagreement to its expectation,
-:func:`pose_variance_factor` kappa (6 N - n_unknowns dof), scales the reported covariance by
-max(kappa, 1) (never down: with few pictures kappa is noisy). On independent rendered devices
-this is what brings the NEES to 1 (``benchmarks/corner_level.py``).
+- sigma_k, the picture's corner noise: its own within-pose residual (the residual of the
+  picture fitted with a free pose, at the current intrinsics: 2 M_k - 6 degrees of freedom)
+  shrunk towards the other pictures' by an empirical-Bayes prior
+  (:func:`~.variance.moderated_variances`; the detector's noise differs by about 2x between a
+  head-on and a tilted board). ``noise_model="pooled"`` uses one level for every picture;
+  a given ``sigma_px`` fixes it;
+- D_k Sigma_de,k D_k^T, the device's per-pose error, coherent over all corners of the picture:
+  joint reading errors and an isotropic platform error (:mod:`spherical_calib.kinematics
+  .per_pose`), their variances estimated by REML with the solve, each term kept only where the
+  data support it. This is also where errors that are coherent within a picture but come from
+  the measurement (the detector's residual sub-pixel bias) go: they reach the estimate as a
+  pose error of that picture, which no per-corner noise level can describe.
 
-**Outliers** follow the package's rule (:mod:`.result`): a picture whose chi-square under the
-fitted noise model exceeds the 99.9% quantile of chi2(2 M_k). ``benchmarks/corner_level.py``
-measures the NEES and the false-outlier rate of each noise model on independent rendered
+**Outliers** follow the tests of :mod:`.noise_model`: a picture's pose against the model
+under the per-pose error (its pose shift, each joint reading's offset), and its corners
+against its own pose under the prior from the other pictures (F(2 M_k - 6, nu0)).
+``benchmarks/corner_level.py`` measures the NEES, the estimated per-pose error against the
+truth, the false-outlier rate and the held-out predictive chi-square on independent rendered
 devices.
 """
 
@@ -43,13 +40,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from factors import keys
-from factors.corner_factor import CornerBatch, corner_factor, corner_jacobian
+from factors.corner_factor import CornerBatch, corner_factor, corner_jacobian, corner_linearisation
 from factors.noise import robust
 from spherical_calib.calibration.graph import (
     add_parameter_priors,
@@ -58,37 +55,41 @@ from spherical_calib.calibration.graph import (
     joint_covariance,
     run_lm,
 )
-from spherical_calib.calibration.problem import Problem
+from spherical_calib.calibration.noise_model import (
+    PER_POSE_MODES,
+    TEST_SIZE,
+    CornerRows,
+    Linearisation,
+    NoiseState,
+    RowTests,
+    Terms,
+    pose_tests,
+    settle,
+    with_noise_info,
+)
+from spherical_calib.calibration.problem import Problem, fewest_rows
 from spherical_calib.calibration.result import CalibrationResult, build_result
-from spherical_calib.calibration.solve import robust_refit, with_context
+from spherical_calib.calibration.solve import (
+    describe_noise,
+    prior_terms,
+    tests_in_order,
+    with_context,
+)
+from spherical_calib.calibration.variance import CornerNoisePrior, moderated_variances, select
 from spherical_calib.exceptions import InputError
-from spherical_calib.kinematics.identifiability import information
-from spherical_calib.measurements import CornerData
+from spherical_calib.kinematics.identifiability import (
+    identifiability_of_jacobian,
+    information,
+)
+from spherical_calib.kinematics.mechanism import Parameters
+from spherical_calib.measurements import CornerData, MeasurementNoise
+from spherical_calib.stats import f_quantile
 
 #: Prior std of refined intrinsics, relative to fx, fy for the focal lengths, px for the
 #: principal point, absolute for the distortion coefficients.
 INTRINSICS_PRIOR = np.array([0.01, 0.01, 5.0, 5.0, 0.05, 0.05, 0.005, 0.005, 0.05])
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 NOISE_MODELS = ("per-picture", "pooled")
-NOISE_ROUNDS = 6
-NOISE_TOLERANCE = 1e-3
-
-
-@dataclass(frozen=True)
-class CornerNoise:
-    """Per-picture corner noise std and how it was set.
-
-    Attributes:
-        sigma_px: Corner noise std of each picture, px. Shape (N,).
-        description: In words, for the summary and result.json.
-        model: "given", "pooled" or "per-picture". tau_px, phi: the misfit terms.
-    """
-
-    sigma_px: np.ndarray
-    description: str
-    model: str
-    tau_px: float = 0.0
-    phi: float = 1.0
 
 
 def _batch(problem: Problem, corners: CornerData, refine_intrinsics: bool) -> CornerBatch:
@@ -110,51 +111,122 @@ def corner_fisher(problem: Problem, corners: CornerData, errors, T_cam_base, T_M
     return information(A / s[:, None, None])
 
 
-def _pnp_variance(corners: CornerData) -> np.ndarray:
-    """s_k^2 per picture from its own PnP fit, px^2 (NaN where unknown)."""
-    dof = corners.pnp_dof
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(dof > 0, corners.pnp_ssr_px2 / dof, np.nan)
+@dataclass(frozen=True)
+class CornerStart:
+    """Where the corner-level solve starts when no pose-level result is given: the nominal
+    parameters (the held ones at their values) and the closed-form hand-eye poses of the PnP
+    poses at the nominal model (:func:`~.problem.prepare`'s start). It needs no pose-level
+    solve, so a first batch of a few pictures calibrates whenever its corners determine the
+    unknowns, however poorly its PnP poses alone would.
+
+    Attributes mirror the :class:`CalibrationResult` fields the solve reads.
+    """
+
+    errors: Parameters
+    T_cam_base: np.ndarray
+    T_M_target: np.ndarray
+    info: dict = field(default_factory=dict)
+    iterations: int = 0
+    converged: bool = True
+
+    @staticmethod
+    def of(problem: Problem) -> CornerStart:
+        return CornerStart(Parameters(problem.names, problem.start_errors()),
+                           problem.T_cam_base0, problem.T_M_target0,
+                           {"start": "nominal parameters, closed-form hand-eye poses"})  # fmt: skip
 
 
-def _next_noise(model: str, ssr, m, s2, n_unknowns: int, rows) -> tuple[np.ndarray, float, float]:
-    """(variance per picture, tau^2, phi) matching the misfit on the fitted rows."""
-    dof = float(np.sum(2 * m[rows])) - n_unknowns
-    if model == "pooled" or not np.all(np.isfinite(s2[rows])):
-        var = float(np.sum(ssr[rows])) / max(dof, 1.0)
-        return np.full(len(m), var), 0.0, 1.0
-    chi2 = float(np.sum(ssr[rows] / s2[rows]))
-    if chi2 <= dof:
-        phi = chi2 / max(dof, 1.0)
-        return phi * s2, 0.0, phi
-    lo, hi = 0.0, float(np.max(ssr[rows] / (2 * m[rows])))
-    for _ in range(100):  # sum ssr / (s2 + tau2) = dof, decreasing in tau2
-        mid = 0.5 * (lo + hi)
-        if np.sum(ssr[rows] / (s2[rows] + mid)) > dof:
-            lo = mid
-        else:
-            hi = mid
-    tau2 = 0.5 * (lo + hi)
-    return s2 + tau2, tau2, 1.0
+def corner_identifiability(problem: Problem, corners: CornerData, start, sigma2: np.ndarray):
+    """The identifiability of the unknowns from the corners at ``start`` (each picture's
+    corners whitened by its noise), as :func:`~spherical_calib.kinematics.identifiability
+    .identifiability` reports it for poses."""
+    A = corner_jacobian(problem.mechanism, start.errors.vector, start.T_cam_base,
+                        start.T_M_target, corners.intrinsics, problem.q, corners.picture,
+                        corners.points_target)  # fmt: skip
+    A = A / np.sqrt(sigma2)[corners.picture, None, None]
+    free = np.concatenate([problem.free, np.ones(12, bool)])
+    prior = np.concatenate([problem.prior_sigma, np.full(12, np.inf)])
+    return identifiability_of_jacobian(A.reshape(-1, A.shape[-1]), problem.mechanism,
+                                       corners.n_rows, free, prior)  # fmt: skip
+
+
+def _intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
+    k = result.info.get("intrinsics")
+    return np.array([k[n] for n in INTRINSIC_NAMES]) if k else corners.intrinsics
+
+
+def _intrinsics_prior(k0: np.ndarray) -> np.ndarray:
+    return INTRINSICS_PRIOR * np.r_[abs(k0[0]), abs(k0[1]), np.ones(7)]
+
+
+def corner_rows_linearisation(problem: Problem, corners: CornerData, result: CalibrationResult,
+                              refine_intrinsics: bool) -> Linearisation:  # fmt: skip
+    """The pictures linearised at ``result``: every picture's 2 M_k pixel residuals (padded
+    to the largest picture), their Jacobians over the unknowns (free parameters, T_cam_base,
+    T_M_target [dt; dr], and the intrinsics when refined) and their derivative by the
+    platform error de."""
+    errors = result.errors.vector
+    k = _intrinsics_of(result, corners)
+    r, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
+        problem.mechanism, errors, result.T_cam_base, result.T_M_target, k, problem.q,
+        corners.picture, corners.points_target, corners.pixels,
+    )  # fmt: skip
+    pic = corners.picture
+    blocks = [(D_de @ J[pic])[..., problem.free], D_cb, D_mt] + ([D_k] if refine_intrinsics
+                                                                 else [])  # fmt: skip
+    Hc = np.concatenate(blocks, axis=-1)
+    n_unknowns = Hc.shape[-1]
+    m = corners.corners_per_picture()
+    N, width = corners.n_rows, 2 * int(m.max())
+    slot = np.arange(len(pic)) - np.searchsorted(pic, pic)
+    v = np.zeros((N, width))
+    H = np.zeros((N, width, n_unknowns))
+    D = np.zeros((N, width, 6))
+    for c in (0, 1):
+        v[pic, 2 * slot + c] = r[:, c]
+        H[pic, 2 * slot + c] = Hc[:, c]
+        D[pic, 2 * slot + c] = D_de[:, c]
+    info, grad, const = prior_terms(problem, errors[problem.free], n_unknowns)
+    if refine_intrinsics:
+        w = 1.0 / _intrinsics_prior(corners.intrinsics) ** 2
+        d = k - corners.intrinsics
+        sl = slice(n_unknowns - 9, n_unknowns)
+        info[sl, sl] += np.diag(w)
+        grad[sl] += w * d
+        const += float(np.sum(w * d * d))
+    return Linearisation(v, H, D, J, None, (info, grad, const))
+
+
+def pixel_covariances(lin: Linearisation, terms: Terms, theta: np.ndarray,
+                      sigma2: np.ndarray, m: np.ndarray) -> list[np.ndarray]:  # fmt: skip
+    """V_k = sigma_k^2 I + D_k Sigma_de,k D_k^T per picture, (2 M_k, 2 M_k) each."""
+    S = terms.covariance_de(theta, lin.J)
+    out = []
+    for k in range(len(m)):
+        Dk = lin.D[k, : 2 * m[k]]
+        out.append(sigma2[k] * np.eye(2 * m[k]) + Dk @ S[k] @ Dk.T)
+    return out
 
 
 def solve_corner_level(
     problem: Problem,
     corners: CornerData,
-    start: CalibrationResult,
+    start: CalibrationResult | None = None,
     sigma_px: float | None = None,
     robust_kernel: str = "none",
     max_iterations: int = 100,
     refine_intrinsics: bool = False,
     noise_model: str = "per-picture",
     refit_inliers: bool = True,
+    per_pose_error: str = "estimate",
 ) -> CalibrationResult:
     """The corner-level solve, with the noise model and the robust path of the module doc.
 
     Args:
         problem: The pose-level problem of the same rows (parameters, priors, residuals).
         corners: The detected corners (:class:`~spherical_calib.measurements.CornerData`).
-        start: A pose-level result to start from.
+        start: A result to start from (default :class:`CornerStart`: nominal parameters and
+            the closed-form hand-eye poses).
         sigma_px: Corner noise std, px (default: estimated, see ``noise_model``).
         robust_kernel: ``"none"``, ``"huber"`` or ``"cauchy"`` on each picture's residual
             (threshold scaled to its dimension 2 M_k); finds outliers only.
@@ -162,126 +234,164 @@ def solve_corner_level(
         refine_intrinsics: Estimate the 9 intrinsics too.
         noise_model: ``"per-picture"`` or ``"pooled"`` (when ``sigma_px`` is not given).
         refit_inliers: Gaussian refit on the inliers after a robust stage.
+        per_pose_error: ``"estimate"`` (default) or ``"none"``.
 
     Returns:
         A :class:`CalibrationResult` (``method="factor-graph"``, ``info["level"]="corner"``).
+
+    Raises:
+        InputError: bad options, or pictures whose corners cannot determine the unknowns
+            (naming them).
     """
     if noise_model not in NOISE_MODELS:
         raise InputError(f"unknown corner noise model {noise_model!r}; choose from "
                          f"{', '.join(NOISE_MODELS)}")  # fmt: skip
+    if per_pose_error not in PER_POSE_MODES:
+        raise InputError(f"unknown per-pose error mode {per_pose_error!r}; choose from "
+                         f"{', '.join(PER_POSE_MODES)}")  # fmt: skip
     if corners.n_rows != len(problem.observations):
         raise InputError("the corner data and the observations have different rows",
                          corners.source)  # fmt: skip
+    if sigma_px is not None and not (float(sigma_px) > 0):
+        raise InputError("the corner noise sigma_px must be positive (pass --sigma-px)")
     m = corners.corners_per_picture()
+    if np.any(m < 4):
+        raise InputError("every picture needs at least 4 corners for the corner level",
+                         corners.source)  # fmt: skip
+    dof = 2 * m - 6
+    n = corners.n_rows
+    terms = Terms.of(problem.mechanism, per_pose=per_pose_error == "estimate", platform=True,
+                     measurement=False)  # fmt: skip
 
-    def solve_at(noise: CornerNoise, first: CalibrationResult) -> CalibrationResult:
-        """The robust path at a fixed noise, every stage starting from ``first``."""
-        return robust_refit(
-            lambda rows, kernel, s: _fit(problem, corners, s or first, noise, rows, kernel,
-                                         max_iterations, refine_intrinsics),
-            corners.n_rows, robust_kernel, refit_inliers,
-        )  # fmt: skip
+    def corner_noise(cr: CornerRows) -> tuple[np.ndarray, CornerNoisePrior | None]:
+        if sigma_px is not None:
+            return np.full(n, float(sigma_px) ** 2), None
+        prior = moderated_variances(np.maximum(cr.ssr / dof, 1e-30), dof,
+                                    pooled=noise_model == "pooled")  # fmt: skip
+        return prior.posterior_var_px2, prior
 
+    def fit(state: NoiseState, rows, kernel, first):
+        return _fit(problem, corners, first or start, state, rows, kernel, max_iterations,
+                    refine_intrinsics)  # fmt: skip
+
+    def estimate(result, rows, prev: NoiseState) -> NoiseState:
+        lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
+        cr = CornerRows.of(lin)
+        sigma2, prior = corner_noise(cr)
+        reml = select(cr.rows(terms, sigma2, rows, lin.extra), prev.theta)
+        return NoiseState(reml.theta, reml, pixel_covariances(lin, terms, reml.theta, sigma2, m),
+                          sigma2, prior)  # fmt: skip
+
+    def test(result, state: NoiseState, rows) -> RowTests:
+        lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
+        cr = CornerRows.of(lin)
+
+        def tests_of(fitted, others):
+            order = np.concatenate([fitted, others])
+            fit_rows = cr.rows(terms, state.corner_sigma2, fitted, lin.extra)
+            other_rows = cr.rows(terms, state.corner_sigma2, others, lin.extra) if others.size \
+                else None  # fmt: skip
+            return pose_tests(terms, fit_rows, other_rows, cr.R[order], cr.J[order], state.theta)
+
+        t = tests_in_order(tests_of, np.asarray(rows, int), n)
+        return _with_corner_test(t, cr.ssr / dof, dof, state, sigma_px)
+
+    start = start if start is not None else CornerStart.of(problem)
+    lin0 = corner_rows_linearisation(problem, corners, start, refine_intrinsics)
+    sigma2, prior = corner_noise(CornerRows.of(lin0))
+    report = corner_identifiability(problem, corners, start, sigma2)
+    if report.rank < len(report.names):
+        bad = [n for n in report.unobservable_parameters() if n in problem.names]
+        raise InputError(
+            f"the corners of these {n} pictures cannot determine "
+            f"{len(report.names) - report.rank} combination(s) of the unknowns, involving "
+            f"{', '.join(bad or report.unobservable_parameters())}: add pictures spread over "
+            f"the workspace, hold parameters fixed (--fix) or give priors (--prior-sigma)",
+            corners.source,
+        )
+    problem = dataclasses.replace(problem, identifiability=report)
+    state0 = NoiseState(np.zeros(terms.n), None,
+                        pixel_covariances(lin0, terms, np.zeros(terms.n), sigma2, m), sigma2,
+                        prior)  # fmt: skip
+    settled = settle(fit, estimate, test, state0, n, robust_kernel, refit_inliers,
+                     min_rows=fewest_rows(problem.mechanism))  # fmt: skip
+    state = settled.state
     if sigma_px is not None:
-        if not (float(sigma_px) > 0):
-            raise InputError("the corner noise sigma_px must be positive (pass --sigma-px)")
-        given = CornerNoise(np.full(corners.n_rows, float(sigma_px)),
-                            f"given: sigma_px = {float(sigma_px):.4g} px", "given")  # fmt: skip
-        return with_context(problem, solve_at(given, start))
-
-    s2 = _pnp_variance(corners)
-    model = noise_model if np.all(np.isfinite(s2)) else "pooled"
-    var = s2 if model == "per-picture" else np.full(corners.n_rows, corners.pooled_sigma_px**2)
-    if not np.all(np.isfinite(var) & (var > 0)):
-        raise InputError("no per-picture PnP residuals to start the corner noise from; pass "
-                         "--sigma-px", corners.source)  # fmt: skip
-    noise = CornerNoise(np.sqrt(var), "PnP residuals (start)", model)
-    n_unknowns = problem.n_free + 12 + (9 if refine_intrinsics else 0)
-    result, history = start, []
-    for _ in range(NOISE_ROUNDS):
-        result = solve_at(noise, result)
-        ssr = np.asarray(result.info["picture_ssr_px2"])
-        # The noise is fitted to the rows the estimate is fitted to.
-        rows = np.arange(corners.n_rows)
-        if robust_kernel != "none" and refit_inliers:
-            rows = np.setdiff1d(rows, result.outliers)
-        new_var, tau2, phi = _next_noise(model, ssr, m, s2, n_unknowns, rows)
-        change = np.max(np.abs(np.sqrt(new_var) / noise.sigma_px - 1.0))
-        history.append({"tau_px": math.sqrt(tau2), "phi": phi, "max_change": float(change)})
-        noise = CornerNoise(np.sqrt(new_var), _describe(model, new_var, tau2, phi), model,
-                            math.sqrt(tau2), phi)  # fmt: skip
-        if change < NOISE_TOLERANCE:
-            break
-    # The final solve at the settled noise (changes below tolerance: the estimate is the same).
-    result = solve_at(noise, result)
-    result = dataclasses.replace(result, info=dict(result.info, noise_rounds=history))
+        measurement = MeasurementNoise("corners given", sigma_px=float(sigma_px))
+        text = f"corner noise given: sigma_px = {float(sigma_px):.4g} px"
+    else:
+        p = state.corner_prior
+        measurement = MeasurementNoise("corners", s0_px=p.s0_px, prior_dof=p.prior_dof)
+        text = _describe_corners(p, noise_model)
+    result = with_noise_info(settled.result, settled, terms,
+                             {"corner_noise": None if state.corner_prior is None
+                              else state.corner_prior.to_json_dict()})  # fmt: skip
+    info = dict(result.info, noise=describe_noise(text, result.per_pose_error, problem.mechanism))
+    result = dataclasses.replace(result, info=info, measurement_noise=measurement,
+                                 robust=robust_kernel)  # fmt: skip
     return with_context(problem, result)
 
 
-def pose_variance_factor(
-    corners: CornerData, ssr: np.ndarray, sigma_px: np.ndarray, rows: np.ndarray, n_unknowns: int
-) -> tuple[float, int]:
-    """kappa = sum_k (SSR_k - SSR_pnp,k) / sigma_k^2 / (6 N - n_unknowns), and its dof.
-
-    SSR_k - SSR_pnp,k is how much worse the calibrated model fits picture k than the picture's
-    own PnP pose: the squared distance between the two poses in that picture's information
-    metric. With independent corner errors its sum is chi2 with 6 N - n_unknowns dof; errors
-    that are coherent within a picture (the detector's residual sub-pixel bias, a lens or robot
-    error the model lacks) make it larger, and they reach the estimate as per-picture pose
-    errors the per-corner noise does not show. NaN (and no scaling) without PnP residuals.
-    """
-    rows = np.asarray(rows, int)
-    pnp = corners.pnp_ssr_px2[rows]
-    dof = 6 * rows.size - n_unknowns
-    if dof <= 0 or not np.all(np.isfinite(pnp)):
-        return float("nan"), max(dof, 0)
-    return float(np.sum((ssr[rows] - pnp) / sigma_px[rows] ** 2) / dof), dof
-
-
-def _describe(model: str, var: np.ndarray, tau2: float, phi: float) -> str:
-    s = np.sqrt(var)
-    if model == "pooled":
-        return f"estimated from the calibration misfit: sigma_px = {s[0]:.4g} px (pooled)"
-    text = (
-        f"per picture from its PnP residual ({np.min(s):.4g}–{np.max(s):.4g} px, median "
-        f"{np.median(s):.4g} px)"
+def _with_corner_test(t: RowTests, s2: np.ndarray, dof: np.ndarray, state: NoiseState,
+                      sigma_px: float | None) -> RowTests:  # fmt: skip
+    """Add each picture's corner test: s_k^2 / s0^2 against F(2 M_k - 6, nu0) (module doc)."""
+    if sigma_px is not None:
+        s0sq, nu0 = float(sigma_px) ** 2, math.inf
+    else:
+        s0sq, nu0 = state.corner_prior.s0_px**2, state.corner_prior.prior_dof
+    stat = s2 / s0sq
+    q = f_quantile(1 - TEST_SIZE, dof, nu0)
+    nu0_text = "inf" if not math.isfinite(nu0) else f"{nu0:.3g}"
+    return RowTests(
+        t.names + ("corners",),
+        np.column_stack([t.statistic, stat]),
+        np.column_stack([t.threshold, q]),
+        t.dof + (f"F(2M-6, {nu0_text})",),
+        np.concatenate([t.level, [TEST_SIZE]]),
     )
-    if tau2 > 0:
-        text += f", plus {math.sqrt(tau2):.4g} px per corner of model misfit"
-    elif phi < 1:
-        text += f", scaled by {math.sqrt(phi):.3f} to the calibration misfit"
-    return text
+
+
+def _describe_corners(prior: CornerNoisePrior, noise_model: str) -> str:
+    s = np.sqrt(prior.posterior_var_px2)
+    if noise_model == "pooled" or not math.isfinite(prior.prior_dof):
+        return (f"corner noise {prior.s0_px:.4g} px for every picture (pooled over the "
+                f"pictures' within-pose residuals)")  # fmt: skip
+    return (f"corner noise per picture from its within-pose residual, shrunk to the other "
+            f"pictures' (prior {prior.s0_px:.4g} px with {prior.prior_dof:.3g} dof): "
+            f"{np.min(s):.4g}–{np.max(s):.4g} px, median {np.median(s):.4g} px")  # fmt: skip
 
 
 def _fit(
     problem: Problem,
     corners: CornerData,
     start: CalibrationResult,
-    noise: CornerNoise,
+    noise: NoiseState,
     rows: np.ndarray | None,
     robust_kernel: str,
     max_iterations: int,
     refine_intrinsics: bool,
 ) -> CalibrationResult:
-    """One LM run on the corner factors of ``rows`` (all by default), result over all rows."""
+    """One LM run on the corner factors of ``rows`` (all by default) at the noise's picture
+    covariances, the result over all rows."""
     t0 = time.perf_counter()
     rows = np.arange(corners.n_rows) if rows is None else np.asarray(rows, int)
     batch = _batch(problem, corners, refine_intrinsics)
     m = corners.corners_per_picture()
     graph = gtsam.NonlinearFactorGraph()
     for k in rows:
-        base = gtsam.noiseModel.Isotropic.Sigma(int(2 * m[k]), float(noise.sigma_px[k]))
+        V = noise.covariances[k]
+        if np.allclose(V, V[0, 0] * np.eye(len(V)), rtol=0, atol=1e-15 * V[0, 0]):
+            base = gtsam.noiseModel.Isotropic.Sigma(int(2 * m[k]), float(math.sqrt(V[0, 0])))
+        else:
+            base = gtsam.noiseModel.Gaussian.Covariance(V)
         graph.add(corner_factor(batch, k, robust(base, robust_kernel)))
     add_parameter_priors(graph, problem)
     values = initial_values(problem, start.errors.vector, (start.T_cam_base, start.T_M_target))
     k0 = batch.intrinsics
     if refine_intrinsics:
-        start_k = start.info.get("intrinsics")
-        k_init = np.array([start_k[n] for n in INTRINSIC_NAMES]) if start_k else k0
-        prior = INTRINSICS_PRIOR * np.r_[abs(k0[0]), abs(k0[1]), np.ones(7)]
-        values.insert(keys.INTRINSICS, k_init)
-        graph.add(gtsam.PriorFactorVector(keys.INTRINSICS, k0,
-                                          gtsam.noiseModel.Diagonal.Sigmas(prior)))  # fmt: skip
+        values.insert(keys.INTRINSICS, _intrinsics_of(start, corners))
+        graph.add(gtsam.PriorFactorVector(keys.INTRINSICS, k0, gtsam.noiseModel.Diagonal.Sigmas(
+            _intrinsics_prior(k0))))  # fmt: skip
     lm = run_lm(graph, values, max_iterations)
     t_solve = time.perf_counter()
     est = lm.estimate
@@ -291,21 +401,15 @@ def _fit(
     kk = est.atVector(keys.INTRINSICS) if refine_intrinsics else k0
     r = batch.evaluate(free, X, Y, kk)[0]
     ssr = np.bincount(corners.picture, weights=np.sum(r**2, axis=-1), minlength=corners.n_rows)
-    chi2 = ssr / noise.sigma_px**2
-    kappa, kappa_dof = pose_variance_factor(
-        corners, ssr, noise.sigma_px, rows, problem.n_free + 12 + (9 if refine_intrinsics else 0)
-    )
-    cov = cov * max(kappa, 1.0)
+    chi2 = np.array([float(rk @ np.linalg.solve(Vk, rk)) for rk, Vk in
+                     zip((r[s].reshape(-1) for s in batch.slices), noise.covariances,
+                         strict=True)])  # fmt: skip
+    sigma2 = noise.corner_sigma2
     info = {
         "level": "corner",
-        "noise": "corner noise " + noise.description,
-        "corner_noise": {"model": noise.model, "sigma_px": noise.sigma_px.tolist(),
-                         "tau_px": noise.tau_px, "phi": noise.phi,
-                         "pose_variance_factor": kappa, "pose_variance_dof": kappa_dof,
-                         "covariance_scaled_by": max(kappa, 1.0)},
-        "sigma_px": float(np.sqrt(np.mean(noise.sigma_px**2))),
+        "sigma_px": float(np.sqrt(np.mean(sigma2))),
+        "picture_sigma_px": np.sqrt(sigma2).tolist(),
         "picture_ssr_px2": ssr.tolist(),
-        "pnp_ssr_px2": corners.pnp_ssr_px2.tolist(),
         "n_corners": int(m.sum()),
         "pixel_rms_after": float(np.sqrt(np.mean(r[np.isin(corners.picture, rows)] ** 2))),
         "time_solve_s": t_solve - t0,

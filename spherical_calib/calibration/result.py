@@ -20,6 +20,8 @@ import numpy as np
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.identifiability import POSE_UNKNOWN_NAMES
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
+from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.measurements import MeasurementNoise
 from spherical_calib.stats import chi2_quantile
 
 RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -105,6 +107,9 @@ class CalibrationResult:
         mechanism: The nominal mechanism the parameters are relative to.
         fixed_reasons: Name -> why a held parameter is held.
         convergence: Why the solver stopped, in words.
+        per_pose_error: The device's per-pose error the noise model estimated
+            (:mod:`spherical_calib.kinematics.per_pose`); none for a solve without it.
+        measurement_noise: The measurement noise as it applies to a new row.
     """
 
     method: str
@@ -126,6 +131,8 @@ class CalibrationResult:
     mechanism: Mechanism = field(default_factory=FiveBar)
     fixed_reasons: dict[str, str] = field(default_factory=dict)
     convergence: str = ""
+    per_pose_error: PerPoseError = field(default_factory=PerPoseError)
+    measurement_noise: MeasurementNoise = field(default_factory=lambda: MeasurementNoise("rows"))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -220,12 +227,50 @@ class CalibrationResult:
                 {"name": n, "reason": self.fixed_reasons.get(n, "held fixed")} for n in self.fixed
             ],
             "noise": self.info.get("noise"),
+            "per_pose_error": self.per_pose_error.to_json_dict(
+                self.mechanism.joint_is_angle if self.per_pose_error.joint_names else None
+            ),
+            "measurement_noise": self.measurement_noise.to_json_dict(),
+            "fitted_rows": self.fitted_rows(),
             "info": self.info,
         }
         if self.geometry is not None:
             out["nominal_geometry"] = self.geometry.to_toml_dict()
             out["calibrated_geometry"] = self.calibrated_geometry.to_toml_dict()
         return out
+
+    def fitted_rows(self) -> list[dict]:
+        """SPEC §7: for each row the estimate was fitted to, its image (where there is one)
+        and its joint values (empty when the rows are not known)."""
+        rows = self.info.get("rows")
+        if not rows:
+            return []
+        fitted = self.info.get("rows_fitted", range(len(self.residuals_after.r)))
+        names = [n for n in self.mechanism.joint_names if n in rows]
+        out = []
+        for k in fitted:
+            entry = {}
+            if "image" in rows:
+                entry["image"] = rows["image"][k]
+            entry.update({n: float(rows[n][k]) for n in names})
+            out.append(entry)
+        return out
+
+
+def with_tests(result: CalibrationResult, tests, rows_fitted) -> CalibrationResult:
+    """The result with its outliers from the rows' tests (:class:`~.noise_model.RowTests`)
+    and the rows it was fitted to: the second step after :func:`build_result`, once the
+    noise model has settled."""
+    import dataclasses
+
+    info = dict(result.info)
+    info.update(
+        outlier_rule=tests.rule(),
+        row_tests=tests.to_json_dict(),
+        rows_fitted=[int(i) for i in rows_fitted],
+        n_rows_fitted=int(len(rows_fitted)),
+    )
+    return dataclasses.replace(result, outliers=tuple(int(i) for i in tests.failing), info=info)
 
 
 def embed(free: np.ndarray, cov_free: np.ndarray) -> np.ndarray:

@@ -1,42 +1,52 @@
-"""Running a method: the one robust path, and the noise estimated from the data.
+"""Running a method at the pose level: the noise model estimated with the solve, and the
+one robust path.
+
+The solve alternates the method (the factor graph or the first-order method, at fixed row
+covariances) with REML estimates of the noise model's variance components at its solution,
+until they settle (:mod:`.noise_model`). Each row's covariance is its measurement noise (the
+rows' ``cov_ij`` or sigmas, or ``--sigma-t/--sigma-r``; when nothing gives it, an isotropic
+translation and rotation variance in the camera frame, estimated) plus the device's per-pose
+error D_k Sigma_de D_k^T: one variance per joint reading and, when the measurement noise is
+given, an isotropic platform translation and rotation error, each kept only where a
+likelihood-ratio test supports it (``per_pose_error="none"`` leaves the per-pose error out).
+The result's ``info["noise"]`` says what was estimated, with each sigma's relative precision.
 
 **Robust kernels find outliers; they never set the reported uncertainty.** With a kernel the
-solve has two stages (:func:`robust_refit`, used at the pose and at the corner level alike):
-
-1. the kernel (Huber or Cauchy, threshold scaled to each factor's dimension,
-   :mod:`factors.noise`) keeps gross errors from pulling the estimate while the outlier rule
-   (:mod:`.result`) names the rows that fail it;
-2. a plain Gaussian solve on the remaining rows, started from stage 1, gives the reported
-   estimate and covariance — always, also when no outlier was named. A kernel's
-   down-weighting of good rows costs efficiency and its re-weighted covariance is not the
-   estimate's; the refit restores both, so sigma(robust) = sigma(Gaussian) on clean data.
-
-``refit_inliers=False`` reports stage 1 as it is (for studies of the kernels themselves).
-
-**Noise from the data** (``problem.noise_estimated``: no sigmas in the rows or the options):
-one variance component for the translations and one for the rotations (Helmert/Förstner
-variance-component estimation). At a solution with whitened residuals v and whitened
-Jacobian A over the estimated unknowns, the redundancy of residual component i is
-1 - h_ii with h_ii = a_i^T (A^T A)^-1 a_i; for each group g the factor
-phi_g = sum_g v_i^2 / sum_g (1 - h_ii) scales that group's variance, and the solve is repeated
-until both factors are within :data:`VCE_TOLERANCE` of 1. The result's ``info["noise"]`` then
-says so and gives the estimated sigmas with their relative precision sqrt(1 / (2 r_g)).
+noise is settled first on all rows, the kernel (Huber or Cauchy, threshold scaled to each
+factor's dimension, :mod:`factors.noise`) then names the rows its estimate's tests reject, and
+a plain Gaussian solve on the other rows, with the noise settled again, gives the reported
+estimate and covariance (repeated until the named rows are stable), so on clean data the
+answer is the Gaussian one. ``refit_inliers=False`` reports the kernel's solve as it is (for
+studies of the kernels themselves).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import math
 from functools import partial
 
 import numpy as np
 
 from spherical_calib.calibration.first_order import solve_first_order
 from spherical_calib.calibration.graph import solve_factor_graph
-from spherical_calib.calibration.problem import Problem
+from spherical_calib.calibration.noise_model import (
+    PER_POSE_MODES,
+    Linearisation,
+    NoiseState,
+    RowTests,
+    Terms,
+    pose_rows,
+    pose_tests,
+    settle,
+    with_noise_info,
+)
+from spherical_calib.calibration.problem import Problem, fewest_rows
 from spherical_calib.calibration.result import CalibrationResult
+from spherical_calib.calibration.variance import select
 from spherical_calib.exceptions import InputError
-from spherical_calib.kinematics.observation import residual_jacobians
+from spherical_calib.kinematics.observation import pose_residual, predict, residual_jacobians
+from spherical_calib.measurements import MeasurementNoise
 
 #: Methods by name; "first-order-plain" is the literal update de = J dlambda (slow, see
 #: :mod:`.first_order`), kept for comparison studies.
@@ -45,11 +55,6 @@ SOLVERS = {
     "first-order": solve_first_order,
     "first-order-plain": partial(solve_first_order, update="plain"),
 }
-VCE_TOLERANCE = 1e-3
-VCE_MAX_ROUNDS = 8
-
-#: fit(rows, robust_kernel, start) -> a result over all rows, fitted to ``rows`` (None: all).
-Fit = Callable[[np.ndarray | None, str, CalibrationResult | None], CalibrationResult]
 
 
 def identifiability_summary(report) -> dict:
@@ -79,99 +84,54 @@ def with_context(problem: Problem, result: CalibrationResult) -> CalibrationResu
     return dataclasses.replace(result, info=info)
 
 
-def robust_refit(fit: Fit, n_rows: int, robust_kernel: str, refit: bool = True):
-    """The one robust path (see the module docstring): kernel, then Gaussian refit."""
-    first = fit(None, robust_kernel, None)
-    if robust_kernel == "none" or not refit:
-        return first
-    inliers = np.setdiff1d(np.arange(n_rows), first.outliers)
-    if inliers.size < max(3, n_rows // 2):
-        raise InputError(
-            f"the robust kernel named {len(first.outliers)} of {n_rows} rows outliers: the "
-            f"noise model ({first.info.get('noise')}) is far from the data; check the sigmas"
-        )
-    final = fit(inliers, "none", first)
-    info = dict(final.info)
-    info.update(
-        robust_stage={"kernel": robust_kernel, "iterations": first.iterations,
-                      "cost_final": first.cost_final, "converged": first.converged,
-                      "convergence": first.convergence},
-        refit="Gaussian refit on the rows not named outliers",
-    )  # fmt: skip
-    return dataclasses.replace(
-        final,
-        converged=first.converged and final.converged,
-        convergence=final.convergence if first.converged else "robust stage " + first.convergence,
-        iterations=first.iterations + final.iterations,
-        residuals_before=first.residuals_before,
-        outliers=first.outliers,
-        cost_initial=first.cost_initial,
-        robust=robust_kernel,
-        info=info,
-    )
+def prior_terms(problem: Problem, free_params: np.ndarray, n_unknowns: int):
+    """(information, gradient, constant) of the parameter priors (mean 0) over the unknowns
+    (the free parameters first), at the current free parameters."""
+    info = np.zeros((n_unknowns, n_unknowns))
+    ps = problem.prior_sigma[problem.free]
+    idx = np.flatnonzero(np.isfinite(ps))
+    info[idx, idx] = 1.0 / ps[idx] ** 2
+    p = np.zeros(n_unknowns)
+    p[: problem.n_free] = free_params
+    g = info @ p
+    return info, g, float(p @ g)
 
 
-def variance_factors(problem: Problem, result: CalibrationResult, rows: np.ndarray):
-    """(phi_t, phi_r, redundancy_t, redundancy_r) at a pose-level solution (module docstring)."""
-    sub = problem.subset(rows)
+def pose_linearisation(problem: Problem, result: CalibrationResult, M: np.ndarray):
+    """The pose rows linearised at ``result`` (:class:`~.noise_model.Linearisation`), with the
+    known measurement covariance M (N, 6, 6)."""
+    obs = problem.observations
     errors = result.errors.vector
-    T_base_M, J = sub.mechanism.pose_and_jacobian(errors, sub.q)
-    r = sub.residuals(errors, result.T_cam_base, result.T_M_target).r
-    D_e, D_c, D_h = residual_jacobians(result.T_cam_base, T_base_M, result.T_M_target, J, r[:, 3:])
-    A = sub.whiten @ np.concatenate([D_e[..., sub.free], D_c, D_h], axis=-1)
-    v = np.einsum("nij,nj->ni", sub.whiten, r)
-    keep = np.concatenate([sub.free, np.ones(12, bool)])
-    C = result.covariance[np.ix_(keep, keep)]
-    h = np.einsum("nia,ab,nib->ni", A, C, A)
-    red_t, red_r = float(np.sum(1 - h[:, :3])), float(np.sum(1 - h[:, 3:]))
-    phi_t = float(np.sum(v[:, :3] ** 2)) / max(red_t, 1e-12)
-    phi_r = float(np.sum(v[:, 3:] ** 2)) / max(red_r, 1e-12)
-    return phi_t, phi_r, red_t, red_r
+    T_base_M, J = problem.mechanism.pose_and_jacobian(errors, obs.joints)
+    X, Y = result.T_cam_base, result.T_M_target
+    r = pose_residual(obs.T_cam_target, predict(X, T_base_M, Y))
+    D, D_c, D_h = residual_jacobians(X, T_base_M, Y, np.eye(6), r[:, 3:])
+    H = np.concatenate([D @ J[..., problem.free], D_c, D_h], axis=-1)
+    extra = prior_terms(problem, errors[problem.free], H.shape[-1])
+    return Linearisation(r, H, D, J, M, extra)
 
 
-def _estimate_noise(problem: Problem, fit_problem, robust_kernel, refit):
-    """Solve with variance components re-estimated until they settle (module docstring)."""
-    sigma_t = float(np.sqrt(problem.covariances[0, 0, 0]))
-    sigma_r = float(np.sqrt(problem.covariances[0, 3, 3]))
-    n = len(problem.observations)
-    history = []
-    kernel = "none"  # the noise level first, from all rows; then the kernel at that level
-    done = False
-    for _ in range(VCE_MAX_ROUNDS):
-        result = robust_refit(partial(fit_problem, problem), n, kernel, refit)
-        rows = np.arange(n)
-        if kernel != "none" and refit:
-            rows = np.setdiff1d(rows, result.outliers)
-        phi_t, phi_r, red_t, red_r = variance_factors(problem, result, rows)
-        history.append((sigma_t, sigma_r, phi_t, phi_r))
-        done = abs(phi_t - 1) < VCE_TOLERANCE and abs(phi_r - 1) < VCE_TOLERANCE
-        if done and kernel == robust_kernel:
-            break
-        if done:
-            kernel = robust_kernel
-            continue
-        sigma_t, sigma_r = float(sigma_t * np.sqrt(phi_t)), float(sigma_r * np.sqrt(phi_r))
-        cov = np.zeros((n, 6, 6))
-        cov[:, [0, 1, 2], [0, 1, 2]] = sigma_t**2
-        cov[:, [3, 4, 5], [3, 4, 5]] = sigma_r**2
-        problem = problem.with_covariances(
-            cov,
-            f"estimated from the residuals: sigma_t = {sigma_t:.3g} m (±"
-            f"{100 * np.sqrt(0.5 / max(red_t, 1)):.0f}%), sigma_r = {sigma_r:.3g} rad (±"
-            f"{100 * np.sqrt(0.5 / max(red_r, 1)):.0f}%), variance components",
-        )
-    info = dict(result.info)
-    info["noise"] = problem.noise_source
-    info["noise_estimate"] = {
-        "sigma_t_m": sigma_t, "sigma_r_rad": sigma_r,
-        "redundancy_t": red_t, "redundancy_r": red_r,
-        "sigma_relative_precision_t": float(np.sqrt(0.5 / max(red_t, 1))),
-        "sigma_relative_precision_r": float(np.sqrt(0.5 / max(red_r, 1))),
-        "rounds": [{"sigma_t_m": a, "sigma_r_rad": b, "phi_t": c, "phi_r": d}
-                   for a, b, c, d in history],
-        "converged": bool(done),
-    }  # fmt: skip
-    return problem, dataclasses.replace(result, info=info)
+def _covariances(lin: Linearisation, terms: Terms, theta: np.ndarray) -> np.ndarray:
+    """V_k = M_k + estimated measurement + D_k Sigma_de D_k^T (N, 6, 6)."""
+    S = terms.covariance_de(theta, lin.J)
+    return (lin.M + terms.measurement_covariance(theta, len(lin.v))
+            + lin.D @ S @ np.swapaxes(lin.D, -1, -2))  # fmt: skip
+
+
+def tests_in_order(tests_of, rows: np.ndarray, n: int) -> RowTests:
+    """Row tests computed for ``rows`` then the other rows, put back into row order."""
+    others = np.setdiff1d(np.arange(n), rows)
+    order = np.concatenate([rows, others])
+    t = tests_of(rows, others)
+    inv = np.empty(n, int)
+    inv[order] = np.arange(n)
+    return dataclasses.replace(t, statistic=t.statistic[inv], threshold=t.threshold[inv])
+
+
+def describe_noise(measurement: str, result_ppe, mechanism) -> str:
+    """info["noise"]: the measurement noise, then the per-pose error, in words."""
+    angle = mechanism.joint_is_angle if result_ppe.joint_names else None
+    return f"{measurement}; {result_ppe.describe(angle)}"
 
 
 def solve(
@@ -180,20 +140,91 @@ def solve(
     robust_kernel: str = "none",
     max_iterations: int = 100,
     refit_inliers: bool = True,
+    per_pose_error: str = "estimate",
 ) -> CalibrationResult:
-    """Solve with ``method`` (see the module docstring for the robust path and the noise)."""
-    solver = SOLVERS[method]
+    """Solve with ``method`` and the noise model of the module docstring.
 
-    def fit_problem(p: Problem, rows, kernel, start):
+    Args:
+        problem: From :func:`~.problem.prepare`.
+        method: ``"factor-graph"``, ``"first-order"`` (or ``"first-order-plain"``).
+        robust_kernel: ``"none"``, ``"huber"`` or ``"cauchy"``.
+        max_iterations: The method's iteration cap.
+        refit_inliers: With a kernel, refit without the outliers (see the module docstring).
+        per_pose_error: ``"estimate"`` (default) or ``"none"``.
+    """
+    if per_pose_error not in PER_POSE_MODES:
+        raise InputError(f"unknown per-pose error mode {per_pose_error!r}; choose from "
+                         f"{', '.join(PER_POSE_MODES)}")  # fmt: skip
+    solver = SOLVERS[method]
+    n = len(problem.observations)
+    estimated = problem.noise_estimated
+    terms = Terms.of(problem.mechanism, per_pose=per_pose_error == "estimate",
+                     platform=not estimated, measurement=estimated)  # fmt: skip
+    M = np.zeros((n, 6, 6)) if estimated else problem.covariances
+    theta0 = np.zeros(terms.n)
+    for i, kind in enumerate(terms.kinds):
+        if kind == "measurement t":
+            theta0[i] = float(problem.covariances[0, 0, 0])
+        elif kind == "measurement r":
+            theta0[i] = float(problem.covariances[0, 3, 3])
+    state0 = NoiseState(theta0, None, problem.covariances)
+
+    def fit(state: NoiseState, rows, kernel, start):
+        p = problem.with_covariances(state.covariances, problem.noise_source)
         return solver(
             p, robust_kernel=kernel, max_iterations=max_iterations, rows=rows,
             initial_errors=None if start is None else start.errors.vector,
             initial_poses=None if start is None else (start.T_cam_base, start.T_M_target),
         )  # fmt: skip
 
-    if problem.noise_estimated:
-        problem, result = _estimate_noise(problem, fit_problem, robust_kernel, refit_inliers)
+    def estimate(result, rows, prev: NoiseState) -> NoiseState:
+        lin = pose_linearisation(problem, result, M)
+        reml = select(pose_rows(lin, terms, rows), prev.theta)
+        return NoiseState(reml.theta, reml, _covariances(lin, terms, reml.theta))
+
+    def test(result, state: NoiseState, rows) -> RowTests:
+        lin = pose_linearisation(problem, result, M)
+
+        def tests_of(fitted, others):
+            order = np.concatenate([fitted, others])
+            return pose_tests(terms, pose_rows(lin, terms, fitted),
+                              pose_rows(lin, terms, others) if others.size else None,
+                              lin.D[order], lin.J[order], state.theta)  # fmt: skip
+
+        return tests_in_order(tests_of, np.asarray(rows, int), n)
+
+    settled = settle(
+        fit, estimate, test, state0, n, robust_kernel, refit_inliers,
+        estimate_noise=terms.n > 0, min_rows=fewest_rows(problem.mechanism),
+    )  # fmt: skip
+    theta = settled.state.theta
+    if estimated:
+        st = math.sqrt(theta[terms.kinds.index("measurement t")])
+        sr = math.sqrt(theta[terms.kinds.index("measurement r")])
+        prec = settled.state.fit.relative_precision
+        pt = prec[terms.kinds.index("measurement t")]
+        pr = prec[terms.kinds.index("measurement r")]
+        source = (f"estimated from the residuals: sigma_t = {st:.3g} m (±{100 * pt:.0f}%), "
+                  f"sigma_r = {sr:.3g} rad (±{100 * pr:.0f}%), variance components (REML), "
+                  f"the measurement's and the device's per-row error together")  # fmt: skip
+        measurement = MeasurementNoise("estimated", st, sr)
+        extra = {"noise_estimate": {"sigma_t_m": st, "sigma_r_rad": sr,
+                                    "sigma_relative_precision_t": float(pt),
+                                    "sigma_relative_precision_r": float(pr),
+                                    "converged": settled.converged}}  # fmt: skip
     else:
-        n = len(problem.observations)
-        result = robust_refit(partial(fit_problem, problem), n, robust_kernel, refit_inliers)
-    return with_context(problem, result)
+        source = problem.noise_source
+        obs = problem.observations
+        given = obs.covariance is None and not np.any(np.isfinite(obs.sigma_t)
+                                                      | np.isfinite(obs.sigma_r))  # fmt: skip
+        measurement = (MeasurementNoise("given", float(np.sqrt(problem.covariances[0, 0, 0])),
+                                        float(np.sqrt(problem.covariances[0, 3, 3])))
+                       if given else MeasurementNoise("rows"))  # fmt: skip
+        extra = {}
+    result = with_noise_info(settled.result, settled, terms, extra)
+    info = dict(result.info, noise=describe_noise(source, result.per_pose_error,
+                                                  problem.mechanism))  # fmt: skip
+    result = dataclasses.replace(result, info=info, measurement_noise=measurement,
+                                 robust=robust_kernel)  # fmt: skip
+    final_problem = problem.with_covariances(settled.state.covariances, source)
+    return with_context(final_problem, result)

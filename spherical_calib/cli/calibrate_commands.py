@@ -62,6 +62,13 @@ def add_calibration_options(p: argparse.ArgumentParser) -> None:
         help="robust kernel (default none)",
     )
     g.add_argument(
+        "--per-pose-error",
+        choices=("estimate", "none"),
+        default="estimate",
+        help="the device's own error at each pose (joint readings, platform), estimated from "
+        "the data where it supports it (default), or none",
+    )
+    g.add_argument(
         "--prior-sigma",
         metavar="NAME=S,...",
         help="Gaussian priors (mean 0) in m or rad, e.g. dd1=1e-4,dd5=1e-4; "
@@ -96,14 +103,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--sigma-px",
         type=float,
         metavar="PX",
-        help="corner noise std in px (default: pooled from the PnP residuals)",
+        help="corner noise std in px (default: estimated, see --corner-noise)",
     )
     g.add_argument(
         "--corner-noise",
         choices=("per-picture", "pooled"),
         default=None,
-        help="corner noise model when --sigma-px is not given: each picture's own PnP "
-        "residual level (default) or one pooled level, both scaled to the calibration misfit",
+        help="corner noise model when --sigma-px is not given: each picture's own "
+        "within-pose residual level shrunk towards the other pictures' (default), or one "
+        "pooled level",
     )
     g.add_argument(
         "--refine-intrinsics",
@@ -226,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
             source, args.method, level=level, mechanism=mechanism, sigma_px=args.sigma_px,
             refine_intrinsics=args.refine_intrinsics, robust=args.robust, prior_sigma=priors,
             fix=fix, noise_model=args.corner_noise or "per-picture",
+            per_pose_error=args.per_pose_error,
         )  # fmt: skip
         obs = read_observations(source / "observations.csv", joints)
     else:
@@ -233,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
         check_noise_options(obs, args.sigma_t, args.sigma_r)
         result = calibrate(
             obs, args.method, mechanism=mechanism, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
-            robust=args.robust, prior_sigma=priors, fix=fix,
+            robust=args.robust, prior_sigma=priors, fix=fix, per_pose_error=args.per_pose_error,
         )  # fmt: skip
     data = result.to_json_dict()
     data["input"] = os.fspath(source)

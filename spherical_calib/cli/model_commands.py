@@ -92,6 +92,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="RAD",
         help="rotation noise std in rad where rows give none (default 1e-4)",
     )
+    p.add_argument(
+        "--in-sample",
+        action="store_true",
+        help="accept rows the calibration was fitted to (the figures are then labelled "
+        "in-sample: a fitted row is predicted better than a new one)",
+    )
     p.add_argument("-o", "--output", metavar="validation.json", help="also write the JSON here")
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
     p.set_defaults(func=run_validate)
@@ -274,10 +280,10 @@ def _write_commands(output, result, sigma, directions) -> None:
 # ---- validate ---------------------------------------------------------------------------------
 def run_validate(args: argparse.Namespace) -> int:
     from spherical_calib.cli.calibrate_commands import _verb, check_noise_options
-    from spherical_calib.io.observations import read_observations
     from spherical_calib.io.result_json import read_result, write_json
     from spherical_calib.outputs import check_outputs
     from spherical_calib.validation import validate
+    from spherical_calib.validation.sources import read_validation_input
 
     source = Path(args.input)
     check_outputs([(args.output, "the validation")], [args.model, source])
@@ -290,35 +296,15 @@ def run_validate(args: argparse.Namespace) -> int:
                 f"detections carry their own pose covariances",
                 str(source),
             )
-        csv_path = source / "observations.csv"
-        if not csv_path.exists():
-            raise InputError(
-                "DATASET has no observations.csv; run 'spherical-calib detect' first", str(source)
-            )
-        source = csv_path
     model = read_result(args.model)
-    joints = model.mechanism.joint_names
-    refined = (model.data.get("info") or {}).get("intrinsics")
-    if refined and Path(args.input).is_dir():
-        # The result refined the camera: the data set's PnP poses (made with camera.json)
-        # would blame the calibration for the intrinsics' change. Re-solve them with its camera.
-        from spherical_calib.pipeline import detect_dataset
-        from spherical_calib.vision.camera import Camera, load_camera
-
-        k = refined
-        cam = load_camera(Path(args.input) / "camera.json")
-        cam = Camera(image_size=cam.image_size,
-                     K=np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1.0]]),
-                     dist=np.array([k["k1"], k["k2"], k["p1"], k["p2"], k["k3"]]))  # fmt: skip
-        obs = detect_dataset(args.input, progress=False, write=False, joint_names=joints,
-                             camera=cam).observations  # fmt: skip
-        if not args.quiet:
-            print("the result refined the intrinsics: the pictures' poses are re-solved with "
-                  "its camera", file=sys.stderr)  # fmt: skip
-    else:
-        obs = read_observations(source, joints)
-    check_noise_options(obs, args.sigma_t, args.sigma_r)
-    result = validate(model, obs, sigma_t=args.sigma_t, sigma_r=args.sigma_r)
+    data_in = read_validation_input(model, source)
+    if data_in.note and not args.quiet:
+        print(data_in.note, file=sys.stderr)
+    check_noise_options(data_in.observations, args.sigma_t, args.sigma_r)
+    result = validate(
+        model, data_in.observations, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
+        in_sample=args.in_sample, corner_variance=data_in.corner_variance,
+    )  # fmt: skip
     data = result.to_json_dict()
     data["model"] = os.fspath(args.model)
     if args.output:

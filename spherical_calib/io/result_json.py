@@ -31,7 +31,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,6 +39,8 @@ from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
 from spherical_calib.kinematics.observation import POSE_TANGENT
+from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.measurements import MeasurementNoise
 from spherical_calib.outputs import atomic_open
 from spherical_calib.vision.jsonfile import read_json
 
@@ -127,6 +129,11 @@ class CalibratedModel:
             zero rows and columns for held parameters. Shape (P + 12, P + 12).
         data: The whole parsed JSON.
         source: The file, for messages.
+        per_pose_error: The device's per-pose error the calibration estimated (none for a
+            result written before the package modelled it).
+        measurement_noise: The measurement noise as it applies to a new row.
+        fitted_rows: The rows it was fitted to (SPEC §7: image and joint values each), or
+            None when the result does not record them.
     """
 
     mechanism: Mechanism
@@ -138,6 +145,9 @@ class CalibratedModel:
     covariance: np.ndarray
     data: dict
     source: str = "<memory>"
+    per_pose_error: PerPoseError = field(default_factory=PerPoseError)
+    measurement_noise: MeasurementNoise = field(default_factory=lambda: MeasurementNoise("rows"))
+    fitted_rows: tuple[dict, ...] | None = None
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
@@ -409,6 +419,7 @@ def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
     X = validate_pose(data["T_cam_base"], "T_cam_base", source)
     Y = validate_pose(data["T_M_target"], "T_M_target", source)
     covariance = _covariance(data, names, fixed, source)
+    per_pose, measurement, fitted = _noise_and_rows(data, mechanism, source)
     return CalibratedModel(
         mechanism=mechanism,
         parameters=values,
@@ -419,7 +430,40 @@ def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
         covariance=covariance,
         data=dict(data),
         source=source,
+        per_pose_error=per_pose,
+        measurement_noise=measurement,
+        fitted_rows=fitted,
     )
+
+
+def _noise_and_rows(data: Mapping, mechanism: Mechanism, source: str):
+    """(per-pose error, measurement noise, fitted rows) of a result; the defaults of a result
+    written before they were recorded (no per-pose error, the rows' own noise, rows unknown)."""
+    joints = tuple(mechanism.joint_names) if mechanism.joint_parameter_index else ()
+    per_pose = PerPoseError.none(joints)
+    if data.get("per_pose_error") is not None:
+        try:
+            per_pose = PerPoseError.from_json_dict(data["per_pose_error"], joints)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"per_pose_error is malformed ({exc})", source) from None
+    measurement = MeasurementNoise("rows")
+    if data.get("measurement_noise") is not None:
+        try:
+            measurement = MeasurementNoise.from_json_dict(data["measurement_noise"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"measurement_noise is malformed ({exc})", source) from None
+    fitted = data.get("fitted_rows")
+    if fitted is not None:
+        ok = isinstance(fitted, list) and all(
+            isinstance(r, dict) and all(isinstance(r.get(n), (int, float)) and not
+                                        isinstance(r.get(n), bool) for n in mechanism.joint_names)
+            for r in fitted
+        )  # fmt: skip
+        if not ok:
+            raise InputError("fitted_rows must list rows with the mechanism's joint values "
+                             f"({', '.join(mechanism.joint_names)})", source)  # fmt: skip
+        fitted = tuple(dict(r) for r in fitted)
+    return per_pose, measurement, fitted
 
 
 def read_result(path: str | os.PathLike) -> CalibratedModel:

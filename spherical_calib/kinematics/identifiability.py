@@ -269,7 +269,23 @@ def identifiability(
     n = q.shape[0]
     A = stacked_jacobian(q, T_cam_base, T_M_target, errors, mechanism=mech)
     A = whitening(sigma_t, sigma_r, covariance, n) @ A
-    A = A.reshape(-1, A.shape[-1])
+    return identifiability_of_jacobian(A.reshape(-1, A.shape[-1]), mech, n, free, prior_sigma,
+                                       n_weakest, n_correlations)  # fmt: skip
+
+
+def identifiability_of_jacobian(
+    A: np.ndarray,
+    mechanism: Mechanism,
+    n_poses: int,
+    free: np.ndarray | None = None,
+    prior_sigma: np.ndarray | None = None,
+    n_weakest: int = 4,
+    n_correlations: int = 8,
+) -> IdentifiabilityReport:
+    """:func:`identifiability` from any whitened Jacobian of the P + 12 unknowns (rows: any
+    measurements, e.g. a picture's corners), shape (R, P + 12)."""
+    mech = mechanism
+    n = n_poses
     if prior_sigma is not None:
         ps = np.asarray(prior_sigma, dtype=float)
         rows = np.flatnonzero(np.isfinite(ps))

@@ -59,6 +59,10 @@ class Mechanism(Protocol):
             (known poses). Shape (J, 2).
         is_pointing: Whether the device is a pointing device (its platform axis z_M is what
             it aims): then pointing accuracy, compensation and the pointing criterion apply.
+        joint_parameter_index: For each joint reading, the index of the parameter it is added
+            to (theta_i = q_i + theta_i^0 + dtheta_i), so that an error of the reading moves
+            the platform as that parameter does: the reading's Jacobian is that column of
+            de/dparams. Empty for known poses (no joint readings). Shape (J,).
     """
 
     @property
@@ -84,6 +88,9 @@ class Mechanism(Protocol):
 
     @property
     def is_pointing(self) -> bool: ...
+
+    @property
+    def joint_parameter_index(self) -> tuple[int, ...]: ...
 
     @property
     def n_params(self) -> int: ...
@@ -136,6 +143,8 @@ class FiveBar:
     parameter_names = PARAMETER_NAMES
     joint_names = ("q1", "q5")
     is_pointing = True
+    #: q1 adds to theta_1 (dtheta1, index 0), q5 to theta_5 (dtheta5, index 10).
+    joint_parameter_index = (0, 10)
 
     @property
     def parameter_is_length(self) -> np.ndarray:
@@ -201,6 +210,7 @@ class KnownPoses:
     joint_names = KNOWN_POSE_COLUMNS
     joint_limits = None
     is_pointing = False
+    joint_parameter_index = ()
 
     @property
     def parameter_is_length(self) -> np.ndarray:

@@ -219,6 +219,12 @@ class SerialChain:
         return np.array([j.is_revolute for j in self.joints], dtype=bool)
 
     @property
+    def joint_parameter_index(self) -> tuple[int, ...]:
+        """q_i adds to theta_i (dtheta{i}) for a revolute joint, to d_i (dd{i}) for a prismatic
+        one."""
+        return tuple(4 * i + (0 if j.is_revolute else 1) for i, j in enumerate(self.joints))
+
+    @property
     def joint_limits(self) -> np.ndarray:
         """[[min, max], ...] per joint, rad (revolute) or m (prismatic). Shape (n, 2)."""
         lim = np.array([j.limits for j in self.joints], dtype=float)

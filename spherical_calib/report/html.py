@@ -22,7 +22,7 @@ Keys read, beyond SPEC §2.3 and §5.3 (all optional)::
 
     mechanism (SPEC §5; absent = the five-bar), fixed ([name | {name, reason}]),
     convergence, info.{n_observations, noise, chi2_per_dof, time_solve_s, time_marginals_s,
-    outlier_threshold_chi2_6, outlier_rule, picture_chi2, picture_chi2_threshold,
+    outlier_rule, row_tests.{tests, statistic, threshold}, per_pose_error.description,
     rows.{<joint names>, image}, identifiability.{singular_values, condition_number, rank,
     weakest, scaling}},
     residuals.{before, after}.{rms_position_um, rms_rotation_arcsec,

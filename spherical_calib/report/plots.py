@@ -255,6 +255,40 @@ def histogram(values: np.ndarray, xlabel: str, bins: int | str = "auto") -> byte
     return _png(fig)
 
 
+def predicted_vs_actual(
+    predicted_mm: np.ndarray,
+    actual_mm: np.ndarray,
+    predicted_deg: np.ndarray,
+    actual_deg: np.ndarray,
+) -> bytes:
+    """Held-out rows: actual error against the calibration's predicted standard deviation,
+    position and rotation side by side, with the lines actual = 1x and 2x predicted.
+
+    Args:
+        predicted_mm: sqrt(trace) of each row's predicted position covariance, mm (n,).
+        actual_mm: Each row's position error, mm (n,).
+        predicted_deg: The same for rotation, deg (n,). actual_deg: rotation error, deg (n,).
+    """
+    fig = _figure(7.5, 3.2)
+    for k, (p, a, unit) in enumerate(((predicted_mm, actual_mm, "mm"),
+                                      (predicted_deg, actual_deg, "deg"))):  # fmt: skip
+        ax = fig.add_subplot(1, 2, k + 1)
+        p, a = np.asarray(p, float), np.asarray(a, float)
+        top = float(max(np.max(p, initial=0), np.max(a, initial=0))) * 1.1 or 1.0
+        x = np.array([0.0, top])
+        ax.plot(x, x, color="black", linewidth=1, label="actual = predicted σ")
+        ax.plot(x, 2 * x, color="black", linewidth=1, linestyle=":", label="2 σ")
+        ax.scatter(p, a, s=18, color=AFTER, zorder=3)
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top)
+        ax.set_xlabel(f"predicted σ ({unit})", fontsize=9)
+        ax.set_ylabel(f"actual error ({unit})", fontsize=9)
+        _style(ax, "position" if k == 0 else "rotation")
+        if k == 0:
+            ax.legend(fontsize=8, frameon=False, loc="upper left")
+    return _png(fig)
+
+
 def before_after_bars(
     before: np.ndarray | None, after: np.ndarray, ylabel: str, xlabel: str = "held-out pose"
 ) -> bytes:

@@ -103,6 +103,7 @@ def build_summary(ctx: Context) -> dict:
         return f"{fmt(b, '.4g')} → {fmt(a, '.4g')} {unit}"
 
     noise, noise_source = view.noise_description(r)
+    ppe = (r.get("per_pose_error") or {}).get("description")
     n = view.n_rows(r)
     cards = [
         _card("mechanism", mech.name),
@@ -123,6 +124,8 @@ def build_summary(ctx: Context) -> dict:
         _card("rotation RMS", before_after("rms_rotation_arcsec", "arcsec")),
         _card("solve time", fmt(view.time_s(r), ".3g") + " s" if view.time_s(r) > 0 else "—"),
     ]
+    if ppe:
+        cards.append(_card("per-pose error", ppe.removeprefix("per-pose error ")))
     if "input" in r:
         cards.append(_card("input", str(r["input"])))
     return {
@@ -556,7 +559,6 @@ def build_outliers(ctx: Context) -> dict:
     out = view.outliers(r)
     info = r.get("info") or {}
     kernel = r.get("robust", "none")
-    corner_level = "picture_chi2" in info
     data = {
         "rule": view.outlier_rule(r),
         "n": len(out),
@@ -572,21 +574,24 @@ def build_outliers(ctx: Context) -> dict:
     joints = [(n, a, to_array(rows_info[n])) for n, a in mech.joint_columns() if n in rows_info]
     pos = view.per_row(r, "after", "position_um")
     rot = view.per_row(r, "after", "rotation_arcsec")
-    m2 = (
-        to_array(info["picture_chi2"]) if corner_level else view.per_row(r, "after", "mahalanobis2")
-    )
-    limit = to_array(info.get("picture_chi2_threshold")) if corner_level else None
+    tests = info.get("row_tests") or {}
+    names = [t.get("name", "?") for t in tests.get("tests", [])]
+    stat = np.array(tests["statistic"], float) if "statistic" in tests else None
+    limit = np.array(tests["threshold"], float) if "threshold" in tests else None
 
     def cell(a: np.ndarray | None, i: int, spec: str) -> str:
         return fmt(a[i], spec) if a is not None and i < len(a) else "—"
 
+    def rejected(i: int) -> str:
+        if stat is None or limit is None or i >= len(stat):
+            return "—"
+        hits = [f"{n} {fmt(stat[i, j], '.4g')} > {fmt(limit[i, j], '.4g')}"
+                for j, n in enumerate(names) if stat[i, j] > limit[i, j]]  # fmt: skip
+        return "; ".join(hits) or "—"
+
     columns = ["row"] + (["picture"] if imgs is not None else [])
     columns += [f"{n} ({'deg' if a else 'mm'})" for n, a, _ in joints]
-    columns += [
-        "position (µm)",
-        "rotation (arcsec)",
-        "pixel χ² / limit" if corner_level else "χ² (whitened)",
-    ]
+    columns += ["position (µm)", "rotation (arcsec)", "rejected by (statistic > limit)"]
     rows = []
     for i in out:
         row = [str(i + 1)]
@@ -594,8 +599,7 @@ def build_outliers(ctx: Context) -> dict:
             row.append(str(imgs[i]) if i < len(imgs) else "—")
         for _, a, vals in joints:
             row.append(cell(view.joint_display(vals, a)[0], i, "+.2f"))
-        chi = cell(m2, i, ".4g") + (f" / {cell(limit, i, '.4g')}" if limit is not None else "")
-        row += [cell(pos, i, ".4g"), cell(rot, i, ".4g"), chi]
+        row += [cell(pos, i, ".4g"), cell(rot, i, ".4g"), rejected(i)]
         rows.append(row)
     data.update(rows=rows, columns=columns, has_picture=imgs is not None)
     return data
@@ -712,7 +716,8 @@ def build_measurement(ctx: Context) -> dict | Note:
 
 
 def build_validation(ctx: Context) -> dict | Note:
-    """Position and rotation RMS on held-out poses, before and after."""
+    """Position and rotation RMS on held-out poses, before and after; predicted against
+    actual."""
     v = ctx.result.get("validation")
     if not v:
         return Note("No validation on held-out poses in this result.")
@@ -726,10 +731,34 @@ def build_validation(ctx: Context) -> dict | Note:
         if math.isfinite(b) or math.isfinite(a):
             imp = fmt(b / a, ".3g") + "×" if math.isfinite(b) and a > 0 else "—"
             rows.append([label, fmt(b, ".4g"), fmt(a, ".4g"), imp])
+    figure = None
+    chi2 = to_float(v.get("mean_chi2_per_dof"))
+    per_row = v.get("rows") or []
+    if per_row:
+        from spherical_calib.report import plots
+
+        S = np.array([row["predicted_covariance"] for row in per_row], float)
+        e = np.array([row["residual"] for row in per_row], float)
+        png = plots.predicted_vs_actual(
+            np.sqrt(np.trace(S[:, :3, :3], axis1=1, axis2=2)) * 1e3,
+            np.linalg.norm(e[:, :3], axis=1) * 1e3,
+            np.degrees(np.sqrt(np.trace(S[:, 3:, 3:], axis1=1, axis2=2))),
+            np.degrees(np.linalg.norm(e[:, 3:], axis=1)),
+        )
+        figure = _figure(
+            png,
+            f"Each row's actual error against the σ the calibration predicts for it (the "
+            f"estimate's uncertainty, the device's per-pose error and the measurement's noise). "
+            f"Mean χ²/6 = {fmt(chi2, '.3g')}: 1 when the prediction is honest.",
+            "actual against predicted error of the validation rows",
+        )
     return {
         "n_poses": str(v.get("n_poses", "?")),
+        "label": str(v.get("label", "held-out")),
         "rows": rows,
         "pointing_elsewhere": ctx.mechanism.is_pointing and bool(v.get("pointing_arcmin")),
+        "mean_chi2": fmt(chi2, ".3g") if math.isfinite(chi2) else None,
+        "figure": figure,
     }
 
 
@@ -771,7 +800,7 @@ SECTIONS: tuple[Section, ...] = (
     Section("outliers", "Outliers", build_outliers),
     Section("comparison", "Comparison of methods", build_comparison),
     Section("measurement", "Measurement system", build_measurement),
-    Section("validation", "Validation on held-out poses", build_validation),
+    Section("validation", "Validation", build_validation),
 )
 
 

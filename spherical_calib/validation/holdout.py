@@ -20,6 +20,23 @@ the device's base and platform frames are, so "before" and "after" compare the n
 calibrated kinematics against one and the same measured axis. (The nominal re-fit would let the
 base pose soak up part of the kinematic error and so define a different {0}.) This is the
 pointing error the compensation removes (:mod:`~spherical_calib.compensation`).
+
+**Predicted against actual.** Each row's "after" residual is compared with the covariance the
+calibration predicts for it (:func:`predicted_covariance`): the estimate's own uncertainty
+(H C H^T over every unknown), the device's per-pose error (D Sigma_de D^T,
+:mod:`spherical_calib.kinematics.per_pose`) and the measurement's noise (the row's own
+covariance as the result's noise model applies it to a new row, e.g. a picture's PnP
+covariance rescaled to its moderated corner noise). Its chi-square r^T S^-1 r has 6 degrees
+of freedom when the model is right: the mean chi2 / 6 over held-out rows is 1.
+
+**Held out, or in sample.** A result records the rows it was fitted to (``fitted_rows``); a
+row is held out only when it is not one of them (the same joint values, and the same image
+where both have one). Validating on fitted rows is refused unless asked for (``in_sample``),
+and then everything is labelled in-sample: a fitted row's residual is smaller than a new
+row's, so its figures would flatter the calibration.
+
+**The nominal baseline** re-fits T_cam_base and T_M_target weighted by the noise model the
+result used (its estimated measurement noise where it estimated one, plus its per-pose error).
 """
 
 from __future__ import annotations
@@ -38,8 +55,14 @@ from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.ik import pointing_direction
 from spherical_calib.kinematics.lie import pose_inverse
-from spherical_calib.kinematics.observation import angle_between, pose_residual, predict
-from spherical_calib.measurements import Observations
+from spherical_calib.kinematics.observation import (
+    angle_between,
+    pose_residual,
+    predict,
+    residual_jacobians,
+)
+from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.measurements import MeasurementNoise, Observations
 
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
@@ -68,6 +91,12 @@ class ValidationResult:
         T_cam_base_nominal: T_C_0 re-fitted with the nominal model (4, 4).
         T_M_target_nominal: T_M_T re-fitted with the nominal model (4, 4).
         source: Where the observations came from.
+        predicted_covariance: The covariance the calibration predicts for each "after"
+            residual (module docstring). Shape (N, 6, 6).
+        chi2: Each row's r^T S^-1 r (6 dof). Shape (N,).
+        images: The rows' pictures, where they have them.
+        label: ``"held-out"`` or ``"in-sample"`` (some rows were fitted).
+        in_sample_rows: The rows that were fitted (0-based), when in-sample.
     """
 
     residuals_before: Residuals
@@ -77,6 +106,16 @@ class ValidationResult:
     T_cam_base_nominal: np.ndarray
     T_M_target_nominal: np.ndarray
     source: str = "<memory>"
+    predicted_covariance: np.ndarray | None = None
+    chi2: np.ndarray | None = None
+    images: tuple[str, ...] | None = None
+    label: str = "held-out"
+    in_sample_rows: tuple[int, ...] = ()
+
+    @property
+    def mean_chi2_per_dof(self) -> float:
+        """Mean of chi2 / 6 over the rows (1 when the predicted uncertainty is honest)."""
+        return float(np.mean(self.chi2) / 6.0) if self.chi2 is not None else math.nan
 
     @property
     def n_poses(self) -> int:
@@ -131,7 +170,23 @@ class ValidationResult:
                 "T_M_target^-1 (calibrated poses) and the model's platform axis at q",
             },
             "source": self.source,
+            "label": self.label,
         }
+        if self.in_sample_rows:
+            out["in_sample_rows"] = list(self.in_sample_rows)
+        if self.chi2 is not None:
+            out["rows"] = [
+                {"image": None if self.images is None else self.images[k],
+                 "residual": a.r[k].tolist(),
+                 "predicted_covariance": self.predicted_covariance[k].tolist(),
+                 "chi2": float(self.chi2[k])}
+                for k in range(self.n_poses)
+            ]  # fmt: skip
+            out["mean_chi2_per_dof"] = self.mean_chi2_per_dof
+            out["conventions"]["predicted_covariance"] = (
+                "the estimate's uncertainty + the device's per-pose error + the measurement's "
+                "noise, over the residual [t; r]; chi2 = r^T S^-1 r (6 dof)"
+            )
         if self.has_pointing:
             out["pointing_arcmin"] = {"before": pb.tolist(), "after": pa.tolist()}
             out["pointing_rms_arcmin"] = {"before": _rms(pb), "after": _rms(pa)}
@@ -154,24 +209,110 @@ class ValidationResult:
                 ("pointing RMS", "arcmin", _rms(pb), _rms(pa)),
                 ("pointing max", "arcmin", float(np.max(pb)), float(np.max(pa))),
             ]
+        where = ("held-out poses" if self.label == "held-out"
+                 else "poses, IN-SAMPLE (rows the calibration was fitted to)")  # fmt: skip
         lines = [
-            f"Validation on {self.n_poses} held-out poses ({self.source})",
+            f"Validation on {self.n_poses} {where} ({self.source})",
             f"{'':<16}{'unit':<8}{'before':>12}{'after':>12}",
         ]
         lines += [f"{n:<16}{u:<8}{x:12.3f}{y:12.3f}" for n, u, x, y in rows]
         lines.append(
             "before: nominal model, T_cam_base/T_M_target re-fitted; after: calibrated, fixed"
         )
+        if self.chi2 is not None:
+            lines.append(
+                f"predicted against actual: mean chi2/6 = {self.mean_chi2_per_dof:.2f} "
+                f"(1 when the predicted uncertainty is honest; median "
+                f"{np.median(self.chi2) / 6:.2f})"
+            )
         return "\n".join(lines)
 
 
-def _observation_noise(obs: Observations, sigma_t: float | None, sigma_r: float | None):
-    """Whitening matrices (N, 6, 6): the rows' covariance or sigmas, else the given/defaults."""
+def _measurement(model) -> MeasurementNoise:
+    return getattr(model, "measurement_noise", None) or MeasurementNoise("rows")
+
+
+def _per_pose(model) -> PerPoseError:
+    ppe = getattr(model, "per_pose_error", None)
+    return ppe if ppe is not None else PerPoseError.none()
+
+
+def measurement_covariance(model, obs: Observations, sigma_t=None, sigma_r=None,
+                           corner_variance=None) -> np.ndarray:  # fmt: skip
+    """The measurement covariance (N, 6, 6) of the rows under the result's noise model: its
+    estimated or given sigmas, else the rows' own covariance or sigmas (the given ``sigma_t``,
+    ``sigma_r`` or the defaults where the rows have none), rescaled to the result's corner
+    noise where ``corner_variance`` = (own variance px^2 (N,), dof (N,)) is known."""
+    noise = _measurement(model)
+    n = len(obs)
+    if noise.kind in ("given", "estimated"):
+        return noise.pose_covariance(n)
     if obs.covariance is not None:
-        return whitening(None, None, obs.covariance)
-    st = np.where(np.isfinite(obs.sigma_t), obs.sigma_t, sigma_t or DEFAULT_SIGMA_T)
-    sr = np.where(np.isfinite(obs.sigma_r), obs.sigma_r, sigma_r or DEFAULT_SIGMA_R)
-    return whitening(st, sr, n=len(obs))
+        cov = obs.covariance
+    else:
+        st = np.where(np.isfinite(obs.sigma_t), obs.sigma_t, sigma_t or DEFAULT_SIGMA_T)
+        sr = np.where(np.isfinite(obs.sigma_r), obs.sigma_r, sigma_r or DEFAULT_SIGMA_R)
+        cov = np.zeros((n, 6, 6))
+        cov[:, [0, 1, 2], [0, 1, 2]] = (st**2)[:, None]
+        cov[:, [3, 4, 5], [3, 4, 5]] = (sr**2)[:, None]
+    own, dof = corner_variance if corner_variance is not None else (None, None)
+    return noise.pose_covariance(n, cov, own, dof)
+
+
+def predicted_covariance(
+    model, joints: np.ndarray, T_meas: np.ndarray, measurement: np.ndarray, mechanism=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(residual r (N, 6), its predicted covariance S (N, 6, 6)) of rows under a calibrated
+    model (module docstring).
+
+    Args:
+        model: A CalibratedModel or CalibrationResult (parameters, poses, covariance over the
+            P + 12 unknowns, per_pose_error).
+        joints: The rows' joints (N, J). T_meas: their measured T_C_T (N, 4, 4).
+        measurement: Their measurement covariance (N, 6, 6) (:func:`measurement_covariance`).
+        mechanism: The model's mechanism (default ``model.mechanism``).
+
+    A model without a covariance (e.g. a simulated truth) contributes none.
+    """
+    mech = mechanism if mechanism is not None else model.mechanism
+    errors = _parameters(model)
+    X = np.asarray(model.T_cam_base, float)
+    Y = np.asarray(model.T_M_target, float)
+    T_base_M, J = mech.pose_and_jacobian(errors, joints)
+    r = pose_residual(T_meas, predict(X, T_base_M, Y))
+    D, D_c, D_h = residual_jacobians(X, T_base_M, Y, np.eye(6), r[:, 3:])
+    H = np.concatenate([D @ J, D_c, D_h], axis=-1)
+    C = getattr(model, "covariance", None)
+    C = np.zeros((H.shape[-1],) * 2) if C is None else np.asarray(C, float)
+    ppe = _per_pose(model)
+    S_de = ppe.covariance_de(J, mech.joint_parameter_index if ppe.joint_names else ())
+    S = H @ C @ np.swapaxes(H, -1, -2) + D @ S_de @ np.swapaxes(D, -1, -2) + measurement
+    return r, S
+
+
+def _parameters(model) -> np.ndarray:
+    params = getattr(model, "parameters", None)  # a CalibratedModel (any mechanism)
+    if params is None:
+        params = getattr(model.errors, "vector", model.errors)
+    return np.asarray(params, dtype=float)
+
+
+def fitted_overlap(model, obs: Observations) -> np.ndarray:
+    """Rows of ``obs`` the model was fitted to (0-based): the same joint values and, where both
+    have images, the same image (a picture of another data set with the same file name is a
+    different row). Empty when the model does not record its rows."""
+    rows = getattr(model, "fitted_rows", None)  # a CalibratedModel's tuple or a result's method
+    if callable(rows):
+        rows = rows()
+    if not rows:
+        return np.zeros(0, int)
+    names = obs.joint_names
+    fitted = np.array([[r[n] for n in names] for r in rows], float)
+    same = np.all(np.isclose(obs.joints[:, None, :], fitted[None], rtol=1e-12, atol=1e-15),
+                  axis=-1)  # fmt: skip
+    if obs.image is not None and all("image" in r for r in rows):
+        same &= np.array(obs.image)[:, None] == np.array([r["image"] for r in rows])[None]
+    return np.flatnonzero(np.any(same, axis=1))
 
 
 def validate(
@@ -180,26 +321,32 @@ def validate(
     *,
     sigma_t: float | None = None,
     sigma_r: float | None = None,
+    in_sample: bool = False,
+    corner_variance: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ValidationResult:
     """Residuals and pointing errors of a calibration on observations it was not fitted to.
 
     Args:
         model: A calibrated model: anything with ``errors`` (a parameter vector or an object
             with ``.vector``), ``mechanism`` (or, for the five-bar, ``geometry``),
-            ``T_cam_base`` and ``T_M_target`` (4, 4) —
-            a :class:`~spherical_calib.io.result_json.CalibratedModel` or a
+            ``T_cam_base`` and ``T_M_target`` (4, 4), ``covariance`` and ``per_pose_error``
+            — a :class:`~spherical_calib.io.result_json.CalibratedModel` or a
             :class:`~spherical_calib.calibration.result.CalibrationResult`.
         observations: An :class:`Observations` or the path of an ``observations.csv``.
-        sigma_t: Translation noise std (m) for the nominal re-fit's weights where the rows
-            give none (default 20 µm).
+        sigma_t: Translation noise std (m) where the rows give none and the result has no
+            noise of its own (default 20 µm).
         sigma_r: Rotation noise std (rad), likewise (default 1e-4 rad).
+        in_sample: Accept rows the model was fitted to (then labelled in-sample).
+        corner_variance: Each row's own corner residual variance (px^2) and its dof, to apply
+            the result's corner noise model to the rows' PnP covariances.
 
     Returns:
         A :class:`ValidationResult`.
 
     Raises:
         InputError: unreadable observations, too few rows, joints outside the limits or where
-            the loop cannot close (naming the row), or a nominal re-fit that does not converge.
+            the loop cannot close (naming the row), rows the model was fitted to (without
+            ``in_sample``), or a nominal re-fit that does not converge.
     """
     mech = getattr(model, "mechanism", None)
     mech = as_mechanism(mech if mech is not None else getattr(model, "geometry", None))
@@ -207,16 +354,32 @@ def validate(
     if not isinstance(obs, Observations):
         obs = read_observations(obs, mech.joint_names)
     src = obs.source
-    params = getattr(model, "parameters", None)  # a CalibratedModel (any mechanism)
-    if params is None:
-        params = getattr(model.errors, "vector", model.errors)
-    errors = np.asarray(params, dtype=float)
+    overlap = fitted_overlap(model, obs)
+    if overlap.size and not in_sample:
+        names = ([obs.image[k] for k in overlap[:4]] if obs.image is not None
+                 else [f"row {k + 1}" for k in overlap[:4]])  # fmt: skip
+        more = f" and {overlap.size - 4} more" if overlap.size > 4 else ""
+        raise InputError(
+            f"{overlap.size} of {len(obs)} rows were fitted by this calibration "
+            f"({', '.join(names)}{more}): validate on rows it never saw, or pass --in-sample "
+            f"to report in-sample figures",
+            src,
+        )
+    errors = _parameters(model)
     X = np.asarray(model.T_cam_base, dtype=float)
     Y = np.asarray(model.T_M_target, dtype=float)
     A = obs.T_cam_target
-    whiten = _observation_noise(obs, sigma_t, sigma_r)
     T_nominal = checked_platform_poses(obs, mech, min_rows=MIN_ROWS)
     T_model = checked_platform_poses(obs, mech, errors, min_rows=MIN_ROWS)
+    meas = measurement_covariance(model, obs, sigma_t, sigma_r, corner_variance)
+    residual, S = predicted_covariance(model, obs.joints, A, meas, mech)
+    chi2 = np.einsum("ni,ni->n", residual, np.linalg.solve(S, residual[..., None])[..., 0])
+    # The nominal baseline's weights: the measurement noise plus the per-pose error at nominal.
+    _, J0 = mech.pose_and_jacobian(np.zeros(mech.n_params), obs.joints)
+    ppe = _per_pose(model)
+    D0 = residual_jacobians(X, T_nominal, Y, np.eye(6))[0]
+    S0 = ppe.covariance_de(J0, mech.joint_parameter_index if ppe.joint_names else ())
+    whiten = whitening(None, None, meas + D0 @ S0 @ np.swapaxes(D0, -1, -2))
 
     def residuals(T_base_M, T_cam_base, T_M_target) -> Residuals:
         r = pose_residual(A, predict(T_cam_base, T_base_M, T_M_target))
@@ -243,4 +406,9 @@ def validate(
         T_cam_base_nominal=X0,
         T_M_target_nominal=Y0,
         source=src,
+        predicted_covariance=S,
+        chi2=chi2,
+        images=obs.image,
+        label="in-sample" if overlap.size else "held-out",
+        in_sample_rows=tuple(int(k) for k in overlap),
     )

@@ -1,0 +1,538 @@
+"""The noise model of a calibration, estimated with the solve, and the rows' outlier tests.
+
+**The model.** Row k (a pose observation, or a picture's corners) has the residual covariance
+
+    V_k = M_k + D_k Sigma_de,k D_k^T
+
+- M_k, the **measurement's** noise: at the pose level the row's given covariance (its
+  ``cov_ij`` columns, its sigmas, or ``--sigma-t/--sigma-r``), or, when nothing gives it, an
+  isotropic translation and an isotropic rotation variance in the camera frame, estimated; at
+  the corner level sigma_k^2 I, sigma_k the picture's corner noise from its own within-pose
+  residual shrunk towards the other pictures' (:func:`~.variance.moderated_variances`);
+- D_k Sigma_de,k D_k^T, the **device's per-pose error** (:mod:`spherical_calib.kinematics
+  .per_pose`): D_k is the residual's derivative by the platform error de (6) and Sigma_de,k
+  holds one variance per joint reading (through the parameter the reading adds to) and an
+  isotropic platform translation and rotation error. With the measurement noise estimated at
+  the pose level the platform term is left out: both are 6-DoF errors of a row, which the data
+  cannot tell apart, and the estimated "measurement" noise then holds both.
+
+**The solve** alternates Levenberg–Marquardt (or the first-order method) at fixed V_k and a
+REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring,
+each optional component kept only when a likelihood-ratio test at 99% supports it), with V_k
+re-linearised at each solution, until the components settle (every change below 1% of its
+standard error and the corner noise below 0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting
+the cap is ``converged: false`` with the reason. A last solve at the settled noise gives the
+reported estimate and covariance.
+
+At the corner level every per-pose term acts in the span of D_k (the picture's pose
+directions), so each picture reduces exactly to its 6 pose coordinates plus a fixed
+within-pose part (:func:`~.variance.project_rows`); that within-pose residual is the
+picture's own free-pose fit at the current intrinsics, which makes the fits nested also when
+the intrinsics are refined (no separate PnP enters).
+
+**Outlier tests**, each at its stated size, on the linearised model at the solution
+(:func:`~.variance.row_tests`, exact chi-square under the null with the noise known):
+
+- *the row's pose against the model*, under the per-pose error: the pose shift of the row
+  (d = 6), and each joint reading's offset (d = 1, Baarda's w-test), at 99.9% jointly
+  (Bonferroni: each of the 1 + J tests at 0.1% / (1 + J));
+- *a picture's corners against its own pose* (corner level): s_k^2 / s0^2 against
+  F(2 M_k - 6, nu0) at 99.9%, s0 and nu0 from the other pictures (the corner noise prior).
+
+A row is an outlier when one of its tests rejects. Rows the estimate was not fitted to (named
+outliers of a robust solve) are tested as predictions.
+
+**Robust solves** settle the noise first (Gaussian, all rows), then run the kernel at that noise
+to name outliers, refit without them and settle the noise again, until the outlier set is
+stable: the kernel never works at a noise level that the outliers set, and on clean data the
+answer is the Gaussian one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spherical_calib.calibration.variance import (
+    CornerNoisePrior,
+    Reml,
+    Rows,
+    orthogonal_terms,
+    project_rows,
+    row_tests,
+)
+from spherical_calib.exceptions import InputError
+from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.stats import chi2_quantile
+
+NOISE_ROUNDS = 12
+#: A round has settled when each component moved less than this fraction of its sd.
+SETTLE_FRACTION = 0.01
+#: ... and the corner noise less than this relative change.
+SETTLE_CORNER = 1e-3
+#: Outlier sets are re-examined at most this many times in a robust solve.
+OUTER_ROUNDS = 6
+#: Size of each row's family of pose tests and of its corner test.
+TEST_SIZE = 1e-3
+PER_POSE_MODES = ("estimate", "none")
+
+PLATFORM_T, PLATFORM_R = "platform translation", "platform rotation"
+MEASUREMENT_T, MEASUREMENT_R = "measurement translation", "measurement rotation"
+
+
+# ---- which components ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Terms:
+    """The variance components of a solve.
+
+    Attributes:
+        names: Component names (c,): "<joint> reading", the two platform terms, the two
+            measurement terms.
+        kinds: "joint", "platform t", "platform r", "measurement t" or "measurement r" (c,).
+        parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
+        required: Components that are always estimated (c,).
+        joint_names: The mechanism's joint readings (none for known poses), tested for
+            offsets whether or not their noise is a component.
+        joint_index: The parameter each reading adds to.
+    """
+
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    parameter_index: tuple[int, ...]
+    required: np.ndarray
+    joint_names: tuple[str, ...]
+    joint_index: tuple[int, ...]
+
+    @staticmethod
+    def of(mechanism, *, per_pose: bool, platform: bool, measurement: bool) -> Terms:
+        names, kinds, index, req = [], [], [], []
+        jidx = tuple(int(i) for i in mechanism.joint_parameter_index)
+        joint_names = tuple(mechanism.joint_names) if jidx else ()
+        if per_pose:
+            for name, idx in zip(joint_names, jidx, strict=True):
+                names.append(f"{name} reading")
+                kinds.append("joint")
+                index.append(int(idx))
+                req.append(False)
+            if platform:
+                names += [PLATFORM_T, PLATFORM_R]
+                kinds += ["platform t", "platform r"]
+                index += [-1, -1]
+                req += [False, False]
+        if measurement:
+            names += [MEASUREMENT_T, MEASUREMENT_R]
+            kinds += ["measurement t", "measurement r"]
+            index += [-1, -1]
+            req += [True, True]
+        return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), joint_names,
+                     jidx)  # fmt: skip
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+    def matrices(self, D: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Unit covariances C_i (c, N, m, m) of the components in rows whose residual moves by
+        D (N, m, 6) per platform error de, at poses with parameter Jacobians J (N, 6, P)."""
+        N, m = D.shape[:2]
+        out = np.zeros((self.n, N, m, m))
+        for i, (kind, idx) in enumerate(zip(self.kinds, self.parameter_index, strict=True)):
+            if kind == "joint":
+                a = np.einsum("kmd,kd->km", D, J[:, :, idx])
+                out[i] = a[:, :, None] * a[:, None, :]
+            elif kind in ("platform t", "platform r"):
+                B = D[..., :3] if kind == "platform t" else D[..., 3:]
+                out[i] = B @ np.swapaxes(B, -1, -2)
+            else:  # measurement: the pose residual's own translation or rotation part
+                sel = slice(0, 3) if kind == "measurement t" else slice(3, 6)
+                out[i, :, np.arange(6)[sel], np.arange(6)[sel]] = 1.0
+        return out
+
+    def alternatives(self, D: np.ndarray, J: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        """The pose tests' alternatives: the row's pose shift (d = 6), each joint reading's
+        offset (d = 1)."""
+        out = [("pose", D)]
+        for name, idx in zip(self.joint_names, self.joint_index, strict=True):
+            out.append((f"{name} reading", np.einsum("kmd,kd->km", D, J[:, :, idx])[..., None]))
+        return out
+
+    def per_pose_error(self, theta: np.ndarray, fit: Reml | None) -> PerPoseError:
+        sig = np.sqrt(np.maximum(theta, 0.0))
+        prec = fit.relative_precision if fit is not None else np.full(self.n, np.nan)
+        joint = {n: (s, p) for n, k, s, p in zip(self.names, self.kinds, sig, prec, strict=True)
+                 if k == "joint"}  # fmt: skip
+        js = np.array([joint.get(f"{j} reading", (0.0, np.nan))[0] for j in self.joint_names])
+        st = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform t"), 0.0)
+        sr = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform r"), 0.0)
+        precision, estimated = {}, []
+        for n, k, s, p in zip(self.names, self.kinds, sig, prec, strict=True):
+            if k.startswith("measurement"):
+                continue
+            key = n[: -len(" reading")] if k == "joint" else n
+            if s > 0:
+                estimated.append(key)
+                if math.isfinite(p):
+                    precision[key] = float(p)
+        return PerPoseError(self.joint_names, js, float(st), float(sr), precision,
+                            tuple(estimated))  # fmt: skip
+
+    def covariance_de(self, theta: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Sigma_de (N, 6, 6) of the per-pose terms at poses with Jacobians J (N, 6, P)."""
+        return self.per_pose_error(theta, None).covariance_de(J, self.joint_index)
+
+    def measurement_covariance(self, theta: np.ndarray, n: int) -> np.ndarray:
+        """The estimated measurement part (n, 6, 6) (zero without measurement terms)."""
+        out = np.zeros((n, 6, 6))
+        for kind, th in zip(self.kinds, theta, strict=True):
+            if kind == "measurement t":
+                out[:, [0, 1, 2], [0, 1, 2]] += th
+            elif kind == "measurement r":
+                out[:, [3, 4, 5], [3, 4, 5]] += th
+        return out
+
+
+# ---- the state of the noise model --------------------------------------------------------------
+@dataclass(frozen=True)
+class NoiseState:
+    """The noise model at one round: component variances and the rows' covariances.
+
+    Attributes:
+        theta: Component variances (c,) (in ``terms`` order).
+        fit: The REML fit that gave them (None for the start).
+        covariances: Each row's total covariance V_k at the last linearisation (pose level
+            (N, 6, 6); corner level a list of (2 M_k, 2 M_k) arrays).
+        corner_sigma2: Corner level: each picture's corner variance, px^2 (N,).
+        corner_prior: Corner level: the corner noise prior, when estimated.
+    """
+
+    theta: np.ndarray
+    fit: Reml | None
+    covariances: object
+    corner_sigma2: np.ndarray | None = None
+    corner_prior: CornerNoisePrior | None = None
+
+
+@dataclass(frozen=True)
+class Linearisation:
+    """The rows linearised at a solution (everything the noise model and the tests need).
+
+    Attributes:
+        v: Residuals (N, m) (pose: m = 6; corners: 2 max M_k, padded).
+        H: Jacobians over the unknowns (N, m, n).
+        D: Residual per platform error de (N, m, 6).
+        J: Full parameter Jacobian of each row's platform (N, 6, P).
+        M: The known measurement covariance (N, m, m) (pose level; None at the corner level).
+        extra: (information (n, n), gradient (n,), constant) of the priors.
+    """
+
+    v: np.ndarray
+    H: np.ndarray
+    D: np.ndarray
+    J: np.ndarray
+    M: np.ndarray | None
+    extra: tuple[np.ndarray, np.ndarray, float]
+
+
+def pose_rows(lin: Linearisation, terms: Terms, rows: np.ndarray) -> Rows:
+    """The REML model of some pose-level rows."""
+    D, J = lin.D[rows], lin.J[rows]
+    info, grad, const = lin.extra
+    return Rows(lin.v[rows], lin.H[rows], lin.M[rows], terms.matrices(D, J), terms.names,
+                terms.required, info, grad, const)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class CornerRows:
+    """Corner-level rows reduced to their pose coordinates (see :func:`project_rows`)."""
+
+    v: np.ndarray  # (N, 6)
+    H: np.ndarray  # (N, 6, n)
+    R: np.ndarray  # (N, 6, 6)
+    J: np.ndarray  # (N, 6, P)
+    ssr: np.ndarray  # (N,) within-pose residual sum of squares, px^2
+    HtH: np.ndarray  # (N, n, n)
+    Htv: np.ndarray  # (N, n)
+
+    @staticmethod
+    def of(lin: Linearisation) -> CornerRows:
+        vr, Hr, R, ssr, HtH, Htv = project_rows(lin.v, lin.H, lin.D)
+        return CornerRows(vr, Hr, R, lin.J, ssr, HtH, Htv)
+
+    def rows(self, terms: Terms, sigma2: np.ndarray, rows: np.ndarray, extra) -> Rows:
+        info, grad, const = orthogonal_terms(self.ssr[rows], self.HtH[rows], self.Htv[rows],
+                                             sigma2[rows])  # fmt: skip
+        V0 = sigma2[rows, None, None] * np.eye(6)
+        return Rows(self.v[rows], self.H[rows], V0, terms.matrices(self.R[rows], self.J[rows]),
+                    terms.names, terms.required, info + extra[0], grad + extra[1],
+                    const + extra[2])  # fmt: skip
+
+
+# ---- tests -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RowTests:
+    """Every row's outlier tests (module docstring).
+
+    Attributes:
+        names: Test names, e.g. ("pose", "q1 reading", "q5 reading", "corners").
+        statistic: Each row's statistic per test (N, t).
+        threshold: Its critical value (N, t).
+        dof: Degrees of freedom, in words per test (t,) (e.g. "chi2(6)", "F(2M-6, 12.3)").
+        level: Size of each test (t,).
+    """
+
+    names: tuple[str, ...]
+    statistic: np.ndarray
+    threshold: np.ndarray
+    dof: tuple[str, ...]
+    level: np.ndarray
+
+    @property
+    def failing(self) -> np.ndarray:
+        """Rows where some test rejects, sorted. Shape (k,)."""
+        return np.flatnonzero(np.any(self.statistic > self.threshold, axis=1))
+
+    def rule(self) -> str:
+        """The rule in words, with each test's critical value."""
+
+        def limit(j: int) -> str:
+            lo, hi = np.min(self.threshold[:, j]), np.max(self.threshold[:, j])
+            return f"{lo:.4g}" if np.isclose(lo, hi, rtol=1e-6) else f"{lo:.4g}–{hi:.4g}"
+
+        pose = [j for j, n in enumerate(self.names) if n != "corners"]
+        parts = []
+        if pose:
+            family = 100 * (1 - float(np.sum(self.level[pose])))
+            tests = ", ".join(f"{self.names[j]} {self.dof[j]} > {limit(j)}" for j in pose)
+            parts.append(f"its pose against the model under the per-pose error, at {family:.4g}% "
+                         f"jointly ({tests})")  # fmt: skip
+        for j, n in enumerate(self.names):
+            if n == "corners":
+                parts.append(f"its corners against its own pose, s²/s0² ~ {self.dof[j]} at "
+                             f"{100 * (1 - self.level[j]):.4g}% (> {limit(j)})")  # fmt: skip
+        return "a row is an outlier when one of its tests rejects: " + "; ".join(parts)
+
+    def rejections(self, row: int) -> list[str]:
+        """The tests that reject ``row``, as "name statistic > limit"."""
+        return [f"{n} {self.statistic[row, j]:.4g} > {self.threshold[row, j]:.4g}"
+                for j, n in enumerate(self.names)
+                if self.statistic[row, j] > self.threshold[row, j]]  # fmt: skip
+
+    def to_json_dict(self) -> dict:
+        return {
+            "tests": [{"name": n, "distribution": d, "size": float(lv)}
+                      for n, d, lv in zip(self.names, self.dof, self.level, strict=True)],
+            "statistic": self.statistic.tolist(),
+            "threshold": self.threshold.tolist(),
+            "rule": self.rule(),
+        }  # fmt: skip
+
+
+def pose_tests(terms: Terms, fitted: Rows, others: Rows | None, D: np.ndarray, J: np.ndarray,
+               theta: np.ndarray) -> RowTests:  # fmt: skip
+    """The pose tests of every row (fitted rows first, then ``others``; D, J in that order)."""
+    alts = terms.alternatives(D, J)
+    stats = row_tests(fitted, theta, [a for _, a in alts], others)
+    k = len(alts)
+    level = TEST_SIZE / k
+    dofs = [a.shape[-1] if a.ndim == 3 else 1 for _, a in alts]
+    q = [float(chi2_quantile(d, 1 - level)) for d in dofs]
+    n = len(stats[0])
+    return RowTests(
+        tuple(nm for nm, _ in alts),
+        np.stack(stats, axis=1),
+        np.tile(q, (n, 1)),
+        tuple(f"chi2({d})" for d in dofs),
+        np.full(k, level),
+    )
+
+
+# ---- the driver --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Settled:
+    """What :func:`settle` gives: the final solve, its noise and tests.
+
+    Attributes:
+        result: The last solve (at ``state``), fitted to ``rows``.
+        state: The settled noise.
+        tests: The rows' outlier tests at the solution.
+        rows: The rows the estimate is fitted to. excluded: rows a robust solve left out.
+        history: One entry per round. converged: the noise settled before the cap.
+        reason: In words.
+        robust: The kernel's own solve (None without a kernel).
+        iterations: Solver iterations over every solve.
+    """
+
+    result: object
+    state: NoiseState
+    tests: RowTests
+    rows: np.ndarray
+    excluded: np.ndarray
+    history: list = field(default_factory=list)
+    converged: bool = True
+    reason: str = ""
+    robust: object = None
+    iterations: int = 0
+
+
+def settled_change(old: NoiseState, new: NoiseState) -> float:
+    """How far the noise moved, in units of the settle tolerances (< 1: settled)."""
+    change = 0.0
+    if new.fit is not None:
+        if old.fit is not None and not np.array_equal(old.fit.active, new.fit.active):
+            return math.inf
+        sd = np.sqrt(np.maximum(np.diag(new.fit.covariance), 0.0))
+        d = np.abs(new.theta - old.theta)
+        scale = np.where(sd > 0, SETTLE_FRACTION * sd, 1e-300)
+        act = new.fit.active | (old.theta > 0)
+        if np.any(act):
+            change = float(np.max(np.where(act, d / scale, 0.0)))
+    if new.corner_sigma2 is not None and old.corner_sigma2 is not None:
+        rel = np.max(np.abs(np.sqrt(new.corner_sigma2 / old.corner_sigma2) - 1.0))
+        change = max(change, float(rel) / SETTLE_CORNER)
+    return change
+
+
+def settle(
+    fit: Callable[[NoiseState, np.ndarray, str, object], object],
+    estimate: Callable[[object, np.ndarray, NoiseState], NoiseState],
+    test: Callable[[object, NoiseState, np.ndarray], RowTests],
+    state0: NoiseState,
+    n_rows: int,
+    robust_kernel: str = "none",
+    refit: bool = True,
+    estimate_noise: bool = True,
+    min_rows: int = 3,
+) -> Settled:
+    """The solve with its noise (module docstring).
+
+    Args:
+        fit: fit(state, rows, kernel, start) -> a result over all rows, fitted to ``rows``.
+        estimate: estimate(result, rows, previous) -> the noise at that solution.
+        test: test(result, state, rows) -> the rows' tests (``rows`` fitted, the rest not).
+        state0: The start. n_rows: N.
+        robust_kernel: "none", "huber" or "cauchy". refit: Gaussian refit without the
+            outliers (False: report the kernel's own solve, for studies of the kernels).
+        estimate_noise: False: keep ``state0`` (nothing to estimate).
+        min_rows: Fewest rows a refit may keep.
+    """
+    everything = np.arange(n_rows)
+    excluded = np.zeros(0, int)
+    state, start, history = state0, None, []
+    converged, reason = True, "the noise settled"
+    result = tests = robust = None
+    iterations = 0
+
+    def run(*args):
+        nonlocal iterations
+        out = fit(*args)
+        iterations += int(out.iterations)
+        return out
+
+    for outer in range(OUTER_ROUNDS):
+        rows = np.setdiff1d(everything, excluded)
+        if rows.size < min_rows:
+            raise InputError(
+                f"the outlier tests named {excluded.size} of {n_rows} rows outliers, leaving "
+                f"too few to fit: the data do not follow the model; check the noise settings "
+                f"and the data"
+            )
+        if estimate_noise:
+            for rnd in range(NOISE_ROUNDS):
+                result = run(state, rows, "none", start)
+                new = estimate(result, rows, state)
+                change = settled_change(state, new)
+                history.append({"outer": outer, "round": rnd, "theta": new.theta.tolist(),
+                                "change": change})  # fmt: skip
+                state, start = new, result
+                if change < 1.0:
+                    break
+            else:
+                converged = False
+                reason = (f"the noise model did not settle in {NOISE_ROUNDS} rounds "
+                          f"(last change {change:.3g} of the tolerance)")  # fmt: skip
+        result = run(state, rows, "none", start)
+        start = result
+        tests = test(result, state, rows)
+        if robust_kernel == "none":
+            break
+        if outer == 0:
+            robust = run(state, everything, robust_kernel, result)
+            robust_tests = test(robust, state, everything)
+            if not refit:
+                return Settled(robust, state, robust_tests, everything, excluded, history,
+                               converged, reason, robust, iterations)  # fmt: skip
+            named = robust_tests.failing
+        else:
+            named = tests.failing
+        if np.array_equal(named, excluded):
+            break
+        excluded = named
+    return Settled(result, state, tests, np.setdiff1d(everything, excluded), excluded,
+                   history, converged, reason, robust, iterations)  # fmt: skip
+
+
+def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None = None):
+    """The result with the noise model, the tests and the convergence verdict in it."""
+    from spherical_calib.calibration.result import with_tests
+
+    state = settled.state
+    ppe = terms.per_pose_error(state.theta, state.fit)
+    comps = []
+    fit = state.fit
+    for i, name in enumerate(terms.names):
+        entry = {"name": name, "sigma": float(math.sqrt(max(state.theta[i], 0.0)))}
+        if fit is not None:
+            entry["estimated"] = bool(fit.active[i])
+            p = fit.relative_precision[i]
+            if math.isfinite(p):
+                entry["relative_precision"] = float(p)
+            if i < len(fit.lrt) and math.isfinite(fit.lrt[i]):
+                entry["likelihood_ratio"] = float(fit.lrt[i])
+        comps.append(entry)
+    info = {
+        "components": comps,
+        "rounds": settled.history,
+        "converged": settled.converged,
+        "reason": settled.reason,
+        "lrt_threshold": "99% point of 1/2 chi2(0) + 1/2 chi2(1)",
+    }
+    info.update(extra or {})
+    out = with_tests(result, settled.tests, settled.rows)
+    new_info = dict(out.info, noise_model=info)
+    rob = settled.robust
+    if rob is not None:
+        new_info["robust_stage"] = {"kernel": rob.robust, "iterations": rob.iterations,
+                                    "cost_final": rob.cost_final, "converged": rob.converged,
+                                    "convergence": rob.convergence}  # fmt: skip
+        if settled.result is not rob:
+            new_info["refit"] = ("Gaussian refit on the rows not named outliers, the noise "
+                                 "settled again")  # fmt: skip
+    converged = out.converged and settled.converged
+    convergence = out.convergence if settled.converged else (
+        f"{out.convergence}; {settled.reason}")  # fmt: skip
+    if rob is not None and settled.result is not rob and not rob.converged:
+        converged = False
+        convergence = f"{convergence}; robust stage {rob.convergence}"
+    return dataclasses.replace(out, info=new_info, per_pose_error=ppe, converged=converged,
+                               convergence=convergence, iterations=settled.iterations)  # fmt: skip
+
+
+__all__ = [
+    "NOISE_ROUNDS",
+    "PER_POSE_MODES",
+    "CornerRows",
+    "Linearisation",
+    "NoiseState",
+    "RowTests",
+    "Settled",
+    "Terms",
+    "pose_rows",
+    "pose_tests",
+    "settle",
+    "settled_change",
+    "with_noise_info",
+]

@@ -1,0 +1,478 @@
+"""Variance components by REML, the rows' tests at their stated size, and the corner noise prior.
+
+**The model** (linearised at a solution). Rows k = 1..N (a pose observation, or a picture's
+corners) are independent; row k has the residual v_k (m_k,) and the Jacobian H_k (m_k, n) over
+the n unknowns, and covariance
+
+    V_k(theta) = V0_k + sum_i theta_i C_ik ,       theta_i >= 0,
+
+V0_k the part that is known (a picture's corner noise, a row's given pose covariance) and
+C_ik the covariance of component i per unit variance (for a joint reading's error
+a_k a_k^T, a_k the residual's derivative by that reading; for the platform's translation error
+B_k B_k^T, B_k the residual's derivative by the platform's displacement). Priors on the
+unknowns enter as pseudo-observations with information Lambda (known, no component).
+
+**REML.** The variances theta maximise the restricted likelihood (the likelihood of the
+residuals after the unknowns are estimated, which counts the degrees of freedom the estimate
+uses up; plain maximum likelihood would under-state every variance)
+
+    l_R(theta) = -1/2 [ sum_k log |V_k| + log |N| + y^T R y ],   N = sum_k H_k^T W_k H_k + Lambda,
+
+W_k = V_k^-1 and R = W - W H N^-1 H^T W (over all rows). :func:`reml` uses Fisher scoring,
+score_i = 1/2 (y^T R C_i R y - tr(R C_i)), information I_ij = 1/2 tr(R C_i R C_j), both
+computed block by block (R couples the rows only through N^-1), with a line search on l_R and
+the constraint theta_i >= 0 kept by an active set (a component whose update would go negative
+is held at 0 while its score there is negative: the Kuhn–Tucker condition). The covariance of
+the estimate is I^-1 over the active components; a sigma's relative precision is
+sd(theta_i) / (2 theta_i).
+
+**Which components the data support** (:func:`select`): each optional component is kept only
+when the likelihood-ratio statistic 2 (l_R(all) - l_R(without it)) exceeds
+:data:`LRT_THRESHOLD`, the 99% point of its null distribution, the 50:50 mixture of chi2(0)
+and chi2(1) (a variance tested at its boundary): on data without that error term it is kept
+in 1% of data sets.
+
+**Row tests** (:func:`row_tests`). For an alternative in which row k has an extra error
+A_k nabla (A_k (m_k, d): a pose shift, a joint reading offset), the generalised likelihood ratio
+statistic is
+
+    T_k = b^T (A^T W Q_vv W A)^-1 b,   b = A^T W v_k,   Q_vv,k = V_k - H_k N^-1 H_k^T
+
+(Teunissen's test of a specified alternative; Baarda's w-test when d = 1). In the linear
+Gaussian model T_k ~ chi2(d) exactly under the null, with the variances known; with them
+estimated from N rows the size holds to O(1/N).
+
+**Corner noise prior** (:func:`moderated_variances`). A picture's own free-pose residual gives
+its corner variance s_k^2 with nu_k = 2 M_k - 6 degrees of freedom. The pictures' true
+variances differ (a head-on board and a tilted one differ by 2x), so they are modelled as draws
+from a scaled inverse-chi-square prior, 1 / sigma_k^2 ~ chi2(nu0) / (nu0 s0^2), whose two
+hyper-parameters come from all the pictures (Smyth's moment estimates on log s_k^2). Each
+picture is then weighted by its posterior variance (nu0 s0^2 + nu_k s_k^2) / (nu0 + nu_k)
+(shrunk towards the others': not fitted to the picture alone) and tested against the prior:
+s_k^2 / s0^2 ~ F(nu_k, nu0) exactly under the model (nu0 = inf: all pictures share one
+variance, chi2(nu_k) / nu_k). The hyper-parameters are re-estimated without the pictures the
+test rejects until the set settles, so a picture with misdetected corners does not widen the
+prior that judges it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spherical_calib.stats import (
+    chi2_quantile,
+    digamma,
+    f_sf,
+    trigamma,
+    trigamma_inverse,
+)
+
+#: 99% point of 1/2 chi2(0) + 1/2 chi2(1): a component is kept above it.
+LRT_THRESHOLD = float(chi2_quantile(1, 0.98))
+#: Fisher scoring stops when every step is below this fraction of the component's sd.
+STEP_TOLERANCE = 1e-6
+MAX_ITERATIONS = 200
+
+
+@dataclass(frozen=True)
+class Rows:
+    """A linearised model of independent rows with variance components (module docstring).
+
+    Rows of different sizes are padded to m = max m_k: padded entries have v = 0, H = 0,
+    V0 = I and C = 0, which leave every sum unchanged.
+
+    Attributes:
+        v: Residuals at the linearisation point. Shape (N, m).
+        H: Their Jacobians over the unknowns. Shape (N, m, n).
+        V0: Known covariance part. Shape (N, m, m).
+        C: Unit covariance of each component. Shape (c, N, m, m).
+        names: Component names (c,).
+        required: Components that cannot be dropped (e.g. a measurement noise estimated
+            because nothing gives it). Shape (c,).
+        extra_information: Information Lambda of what else the unknowns are fitted to and no
+            component scales: their priors, and at the corner level each picture's
+            within-pose residual (see :func:`project_rows`). Shape (n, n).
+        extra_gradient: Its gradient g at the linearisation point: the extra cost of a step
+            delta is c + 2 g^T delta + delta^T Lambda delta. Shape (n,).
+        extra_constant: Its value c at the linearisation point.
+    """
+
+    v: np.ndarray
+    H: np.ndarray
+    V0: np.ndarray
+    C: np.ndarray
+    names: tuple[str, ...]
+    required: np.ndarray
+    extra_information: np.ndarray
+    extra_gradient: np.ndarray
+    extra_constant: float = 0.0
+
+    @property
+    def n_components(self) -> int:
+        return len(self.names)
+
+
+@dataclass(frozen=True)
+class Reml:
+    """A REML fit of the variance components.
+
+    Attributes:
+        theta: Variance of each component (0 where not active). Shape (c,).
+        active: Components estimated (the others held at 0). Shape (c,).
+        covariance: Covariance of theta (inverse information over the active ones, 0
+            elsewhere). Shape (c, c).
+        loglik: The restricted log-likelihood at theta (up to a constant).
+        iterations: Fisher scoring iterations. converged: the step tolerance was met.
+        lrt: Likelihood-ratio statistic for dropping each kept optional component (NaN for
+            required or dropped ones), filled by :func:`select`. Shape (c,).
+    """
+
+    theta: np.ndarray
+    active: np.ndarray
+    covariance: np.ndarray
+    loglik: float
+    iterations: int
+    converged: bool
+    lrt: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Standard deviation of each component, sqrt(theta). Shape (c,)."""
+        return np.sqrt(np.maximum(self.theta, 0.0))
+
+    @property
+    def relative_precision(self) -> np.ndarray:
+        """sd(sigma_i) / sigma_i = sd(theta_i) / (2 theta_i) (NaN where theta_i = 0)."""
+        sd = np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.theta > 0, sd / (2 * self.theta), np.nan)
+
+
+@dataclass(frozen=True)
+class _State:
+    """Everything the score, the information and the tests need at one theta."""
+
+    W: np.ndarray  # (N, m, m)
+    WH: np.ndarray  # (N, m, n)
+    Ni: np.ndarray  # (n, n)
+    Wv: np.ndarray  # (N, m): W_k v'_k with v' the residual re-solved at this theta
+    v: np.ndarray  # (N, m): v'
+    loglik: float
+
+
+def _state(rows: Rows, theta: np.ndarray) -> _State | None:
+    V = rows.V0 + np.einsum("i,ikab->kab", theta, rows.C)
+    try:
+        L = np.linalg.cholesky(V)
+    except np.linalg.LinAlgError:
+        return None
+    W = np.linalg.inv(V)
+    WH = W @ rows.H
+    Lam = rows.extra_information
+    N = np.einsum("kma,kmb->ab", rows.H, WH) + Lam
+    sign, logdet_n = np.linalg.slogdet(N)
+    if sign <= 0:
+        return None
+    Ni = np.linalg.inv(N)
+    g = np.einsum("kma,km->a", WH, rows.v) + rows.extra_gradient
+    delta = -Ni @ g
+    v = rows.v + np.einsum("kma,a->km", rows.H, delta)
+    Wv = np.einsum("kab,kb->ka", W, v)
+    extra = rows.extra_constant + 2.0 * rows.extra_gradient @ delta + delta @ Lam @ delta
+    quad = float(np.sum(v * Wv) + extra)
+    logdet_v = 2.0 * float(np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1))))
+    return _State(W, WH, Ni, Wv, v, -0.5 * (logdet_v + logdet_n + quad))
+
+
+def _score_information(rows: Rows, st: _State) -> tuple[np.ndarray, np.ndarray]:
+    C = rows.C
+    Z = st.W[None] @ C  # W_k C_ik
+    tr_wc = np.einsum("ikaa->i", Z)
+    X = C @ st.WH[None]  # C_ik W_k H_k
+    M = np.einsum("kma,ikmb->iab", st.WH, X)  # sum_k H^T W C_i W H
+    tr_rc = tr_wc - np.einsum("ab,iba->i", st.Ni, M)
+    q = np.einsum("km,ikmn,kn->i", st.Wv, C, st.Wv)
+    s1 = np.einsum("ikab,jkba->ij", Z, Z)
+    Y = st.W[None] @ X @ st.Ni
+    s2 = np.einsum("ikma,jkma->ij", X, Y)
+    NM = st.Ni[None] @ M
+    s3 = np.einsum("iab,jba->ij", NM, NM)
+    return 0.5 * (q - tr_rc), 0.5 * (s1 - 2.0 * s2 + s3)
+
+
+def _fit_from(theta: np.ndarray, active: np.ndarray, info: np.ndarray, st: _State,
+              iterations: int, converged: bool) -> Reml:  # fmt: skip
+    c = len(theta)
+    cov = np.zeros((c, c))
+    a = np.flatnonzero(active)
+    if a.size:
+        cov[np.ix_(a, a)] = np.linalg.pinv(info[np.ix_(a, a)])
+    return Reml(theta, active, cov, st.loglik, iterations, converged, np.full(c, np.nan))
+
+
+def reml(
+    rows: Rows,
+    theta0: np.ndarray,
+    active: np.ndarray | None = None,
+    max_iterations: int = MAX_ITERATIONS,
+) -> Reml:
+    """REML estimate of the variance components by Fisher scoring (module docstring).
+
+    Args:
+        rows: The linearised model.
+        theta0: Start (c,); must give positive definite covariances.
+        active: Components to estimate (default all); the others are held at 0.
+        max_iterations: Iteration cap.
+
+    Raises:
+        ValueError: the start does not give positive definite row covariances.
+    """
+    c = rows.n_components
+    theta = np.array(theta0, dtype=float)
+    allowed = np.ones(c, bool) if active is None else np.asarray(active, bool).copy()
+    theta[~allowed] = 0.0
+    act = allowed & ((theta > 0) | rows.required)
+    # A component starting at 0 is activated by the Kuhn-Tucker check below.
+    st = _state(rows, theta)
+    if st is None:
+        raise ValueError("the start of the variance components is not positive definite")
+    converged = False
+    iterations = 0
+    info = np.zeros((c, c))
+    while iterations < max_iterations:
+        iterations += 1
+        score, info = _score_information(rows, st)
+        # Kuhn-Tucker: a component held at 0 with a positive score wants to grow.
+        wake = allowed & ~act & (score > 0)
+        act = act | wake
+        a = np.flatnonzero(act)
+        if a.size == 0:
+            converged = True
+            break
+        step = np.zeros(c)
+        step[a] = np.linalg.lstsq(info[np.ix_(a, a)], score[a], rcond=1e-12)[0]
+        # Keep theta >= 0: cut the step at the boundary of the first component to reach it.
+        neg = (theta + step < 0) & act & ~rows.required
+        t = 1.0
+        for _ in range(40):
+            trial = theta + t * step
+            hit = trial < 0
+            if np.any(hit & rows.required):
+                t *= 0.5
+                continue
+            trial = np.where(hit, 0.0, trial)
+            new = _state(rows, trial)
+            if new is not None and new.loglik >= st.loglik - 1e-10 * abs(st.loglik):
+                break
+            t *= 0.5
+        else:
+            converged = True  # no step improves: at the optimum to working precision
+            break
+        act = act & ~(neg & (trial == 0))
+        sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(info[np.ix_(a, a)])), 1e-300))
+        small = np.all(np.abs(t * step[a]) <= STEP_TOLERANCE * sd)
+        theta, st = trial, new
+        if small and not np.any(wake):
+            converged = True
+            break
+    score, info = _score_information(rows, st)
+    return _fit_from(theta, act, info, st, iterations, converged)
+
+
+def select(rows: Rows, theta0: np.ndarray, threshold: float = LRT_THRESHOLD) -> Reml:
+    """REML with only the components the data support (module docstring): the optional
+    components whose likelihood-ratio statistic falls below ``threshold`` are dropped (the
+    weakest first, refitting after each drop)."""
+    fit = reml(rows, theta0)
+    lrt = np.full(rows.n_components, np.nan)
+    while True:
+        candidates = [i for i in np.flatnonzero(fit.active) if not rows.required[i]]
+        if not candidates:
+            break
+        trials = {}
+        for i in candidates:
+            keep = fit.active.copy()
+            keep[i] = False
+            sub = reml(rows, np.where(keep, fit.theta, 0.0), keep)
+            lrt[i] = max(2.0 * (fit.loglik - sub.loglik), 0.0)
+            trials[i] = sub
+        weakest = min(candidates, key=lambda i: lrt[i])
+        if lrt[weakest] >= threshold:
+            break
+        fit = trials[weakest]
+        lrt[weakest] = np.nan
+    lrt[~fit.active | rows.required] = np.nan
+    return Reml(fit.theta, fit.active, fit.covariance, fit.loglik, fit.iterations,
+                fit.converged, lrt)  # fmt: skip
+
+
+def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
+              others: Rows | None = None) -> list[np.ndarray]:  # fmt: skip
+    """The test statistic T_k of each alternative for every row (module docstring).
+
+    Args:
+        rows: The linearised model of the fitted rows.
+        theta: The variance components.
+        alternatives: Each (N, m, d) (N the rows of ``rows``, then of ``others``): the
+            directions of the extra error in every row.
+        others: Rows linearised at the same point that the estimate was not fitted to (e.g.
+            named outliers): they are tested as predictions, with Q = V + H N^-1 H^T.
+
+    Returns:
+        One (N,) array of statistics per alternative, chi2(d) under the null.
+    """
+    st = _state(rows, theta)
+    if st is None:
+        raise ValueError("the variance components do not give positive definite covariances")
+    groups = [(rows, st.W, st.Wv, -1.0)]
+    if others is not None and len(others.v):
+        g = np.einsum("kma,km->a", st.WH, rows.v) + rows.extra_gradient
+        delta = -st.Ni @ g
+        Vo = others.V0 + np.einsum("i,ikab->kab", theta, others.C)
+        Wo = np.linalg.inv(Vo)
+        vo = others.v + np.einsum("kma,a->km", others.H, delta)
+        groups.append((others, Wo, np.einsum("kab,kb->ka", Wo, vo), 1.0))
+    out = [[] for _ in alternatives]
+    start = 0
+    for grp, W, Wv, sign in groups:
+        V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
+        Q = V + sign * grp.H @ st.Ni @ np.swapaxes(grp.H, -1, -2)
+        n = len(grp.v)
+        for j, A_all in enumerate(alternatives):
+            A = A_all[start : start + n]
+            WA = W @ A  # (n, m, d)
+            b = np.einsum("kmd,km->kd", A, Wv)
+            M = np.swapaxes(WA, -1, -2) @ Q @ WA
+            x = np.einsum("kde,ke->kd", np.linalg.pinv(M, rcond=1e-10, hermitian=True), b)
+            out[j].append(np.einsum("kd,kd->k", b, x))
+        start += n
+    return [np.concatenate(o) for o in out]
+
+
+def project_rows(v: np.ndarray, H: np.ndarray, B: np.ndarray):
+    """Reduce rows whose covariance is sigma_k^2 I + B_k S_k B_k^T to the span of B_k, exactly.
+
+    With the thin QR factorisation B_k = Q_k R_k, the residual splits into Q_k^T v_k (d,), whose
+    covariance sigma_k^2 I + R_k S_k R_k^T carries every component, and the part orthogonal to
+    B_k, whose covariance sigma_k^2 I no component changes: that part only adds fixed
+    information, gradient and cost over the unknowns (``Rows.extra_*``, weighted by
+    1 / sigma_k^2 with :func:`orthogonal_terms`), and the restricted likelihood of the
+    components is the same in both forms (up to a constant).
+
+    Args:
+        v: Residuals (N, m). H: Jacobians (N, m, n).
+        B: The directions every component acts in (N, m, d) (padded rows 0), rank d.
+
+    Returns:
+        (v_r (N, d), H_r (N, d, n), R (N, d, d), ssr (N,), HtH (N, n, n), Htv (N, n)): the
+        reduced rows, and each row's orthogonal part: its residual sum of squares (the
+        within-pose residual at the corner level) and its normal-equation terms.
+    """
+    Q, R = np.linalg.qr(B)
+    vr = np.einsum("kmd,km->kd", Q, v)
+    Hr = np.swapaxes(Q, -1, -2) @ H
+    ssr = np.maximum(np.sum(v * v, axis=-1) - np.sum(vr * vr, axis=-1), 0.0)
+    HtH = np.einsum("kma,kmb->kab", H, H) - np.einsum("kda,kdb->kab", Hr, Hr)
+    Htv = np.einsum("kma,km->ka", H, v) - np.einsum("kda,kd->ka", Hr, vr)
+    return vr, Hr, R, ssr, HtH, Htv
+
+
+def orthogonal_terms(ssr, HtH, Htv, sigma2) -> tuple[np.ndarray, np.ndarray, float]:
+    """(extra_information, extra_gradient, extra_constant) of the orthogonal parts of
+    :func:`project_rows`, each row weighted by 1 / sigma_k^2."""
+    w = 1.0 / np.asarray(sigma2, dtype=float)
+    return (np.einsum("k,kab->ab", w, HtH), np.einsum("k,ka->a", w, Htv),
+            float(np.sum(w * ssr)))  # fmt: skip
+
+
+# ---- the corner noise prior -----------------------------------------------------------------
+@dataclass(frozen=True)
+class CornerNoisePrior:
+    """Per-picture corner variances under the empirical-Bayes prior (module docstring).
+
+    Attributes:
+        s2: Each picture's own residual variance, px^2. Shape (N,).
+        dof: Its degrees of freedom nu_k = 2 M_k - 6. Shape (N,).
+        s0_px: The prior's scale s0, px. prior_dof: nu0 (inf: one common variance).
+        posterior_var_px2: The moderated variance each picture is weighted with. Shape (N,).
+        p_value: P(F(nu_k, nu0) > s_k^2 / s0^2) of each picture's corner test. Shape (N,).
+        rejected: Pictures the test rejected at the prior's estimation (not used for it).
+    """
+
+    s2: np.ndarray
+    dof: np.ndarray
+    s0_px: float
+    prior_dof: float
+    posterior_var_px2: np.ndarray
+    p_value: np.ndarray
+    rejected: np.ndarray
+
+    def to_json_dict(self) -> dict:
+        return {"s0_px": self.s0_px,
+                "prior_dof": self.prior_dof if math.isfinite(self.prior_dof) else "inf",
+                "sigma_px": np.sqrt(self.posterior_var_px2).tolist(),
+                "own_sigma_px": np.sqrt(self.s2).tolist(), "dof": self.dof.tolist(),
+                "p_value": self.p_value.tolist()}  # fmt: skip
+
+    def posterior(self, s2: np.ndarray, dof: np.ndarray) -> np.ndarray:
+        """The moderated variance of other pictures (e.g. held out) with own s2 and dof."""
+        s2, dof = np.asarray(s2, float), np.asarray(dof, float)
+        if not math.isfinite(self.prior_dof):
+            return np.full(s2.shape, self.s0_px**2)
+        return (self.prior_dof * self.s0_px**2 + dof * s2) / (self.prior_dof + dof)
+
+
+def moderated_variances(s2, dof, probability: float = 0.999, pooled: bool = False,
+                        rounds: int = 10) -> CornerNoisePrior:  # fmt: skip
+    """The corner noise prior from the pictures' own variances (module docstring).
+
+    Args:
+        s2: Each picture's residual variance, px^2 (N,). dof: its degrees of freedom (N,).
+        probability: The corner test's level; pictures it rejects do not shape the prior.
+        pooled: One variance for every picture (nu0 = inf).
+    """
+    s2 = np.asarray(s2, dtype=float)
+    dof = np.asarray(dof, dtype=float)
+    if not (np.all(s2 > 0) and np.all(dof > 0)):
+        raise ValueError("every picture needs a positive residual variance and dof")
+    keep = np.ones(len(s2), bool)
+    s0sq, nu0 = float(np.sum(dof * s2) / np.sum(dof)), math.inf
+    p = np.ones(len(s2))
+    for _ in range(rounds):
+        k = keep
+        if pooled or k.sum() < 3:
+            s0sq, nu0 = float(np.sum(dof[k] * s2[k]) / np.sum(dof[k])), math.inf
+        else:
+            z = np.log(s2[k]) - digamma(dof[k] / 2) + np.log(dof[k] / 2)
+            excess = float(np.var(z, ddof=1) - np.mean(trigamma(dof[k] / 2)))
+            if excess > 1e-12:
+                nu0 = 2.0 * trigamma_inverse(excess)
+                s0sq = float(np.exp(np.mean(z) + digamma(nu0 / 2) - np.log(nu0 / 2)))
+            else:
+                nu0 = math.inf
+                s0sq = float(np.exp(np.mean(z)))
+        p = f_sf(s2 / s0sq, dof, nu0)
+        new_keep = p >= 1.0 - probability
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    post = (np.full(len(s2), s0sq) if not math.isfinite(nu0)
+            else (nu0 * s0sq + dof * s2) / (nu0 + dof))  # fmt: skip
+    return CornerNoisePrior(s2, dof, math.sqrt(s0sq), nu0, post, p, np.flatnonzero(~keep))
+
+
+__all__ = [
+    "LRT_THRESHOLD",
+    "CornerNoisePrior",
+    "Reml",
+    "Rows",
+    "moderated_variances",
+    "orthogonal_terms",
+    "project_rows",
+    "reml",
+    "row_tests",
+    "select",
+]

@@ -1,0 +1,164 @@
+"""The device's own error at each pose: what the kinematic model cannot predict (numpy only).
+
+A real device does not reach exactly the pose its model predicts from its readings, even when
+every parameter is right: encoders have noise and backlash, a robot's reported flange pose has
+its repeatability and its own model's errors, links bend. These errors differ from pose to pose
+and are coherent over everything seen at one pose (every corner of a picture moves together).
+They are modelled as independent zero-mean Gaussian errors of each pose, in the mechanism's own
+terms:
+
+- **joint readings** (five-bar, serial chains): reading j is off by n_j ~ N(0, sigma_j^2),
+  which moves the platform as the parameter the reading is added to
+  (``Mechanism.joint_parameter_index``): de = J[:, idx_j] n_j;
+- **the platform pose** (any mechanism; for known poses the only term): de = [dp; dphi] with
+  dp ~ N(0, sigma_t^2 I) the platform origin's displacement and dphi ~ N(0, sigma_r^2 I) its
+  small rotation (SPEC §1.4's de, base frame; isotropic, so the frame does not matter).
+
+So at a pose with parameter Jacobian J (6, P) the platform error de has covariance
+
+    Sigma_de = sum_j sigma_j^2 J[:, idx_j] J[:, idx_j]^T + diag(sigma_t^2 I3, sigma_r^2 I3).
+
+The calibration estimates the sigmas from the data (variance components,
+:mod:`spherical_calib.calibration.variance`); the prediction of a new pose carries Sigma_de
+beside the estimate's own uncertainty and the measurement's noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+PLATFORM_COMPONENTS = ("platform translation", "platform rotation")
+
+
+@dataclass(frozen=True)
+class PerPoseError:
+    """Standard deviations of the per-pose error terms (module docstring).
+
+    Attributes:
+        joint_names: Names of the joint readings (the mechanism's joint columns). Shape (J,).
+        joint_sigma: Std of each joint reading's error, rad or m (0: none). Shape (J,).
+        platform_sigma_t: Std of the platform origin's position error per axis, m.
+        platform_sigma_r: Std of the platform's rotation error per axis, rad.
+        precision: Relative standard deviation of each estimated sigma (name -> value), from
+            the variance components' information; absent for terms not estimated.
+        estimated: Names of the terms the data supported (the others are 0).
+    """
+
+    joint_names: tuple[str, ...] = ()
+    joint_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    platform_sigma_t: float = 0.0
+    platform_sigma_r: float = 0.0
+    precision: dict[str, float] = field(default_factory=dict)
+    estimated: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        sigma = np.array(self.joint_sigma, dtype=float).reshape(len(self.joint_names))
+        sigma.setflags(write=False)
+        object.__setattr__(self, "joint_sigma", sigma)
+        object.__setattr__(self, "joint_names", tuple(self.joint_names))
+
+    @staticmethod
+    def none(joint_names: Sequence[str] = ()) -> PerPoseError:
+        """No per-pose error (every sigma 0)."""
+        return PerPoseError(tuple(joint_names), np.zeros(len(joint_names)))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Names of all the terms: the joints, then the platform's two."""
+        return self.joint_names + PLATFORM_COMPONENTS
+
+    @property
+    def sigmas(self) -> np.ndarray:
+        """Every term's sigma in :attr:`names` order (rad or m). Shape (J + 2,)."""
+        return np.concatenate([self.joint_sigma, [self.platform_sigma_t, self.platform_sigma_r]])
+
+    @property
+    def is_zero(self) -> bool:
+        return not np.any(self.sigmas > 0)
+
+    def covariance_de(self, J: np.ndarray, joint_parameter_index: Sequence[int]) -> np.ndarray:
+        """Sigma_de (module docstring) at poses with full parameter Jacobians J (..., 6, P).
+
+        Returns:
+            Covariance of de = [dp; dphi] (base frame, m and rad). Shape (..., 6, 6).
+        """
+        J = np.asarray(J, dtype=float)
+        out = np.zeros(J.shape[:-2] + (6, 6))
+        for s, idx in zip(self.joint_sigma, joint_parameter_index, strict=True):
+            if s > 0:
+                a = J[..., :, idx]
+                out += s * s * a[..., :, None] * a[..., None, :]
+        out[..., [0, 1, 2], [0, 1, 2]] += self.platform_sigma_t**2
+        out[..., [3, 4, 5], [3, 4, 5]] += self.platform_sigma_r**2
+        return out
+
+    def describe(self, joint_is_angle: Sequence[bool] | None = None) -> str:
+        """In words, e.g. "per-pose error 2.7 mm ± 12%, 0.21° ± 15% (platform)"."""
+        parts = []
+        angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
+        for name, s, is_angle in zip(self.joint_names, self.joint_sigma, angle, strict=True):
+            if s > 0:
+                parts.append(f"{name} reading {_fmt(s, is_angle)}{self._pm(name)}")
+        for name, s, is_angle in zip(
+            PLATFORM_COMPONENTS, (self.platform_sigma_t, self.platform_sigma_r), (False, True),
+            strict=True,
+        ):  # fmt: skip
+            if s > 0:
+                parts.append(f"{name} {_fmt(s, is_angle)}{self._pm(name)}")
+        return "per-pose error " + ("; ".join(parts) if parts else "none found (0)")
+
+    def _pm(self, name: str) -> str:
+        p = self.precision.get(name)
+        return f" ± {100 * p:.0f}%" if p is not None and math.isfinite(p) else ""
+
+    def to_json_dict(self, joint_is_angle: Sequence[bool] | None = None) -> dict:
+        """The result.json form (SI units, with each term's relative precision)."""
+        angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
+        terms = []
+        for name, s, is_angle in zip(self.joint_names, self.joint_sigma, angle, strict=True):
+            terms.append({"name": name, "kind": "joint reading", "sigma": float(s),
+                          "unit": "rad" if is_angle else "m"})  # fmt: skip
+        terms.append({"name": PLATFORM_COMPONENTS[0], "kind": "platform", "sigma":
+                      float(self.platform_sigma_t), "unit": "m"})  # fmt: skip
+        terms.append({"name": PLATFORM_COMPONENTS[1], "kind": "platform", "sigma":
+                      float(self.platform_sigma_r), "unit": "rad"})  # fmt: skip
+        for t in terms:
+            t["estimated"] = t["name"] in self.estimated
+            if t["name"] in self.precision:
+                t["relative_precision"] = float(self.precision[t["name"]])
+        return {
+            "description": self.describe(joint_is_angle),
+            "model": "independent per pose: joint reading errors through the parameter each "
+            "reading adds to, and an isotropic platform error de = [dp; dphi] (base frame)",
+            "terms": terms,
+        }
+
+    @staticmethod
+    def from_json_dict(data: Mapping, joint_names: Sequence[str]) -> PerPoseError:
+        """Read the result.json form (raises KeyError / ValueError / TypeError if malformed)."""
+        by_name = {t["name"]: t for t in data["terms"]}
+        joints = np.array([float(by_name[n]["sigma"]) if n in by_name else 0.0
+                           for n in joint_names])  # fmt: skip
+        st = float(by_name[PLATFORM_COMPONENTS[0]]["sigma"])
+        sr = float(by_name[PLATFORM_COMPONENTS[1]]["sigma"])
+        values = np.concatenate([joints, [st, sr]])
+        if not (np.all(np.isfinite(values)) and np.all(values >= 0)):
+            raise ValueError("per-pose error sigmas must be finite and >= 0")
+        precision = {n: float(t["relative_precision"]) for n, t in by_name.items()
+                     if "relative_precision" in t}  # fmt: skip
+        estimated = tuple(n for n, t in by_name.items() if t.get("estimated"))
+        return PerPoseError(tuple(joint_names), joints, st, sr, precision, estimated)
+
+
+def _fmt(value: float, is_angle: bool) -> str:
+    if is_angle:
+        deg = math.degrees(value)
+        return f"{deg:.3g}°" if deg >= 0.01 else f"{deg * 3600:.3g} arcsec"
+    return f"{value * 1e3:.3g} mm" if value >= 1e-4 else f"{value * 1e6:.3g} µm"
+
+
+__all__ = ["PLATFORM_COMPONENTS", "PerPoseError"]
