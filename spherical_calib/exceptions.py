@@ -59,3 +59,12 @@ class KinematicsError(ValueError):
         super().__init__(message)
         self.kind = kind
         self.indices = tuple(int(i) for i in indices)
+
+
+class DeviceError(RuntimeError):
+    """A device or camera operation failed: a command's non-zero exit status or its timeout, a
+    reading that cannot be parsed, no frame from a camera, a picture of the wrong size.
+
+    Acquisition retries the operation (``--retries``); one that still fails ends the run with
+    exit status 2 (SPEC §8), its message naming the operation and the cause.
+    """

@@ -78,16 +78,7 @@ def placement_perturbations(c: Constraints) -> tuple[np.ndarray, np.ndarray]:
 
 def board_outline(scene: PlanningScene, per_side: int = 8) -> np.ndarray:
     """Points along the board's outer edge in {T}, m. Shape (4 per_side, 3)."""
-    w, h = scene.target.size
-    s = np.linspace(0.0, 1.0, per_side, endpoint=False)
-    sides = [
-        np.stack([s * w, 0 * s], -1),
-        np.stack([w + 0 * s, s * h], -1),
-        np.stack([w - s * w, h + 0 * s], -1),
-        np.stack([0 * s, h - s * h], -1),
-    ]
-    xy = np.concatenate(sides)
-    return np.concatenate([xy, np.zeros((len(xy), 1))], axis=-1)
+    return scene.target.outline(per_side)
 
 
 @dataclass(frozen=True)

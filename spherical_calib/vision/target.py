@@ -97,6 +97,20 @@ class CharucoTarget:
         """Board extent (width along x, height along y), m."""
         return (self.squares_x * self.square_length, self.squares_y * self.square_length)
 
+    def outline(self, per_side: int = 8) -> np.ndarray:
+        """Points along the board's outer edge in {T} (``per_side`` per side, the corners
+        included, counter-clockwise from the origin), m. Shape (4 per_side, 3)."""
+        w, h = self.size
+        s = np.linspace(0.0, 1.0, per_side, endpoint=False)
+        sides = [
+            np.stack([s * w, 0 * s], -1),
+            np.stack([w + 0 * s, s * h], -1),
+            np.stack([w - s * w, h + 0 * s], -1),
+            np.stack([0 * s, h - s * h], -1),
+        ]
+        xy = np.concatenate(sides)
+        return np.concatenate([xy, np.zeros((len(xy), 1))], axis=-1)
+
     @property
     def chessboard_corners(self) -> np.ndarray:
         """Corner positions p_target in {T}, m, indexed by ChArUco corner id. Shape (M, 3)."""
