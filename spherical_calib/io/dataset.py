@@ -24,6 +24,7 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.measurements import FIVE_BAR_JOINTS
+from spherical_calib.outputs import atomic_open
 from spherical_calib.vision.camera import Camera, load_camera, save_camera
 from spherical_calib.vision.target import CharucoTarget, load_target, save_target
 
@@ -120,22 +121,17 @@ def write_joints(
     q: np.ndarray,
     joint_names: Sequence[str] = FIVE_BAR_JOINTS,
 ) -> None:
-    """Write ``joints.csv`` atomically (``image,q1,q5`` or the given joint columns)."""
+    """Write ``joints.csv`` atomically (``image,q1,q5`` or the given joint columns): a
+    temporary file, flushed to disk, then moved over ``path`` (:mod:`spherical_calib.outputs`),
+    so a reader or a crash sees the old file or the new one, never a part."""
     q = np.asarray(q, dtype=float).reshape(-1, len(joint_names))
     if len(images) != len(q):
         raise ValueError("need one joint row per image")
-    path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f)
-            w.writerow(("image",) + tuple(joint_names))
-            for name, row in zip(images, q, strict=True):
-                w.writerow([name, *(repr(float(v)) for v in row)])
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_open(path, "the joint readings", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(("image",) + tuple(joint_names))
+        for name, row in zip(images, q, strict=True):
+            w.writerow([name, *(repr(float(v)) for v in row)])
 
 
 def write_dataset_files(
