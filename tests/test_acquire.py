@@ -9,6 +9,7 @@ the fake read command prints the last command plus a known offset.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -38,6 +39,7 @@ from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.vision.camera import Camera, default_camera, save_camera
 from spherical_calib.vision.capture import (
     PictureChecker,
+    PictureCheckOptions,
     VideoCamera,
     board_outline_px,
     edge_blur_px,
@@ -320,38 +322,39 @@ def test_a_picture_of_the_wrong_size_is_a_failing_camera(kit, tmp_path, capsys):
 #: A board with coarse features (60 px squares, 7.5 px marker cells at 0.3 m), so that it is
 #: still detected when blurred.
 COARSE = CharucoTarget(6, 5, 0.010, 0.0075, "DICT_4X4_50")
+TILTED, TURNED = (0.3, -0.2, 0.4), (0.1, 0.4, -1.0)
+
+
+@functools.lru_cache(maxsize=16)
+def coarse(rot, shift=(0.0, 0.0), seed=0, **render) -> tuple[np.ndarray, np.ndarray]:
+    """(T_cam_target, picture) of the coarse board at 0.3 m (noise 2, uneven light 20%)."""
+    T = pose(rot, shift, z=0.3, target=COARSE)
+    image = render_with_options(T, COARSE, CAMERA, RenderOptions(**render),
+                                np.random.default_rng(seed))  # fmt: skip
+    return T, image
 
 
 @pytest.mark.parametrize("blur", [0.7, 1.5, 2.5])
 def test_edge_blur_reads_the_renderers_blur(blur):
     """The focus measure against the renderer's known optical blur, two board poses, with
     noise and uneven light: within 20% (the module docstring's claim)."""
-    for k, rot in enumerate(([0.3, -0.2, 0.4], [0.1, 0.4, -1.0])):
-        T = pose(rot, z=0.3, target=COARSE)
-        image = render_with_options(T, COARSE, CAMERA, RenderOptions(blur_sigma_px=blur),
-                                    np.random.default_rng(k))  # fmt: skip
+    for k, rot in enumerate((TILTED, TURNED)):
+        T, image = coarse(rot, seed=k, blur_sigma_px=blur)
         mask = region_mask(CAMERA.image_size, board_outline_px(CAMERA, T, COARSE))
         assert abs(edge_blur_px(image, mask) / blur - 1) < 0.2
 
 
 def test_live_check_names_blur_clipping_and_a_board_leaving_the_image():
-    checker = PictureChecker(COARSE, CAMERA)
-
-    def check(T, **render):
-        image = render_with_options(T, COARSE, CAMERA, RenderOptions(**render),
-                                    np.random.default_rng(3))  # fmt: skip
-        return checker.check(image)
-
-    T = pose([0.3, -0.2, 0.4], z=0.3, target=COARSE)
-    good = check(T)
+    checker = PictureChecker(COARSE, CAMERA, PictureCheckOptions(max_blur_px=2.0))
+    good = checker.check(coarse(TILTED, seed=0, blur_sigma_px=0.7)[1])
     assert good.ok and good.n_corners == COARSE.n_corners and good.margin_px > 20
     assert good.blur_px < 1.0 and good.clipped_fraction == 0.0
-    blurred = check(T, blur_sigma_px=2.5)
+    blurred = checker.check(coarse(TILTED, seed=0, blur_sigma_px=2.5)[1])
     assert not blurred.ok and blurred.reason.startswith("not sharp: edge blur")
-    clipped = check(T, white_level=300.0)
+    clipped = checker.check(coarse(TILTED, white_level=300.0)[1])
     assert not clipped.ok and clipped.reason.startswith("clipped exposure")
     # Moved right until the board's edge crosses the border while its corners are still seen.
-    cut = check(pose([0.3, -0.2, 0.4], shift=(0.0165, 0.0), z=0.3, target=COARSE))
+    cut = checker.check(coarse(TILTED, shift=(0.0165, 0.0))[1])
     assert cut.n_corners >= checker.min_corners and cut.margin_px < 0
     assert not cut.ok and cut.reason.startswith("the board is not inside the image")
 
@@ -525,3 +528,72 @@ def test_plan_acquire_detect_calibrate_on_the_simulated_device(tmp_path, capsys)
     sigma_e = np.array(truth["acquisition"]["encoder_noise_sigma"])
     assert np.max(np.abs(read - actual) / sigma_e) < 5.0
     assert np.sqrt(np.mean(((commanded - actual) / sigma_e) ** 2)) > 100.0
+
+
+# ---- the simulated device ---------------------------------------------------------------------
+def test_simulated_device_noise_has_the_stated_sizes():
+    """2000 moves to random commands: the positioning error and the encoder noise have the
+    stated standard deviations (the sample sd of n draws is within 3 sqrt(1 / (2n)) = 4.7%
+    of the truth at 3 sigma), and the readings stay within the joint limits."""
+    dev = simulated(seed=11, positioning_error_arcmin=2.0, encoder_noise_arcsec=1.0)
+    rng = np.random.default_rng(12)
+    commands = rng.uniform(-0.6, 0.6, (2000, 2))
+    moved, read = [], []
+    for q in commands:
+        dev.move_to(q)
+        moved.append(dev.actual)
+        read.append(dev.read_joints())
+    moved, read = np.array(moved), np.array(read)
+    assert abs(np.std(moved - commands) / np.radians(2.0 / 60) - 1) < 0.047
+    assert abs(np.std(read - moved) / np.radians(1.0 / 3600) - 1) < 0.047
+    dev.move_to(np.radians([45.0, -45.0]))  # at the limits: clipped, never beyond
+    assert np.all(np.abs(dev.read_joints()) <= np.radians(45.0))
+
+
+def test_simulated_resume_reproduces_the_uninterrupted_run(tmp_path):
+    """A plan with a repeated pose, acquired at once and (interrupted after two pictures, then
+    resumed) in two sessions: the same readings and pictures, and no two pictures sharing
+    noise (the repeated pose's two pictures differ)."""
+    from spherical_calib.acquisition import AcquisitionInterrupted, AcquisitionOptions, acquire
+    from spherical_calib.acquisition.simulated import (
+        SimulatedCamera,
+        SimulationTruth,
+        simulated_scene,
+    )
+
+    plan = np.radians([[0.0, 0.0], [5.0, -5.0], [0.0, 0.0], [-5.0, 8.0]])
+
+    class Interrupting(SimulatedCamera):
+        left = 2
+
+        def capture(self, path):
+            if self.left == 0:
+                raise KeyboardInterrupt
+            self.left -= 1
+            super().capture(path)
+
+    def session(root, camera_class=SimulatedCamera, resume=False):
+        device = simulated(seed=21)
+        truth = device.truth(*simulated_scene(device.mechanism, CAMERA, TARGET, plan))
+        source = camera_class(device, truth, CAMERA, TARGET)
+        acquire(plan, root, camera=CAMERA, target=TARGET, device=device, source=source,
+                mechanism=device.mechanism, options=AcquisitionOptions(settle_s=0.0),
+                resume=resume, hook=SimulationTruth(source), progress=False)  # fmt: skip
+
+    session(tmp_path / "once")
+    with pytest.raises(AcquisitionInterrupted) as info:
+        session(tmp_path / "twice", Interrupting)
+    assert info.value.result.n_pictures == 2
+    assert_valid_dataset(tmp_path / "twice", [1, 2])
+    session(tmp_path / "twice", resume=True)
+    q_once = assert_valid_dataset(tmp_path / "once", [1, 2, 3, 4])
+    q_twice = assert_valid_dataset(tmp_path / "twice", [1, 2, 3, 4])
+    np.testing.assert_array_equal(q_twice, q_once)
+    for k in range(1, 5):
+        name = f"images/{k:04d}.png"
+        a, b = (cv2.imread(str(tmp_path / d / name)) for d in ("once", "twice"))
+        np.testing.assert_array_equal(a, b)
+    streams = [tuple(p["noise_stream"]) for p in
+               json.loads((tmp_path / "twice" / "truth.json").read_text())["pictures"]]  # fmt: skip
+    assert len(streams) == 4 and len(set(streams)) == 4
+    assert not np.array_equal(q_once[0], q_once[2])  # the repeated pose: new noise

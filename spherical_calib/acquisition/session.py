@@ -33,8 +33,8 @@ first, and ``joints.csv`` only ever names pictures that are there.
 same plan, camera and board, keeps every row of ``joints.csv`` (a row whose picture has gone
 is dropped, with a warning) and takes the plan rows whose picture ``images/NNNN.png`` is not
 listed, so no row is ever taken twice. Left-over temporary pictures are removed.
-``acquisition.json`` records every pose of every session: command, reading, takes, the
-rejected pictures' reasons, device failures and the kept picture's check.
+``acquisition.json`` records every plan row: its status, command, reading, the pictures taken
+in the last session, the rejected ones' reasons, device failures and the kept picture's check.
 """
 
 from __future__ import annotations

@@ -25,8 +25,9 @@ device's *true* pose, ``T_cam_base · T_0_M(q; true errors) · T_M_target``, and
 
 **Reproducible noise.** Each move starts a random stream seeded by (``noise_seed``, the
 command, how many times that command was given): the positioning error, the readings and the
-picture's noise of that move come from it. An interrupted and resumed run therefore draws
-independent noise for every picture it keeps, and the same as an uninterrupted run would.
+picture's noise of that move come from it, so a run is reproducible. truth.json records each
+kept picture's stream, and a resumed run starts every command's count after the streams of
+the pictures it keeps: no two pictures of a DATASET share noise, even of a repeated pose.
 """
 
 from __future__ import annotations
@@ -89,8 +90,18 @@ class SimulatedDevice:
         self.noise_seed = [int(s) for s in np.atleast_1d(noise_seed)]
         self._moves: dict[int, int] = {}
         self.rng: np.random.Generator | None = None
+        self.stream: tuple[int, ...] | None = None
         self.command: np.ndarray | None = None
         self.actual: np.ndarray | None = None
+
+    def skip_streams(self, streams: Sequence[Sequence[int]]) -> None:
+        """Never draw these streams again (those of the pictures a resumed DATASET keeps)."""
+        n = len(self.noise_seed)
+        for stream in streams:
+            stream = [int(v) for v in stream]
+            if len(stream) == n + 2 and stream[:n] == self.noise_seed:
+                key, count = stream[n], stream[n + 1]
+                self._moves[key] = max(self._moves.get(key, 0), count + 1)
 
     def _clip(self, q: np.ndarray) -> np.ndarray:
         limits = np.asarray(self.mechanism.joint_limits, float)
@@ -101,7 +112,8 @@ class SimulatedDevice:
         key = zlib.crc32(q.tobytes())
         count = self._moves.get(key, 0)
         self._moves[key] = count + 1
-        self.rng = np.random.default_rng([*self.noise_seed, key, count])
+        self.stream = (*self.noise_seed, key, count)
+        self.rng = np.random.default_rng(self.stream)
         if self.rng.uniform() < self.failure_rate:
             self.actual = None
             raise DeviceError("the simulated device failed to move")
@@ -219,6 +231,7 @@ class SimulatedCamera:
         self.target = target
         self.render = render or RenderOptions()
         self.last: tuple[np.ndarray, np.ndarray] | None = None
+        self.stream: tuple[int, ...] = ()
 
     def capture(self, path) -> None:
         q = self.device.actual
@@ -228,6 +241,7 @@ class SimulatedCamera:
         image = render_with_options(T, self.target, self.camera, self.render, self.device.rng)
         write_image(str(path), image)
         self.last = (q.copy(), T)
+        self.stream = tuple(int(v) for v in self.device.stream or ())
 
 
 class SimulationTruth:
@@ -266,6 +280,8 @@ class SimulationTruth:
                 )
         keep = set(kept)
         self.pictures = [p for p in data.get("pictures", []) if p.get("image") in keep]
+        self.source.device.skip_streams([p["noise_stream"] for p in self.pictures
+                                         if "noise_stream" in p])  # fmt: skip
 
     def taken(self, root: Path, image: str, command: np.ndarray, reading: np.ndarray) -> None:
         """Record the picture just taken and rewrite truth.json atomically."""
@@ -281,6 +297,7 @@ class SimulationTruth:
             "image": image, **dict(zip(names, map(float, q), strict=True)),
             "T_cam_target": T.tolist(),
             "commanded": [float(v) for v in command], "read": [float(v) for v in reading],
+            "noise_stream": list(self.source.stream),
         })  # fmt: skip
         write_json(self._truth_dict(self.pictures), root / TRUTH_FILE, "the truth")
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from statistics import NormalDist
 
@@ -284,7 +284,7 @@ class PictureChecker:
             )
         if reason is None:
             return result
-        return PictureCheck(**{**result.__dict__, "ok": False, "reason": reason})
+        return replace(result, ok=False, reason=reason)
 
 
 class VideoCamera:
