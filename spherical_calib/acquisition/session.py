@@ -224,7 +224,7 @@ class AcquisitionResult:
         )
         units = ["deg" if a else "mm" for a in self.joint_is_angle]
         cols = " ".join(f"{f'{n} ({u})':>12}" for n, u in zip(self.joint_names, units, strict=True))
-        lines = [head, f"  {'row':>4} {'status':<11} {cols} {'read - cmd':>11} {'corners':>7} "
+        lines = [head, f"  {'row':>4} {'status':<11} {cols} {'|read-cmd|':>11} {'corners':>7} "
                        f"{'sigma px':>8} {'blur px':>7} {'takes':>5}  notes"]  # fmt: skip
         for r in self.records:
             q = " ".join(f"{v:12.4f}" for v in _edge_units(r.command, self.joint_is_angle))

@@ -86,9 +86,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--simulate",
         action="store_true",
-        help="a simulated device (errors, positioning error, encoder noise; "
-        "--device-arg seed=0 ...) and the package's renderer as the camera; writes "
-        "truth.json",
+        help="a simulated device with manufacturing errors, a positioning error and encoder "
+        "noise, and the package's renderer as the camera; writes truth.json. --device-arg "
+        "sets seed=0, error_mm=0.3, error_deg=0.3, positioning_error_arcmin=3, "
+        "encoder_noise_arcsec=0.5 (prismatic: positioning_error_um=20, encoder_noise_um=0.5), "
+        "failure_rate=0",
     )
     p.add_argument(
         "--scene",
