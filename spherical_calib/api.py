@@ -1,7 +1,9 @@
-"""The entry points that take files: calibrate an ``observations.csv`` or a DATASET folder.
+"""The entry points that take files: calibrate an ``observations.csv`` or a DATASET folder,
+compare result.json files.
 
 Thin: each reads its inputs with :mod:`spherical_calib.io` into arrays, hands them to
-:mod:`spherical_calib.calibration`, and returns the :class:`CalibrationResult`.
+:mod:`spherical_calib.calibration` (or :mod:`spherical_calib.comparison`), and returns the
+result object.
 """
 
 from __future__ import annotations
@@ -84,4 +86,21 @@ def calibrate_dataset(
                               refine_intrinsics, noise_model)  # fmt: skip
 
 
-__all__ = ["LEVELS", "calibrate", "calibrate_dataset"]
+def compare(
+    results: Sequence[str | os.PathLike],
+    *,
+    order: str = "given",
+    tolerance_arcmin: float | None = None,
+    tolerance_mm: float | None = None,
+):
+    """Compare result.json files of one device (SPEC §7): two give a
+    :class:`~spherical_calib.comparison.Comparison`, more a
+    :class:`~spherical_calib.comparison.Series` (see
+    :func:`spherical_calib.comparison.compare_files`)."""
+    from spherical_calib.comparison import compare_files
+
+    return compare_files(results, order=order, tolerance_arcmin=tolerance_arcmin,
+                         tolerance_mm=tolerance_mm)  # fmt: skip
+
+
+__all__ = ["LEVELS", "calibrate", "calibrate_dataset", "compare"]

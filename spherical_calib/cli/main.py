@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "model_commands",
     "kinematics_commands",
     "plan_commands",
+    "compare_commands",
 )
 
 

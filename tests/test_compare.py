@@ -1,0 +1,569 @@
+"""``compare`` (SPEC §7): two or more calibrations of one device, against their uncertainty.
+
+- The statistics against closed forms (scipy, an explicit weighted least-squares fit).
+- Simulated devices (:mod:`spherical_calib.validation.compare_study`; every draw a new device,
+  placement, poses and PnP-like noise at the demo's level): the same device twice is called
+  consistent at the nominal rate, a 20 µm change of da2 is found and named first, a moved
+  camera is a moved camera with the device consistent. The default run is small; the big runs
+  are ``slow``. ``benchmarks/compare.py`` prints the rates over many draws.
+- Real data: the real positioner's two checkerboard halves are consistent.
+- The command line: SPEC §7's JSON, the report, exit 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from spherical_calib.cli.main import main
+from spherical_calib.comparison import (
+    RANK_RTOL,
+    block_test,
+    compare,
+    compare_series,
+    pose_difference,
+)
+from spherical_calib.exceptions import InputError
+from spherical_calib.io.result_json import dumps_json, validate_result, write_json
+from spherical_calib.kinematics.lie import make_pose, pose_inverse, so3_exp
+from spherical_calib.report.compare import build_compare_report
+from spherical_calib.validation.compare_study import draw_pair, study
+
+DATA = Path(__file__).parent / "data" / "real_positioner"
+#: Two-sided 99.9% critical value of the one-sample Kolmogorov-Smirnov distance, times sqrt(n).
+KS_999 = 1.949
+
+
+def binomial_max(n: int, p: float, alpha: float = 1e-3) -> int:
+    """The largest count k with P(Bin(n, p) > k) >= alpha: more than k has chance < alpha."""
+    return int(stats.binom.ppf(1.0 - alpha, n, p))
+
+
+def binomial_min(n: int, p: float, alpha: float = 1e-3) -> int:
+    """The smallest count k with P(Bin(n, p) < k) < alpha."""
+    return int(stats.binom.ppf(alpha, n, p))
+
+
+# ---- the statistics ---------------------------------------------------------------------------
+def test_pose_difference_recovers_a_body_frame_move(rng):
+    """T_b = T_a P(delta) with P(delta) = (Exp(dr), dt) gives back delta exactly."""
+    T_a = make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    delta = np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)]
+    T_b = T_a @ make_pose(so3_exp(delta[3:]), delta[:3])
+    np.testing.assert_allclose(pose_difference(T_a, T_b), delta, atol=1e-15, rtol=1e-12)
+    # A seen from B is minus B seen from A, up to second order (|dr| |dt| ~ 2e-5 here).
+    np.testing.assert_allclose(pose_difference(T_b, T_a), -delta, atol=1e-4)
+
+
+def test_block_test_against_scipy(rng):
+    n = 9
+    A = rng.normal(size=(n, n)) * np.r_[[1e-6] * 4, [1e-3] * 5]  # m and rad scales
+    S = A @ A.T
+    d = rng.multivariate_normal(np.zeros(n), S)
+    t = block_test("x", d, S)
+    chi2 = float(d @ np.linalg.solve(S, d))
+    assert t.dof == n and math.isclose(t.chi2, chi2, rel_tol=1e-8)
+    assert math.isclose(t.p_value, stats.chi2.sf(chi2, n), rel_tol=1e-8)
+    # Rank 4: the dof is the rank, the chi2 the pseudo-inverse's on the range.
+    B = A[:, :4]
+    S4 = B @ B.T + 1e-9 * RANK_RTOL * np.diag(np.diag(B @ B.T))
+    d4 = B @ rng.normal(size=4)
+    t4 = block_test("x", d4, S4)
+    coef = np.linalg.lstsq(B, d4, rcond=None)[0]
+    assert t4.dof == 4 and math.isclose(t4.chi2, coef @ coef, rel_tol=1e-6)
+    assert block_test("empty", np.zeros(0), np.zeros((0, 0))).verdict == "consistent"
+
+
+def _five_bar_result(params, cov, X, Y) -> dict:
+    """A minimal valid five-bar result.json dict with the given unknowns and covariance."""
+    from spherical_calib.io.result_json import POSE_TANGENT_NAMES
+    from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
+
+    sig = np.sqrt(np.diag(cov))
+    return {
+        "method": "factor-graph",
+        "converged": True,
+        "iterations": 3,
+        "error_parameters": {
+            n: {
+                "value": float(params[k]),
+                "sigma": float(sig[k]),
+                "unit": "m" if IS_LENGTH[k] else "rad",
+            }
+            for k, n in enumerate(PARAMETER_NAMES)
+        },
+        "covariance": {
+            "order": list(PARAMETER_NAMES) + list(POSE_TANGENT_NAMES),
+            "matrix": cov.tolist(),
+        },
+        "T_cam_base": {"matrix": X.tolist()},
+        "T_M_target": {"matrix": Y.tolist()},
+        "residuals": {},
+        "outliers": [],
+    }
+
+
+def _random_covariance(rng, n=26):
+    from spherical_calib.kinematics.geometry import IS_LENGTH
+
+    scale = np.r_[np.where(IS_LENGTH, 2e-6, 2e-5), [5e-6] * 3, [5e-5] * 3, [5e-6] * 3, [5e-5] * 3]
+    A = rng.normal(size=(n, n)) / math.sqrt(n)
+    C = A @ A.T + 0.05 * np.eye(n)
+    return C * np.outer(scale, scale)
+
+
+def test_single_change_statistic_is_the_weighted_fit(rng):
+    """w_k, the single-change size and its sigma against an explicit weighted LS fit of
+    "only parameter k changed" over the device block."""
+    C_a, C_b = _random_covariance(rng), _random_covariance(rng)
+    X, Y = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.2]), make_pose(np.eye(3), [0, 0, 0.01])
+    pa = rng.normal(0, 1e-4, 14)
+    pb = pa + rng.multivariate_normal(np.zeros(14), (C_a + C_b)[:14, :14])
+    a = validate_result(_five_bar_result(pa, C_a, X, Y), "a.json")
+    b = validate_result(_five_bar_result(pb, C_b, X, Y), "b.json")
+    c = compare(a, b)
+    S = (C_a + C_b)[:14, :14]
+    d = pb - pa
+    Si = np.linalg.inv(S)
+    names = list(a.parameter_names)
+    for p in c.parameters:
+        k = names.index(p.name)
+        size = Si[k] @ d / Si[k, k]
+        r = d - size * np.eye(14)[k]
+        reduction = d @ Si @ d - r @ Si @ r
+        assert math.isclose(p.single_change, size, rel_tol=1e-6)
+        assert math.isclose(p.single_change_sigma, 1 / math.sqrt(Si[k, k]), rel_tol=1e-6)
+        assert math.isclose(p.w**2, reduction, rel_tol=1e-6)
+        assert math.isclose(p.z, d[k] / math.sqrt(S[k, k]), rel_tol=1e-9)
+    assert [abs(p.z) for p in c.parameters] == sorted(
+        (abs(p.z) for p in c.parameters), reverse=True
+    )
+    assert math.isclose(c.tests["device"].chi2, d @ Si @ d, rel_tol=1e-6)
+
+
+def test_model_level_draws_give_uniform_p_values(rng):
+    """Results drawn around one truth with their covariances (truth = estimate (+) delta, the
+    body-frame pose convention): every block's p-values are uniform. A sign or frame error in
+    the pose difference, or a missed cross term, would show here."""
+    C_a, C_b = _random_covariance(rng), _random_covariance(rng)
+    X = make_pose(so3_exp([0.5, -1.0, 2.0]), [0.1, -0.05, 0.25])
+    Y = make_pose(so3_exp([2.0, 0.3, -0.4]), [0.01, 0.02, 0.012])
+    truth = rng.normal(0, 1e-4, 14)
+    p = {k: [] for k in ("device", "T_cam_base", "T_M_target", "all")}
+    n = 400
+    for _ in range(n):
+        models = []
+        for C in (C_a, C_b):
+            e = rng.multivariate_normal(np.zeros(26), C)  # truth = estimate (+) e
+            Xh = X @ pose_inverse(make_pose(so3_exp(e[17:20]), e[14:17]))
+            Yh = Y @ pose_inverse(make_pose(so3_exp(e[23:26]), e[20:23]))
+            models.append(validate_result(_five_bar_result(truth - e[:14], C, Xh, Yh)))
+        c = compare(*models, labels=("a", "b"), grid_points=4)
+        for k in p:
+            p[k].append(c.tests[k].p_value)
+    for k, v in p.items():
+        assert stats.kstest(v, "uniform").statistic < KS_999 / math.sqrt(n), k
+
+
+# ---- simulated devices ---------------------------------------------------------------------------
+def _check_null(summary) -> None:
+    """The verdicts and p-values of the 'same device' draws against their laws."""
+    n = summary.n
+    for k in (summary.device_changed, summary.camera_moved):
+        assert k <= binomial_max(n, 1e-3), (k, n)
+    for p in (summary.p_values, summary.camera_p_values):
+        assert stats.kstest(p, "uniform").statistic < KS_999 / math.sqrt(n)
+    # The sum of the device chi2 is chi2(14 n): its 99.9% two-sided interval.
+    total = stats.chi2.isf(summary.p_values, 14).sum()
+    lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], 14 * n)
+    assert lo < total < hi, (total, lo, hi)
+
+
+def test_same_device_twice_is_consistent_at_the_nominal_rate():
+    """24 independent draws. At the nominal 0.1% false-alarm rate more than one "changed" of
+    either test has a chance below 1e-3 (binomial); the p-values' KS distance to uniform is
+    below its 99.9% point (0.40 for 24) and the summed chi2 within its 99.9% interval (a
+    covariance off by 25% fails it)."""
+    _check_null(study("same", 24, seed=11))
+
+
+@pytest.mark.slow
+def test_same_device_twice_is_consistent_at_the_nominal_rate_many_draws():
+    """300 draws: at most 3 false alarms of either test (P(more) < 1e-3 at 0.1%), KS < 0.113."""
+    _check_null(study("same", 300, seed=12))
+
+
+def _check_change(summary) -> None:
+    n = summary.n
+    # At a detection (and naming) rate of 99.5% or more, fewer than this has a chance < 1e-3.
+    k_min = binomial_min(n, 0.995)
+    assert summary.device_changed >= k_min and summary.named_first >= k_min, summary
+    assert summary.camera_moved <= binomial_max(n, 1e-3)
+
+
+def test_a_20_micrometre_change_of_da2_is_found_and_named_first():
+    """12 draws, da2 + 20 µm (about 6 sigma of the difference at the demo's noise): the device
+    test says "changed" and da2 comes first by |z| in all of them (at a true rate of 99.5%, 11
+    or fewer has a chance below 1e-3; at 95%, all 12 has 54%), the camera stays put."""
+    s = study("device", 12, seed=21, size=20e-6)
+    assert 3.0 < 20e-6 / s.changed_sigma < 10.0  # "a few sigma"
+    _check_change(s)
+
+
+@pytest.mark.slow
+def test_a_20_micrometre_change_of_da2_many_draws():
+    """200 draws: >= 95% detected and named first (the issue's target; at a true 99.5%, fewer
+    than 195 has a chance below 1e-3)."""
+    s = study("device", 200, seed=22, size=20e-6)
+    assert s.device_changed >= 190 and s.named_first >= 190
+    _check_change(s)
+
+
+def _check_camera(summary) -> None:
+    n = summary.n
+    assert summary.camera_moved == n
+    assert summary.device_changed <= binomial_max(n, 1e-3)
+    assert stats.kstest(summary.p_values, "uniform").statistic < KS_999 / math.sqrt(n)
+
+
+def test_a_moved_camera_is_a_moved_camera():
+    """8 draws, camera moved by 1 mm and 0.5 deg: camera_moved every time, the device
+    consistent (its p-values stay uniform), and the sentence says so."""
+    _check_camera(study("camera", 8, seed=31))
+    c = draw_pair(np.random.default_rng(32), "camera").comparison
+    assert c.camera_moved and not c.target_moved and c.verdict == "consistent"
+    assert "camera moved" in c.interpretation and "device is consistent" in c.interpretation
+
+
+@pytest.mark.slow
+def test_a_moved_camera_many_draws():
+    _check_camera(study("camera", 150, seed=33))
+
+
+def test_a_small_camera_move_is_seen_by_the_camera_block_only():
+    """A move of 30 µm and 20 arcsec, a few sigma of T_cam_base's difference: the camera block
+    fires, the device test does not."""
+    c = draw_pair(
+        np.random.default_rng(34),
+        "camera",
+        camera_move_m=30e-6,
+        camera_move_rad=np.radians(20 / 3600),
+    ).comparison
+    assert c.camera_moved and c.verdict == "consistent"
+
+
+# ---- real data ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def positioner_halves(tmp_path_factory) -> tuple[Path, Path]:
+    """The real positioner calibrated on the two checkerboard halves of its rows (the split of
+    examples/real_positioner.py: both halves see every q1 and every q2)."""
+    from spherical_calib.api import calibrate
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.kinematics.mechanism import load_mechanism
+
+    sys.path.insert(0, str(Path(__file__).parent.parent / "examples"))
+    try:
+        from real_positioner import checkerboard
+    finally:
+        sys.path.pop(0)
+    folder = tmp_path_factory.mktemp("positioner")
+    mech = load_mechanism(DATA / "mechanism.toml")
+    obs = read_observations(DATA / "observations.csv", mech.joint_names)
+    paths = []
+    for name, mask in zip(("even.json", "odd.json"), checkerboard(len(obs)), strict=True):
+        result = calibrate(obs.subset(np.flatnonzero(mask)), mechanism=mech)
+        write_json(result.to_json_dict(), folder / name)
+        paths.append(folder / name)
+    return paths[0], paths[1]
+
+
+def test_real_positioner_halves_are_consistent(positioner_halves, capsys):
+    code = main(["compare", *map(str, positioner_halves), "--json", "--tolerance-mm", "1"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["verdict"] == "consistent" and out["dof"] == 2  # dalpha1 and da1
+    assert [p["name"] for p in out["parameters"]] != [] and not out["camera_moved"]
+    assert all(t["verdict"] == "consistent" for t in out["tests"].values())
+    assert "workspace" in out and "pointing" not in out["workspace"]  # not a pointing device
+    assert out["tolerance"][0]["quantity"] == "platform position"
+
+
+# ---- the command line -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    """A, B: one device twice; C: da2 + 20 µm; D: the camera moved (one device and scene)."""
+    from spherical_calib.kinematics.geometry import PARAMETER_NAMES, ErrorParameters
+    from spherical_calib.simulation import Device, random_device
+    from spherical_calib.validation.compare_study import (
+        calibrated_model,
+        draw_poses,
+        pnp_observations,
+    )
+
+    folder = tmp_path_factory.mktemp("compare")
+    rng = np.random.default_rng(41)
+    dev = random_device(rng, scene_jitter=0.02)
+    e = dev.errors.as_vector()
+    e[PARAMETER_NAMES.index("da2")] += 20e-6
+    move = make_pose(so3_exp([0.0, 0.005, 0.003]), [5e-4, -3e-4, 0.0])
+    devices = {
+        "A": dev,
+        "B": dev,
+        "C": Device(ErrorParameters(e), dev.T_cam_base, dev.T_M_target),
+        "D": Device(dev.errors, dev.T_cam_base @ move, dev.T_M_target),
+    }
+    out = {}
+    for name, d in devices.items():
+        model = calibrated_model(pnp_observations(d, draw_poses(rng), rng), name)
+        out[name] = folder / f"{name}.json"
+        write_json(model.data, out[name])
+    return out
+
+
+def run(capsys, argv) -> tuple[int, str, str]:
+    code = main([str(a) for a in argv])
+    o, e = capsys.readouterr()
+    return code, o, e
+
+
+def test_json_has_the_spec_keys_sorted_by_z(files, capsys):
+    code, out, _ = run(capsys, ["compare", files["A"], files["C"], "--json"])
+    d = json.loads(out)
+    assert code == 0
+    assert {"chi2", "dof", "p_value", "verdict", "parameters", "camera_moved"} <= set(d)
+    assert d["verdict"] == "changed" and d["dof"] == 14 and not d["camera_moved"]
+    z = [abs(p["z"]) for p in d["parameters"]]
+    assert z == sorted(z, reverse=True) and d["parameters"][0]["name"] == "da2"
+    assert all({"name", "difference", "sigma", "z"} <= set(p) for p in d["parameters"])
+    p = d["parameters"][0]
+    assert math.isclose(p["z"], p["difference"] / p["sigma"], rel_tol=1e-12)
+    assert d["single_change"]["name"] == "da2"
+    # About the device: the device block's figures are the top level.
+    assert d["chi2"] == d["tests"]["device"]["chi2"]
+
+
+def test_moved_camera_on_the_command_line(files, capsys):
+    code, out, _ = run(capsys, ["compare", files["A"], files["D"], "--json"])
+    d = json.loads(out)
+    assert code == 0 and d["verdict"] == "consistent" and d["camera_moved"]
+    assert d["tests"]["T_cam_base"]["verdict"] == "changed"
+    assert d["poses"]["T_cam_base"]["translation_m"] == pytest.approx(
+        np.hypot(5e-4, 3e-4), rel=0.05
+    )
+
+
+def test_report_is_self_contained(files, tmp_path, capsys):
+    path = tmp_path / "compare.html"
+    code, out, _ = run(
+        capsys, ["compare", files["A"], files["B"], "--report", path, "--tolerance-arcmin", "1"]
+    )
+    assert code == 0 and "wrote" in out and "consistent" in out
+    html = path.read_text()
+    assert "http://" not in html and "https://" not in html and "<script" not in html
+    sources = re.findall(r'src="([^"]*)"', html)
+    assert len(sources) >= 3 and all(s.startswith("data:image/png;base64,") for s in sources)
+    for anchor in (
+        "compare_summary",
+        "compare_tests",
+        "compare_parameters",
+        "compare_poses",
+        "compare_workspace",
+    ):
+        assert f'id="{anchor}"' in html
+    assert "pointing difference" in html and ".card" in html
+
+
+def test_series_trends_and_consecutive_tests(files, tmp_path, capsys):
+    path = tmp_path / "series.html"
+    argv = ["compare", files["A"], files["B"], files["C"], files["D"], "--json", "--report", path]
+    code, out, _ = run(capsys, argv)
+    d = json.loads(out)
+    s = d["series"]
+    assert code == 0 and s["order"] == "given" and len(s["consecutive"]) == 3
+    assert [c["verdict"] for c in s["consecutive"]] == ["consistent", "changed", "changed"]
+    assert [c["camera_moved"] for c in s["consecutive"]] == [False, False, True]
+    assert len(s["trends"]["da2"]["value"]) == 4
+    assert d["results"][0]["label"] == "A.json" and d["results"][1]["label"] == "D.json"
+    assert 'id="compare_series"' in path.read_text()
+
+
+def test_series_by_timestamp(files, tmp_path, capsys):
+    stamped = []
+    for k, name in enumerate(("A", "B", "C")):
+        data = json.loads(files[name].read_text())
+        data["timestamp"] = f"2026-0{3 - k}-01T10:00:00+00:00"  # C first, A last
+        stamped.append(tmp_path / f"{name}.json")
+        write_json(data, stamped[-1])
+    code, out, _ = run(capsys, ["compare", *stamped, "--order", "time", "--json"])
+    labels = [r["label"] for r in json.loads(out)["series"]["results"]]
+    assert code == 0 and labels == ["C.json", "B.json", "A.json"]
+
+
+def test_the_same_in_the_python_api(files):
+    from spherical_calib.api import compare as api_compare
+
+    c = api_compare([files["A"], files["C"]], tolerance_arcmin=0.01)
+    assert c.verdict == "changed" and c.parameters[0].name == "da2"
+    assert c.tolerances[0].quantity == "pointing" and c.tolerances[0].verdict == "matters"
+    s = api_compare([files["A"], files["B"], files["D"]])
+    assert s.changed_between == [] and s.consecutive[1].camera_moved
+    assert "series of 3" in s.table() and "first against last" in s.table()
+
+
+# ---- bad input ---------------------------------------------------------------------------------
+def _refused(capsys, argv, *fragments, folder=None) -> str:
+    before = sorted(p.name for p in folder.iterdir()) if folder else None
+    code, out, err = run(capsys, argv)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    for f in fragments:
+        assert f in lines[0], lines[0]
+    if folder:
+        assert sorted(p.name for p in folder.iterdir()) == before
+    return lines[0]
+
+
+def test_different_mechanisms_are_refused(files, positioner_halves, tmp_path, capsys):
+    report = tmp_path / "r.html"
+    _refused(
+        capsys,
+        ["compare", files["A"], positioner_halves[0], "--report", report],
+        "not the same mechanism",
+        "five-bar",
+        "serial",
+        folder=tmp_path,
+    )
+    # Another nominal geometry: named by its key.
+    data = json.loads(files["B"].read_text())
+    data["mechanism"]["geometry"]["joints"][1]["alpha_deg"] = 91.0
+    other = tmp_path / "other.json"
+    write_json(data, other)
+    _refused(
+        capsys,
+        ["compare", files["A"], other],
+        "not the same nominal five-bar",
+        "alpha_deg",
+        "other.json",
+    )
+
+
+def test_different_parameter_names_are_refused(positioner_halves, tmp_path, capsys):
+    """A three-joint chain against the two-joint positioner: the extra names are named."""
+    data = json.loads(positioner_halves[1].read_text())
+    joints = data["mechanism"]["joint"]
+    joints.append(copy.deepcopy(joints[-1]))
+    for k in range(4):  # dtheta3, dd3, dalpha3, da3 held
+        n = ("dtheta3", "dd3", "dalpha3", "da3")[k]
+        data["error_parameters"][n] = {"value": 0.0, "sigma": 0.0, "fixed": True}
+    path = tmp_path / "three.json"
+    write_json(data, path)
+    _refused(
+        capsys,
+        ["compare", positioner_halves[0], path],
+        "not the same parameter names",
+        "dtheta3",
+        "three.json",
+    )
+
+
+def test_a_result_without_covariance_is_refused(files, tmp_path, capsys):
+    data = json.loads(files["B"].read_text())
+    n = len(data["covariance"]["order"])
+    data["covariance"]["matrix"] = np.zeros((n, n)).tolist()
+    zero = tmp_path / "zero.json"
+    write_json(data, zero)
+    _refused(capsys, ["compare", files["A"], zero], "zero.json", "no covariance", "dtheta1")
+    del data["covariance"]
+    write_json(data, zero)
+    _refused(capsys, ["compare", files["A"], zero], "zero.json", "lacks covariance")
+
+
+@pytest.mark.parametrize(
+    "case, fragment",
+    [
+        ("missing", "No such file"),
+        ("not json", "zzz.json"),
+        ("not a result", "not a calibration result"),
+        ("twice", "given twice"),
+        ("one", "at least two results"),
+        ("time", "has no 'timestamp'"),
+        ("tolerance", "--tolerance-mm must be a positive number"),
+        ("report folder", "output folder does not exist"),
+    ],
+)
+def test_bad_input_is_exit_2_with_one_line(case, fragment, files, tmp_path, capsys):
+    bad = tmp_path / "zzz.json"
+    argv = ["compare", files["A"], bad]
+    if case == "not json":
+        bad.write_text("{not json")
+    elif case == "not a result":
+        bad.write_text('{"method": "factor-graph"}')
+    elif case == "twice":
+        argv = ["compare", files["A"], files["A"]]
+    elif case == "one":
+        argv = ["compare", files["A"]]
+    elif case == "time":
+        argv = ["compare", files["A"], files["B"], "--order", "time"]
+    elif case == "tolerance":
+        argv = ["compare", files["A"], files["B"], "--tolerance-mm", "-1"]
+    elif case == "report folder":
+        argv = ["compare", files["A"], files["B"], "--report", tmp_path / "no" / "r.html"]
+    _refused(capsys, argv, fragment, folder=tmp_path)
+
+
+def test_known_poses_compare_the_poses(rng):
+    """A device without parameters: the top level is the test of all unknowns (the poses), the
+    workspace is absent and the tolerance judges the two poses."""
+    from spherical_calib.io.result_json import POSE_TANGENT_NAMES
+
+    scale = np.r_[[5e-6] * 3, [5e-5] * 3, [5e-6] * 3, [5e-5] * 3]
+    C = np.diag(scale**2)
+    X, Y = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.2]), make_pose(np.eye(3), [0, 0, 0.01])
+
+    def result(Xh):
+        return validate_result(
+            json.loads(
+                dumps_json(
+                    {
+                        "method": "factor-graph",
+                        "converged": True,
+                        "iterations": 1,
+                        "mechanism": {"type": "known-poses"},
+                        "error_parameters": {},
+                        "covariance": {"order": list(POSE_TANGENT_NAMES), "matrix": C.tolist()},
+                        "T_cam_base": {"matrix": Xh.tolist()},
+                        "T_M_target": {"matrix": Y.tolist()},
+                        "residuals": {},
+                        "outliers": [],
+                    }
+                )
+            ),
+            "kp.json",
+        )
+
+    moved = X @ make_pose(np.eye(3), [1e-4, 0, 0])  # 14 sigma of the difference
+    c = compare(result(X), result(moved), tolerance_m=1e-3)
+    assert c.verdict == "changed" and c.camera_moved and c.workspace is None
+    assert c.to_json_dict()["dof"] == 24 - 12 and "all unknowns" in c.tested
+    assert c.tolerances[0].quantity == "pose translation"
+    assert c.tolerances[0].verdict == "does not matter"
+    html = build_compare_report(c)
+    assert "This device has no parameters" in html
+
+
+def test_series_api_checks_every_result(files):
+    from spherical_calib.io.result_json import read_result
+
+    models = [read_result(files[n]) for n in ("A", "B", "C")]
+    with pytest.raises(InputError, match="unknown order"):
+        compare_series(models, order="sideways")
+    s = compare_series(models)
+    assert len(s.consecutive) == 2 and s.overall.b.label == "C.json"
