@@ -332,12 +332,13 @@ class Workspace:
 
     Attributes:
         joints: The grid, rad or m. Shape (G, J).
-        joint_names: The J joint names.
+        joint_names: The J joint names. joint_is_angle: per joint, rad rather than m. (J,)
         quantities: The pointing angle (pointing devices), platform rotation and position.
     """
 
     joints: np.ndarray
     joint_names: tuple[str, ...]
+    joint_is_angle: tuple[bool, ...]
     quantities: tuple[Quantity, ...]
 
     def get(self, name: str) -> Quantity | None:
@@ -422,7 +423,8 @@ def workspace_difference(
             _rms_over(J_b[:, :3], C_b),
         )
     )
-    return Workspace(grid, tuple(mech.joint_names), tuple(quantities))
+    is_angle = tuple(bool(v) for v in mech.joint_is_angle)
+    return Workspace(grid, tuple(mech.joint_names), is_angle, tuple(quantities))
 
 
 @dataclass(frozen=True)
@@ -672,8 +674,12 @@ class Comparison:
                     f"{p.name:<{w}}{format_value(p.difference, p.is_length, p.sigma):>32}"
                     f"{p.z:>+8.2f}{p.w:>+8.2f}"
                 )
+        both = [n for n, r in self.not_compared.items() if r == "held in A and B"]
+        if both:
+            lines.append(f"not compared (held in both): {', '.join(both)}")
         for n, r in self.not_compared.items():
-            lines.append(f"{n}: not compared ({r})")
+            if r != "held in A and B":
+                lines.append(f"{n}: not compared ({r})")
         lines.append("")
         for p in self.poses:
             lines.append(

@@ -97,6 +97,14 @@ def good_result(result_path) -> dict:
     return json.loads(result_path.read_text())
 
 
+@pytest.fixture(scope="module")
+def second_result(work, result_path) -> Path:
+    """Another file with the same result, for ``compare`` (which refuses one file twice)."""
+    path = work / "result_copy.json"
+    path.write_bytes(result_path.read_bytes())
+    return path
+
+
 @pytest.fixture
 def out_dir(tmp_path) -> Path:
     d = tmp_path / "out"
@@ -396,8 +404,9 @@ MALFORMED = {
 }
 
 
-def _commands(model: Path, good_csv: Path, out: Path) -> dict[str, list]:
+def _commands(model: Path, good_csv: Path, out: Path, other: Path) -> dict[str, list]:
     return {
+        "compare": ["compare", other, model, "--report", out / "compare.html"],
         "report": ["report", model, "-o", out / "report.html"],
         "validate": ["validate", good_csv, "--model", model, "-o", out / "validation.json"],
         "compensate": ["compensate", "--model", model, "--direction=-1,0.1,0"],
@@ -407,17 +416,21 @@ def _commands(model: Path, good_csv: Path, out: Path) -> dict[str, list]:
 
 
 @pytest.mark.parametrize("case", list(MALFORMED))
-def test_malformed_result_is_refused_by_every_reader(case, capsys, good_result, good_csv, out_dir):
+def test_malformed_result_is_refused_by_every_reader(
+    case, capsys, good_result, good_csv, out_dir, second_result
+):
     model = out_dir / "bad_result.json"
     model.write_text(json.dumps(_mutate(good_result, case), indent=1))  # NaN/Infinity literals
-    for name in ("report.html", "validation.json", "geometry.toml"):
+    for name in ("report.html", "validation.json", "geometry.toml", "compare.html"):
         (out_dir / name).write_text(SENTINEL)
-    for argv in _commands(model, good_csv, out_dir).values():
+    for argv in _commands(model, good_csv, out_dir, second_result).values():
         assert_refused(capsys, argv, "bad_result.json", MALFORMED[case], folders=[out_dir])
 
 
-def test_a_good_result_is_read_by_every_reader(capsys, result_path, good_csv, out_dir):
-    for command, argv in _commands(result_path, good_csv, out_dir).items():
+def test_a_good_result_is_read_by_every_reader(
+    capsys, result_path, good_csv, out_dir, second_result
+):
+    for command, argv in _commands(result_path, good_csv, out_dir, second_result).items():
         code, _, err = run(capsys, [*argv, "-q"] if command != "compensate" else argv)
         assert code == 0, (command, err)
 

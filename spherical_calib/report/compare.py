@@ -211,37 +211,38 @@ def build_workspace(c: Comparison, series: Series | None) -> dict | Note:
                 ),
             ]
         )
-    main = ws.quantities[0]
-    k, u = _scale(main)
-    t = tol.get(main.name)
-    png = compare_plots.band_profile(
-        main.difference * k,
-        main.sigma * k,
-        main.claimed_a * k,
-        main.claimed_b * k,
-        f"{main.name} difference ({u})",
-        (c.a.label, c.b.label),
-        BAND_SIGMAS,
-        None if t is None else t.tolerance * k,
-    )
-    figures.append(
-        _figure(
-            png,
-            f"The {main.name} difference at each grid point (dots) against "
-            f"its {BAND_SIGMAS:g} σ band under 'no change' (shaded) and the "
-            "accuracy each result claims (grey lines), in "
-            f"{u}.",
-            f"{main.name} difference against its band",
+    for q in ws.quantities:
+        k, u = _scale(q)
+        t = tol.get(q.name)
+        png = compare_plots.band_profile(
+            q.difference * k,
+            q.sigma * k,
+            q.claimed_a * k,
+            q.claimed_b * k,
+            f"{q.name} difference ({u})",
+            (c.a.label, c.b.label),
+            BAND_SIGMAS,
+            None if t is None else t.tolerance * k,
         )
-    )
+        figures.append(
+            _figure(
+                png,
+                f"The {q.name} difference at each grid point (dots) against "
+                f"its {BAND_SIGMAS:g} σ band under 'no change' (shaded) and the "
+                f"accuracy each result claims (grey lines), in {u}.",
+                f"{q.name} difference against its band",
+            )
+        )
+    # The map: of the quantity that stands out most against its band.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        main = max(ws.quantities, key=lambda q: float(np.nanmax(q.difference / q.sigma)))
+        ratio = main.difference / main.sigma
+    k, u = _scale(main)
     if ws.joints.shape[1] == 2:
         from spherical_calib.report.view import joint_display
 
-        is_angle = [n.startswith("q") for n in ws.joint_names]
-        j1, u1 = joint_display(ws.joints[:, 0], is_angle[0])
-        j2, u2 = joint_display(ws.joints[:, 1], is_angle[1])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = main.difference / main.sigma
+        j1, u1 = joint_display(ws.joints[:, 0], bool(ws.joint_is_angle[0]))
+        j2, u2 = joint_display(ws.joints[:, 1], bool(ws.joint_is_angle[1]))
         png = plots.workspace_maps(
             j1,
             j2,
@@ -264,7 +265,7 @@ def build_workspace(c: Comparison, series: Series | None) -> dict | Note:
         "rows": rows,
         "figures": figures,
         "band": f"{BAND_SIGMAS:g}",
-        "pointing": main.name == "pointing",
+        "pointing": ws.get("pointing") is not None,
         "points": int(ws.joints.shape[0]),
     }
 
