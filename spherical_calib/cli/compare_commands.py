@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="has the device changed? compare calibrations against their uncertainty",
         description="Compare two or more calibration results (result.json) of the same device "
         "against the uncertainty each states: a chi-square test of the device's parameters "
-        "(verdict at 99.9%%), apart from the camera pose (a moved camera) and the target "
+        "(verdict at 99.9%), apart from the camera pose (a moved camera) and the target "
         "pose; z-scores per parameter, largest first; the pointing (or pose) difference over "
         "the workspace against its 2-sigma band. Three or more results are a series: trends "
         "and the test between consecutive results.",

@@ -238,7 +238,9 @@ def build_workspace(c: Comparison, series: Series | None) -> dict | Note:
         main = max(ws.quantities, key=lambda q: float(np.nanmax(q.difference / q.sigma)))
         ratio = main.difference / main.sigma
     k, u = _scale(main)
-    if ws.joints.shape[1] == 2:
+    # No map of a difference that is the same everywhere (it would show rounding only).
+    varies = np.ptp(main.difference) > 1e-6 * np.max(np.abs(main.difference))
+    if ws.joints.shape[1] == 2 and varies:
         from spherical_calib.report.view import joint_display
 
         j1, u1 = joint_display(ws.joints[:, 0], bool(ws.joint_is_angle[0]))
