@@ -568,7 +568,7 @@ def test_known_poses_compare_the_poses(rng):
     moved = X @ make_pose(np.eye(3), [1e-4, 0, 0])  # 14 sigma of the difference
     c = compare(result(X), result(moved), tolerance_m=1e-3)
     assert c.verdict == "changed" and c.camera_moved and c.workspace is None
-    assert c.to_json_dict()["dof"] == 24 - 12 and "all unknowns" in c.tested
+    assert c.to_json_dict()["dof"] == 12 and "all unknowns" in c.tested
     assert c.tolerances[0].quantity == "pose translation"
     assert c.tolerances[0].verdict == "does not matter"
     html = build_compare_report(c)
