@@ -479,6 +479,7 @@ def test_different_parameter_names_are_refused(positioner_halves, tmp_path, caps
     for k in range(4):  # dtheta3, dd3, dalpha3, da3 held
         n = ("dtheta3", "dd3", "dalpha3", "da3")[k]
         data["error_parameters"][n] = {"value": 0.0, "sigma": 0.0, "fixed": True}
+    del data["fitted_rows"]  # rows of two joints: not this chain's
     path = tmp_path / "three.json"
     write_json(data, path)
     _refused(
