@@ -92,6 +92,97 @@ def mechanism_device(
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, mechanism=mechanism), target
 
 
+def robot_target() -> CharucoTarget:
+    """The simulated robot's board: 5 x 7 squares of 36.195 mm, DICT_6X6_250 (as the real
+    hand-eye set's)."""
+    return CharucoTarget.from_dict({
+        "type": "charuco", "squares_x": 5, "squares_y": 7, "square_length": 0.036195,
+        "marker_length": 0.018256, "dictionary": "DICT_6X6_250", "legacy_pattern": False,
+    })  # fmt: skip
+
+
+def robot_camera() -> Camera:
+    """The simulated robot's camera: 1600 x 1200 px, f 1355 px (as the real hand-eye set's),
+    a mild barrel distortion."""
+    return Camera(image_size=(1600, 1200),
+                  K=np.array([[1352.0, 0.0, 799.5], [0.0, 1356.0, 599.5], [0.0, 0.0, 1.0]]),
+                  dist=np.array([-0.1, 0.1, 0.0, 0.0, 0.0]))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class RobotScene:
+    """A simulated robot that reports its own flange poses (known poses, SPEC §5.2), seen by a
+    fixed camera, with the robot's per-pose error (its reported poses are off the true ones).
+
+    Attributes:
+        device: The truth (known-poses mechanism, T_cam_base, T_M_target).
+        q_reported: The reported flange poses, joints.csv's columns bx..bqz (N, 7).
+        q_true: The true flange poses the pictures show (N, 7).
+        camera, target: For rendering.
+        sigma_t_m, sigma_r_rad: The per-pose error's standard deviations (the truth).
+    """
+
+    device: Device
+    q_reported: np.ndarray
+    q_true: np.ndarray
+    camera: Camera
+    target: CharucoTarget
+    sigma_t_m: float
+    sigma_r_rad: float
+
+
+def robot_scene(rng: np.random.Generator, n: int = 16, sigma_t_m: float = 2e-3,
+                sigma_r_rad: float = math.radians(0.2), distance_m: tuple = (0.6, 0.9),
+                tilt_deg: float = 35.0) -> RobotScene:  # fmt: skip
+    """A hand-eye scene like the real robot data set's (:func:`robot_camera`,
+    :func:`robot_target`): n board poses at ``distance_m`` from the camera, tilted by up to
+    ``tilt_deg`` about random axes and turned about the board normal, whole boards inside the
+    image; a random robot base and hand-eye pose; the reported flange poses carry an isotropic
+    per-pose error (SPEC §1.4's de = [dp; dphi], base frame) of sigma_t_m and sigma_r_rad."""
+    from spherical_calib.kinematics.lie import make_pose, pose_inverse, so3_exp
+    from spherical_calib.kinematics.mechanism import KnownPoses, Parameters
+
+    camera, target = robot_camera(), robot_target()
+    w, h = target.size
+    centre = np.array([w / 2, h / 2, 0.0])
+    T_C0 = make_pose(
+        so3_exp(rng.normal(0, 0.5, 3)), np.array([0.1, -0.2, 1.2]) + rng.normal(0, 0.1, 3)
+    )
+    T_MT = make_pose(so3_exp(rng.normal(0, 0.5, 3)), rng.normal(0, 0.05, 3) + [0, 0, 0.08])
+    outline = np.array([[0, 0, 0], [w, 0, 0], [0, h, 0], [w, h, 0]], float)
+    poses = []
+    while len(poses) < n:
+        d = rng.uniform(*distance_m)
+        axis = rng.normal(size=3)
+        axis[2] = 0.0
+        tilt = so3_exp(axis / np.linalg.norm(axis) * math.radians(rng.uniform(0, tilt_deg)))
+        R = tilt @ so3_exp(np.array([0.0, 0.0, rng.uniform(-math.pi, math.pi)]))
+        p = np.array([rng.uniform(-0.25, 0.25) * d, rng.uniform(-0.2, 0.2) * d, d])
+        T = make_pose(R, p - R @ centre)
+        corners = outline @ T[:3, :3].T + T[:3, 3]
+        uv = camera.pixel_from_normalized(corners[:, :2] / corners[:, 2:])
+        if np.all((uv > 40) & (uv < np.array(camera.image_size) - 40)):
+            poses.append(T)
+    T_CT = np.stack(poses)
+    T_0M_true = pose_inverse(T_C0) @ T_CT @ pose_inverse(T_MT)
+    dp = rng.normal(0, sigma_t_m, (n, 3))
+    dphi = rng.normal(0, sigma_r_rad, (n, 3))
+    T_0M_rep = make_pose(so3_exp(-dphi) @ T_0M_true[:, :3, :3], T_0M_true[:, :3, 3] - dp)
+    device = Device(errors=Parameters((), np.zeros(0)), T_cam_base=T_C0, T_M_target=T_MT,
+                    mechanism=KnownPoses("simulated robot"))  # fmt: skip
+    return RobotScene(device, _pose_columns(T_0M_rep), _pose_columns(T_0M_true), camera,
+                      target, sigma_t_m, sigma_r_rad)  # fmt: skip
+
+
+def _pose_columns(T: np.ndarray) -> np.ndarray:
+    """bx, by, bz, bqw, bqx, bqy, bqz of poses (N, 4, 4) (scalar-first, qw >= 0)."""
+    from spherical_calib.kinematics.lie import matrix_to_quat
+
+    q = matrix_to_quat(T[:, :3, :3])
+    q = np.where(q[:, :1] < 0, -q, q)
+    return np.concatenate([T[:, :3, 3], q], axis=1)
+
+
 def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Camera,
                target: CharucoTarget, render: dict) -> dict:  # fmt: skip
     """The content of ``truth.json``."""
@@ -163,6 +254,7 @@ def simulate_dataset(
     render=None,
     progress: bool = True,
     workers: int = 2,
+    q_true: np.ndarray | None = None,
 ) -> SimulatedDataset:
     """Render a synthetic DATASET of a device and write its truth (see the module docstring).
 
@@ -172,7 +264,11 @@ def simulate_dataset(
     Args:
         outdir: Folder to write (created).
         device: The truth (default: :func:`default_device` with ``seed``).
-        q: Joint poses, rad (N, 2) (default: a ``grid`` x ``grid`` grid over +-range_deg).
+        q: Joint readings written to joints.csv, rad (N, 2) (default: a ``grid`` x ``grid``
+            grid over +-range_deg).
+        q_true: The joints the device really has at each picture, where they differ from the
+            readings (a device's per-pose error: joint-reading noise, or for known poses the
+            true flange poses); the pictures show these. Default ``q``.
         seed: Seeds the device (when drawn) and the picture noise.
         camera, target, render: Camera (default 1280x1024, f 2700 px), board (default
             :func:`default_target`) and :class:`~spherical_calib.vision.render.RenderOptions`.
@@ -192,14 +288,18 @@ def simulate_dataset(
     camera = camera or default_camera()
     target = target or default_target()
     render = render or RenderOptions()
-    T = device.T_cam_target(q)
+    q_true = q if q_true is None else np.asarray(q_true, float).reshape(q.shape)
+    T = device.T_cam_target(q_true)
     rng = np.random.default_rng([seed, 1])
     written = write_dataset(outdir, q, T, camera, target, render, rng, progress, workers,
                             joint_names=names)  # fmt: skip
     render_dict = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                    for k, v in vars(render).items()}  # fmt: skip
-    write_json(truth_dict(device, q, written.images, T, camera, target, render_dict),
-               Path(outdir) / TRUTH_FILE, "the truth")  # fmt: skip
+    truth = truth_dict(device, q, written.images, T, camera, target, render_dict)
+    if q_true is not q:
+        for entry, qk in zip(truth["pictures"], q_true, strict=True):
+            entry["joints_true"] = qk.tolist()
+    write_json(truth, Path(outdir) / TRUTH_FILE, "the truth")
     return SimulatedDataset(Path(outdir), device, q, T, written.images)
 
 
