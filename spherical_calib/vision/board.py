@@ -151,6 +151,55 @@ class BoardTexture:
                     )
         return np.array(rects, dtype=float)
 
+    def black_outline(self) -> np.ndarray:
+        """The boundary of the black regions as directed straight edges [x0, y0, x1, y1] in {T},
+        m: the edges between black and white squares and marker cells (collinear runs merged),
+        in positive orientation (positive shoelace area in (x, y): the black side of an edge
+        (dx, dy) is (-dy, dx)), forming closed cycles. Shape (E, 4)."""
+        t = self.target
+        s = t.square_length
+        edges = [_grid_outline(self.square_is_black, 0.0, 0.0, s)]
+        cell = t.marker_length / self.marker_cells.shape[1]
+        for k in range(len(self.marker_ids)):
+            x0, y0 = self.marker_origin[k]
+            edges.append(_grid_outline(self.marker_cells[k], x0, y0, cell))
+        return np.concatenate(edges)
+
+
+def _grid_outline(black: np.ndarray, x0: float, y0: float, cell: float) -> np.ndarray:
+    """Directed boundary edges [x0, y0, x1, y1] of the black cells of a grid (cell (r, c) is
+    [x0 + c cell, x0 + (c + 1) cell] x [y0 + r cell, ...]), positive orientation, collinear
+    runs merged. Shape (E, 4)."""
+    b = np.pad(np.asarray(black, dtype=np.int8), 1)
+    out = []
+    # Vertical lines x = x0 + c cell: black on the right (+1) runs towards -y.
+    vertical = b[1:-1, 1:] - b[1:-1, :-1]  # (rows, cols + 1)
+    # Horizontal lines y = y0 + r cell: black below (+1) runs towards +x.
+    horizontal = b[1:, 1:-1] - b[:-1, 1:-1]  # (rows + 1, cols)
+    for line, values in enumerate(vertical.T):
+        for start, stop, sign in _runs(values):
+            ya, yb = y0 + start * cell, y0 + stop * cell
+            x = x0 + line * cell
+            out.append((x, yb, x, ya) if sign > 0 else (x, ya, x, yb))
+    for line, values in enumerate(horizontal):
+        for start, stop, sign in _runs(values):
+            xa, xb = x0 + start * cell, x0 + stop * cell
+            y = y0 + line * cell
+            out.append((xa, y, xb, y) if sign > 0 else (xb, y, xa, y))
+    return np.array(out, dtype=float).reshape(-1, 4)
+
+
+def _runs(values: np.ndarray) -> list[tuple[int, int, int]]:
+    """Maximal runs [start, stop) of equal non-zero values: (start, stop, value)."""
+    runs = []
+    start = 0
+    for i in range(1, len(values) + 1):
+        if i == len(values) or values[i] != values[start]:
+            if values[start] != 0:
+                runs.append((start, i, int(values[start])))
+            start = i
+    return runs
+
 
 @dataclass(frozen=True)
 class BoardImageResult:

@@ -9,23 +9,59 @@ bare pixel box: pictures of a board aligned with the pixel rows are then no long
 point-symmetric image about the true corner, and any corner detector is biased by up to 0.03 px
 depending on the sub-pixel phase; see ``benchmarks/detector_bias.py``.)
 
-Inverse mapping with supersampling: the board's bounding box is rendered on a grid B times finer
-than the pixels (B = :func:`psf_oversample` of the blur, 3 for 0.7 px). Each fine cell (a
-B x B part of a pixel; the pixel (u, v) covers [u - 1/2, u + 1/2] x [v - 1/2, v + 1/2], OpenCV's
-convention) is averaged over the points of a lattice (:func:`sample_pattern`) shifted per cell
-by an equidistributed offset (:func:`cell_shifts`, so the lattice's 1/n steps do not line up
-along a pixel-aligned edge and move it); each sample is undistorted to a ray of {C}, intersected
-with the board plane z = 0 of {T}, and the board's exact texture
-(:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there. The fine grid is lit,
-blurred (sigma B cells: a well-sampled Gaussian) and averaged B x B into pixels (B fine box
-filters side by side are the pixel's box filter).
+**The exact method** (``method="exact"``, the default) computes that model by forward
+rasterisation with exact area coverage, in four steps.
 
-The undistortion is exact (Newton) at the pixel corners and bilinearly interpolated inside a
-pixel, an error below 1e-5 px for any sane lens; it is cached per camera. Only the board's
-bounding box is rendered (the rest is the flat background), and within it only the pixels near
-an edge are supersampled (``adaptive``; the others are uniform, cells included); a
-1280 x 1024 picture takes ~0.3-0.5 s (board of the default scene) to ~1.5 s (board filling
-it).
+1. *Polygons.* The board is the paper (board and margin, white) with the black regions on it
+   (:meth:`~spherical_calib.vision.board.BoardTexture.black_outline`: the edges between black
+   and white squares and marker cells), as directed straight edges of the board plane z = 0 of
+   {T}. The radiance is ``background + (white - background) cover(paper) + (black - white)
+   cover(black)``: one weighted winding number, so the edges carry these weights.
+2. *Projection.* (X, Y, Z) = [r1 r2 t] (x, y, 1) maps the board plane into {C}. The edges are
+   first clipped (:func:`~spherical_calib.vision.raster.clip_edges`) to the half-planes of the
+   board plane that see the image (10 % wider than the undistorted image border, Z > 0), so a
+   board partly behind the camera or far outside the view is cut where it leaves it, and the
+   distortion is only evaluated where it is invertible. A straight edge projects to a straight
+   line before distortion; the distortion bends it, so each edge is cut into equal parts until
+   every chord is within :data:`SAGITTA_PX` = 1e-4 px of the curve (:func:`_subdivide`; the
+   chord polygon then moves an edge by at most 1e-4 px, 2/3 of it on average). Only the
+   printed side is rendered: seen from behind (det [r1 r2 t] <= 0) the picture is background.
+3. *Coverage.* On a grid of B x B cells per pixel (B = :func:`psf_oversample` of the blur: 3
+   for 0.7 px, 1 without blur; the pixel (u, v) covers [u - 1/2, u + 1/2] x [v - 1/2, v + 1/2],
+   OpenCV's convention) over the board's bounding box plus 2 + 5 sigma px, each cell's exact
+   mean radiance is the integral of the winding number over it
+   (:func:`~spherical_calib.vision.raster.edge_coverage`: the accumulation buffer of font
+   rasterisers, exact to rounding; interior cells are exact constants, no sampling anywhere).
+4. *Light, blur, pixel box.* Each cell is multiplied by the light at its centre, the fine grid
+   is blurred by a sampled Gaussian of sigma B sigma cells (radius 5 sigma) and averaged B x B
+   into pixels. The B cells' box filters side by side are the pixel's box filter, so a pixel
+   is exactly ``sum_j g_j F(u - j / B)`` with F = radiance * pixel box: the comb (quadrature)
+   rule, step 1 / B, for the convolution of F with the Gaussian. F has kinks at the ends of the
+   pixel box, so the rule errs by O(1 / B^2), zero on average over an edge's sub-cell phase:
+   across a straight edge at most 0.0036 of the contrast (0.52 grey level) at sigma 0.7 px and
+   B = 3, 0.001 at B = 6 (``test_blurred_edge_is_the_analytic_profile``). It does not
+   move corners measurably: the coherent corner error of a head-on board is the same at
+   B = 3, 4, 6, 9 (0.0044-0.0046 px; the blur's physical aliasing, see
+   ``benchmarks/detector_bias.py``). From the light on, the arithmetic is float32 (1e-5 grey
+   level), the coverage float64.
+
+The rest of the picture is the lit background; then the noise (float32 draws from the given
+generator) and the rounding to 8 bits (half to even) in one pass. ``blur_stage="sampled"``
+renders the exact coverage with B = 1 and lights and blurs the sampled pixels. A 1280 x 1024
+picture of the default scene takes ~0.035 s, a board filling it ~0.2 s, on a 2-core machine
+(``benchmarks/render.py``, against the lattice method's ~0.27 s and ~1.3 s).
+
+**The lattice method** (``method="lattice"``, the former renderer, kept unchanged as an
+independent reference: the same model by inverse mapping). Each fine cell is averaged over
+the points of a lattice (:func:`sample_pattern`, >= :data:`MIN_CELL_SAMPLES` points per cell)
+shifted per cell by an equidistributed offset (:func:`cell_shifts`, so the lattice's 1/n steps
+do not line up along a pixel-aligned edge and move it); each sample is undistorted to a ray of
+{C} (exactly, by Newton, at the pixel corners, bilinearly inside a pixel: < 1e-5 px),
+intersected with the board plane, and the board's exact texture
+(:class:`~spherical_calib.vision.board.BoardTexture`) is sampled there; only the pixels near an
+edge are supersampled (``adaptive``). Its sampling error falls as the samples grow
+(``supersample``); it converges to the exact method's pictures
+(``test_exact_and_lattice_renderers_agree``).
 """
 
 from __future__ import annotations
@@ -40,6 +76,7 @@ import numpy as np
 from spherical_calib.kinematics.lie import pose_inverse
 from spherical_calib.vision.board import BoardTexture
 from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.raster import clip_edges, edge_coverage, ragged_range
 from spherical_calib.vision.target import CharucoTarget
 
 
@@ -48,7 +85,8 @@ class RenderOptions:
     """How pictures are rendered (see :func:`render_target`).
 
     Attributes:
-        supersample: S: S x S samples per pixel (on a lattice, see :func:`sample_pattern`).
+        supersample: Lattice method only: S x S samples per pixel (on a lattice, see
+            :func:`sample_pattern`); the exact method needs no samples.
         blur_sigma_px: Standard deviation of the Gaussian blur (optics), px; 0 for none.
         noise_std: Standard deviation of the additive Gaussian noise, grey levels (of 255).
         illumination: Strength of the uneven light: relative brightness change from the image
@@ -57,9 +95,13 @@ class RenderOptions:
         white_level: Grey level of the white paper under uniform light.
         background_level: Grey level of everything that is not the board or its margin.
         margin_squares: Width of the white paper margin around the board, in squares.
-        adaptive: Supersample only near edges (see :func:`render_target`).
+        adaptive: Lattice method only: supersample only near edges (see
+            :func:`render_target`).
         blur_stage: ``"optical"`` (blur the scene before the pixels sample it, the physical
             order) or ``"sampled"`` (blur the sampled picture: the former, aliased model).
+        method: ``"exact"`` (exact area coverage of the board's polygons, the default) or
+            ``"lattice"`` (the former renderer by inverse mapping and lattice samples, kept as
+            an independent reference).
     """
 
     supersample: int = 6
@@ -72,11 +114,13 @@ class RenderOptions:
     margin_squares: float = 1.0
     adaptive: bool = True
     blur_stage: str = "optical"
+    method: str = "exact"
 
 
 #: Fine-grid factor per unit of blur: B = ceil(PSF_SAMPLES_PER_SIGMA / blur_sigma_px), so the
 #: Gaussian spans >= 2 fine cells per sigma: the profile of a straight edge is then the
-#: continuous box x Gaussian one to 0.004 of the contrast (0.5 grey level; B = 2 leaves 0.01).
+#: continuous box x Gaussian one to 0.0036 of the contrast at sigma 0.7 px (B = 3; B = 2 leaves
+#: 0.008; the exact method, see the module doc).
 PSF_SAMPLES_PER_SIGMA = 2.0
 #: Fewest lattice points per fine cell: a rank-1 lattice of a few points lies on few lines (4 on
 #: one), and an edge along them is sampled in coarse steps (0.03 px corner noise seen at 56 deg).
@@ -108,6 +152,7 @@ def render_target(
     margin_squares: float = 1.0,
     adaptive: bool = True,
     blur_stage: str = "optical",
+    method: str = "exact",
 ) -> np.ndarray:
     """Render a grayscale picture of the board seen by the camera.
 
@@ -115,7 +160,7 @@ def render_target(
         T_cam_target: Pose of the target frame {T} in the camera frame {C}, m. Shape (4, 4).
         target: The board.
         camera: Intrinsics and distortion; the picture has ``camera.image_size``.
-        supersample: S: S x S samples per pixel, on a rank-1 lattice (>= 1).
+        supersample: Lattice method only: S x S samples per pixel, on a rank-1 lattice (>= 1).
         blur_sigma_px: Gaussian blur sigma, px (0: none).
         noise_std: Additive Gaussian noise sigma, grey levels (0: none).
         illumination: Uneven-light strength (0: uniform); its direction is drawn from ``rng``.
@@ -123,13 +168,16 @@ def render_target(
         black_level: Grey level of the ink; white_level: of the paper; background_level: of the
             surroundings (all under uniform light).
         margin_squares: White paper margin around the board, in squares.
-        adaptive: Supersample only pixels near an edge (where the texture differs between
-            the corners of the pixel or of a neighbour); exact as long as every texture feature
-            spans >= 3 px, else (automatically) every pixel is supersampled.
+        adaptive: Lattice method only: supersample only pixels near an edge (where the texture
+            differs between the corners of the pixel or of a neighbour); exact as long as every
+            texture feature spans >= 3 px, else (automatically) every pixel is supersampled.
         blur_stage: ``"optical"``: light, blur and pixel integration in the physical order on
-            a fine grid (see the module doc), max(ceil(S^2 / B^2), 8) samples per fine cell
-            (:data:`MIN_CELL_SAMPLES`). ``"sampled"``: the former model, each pixel averaged
-            over its own S x S lattice, then light and blur applied to the sampled pixels.
+            a fine grid (see the module doc). ``"sampled"``: the former, aliased model: each
+            pixel's box-filtered value, then light and blur applied to the sampled pixels.
+        method: ``"exact"``: exact area coverage of the projected board polygons (see the
+            module doc). ``"lattice"``: the former renderer, kept as an independent reference:
+            max(ceil(S^2 / B^2), 8) lattice samples per fine cell (:data:`MIN_CELL_SAMPLES`) for
+            ``"optical"``, S x S per pixel for ``"sampled"``.
 
     Returns:
         uint8 image. Shape (height, width).
@@ -138,6 +186,279 @@ def render_target(
         raise ValueError("supersample must be >= 1")
     if blur_stage not in ("optical", "sampled"):
         raise ValueError(f"blur_stage must be 'optical' or 'sampled', got {blur_stage!r}")
+    if method not in ("exact", "lattice"):
+        raise ValueError(f"method must be 'exact' or 'lattice', got {method!r}")
+    if method == "lattice":
+        return _render_lattice(T_cam_target, target, camera, supersample, blur_sigma_px,
+                               noise_std, illumination, rng, black_level, white_level,
+                               background_level, margin_squares, adaptive, blur_stage)  # fmt: skip
+    rng = np.random.default_rng() if rng is None else rng
+    angle = rng.uniform(0.0, 2.0 * math.pi) if illumination else 0.0
+    image = render_clean(T_cam_target, target, camera, blur_sigma_px=blur_sigma_px,
+                         illumination=illumination, light_angle=angle, black_level=black_level,
+                         white_level=white_level, background_level=background_level,
+                         margin_squares=margin_squares, blur_stage=blur_stage)  # fmt: skip
+    return add_noise_and_quantise(image, noise_std, rng)
+
+
+def render_with_options(
+    T_cam_target: np.ndarray,
+    target: CharucoTarget,
+    camera: Camera,
+    options: RenderOptions,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """:func:`render_target` with its settings taken from a :class:`RenderOptions`."""
+    return render_target(T_cam_target, target, camera, rng=rng, **asdict(options))
+
+
+def render_clean(
+    T_cam_target: np.ndarray,
+    target: CharucoTarget,
+    camera: Camera,
+    *,
+    blur_sigma_px: float = 0.7,
+    illumination: float = 0.2,
+    light_angle: float = 0.0,
+    black_level: float = 25.0,
+    white_level: float = 225.0,
+    background_level: float = 80.0,
+    margin_squares: float = 1.0,
+    blur_stage: str = "optical",
+) -> np.ndarray:
+    """The exact method's picture before noise and rounding (:func:`render_target` adds them
+    with :func:`add_noise_and_quantise`), grey levels.
+
+    Args:
+        light_angle: Direction of the light's gradient, rad (:func:`render_target` draws it).
+        The others: as :func:`render_target`.
+
+    Returns:
+        float32 image. Shape (height, width).
+    """
+    if blur_stage not in ("optical", "sampled"):
+        raise ValueError(f"blur_stage must be 'optical' or 'sampled', got {blur_stage!r}")
+    w, h = camera.image_size
+    optical = blur_stage == "optical"
+    factor = psf_oversample(blur_sigma_px) if optical else 1
+    light = _light(_centres(0, w, 1), _centres(0, h, 1), w, h, illumination, light_angle,
+                   np.float32, background_level if optical else 1.0)  # fmt: skip
+    if optical and illumination:
+        image = light  # the background, lit
+    else:
+        image = np.full((h, w), background_level, dtype=np.float32)
+    pad = 2 + int(math.ceil(KERNEL_RADIUS_SIGMAS * blur_sigma_px))
+    levels = (black_level, white_level, background_level)
+    cells = _coverage_cells(T_cam_target, target, camera, levels, margin_squares, factor, pad)
+    if cells is not None:
+        (u0, u1, v0, v1), fine = cells
+        fine = fine.astype(np.float32)
+        if optical:
+            if illumination:
+                fine *= _light(_centres(u0, u1, factor), _centres(v0, v1, factor), w, h,
+                               illumination, light_angle, np.float32)  # fmt: skip
+            if blur_sigma_px > 0:
+                fine = _gaussian_blur(fine, factor * blur_sigma_px)
+            if factor > 1:  # the B x B mean (exact for an integer factor)
+                fine = cv2.resize(fine, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
+        image[v0:v1, u0:u1] = fine
+    if not optical:
+        image *= light
+        if blur_sigma_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    return image
+
+
+def add_noise_and_quantise(
+    image: np.ndarray, noise_std: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Additive Gaussian noise (sigma ``noise_std`` grey levels, float32 draws) and rounding to
+    8 bits (half to even, clipped to 0..255). (h, w) float -> (h, w) uint8."""
+    image = np.asarray(image, dtype=np.float32)
+    if noise_std > 0:
+        noise = rng.standard_normal(image.shape, dtype=np.float32)
+    else:
+        noise = np.zeros_like(image)
+    # One pass: saturate_cast<uchar>(noise_std noise + image), rounding half to even.
+    return cv2.addWeighted(noise, float(noise_std), image, 1.0, 0.0, dtype=cv2.CV_8U)
+
+
+#: Half-width of the blur kernel in sigmas (the truncated tails hold 6e-7 of its weight).
+KERNEL_RADIUS_SIGMAS = 5.0
+#: Largest sagitta of a chord of a distorted board edge, px: the edges are subdivided until
+#: the chords are within this of the curve.
+SAGITTA_PX = 1e-4
+
+
+def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable sampled Gaussian (normalised, radius ceil(5 sigma)), reflected borders."""
+    size = 2 * int(math.ceil(KERNEL_RADIUS_SIGMAS * sigma)) + 1
+    return cv2.GaussianBlur(image, (size, size), sigma, borderType=cv2.BORDER_REFLECT)
+
+
+@functools.lru_cache(maxsize=16)
+def _board_edges(target: CharucoTarget, margin_squares: float) -> tuple[np.ndarray, np.ndarray]:
+    """The board's polygons as directed edges in {T}: the paper (board and margin) and the
+    black regions, positive orientation. ((E, 4) [x0, y0, x1, y1] m, (E,) True for paper)."""
+    m = margin_squares * target.square_length
+    width, height = target.size
+    x0, y0, x1, y1 = -m, -m, width + m, height + m
+    paper = np.array([[x0, y0, x1, y0], [x1, y0, x1, y1], [x1, y1, x0, y1], [x0, y1, x0, y0]])
+    black = BoardTexture.of(target).black_outline()
+    edges = np.concatenate([paper, black])
+    is_paper = np.arange(len(edges)) < 4
+    edges.setflags(write=False)
+    is_paper.setflags(write=False)
+    return edges, is_paper
+
+
+@functools.lru_cache(maxsize=8)
+def _view_planes(camera: Camera) -> np.ndarray:
+    """Half-spaces a X + b Y + c Z >= 0 of {C} around the image's field of view (10 % wider
+    than the undistorted image border, in front of the camera). Shape (5, 3)."""
+    w, h = camera.image_size
+    u = np.linspace(-0.5, w - 0.5, max(w // 8, 2))
+    v = np.linspace(-0.5, h - 0.5, max(h // 8, 2))
+    border = np.concatenate([
+        np.stack([u, np.full_like(u, -0.5)], -1), np.stack([u, np.full_like(u, h - 0.5)], -1),
+        np.stack([np.full_like(v, -0.5), v], -1), np.stack([np.full_like(v, w - 0.5), v], -1),
+    ])  # fmt: skip
+    xy = camera.normalized_from_pixel(border)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    planes = np.array([
+        [1.0, 0.0, -lo[0]], [-1.0, 0.0, hi[0]], [0.0, 1.0, -lo[1]], [0.0, -1.0, hi[1]],
+        [0.0, 0.0, 1.0],
+    ])  # fmt: skip
+    planes.setflags(write=False)
+    return planes
+
+
+def _coverage_cells(
+    T_cam_target: np.ndarray,
+    target: CharucoTarget,
+    camera: Camera,
+    levels: tuple[float, float, float],
+    margin_squares: float,
+    factor: int,
+    pad: int,
+) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """The unlit radiance of the board's region of the picture on a grid of factor x factor
+    cells per pixel: each cell's exact mean over its area (see the module doc).
+
+    Returns:
+        ((u0, u1, v0, v1), cells): the pixel box [u0, u1) x [v0, v1) and the cells' grey
+        levels, float64 of shape (factor (v1 - v0), factor (u1 - u0)); None when the board is
+        not seen (behind the camera, out of view, or its back facing the camera).
+    """
+    T = np.asarray(T_cam_target, dtype=float)
+    black, white, background = levels
+    # (X, Y, Z) = H (x, y, 1) maps the board plane z = 0 of {T} to {C}; det H = -(camera
+    # centre in {T})_z > 0 when the printed side faces the camera, and then the projection
+    # keeps the edges' orientation.
+    H = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])
+    if np.linalg.det(H) <= 0:
+        return None
+    edges, is_paper = _board_edges(target, margin_squares)
+    weight = np.where(is_paper, white - background, black - white)
+    planes = _view_planes(camera) @ H  # half-planes of the board plane
+    planes[4, 2] -= 1e-9  # Z >= 1 nm
+    p0, p1, weight = clip_edges(edges[:, :2], edges[:, 2:], weight, planes)
+    if len(p0) == 0:
+        return None
+    pts, n = _subdivide(p0, p1, H, camera)
+    w, h = camera.image_size
+    u0 = max(int(math.floor(pts[:, 0].min())) - pad, 0)
+    u1 = min(int(math.ceil(pts[:, 0].max())) + pad + 1, w)
+    v0 = max(int(math.floor(pts[:, 1].min())) - pad, 0)
+    v1 = min(int(math.ceil(pts[:, 1].max())) + pad + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    # Cell coordinates: the left side of pixel u0 (u0 - 1/2 px) is x = 0.
+    x = factor * (pts[:, 0] - (u0 - 0.5))
+    y = factor * (pts[:, 1] - (v0 - 0.5))
+    owner, k = ragged_range(n)
+    a = owner + np.cumsum(n)[owner] - n[owner] + k  # segment k of an edge starts at point a
+    shape = (factor * (v1 - v0), factor * (u1 - u0))
+    cells = edge_coverage(x[a], y[a], x[a + 1], y[a + 1], weight[owner], shape, background)
+    return (u0, u1, v0, v1), cells
+
+
+def _subdivide(
+    p0: np.ndarray, p1: np.ndarray, H: np.ndarray, camera: Camera
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project board-plane edges into the picture as polylines whose chords are within
+    :data:`SAGITTA_PX` of the distorted curve.
+
+    The projection of a straight edge is straight before distortion, so a chord's sagitta
+    comes from the distortion alone and falls as the square of the chord's length. Each edge
+    is cut into n equal parts (in the board plane), n first from the sagittas of its two
+    halves (the deviation of the projected 1/4 and 3/4 points from the halves' chords), then
+    raised where the projected midpoint of a part deviates from its chord by more than 0.8
+    :data:`SAGITTA_PX` (for a short arc the midpoint's deviation is its sagitta to a few %),
+    until none does.
+
+    Args:
+        p0, p1: Edge ends in the board plane, m. Shape (N, 2).
+        H: [r1 r2 t] of T_cam_target. Shape (3, 3).
+
+    Returns:
+        (points (M, 2) px, n (N,)): the polylines' points, edge after edge, n_i + 1 of edge i
+        (its ends included), and the number n_i of its chords.
+    """
+    t = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    probe = _project(p0[:, None] * (1.0 - t[:, None]) + p1[:, None] * t[:, None], H, camera)
+    half = np.maximum(_deviation(probe[:, 0], probe[:, 2], probe[:, 1]),
+                      _deviation(probe[:, 2], probe[:, 4], probe[:, 3]))  # fmt: skip
+    n = np.maximum(np.ceil(np.sqrt(4.0 * half / SAGITTA_PX)), 1.0).astype(np.intp)
+    while True:
+        owner, k = ragged_range(2 * n + 1)
+        s = (k / (2.0 * n[owner]))[:, None]
+        pts = _project(p0[owner] * (1.0 - s) + p1[owner] * s, H, camera)
+        even = k % 2 == 0
+        ends = pts[even]  # the polyline, with the parts' midpoints in between
+        start = np.flatnonzero(even & (k < 2 * n[owner]))
+        worst = np.zeros(len(n))
+        np.maximum.at(worst, owner[start], _deviation(pts[start], pts[start + 2], pts[start + 1]))
+        bad = worst > 0.8 * SAGITTA_PX
+        if not bad.any():
+            return ends, n
+        n = np.where(bad, np.ceil(n * np.sqrt(worst / (0.5 * SAGITTA_PX))), n).astype(np.intp)
+
+
+def _deviation(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Distance of points m from the lines through a and b (0 where a = b). (N, 2) -> (N,)."""
+    d = b - a
+    cross = np.abs(d[:, 0] * (m[:, 1] - a[:, 1]) - d[:, 1] * (m[:, 0] - a[:, 0]))
+    return cross / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-300)
+
+
+def _project(xy: np.ndarray, H: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pixels of board-plane points (in front of the camera). (..., 2) m -> (..., 2) px."""
+    x, y = xy[..., 0], xy[..., 1]
+    X = H[0, 0] * x + H[0, 1] * y + H[0, 2]
+    Y = H[1, 0] * x + H[1, 1] * y + H[1, 2]
+    Z = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    return camera.pixel_from_normalized(np.stack([X / Z, Y / Z], axis=-1))
+
+
+def _render_lattice(
+    T_cam_target: np.ndarray,
+    target: CharucoTarget,
+    camera: Camera,
+    supersample: int,
+    blur_sigma_px: float,
+    noise_std: float,
+    illumination: float,
+    rng: np.random.Generator | None,
+    black_level: float,
+    white_level: float,
+    background_level: float,
+    margin_squares: float,
+    adaptive: bool,
+    blur_stage: str,
+) -> np.ndarray:
+    """The former renderer (``method="lattice"``), unchanged: see :func:`render_target`."""
     rng = np.random.default_rng() if rng is None else rng
     w, h = camera.image_size
     T = np.asarray(T_cam_target, dtype=float)
@@ -189,17 +510,6 @@ def render_target(
     if noise_std > 0:
         image += rng.normal(0.0, noise_std, size=image.shape)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
-
-
-def render_with_options(
-    T_cam_target: np.ndarray,
-    target: CharucoTarget,
-    camera: Camera,
-    options: RenderOptions,
-    rng: np.random.Generator | None = None,
-) -> np.ndarray:
-    """:func:`render_target` with its settings taken from a :class:`RenderOptions`."""
-    return render_target(T_cam_target, target, camera, rng=rng, **asdict(options))
 
 
 def _supersample(
@@ -391,18 +701,31 @@ def _pixel_corner_rays(camera: Camera) -> np.ndarray:
 
 
 def _light(
-    u: np.ndarray, v: np.ndarray, w: int, h: int, strength: float, angle: float
+    u: np.ndarray,
+    v: np.ndarray,
+    w: int,
+    h: int,
+    strength: float,
+    angle: float,
+    dtype: type = np.float64,
+    scale: float = 1.0,
 ) -> np.ndarray | float:
     """Smooth multiplicative light at pixel positions (u columns, v rows): a gradient in the
-    direction ``angle`` and a vignetting. Shape (len(v), len(u)) (1.0 when strength is 0)."""
+    direction ``angle`` and a vignetting, times ``scale``. Shape (len(v), len(u)) (``scale``
+    when strength is 0)."""
     if not strength:
-        return 1.0
+        return scale
     x = (u - (w - 1) / 2) / (w / 2)
     y = (v - (h - 1) / 2) / (h / 2)
     # 1 + s (cos a X + sin a Y) / sqrt 2 - s (X^2 + Y^2) / 4: a sum of a row and a column term.
     fx = strength * (math.cos(angle) * x / math.sqrt(2) - 0.25 * x * x)
     fy = 1.0 + strength * (math.sin(angle) * y / math.sqrt(2) - 0.25 * y * y)
-    return np.maximum(np.add.outer(fy, fx), 0.05)
+    if scale == 1.0 and dtype is np.float64:  # the former renderer's arithmetic
+        return np.maximum(np.add.outer(fy, fx), 0.05)
+    light = np.add.outer((scale * fy).astype(dtype), (scale * fx).astype(dtype))
+    if fy.min() + fx.min() < 0.05:
+        np.maximum(light, dtype(0.05 * scale), out=light)
+    return light
 
 
 def write_image(path: str, image: np.ndarray) -> None:
