@@ -17,8 +17,16 @@ Two causes, each switchable, so both behaviours appear side by side in one run:
   cancel in the symmetry criterion when every pixel along an edge has the same phase;
   ``spline`` (after, the cardinal cubic spline) has none.
 
+and the renderer's implementation of the optical model: ``method="lattice"`` (the former
+renderer: lattice samples per fine cell) against ``"exact"`` (the default: exact area
+coverage, no sampling error). The blur of 0.7 px lets 6 % of the contrast through at the
+Nyquist frequency, and that physical aliasing alone moves a pixel-aligned corner by a few
+thousandths of a pixel; the lattice's own sampling error happens to offset part of it at the
+default 6 x 6 samples (it converges to the exact method's figure as its samples grow, see
+tests/test_vision_render.py).
+
 Tables (no pixel noise): per orientation, the coherent error (the mean corner error vector of
-a picture; its largest norm over the shifts, px), the RMS error, for the four combinations.
+a picture; its largest norm over the shifts, px), the RMS error, for the five combinations.
 Then a diagnosis for the worst head-on picture (start from the truth instead of OpenCV's
 marker-interpolated corners; halve the window), and the RMS at the issue's noise level, head-on
 against tilted, with a new shift, distance and noise per draw: ``--noise-std 5`` grey levels
@@ -62,13 +70,15 @@ ORIENTATIONS = (
     ("tilt 25", 25.0, 0.0, 0.0),
     ("tilt 25 roll 10", 25.0, 0.0, 10.0),
 )
-#: (label, render blur_stage, detector interpolation).
+#: (label, render method, render blur_stage, detector interpolation).
 COMBINATIONS = (
-    ("before", "sampled", "bilinear"),
-    ("old render, spline", "sampled", "spline"),
-    ("new render, bilinear", "optical", "bilinear"),
-    ("after", "optical", "spline"),
+    ("before", "lattice", "sampled", "bilinear"),
+    ("old render, spline", "lattice", "sampled", "spline"),
+    ("new render, bilinear", "exact", "optical", "bilinear"),
+    ("lattice optical, spline", "lattice", "optical", "spline"),
+    ("after", "exact", "optical", "spline"),
 )
+BEFORE, LATTICE, AFTER = COMBINATIONS[0], COMBINATIONS[3], COMBINATIONS[4]
 
 
 def board_pose(
@@ -119,11 +129,13 @@ def noise_free_sweep(n_shifts: int, camera: Camera) -> dict:
         per = {c[0]: [] for c in COMBINATIONS}
         for shift in shifts(n_shifts):
             T = board_pose(tx, ty, roll, shift, camera)
-            images = {stage: render_target(T, TARGET, camera, noise_std=0, illumination=0,
-                                           blur_stage=stage)
-                      for stage in ("sampled", "optical")}  # fmt: skip
-            for name, stage, interp in COMBINATIONS:
-                per[name].append(corner_errors(detectors[interp], images[stage], T, camera))
+            images = {(method, stage): render_target(T, TARGET, camera, noise_std=0,
+                                                     illumination=0, blur_stage=stage,
+                                                     method=method)
+                      for method, stage in {c[1:3] for c in COMBINATIONS}}  # fmt: skip
+            for name, method, stage, interp in COMBINATIONS:
+                image = images[method, stage]
+                per[name].append(corner_errors(detectors[interp], image, T, camera))
         for name, errs in per.items():
             means = np.array([e.mean(axis=0) for e in errs])
             norms = np.linalg.norm(means, axis=1)
@@ -141,7 +153,8 @@ def diagnosis(n_shifts: int, camera: Camera) -> list[tuple[str, np.ndarray, np.n
     bilinear = Detector(TARGET, camera, DetectionOptions(interpolation="bilinear"))
     for shift in shifts(n_shifts):
         T = board_pose(0.0, 0.0, 0.0, shift, camera)
-        img = render_target(T, TARGET, camera, noise_std=0, illumination=0, blur_stage="sampled")
+        img = render_target(T, TARGET, camera, noise_std=0, illumination=0, blur_stage="sampled",
+                            method="lattice")  # fmt: skip
         m = np.linalg.norm(corner_errors(bilinear, img, T, camera).mean(axis=0))
         if m > worst:
             worst, worst_T, worst_img = m, T, img
@@ -178,14 +191,14 @@ def noisy_rms(draws: int, noise_std: float, camera: Camera, rng: np.random.Gener
                  for i in ("bilinear", "spline")}  # fmt: skip
     out = {}
     for group, (tx, ty, roll) in groups.items():
-        errs = {c[0]: [] for c in (COMBINATIONS[0], COMBINATIONS[3])}
+        errs = {c[0]: [] for c in (BEFORE, LATTICE, AFTER)}
         for _ in range(draws):
             T = board_pose(tx, ty, roll, tuple(rng.uniform(0, 1, 2)), camera,
                            distance=rng.uniform(0.24, 0.28))  # fmt: skip
             seed = int(rng.integers(2**32))
-            for name, stage, interp in (COMBINATIONS[0], COMBINATIONS[3]):
+            for name, method, stage, interp in (BEFORE, LATTICE, AFTER):
                 img = render_target(T, TARGET, camera, noise_std=noise_std, blur_stage=stage,
-                                    rng=np.random.default_rng(seed))  # fmt: skip
+                                    method=method, rng=np.random.default_rng(seed))  # fmt: skip
                 errs[name].append(corner_errors(detectors[interp], img, T, camera))
         for name, e in errs.items():
             e = np.concatenate(e)
@@ -194,15 +207,16 @@ def noisy_rms(draws: int, noise_std: float, camera: Camera, rng: np.random.Gener
 
 
 def render_speed(camera: Camera) -> dict[str, float]:
-    """Seconds per picture of the default scene's board, per blur_stage."""
+    """Seconds per picture of the default scene's board (optical), per method (the full
+    comparison: benchmarks/render.py)."""
     T = board_pose(20.0, 0.0, 10.0, (0.3, 0.6), camera, distance=0.25)
     out = {}
-    for stage in ("sampled", "optical"):
-        render_target(T, TARGET, camera, blur_stage=stage, rng=np.random.default_rng(0))
+    for method in ("lattice", "exact"):
+        render_target(T, TARGET, camera, method=method, rng=np.random.default_rng(0))
         t0 = time.perf_counter()
         for _ in range(3):
-            render_target(T, TARGET, camera, blur_stage=stage, rng=np.random.default_rng(0))
-        out[stage] = (time.perf_counter() - t0) / 3
+            render_target(T, TARGET, camera, method=method, rng=np.random.default_rng(0))
+        out[method] = (time.perf_counter() - t0) / 3
     return out
 
 
@@ -215,6 +229,7 @@ def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 5.0, seed: int = 
           f"at 0.27 m (40 px squares). coherent = norm of a picture's mean corner error "
           f"(max over shifts / mean over shifts), px; RMS over all corners, px.")  # fmt: skip
     head = f"{'orientation':<17}" + "".join(f" | {c[0]:^26}" for c in COMBINATIONS)
+    print(" " * 17 + "".join(f" | {c[1] + ' ' + c[2] + ', ' + c[3]:^26}" for c in COMBINATIONS))
     print(head)
     print(f"{'':<17}" + " | coherent max  mean    RMS" * len(COMBINATIONS))
     print("-" * len(head))
@@ -239,15 +254,17 @@ def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 5.0, seed: int = 
     print(f"\nWith noise {noise_std:g} grey levels and uneven light (the default 0.2), {draws} "
           f"draws per group (new shift, distance 0.24-0.28 m and noise per draw): RMS and "
           f"|mean| over all corners, px")  # fmt: skip
-    print(f"{'group':<26} {'before RMS':>11} {'|mean|':>8} {'after RMS':>10} {'|mean|':>8}")
+    print(f"{'group':<26} {'before RMS':>11} {'|mean|':>8} {'lattice RMS':>12} {'|mean|':>8}"
+          f" {'after RMS':>10} {'|mean|':>8}")  # fmt: skip
     for group in dict.fromkeys(g for g, _ in noisy):
-        rb, mb = noisy[group, "before"]
-        ra, ma = noisy[group, "after"]
-        print(f"{group:<26} {rb:>11.4f} {mb:>8.4f} {ra:>10.4f} {ma:>8.4f}")
+        rb, mb = noisy[group, BEFORE[0]]
+        rl, ml = noisy[group, LATTICE[0]]
+        ra, ma = noisy[group, AFTER[0]]
+        print(f"{group:<26} {rb:>11.4f} {mb:>8.4f} {rl:>12.4f} {ml:>8.4f} {ra:>10.4f} {ma:>8.4f}")
     speed = render_speed(camera)
     print(
-        f"\nrender time per 1280x1024 picture (default scene): sampled {speed['sampled']:.2f} s,"
-        f" optical {speed['optical']:.2f} s; total run {time.perf_counter() - t0:.0f} s"
+        f"\nrender time per 1280x1024 picture (default scene): lattice {speed['lattice']:.3f} s,"
+        f" exact {speed['exact']:.3f} s; total run {time.perf_counter() - t0:.0f} s"
     )
 
 

@@ -38,43 +38,78 @@ def polygon_moments(uv: np.ndarray) -> tuple[float, float, float]:
     return abs(area), ((x + x1) * cross).sum() / (6 * area), ((y + y1) * cross).sum() / (6 * area)
 
 
-def test_rendered_ink_has_the_true_area_and_centroid():
+def true_ink_moments(T: np.ndarray, camera: Camera, n: int) -> tuple[float, float, float]:
+    """Area (px^2) and centroid (px) of the black regions projected exactly: outlines of n
+    points per side, lens distortion included."""
+    s = np.linspace(0.0, 1.0, n, endpoint=False)
+    area = mx = my = 0.0
+    for x0, y0, x1, y1 in BoardTexture.of(TARGET).black_rectangles():
+        outline = np.concatenate([
+            np.stack([x0 + s * (x1 - x0), np.full(n, y0)], -1),
+            np.stack([np.full(n, x1), y0 + s * (y1 - y0)], -1),
+            np.stack([x1 - s * (x1 - x0), np.full(n, y1)], -1),
+            np.stack([np.full(n, x0), y1 - s * (y1 - y0)], -1),
+        ])  # fmt: skip
+        p_cam = np.column_stack([outline, np.zeros(len(outline))]) @ T[:3, :3].T + T[:3, 3]
+        a, cx, cy = polygon_moments(camera.pixel_from_camera_point(p_cam))
+        area, mx, my = area + a, mx + a * cx, my + a * cy
+    return area, mx / area, my / area
+
+
+def ink_moments(image: np.ndarray, T: np.ndarray, camera: Camera, black: float,
+                white: float) -> tuple[float, float, float]:  # fmt: skip
+    """Area and centroid of the ink of a picture over the board and half of its white margin
+    (no background in the sum)."""
+    m = 0.5 * TARGET.square_length
+    w, h = TARGET.size
+    rim = np.array([[-m, -m, 0], [w + m, -m, 0], [w + m, h + m, 0], [-m, h + m, 0]])
+    rim_px = camera.pixel_from_camera_point(rim @ T[:3, :3].T + T[:3, 3])
+    mask = np.zeros(image.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(rim_px).astype(np.int32), 1)
+    ink = (white - image.astype(float)) / (white - black) * mask
+    v, u = np.indices(image.shape)
+    measured = ink.sum()
+    return measured, (ink * u).sum() / measured, (ink * v).sum() / measured
+
+
+@pytest.mark.parametrize("method", ["exact", "lattice"])
+def test_rendered_ink_has_the_true_area_and_centroid(method):
     """The ink of a sharp, noise-free picture has the area and centroid of the black regions
     projected exactly (densely sampled outlines, lens distortion included) -- a half-pixel
     slip or a scale error would show here."""
     camera = default_camera()
     rng = np.random.default_rng(11)
     black, white = 25.0, 225.0
-    n = 12
-    s = np.linspace(0.0, 1.0, n, endpoint=False)
     for _ in range(3):
         T = random_pose(rng, TARGET)
-        area = mx = my = 0.0
-        for x0, y0, x1, y1 in BoardTexture.of(TARGET).black_rectangles():
-            outline = np.concatenate([
-                np.stack([x0 + s * (x1 - x0), np.full(n, y0)], -1),
-                np.stack([np.full(n, x1), y0 + s * (y1 - y0)], -1),
-                np.stack([x1 - s * (x1 - x0), np.full(n, y1)], -1),
-                np.stack([np.full(n, x0), y1 - s * (y1 - y0)], -1),
-            ])  # fmt: skip
-            p_cam = np.column_stack([outline, np.zeros(len(outline))]) @ T[:3, :3].T + T[:3, 3]
-            a, cx, cy = polygon_moments(camera.pixel_from_camera_point(p_cam))
-            area, mx, my = area + a, mx + a * cx, my + a * cy
+        area, cx, cy = true_ink_moments(T, camera, 12)
         image = render_target(T, TARGET, camera, supersample=10, blur_sigma_px=0, noise_std=0,
-                              illumination=0, black_level=black, white_level=white)  # fmt: skip
-        # Only the board and half of its white margin: no background in the sum.
-        m = 0.5 * TARGET.square_length
-        w, h = TARGET.size
-        rim = np.array([[-m, -m, 0], [w + m, -m, 0], [w + m, h + m, 0], [-m, h + m, 0]])
-        rim_px = camera.pixel_from_camera_point(rim @ T[:3, :3].T + T[:3, 3])
-        mask = np.zeros(image.shape, np.uint8)
-        cv2.fillConvexPoly(mask, np.round(rim_px).astype(np.int32), 1)
-        ink = (white - image) / (white - black) * mask
-        v, u = np.indices(image.shape)
-        measured = ink.sum()
+                              illumination=0, black_level=black, white_level=white,
+                              method=method)  # fmt: skip
+        measured, mx, my = ink_moments(image, T, camera, black, white)
         assert measured == pytest.approx(area, rel=1e-4)
-        assert abs((ink * u).sum() / measured - mx / area) < 0.004
-        assert abs((ink * v).sum() / measured - my / area) < 0.004
+        assert abs(mx - cx) < 0.004
+        assert abs(my - cy) < 0.004
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.7])
+def test_exact_picture_keeps_the_ink_area_and_centroid_to_the_chord_bound(blur):
+    """The same, on the exact method's unquantised picture, sharp and blurred (the Gaussian
+    and the pixel box are normalised and symmetric: they keep area and centroid): the area to
+    1e-5 (float32 levels), the centroid within SAGITTA_PX = 1e-4 px (the chords' bound; the
+    reference outlines have 400 points a side, chords of < 0.05 px)."""
+    camera = default_camera()
+    rng = np.random.default_rng(12)
+    black, white = 25.0, 225.0
+    for _ in range(3):
+        T = random_pose(rng, TARGET)
+        area, cx, cy = true_ink_moments(T, camera, 400)
+        image = render_clean(T, TARGET, camera, blur_sigma_px=blur, illumination=0,
+                             black_level=black, white_level=white)  # fmt: skip
+        measured, mx, my = ink_moments(image, T, camera, black, white)
+        assert measured == pytest.approx(area, rel=1e-5)
+        assert abs(mx - cx) < render.SAGITTA_PX
+        assert abs(my - cy) < render.SAGITTA_PX
 
 
 def test_adaptive_supersampling_equals_full():

@@ -28,12 +28,12 @@ rasterisation with exact area coverage, in four steps.
    printed side is rendered: seen from behind (det [r1 r2 t] <= 0) the picture is background.
 3. *Coverage.* On a grid of B x B cells per pixel (B = :func:`psf_oversample` of the blur: 3
    for 0.7 px, 1 without blur; the pixel (u, v) covers [u - 1/2, u + 1/2] x [v - 1/2, v + 1/2],
-   OpenCV's convention) over the board's bounding box plus 2 + 5 sigma px, each cell's exact
+   OpenCV's convention) over the board's bounding box plus 2 + 4 sigma px, each cell's exact
    mean radiance is the integral of the winding number over it
    (:func:`~spherical_calib.vision.raster.edge_coverage`: the accumulation buffer of font
    rasterisers, exact to rounding; interior cells are exact constants, no sampling anywhere).
 4. *Light, blur, pixel box.* Each cell is multiplied by the light at its centre, the fine grid
-   is blurred by a sampled Gaussian of sigma B sigma cells (radius 5 sigma) and averaged B x B
+   is blurred by a sampled Gaussian of sigma B sigma cells (radius 4 sigma) and averaged B x B
    into pixels. The B cells' box filters side by side are the pixel's box filter, so a pixel
    is exactly ``sum_j g_j F(u - j / B)`` with F = radiance * pixel box: the comb (quadrature)
    rule, step 1 / B, for the convolution of F with the Gaussian. F has kinks at the ends of the
@@ -283,15 +283,16 @@ def add_noise_and_quantise(
     return cv2.addWeighted(noise, float(noise_std), image, 1.0, 0.0, dtype=cv2.CV_8U)
 
 
-#: Half-width of the blur kernel in sigmas (the truncated tails hold 6e-7 of its weight).
-KERNEL_RADIUS_SIGMAS = 5.0
+#: Half-width of the blur kernel in sigmas, rounded up to whole cells (OpenCV's own choice for
+#: float images): the truncated tails hold < 6.4e-5 of its weight, < 0.01 grey level.
+KERNEL_RADIUS_SIGMAS = 4.0
 #: Largest sagitta of a chord of a distorted board edge, px: the edges are subdivided until
 #: the chords are within this of the curve.
 SAGITTA_PX = 1e-4
 
 
 def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable sampled Gaussian (normalised, radius ceil(5 sigma)), reflected borders."""
+    """Separable sampled Gaussian (normalised, radius ceil(4 sigma)), reflected borders."""
     size = 2 * int(math.ceil(KERNEL_RADIUS_SIGMAS * sigma)) + 1
     return cv2.GaussianBlur(image, (size, size), sigma, borderType=cv2.BORDER_REFLECT)
 
