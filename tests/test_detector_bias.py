@@ -54,9 +54,9 @@ def test_head_on_board_has_no_coherent_corner_bias():
 
     The bound: the blur (0.7 px) lets 6 % of the contrast through at the Nyquist frequency, and
     that aliasing alone moves a pixel-aligned corner by ~0.003-0.005 px with any interpolant
-    (benchmarks/detector_bias.py: 0.0046 px at worst over 8 shifts, against 0.0018 px for a
-    board tilted by 25 deg and rolled by 10 deg); 0.008 px leaves room for the 8-bit
-    quantisation and stays well under the 0.01 px target. The former renderer and
+    (benchmarks/detector_bias.py: 0.0044 px at worst over 8 shifts with the exact renderer,
+    against 0.0011 px for a board tilted by 25 deg and rolled by 10 deg); 0.008 px leaves room
+    for the 8-bit quantisation and stays well under the 0.01 px target. The former renderer and
     interpolation gave 0.02-0.03 px here, and each fix alone still ~0.015-0.025 px: both are
     checked to fail the bound, so the test does see the bias it guards against.
     """
@@ -69,7 +69,7 @@ def test_head_on_board_has_no_coherent_corner_bias():
         e = coherent_error(new, image, T)
         assert np.linalg.norm(e) < 0.008, (shift, e)
         legacy = render_target(T, TARGET, CAMERA, noise_std=0, illumination=0,
-                               blur_stage="sampled")  # fmt: skip
+                               blur_stage="sampled", method="lattice")  # fmt: skip
         worst_old = max(worst_old, float(np.linalg.norm(coherent_error(old, legacy, T))))
     assert worst_old > 0.015  # the bias the fix removes (0.02-0.03 px)
 
@@ -103,13 +103,15 @@ def test_spline_refinement_is_unbiased_on_an_analytic_aligned_corner(phase):
     assert np.abs(bilinear[0] - [x0, y0]).max() > 2e-3
 
 
-def test_optical_blur_gives_the_exact_edge_profile():
+@pytest.mark.parametrize("method", ["exact", "lattice"])
+def test_optical_blur_gives_the_exact_edge_profile(method):
     """The renderer blurs before the pixels sample (the lens' PSF, then the pixel box): across a
     long horizontal edge (the board's white margin against the background) the picture is the
     analytic box x Gaussian profile: averaged along the edge to the 8-bit quantisation (0.5
-    grey level) plus 0.1, per pixel to 1.2 (plus the sampling noise of the per-cell shifted
-    lattice, 4 points per cell). The former model (blurring the sampled pixels) is off by
-    ~2-3 grey levels along the whole edge."""
+    grey level) plus 0.1, per pixel to 1.2 (the lattice method adds the sampling noise of its
+    per-cell shifted lattice, 8 points per cell; the exact method's own error, before
+    rounding, is tested in tests/test_vision_render.py). The former model (blurring the
+    sampled pixels) is off by ~2-3 grey levels along the whole edge."""
     f = 2700.0
     camera = Camera((480, 400), np.array([[f, 0, 239.5], [0, f, 199.5], [0, 0, 1]]), np.zeros(5))
     sigma, bg, white = 0.7, 80.0, 225.0
@@ -122,7 +124,8 @@ def test_optical_blur_gives_the_exact_edge_profile():
         errors = {}
         for stage in ("optical", "sampled"):
             image = render_target(T, TARGET, camera, noise_std=0, illumination=0,
-                                  blur_sigma_px=sigma, blur_stage=stage)  # fmt: skip
+                                  blur_sigma_px=sigma, blur_stage=stage,
+                                  method=method)  # fmt: skip
             profile = image[90:111, 200:280].astype(float)  # columns inside the board
             errors[stage] = (np.abs(profile.mean(axis=1) - model).max(),
                              np.abs(profile - model[:, None]).max())  # fmt: skip
