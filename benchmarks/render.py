@@ -116,8 +116,10 @@ def main(grid: int = 4, repeat: int = 3, seed: int = 0) -> None:
                      np.abs(clean[0] - clean[1]).mean()))  # fmt: skip
     bar.close()
 
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"1280 x 1024 pictures, default RenderOptions (blur 0.7 px, noise 2, light 0.2); "
-          f"exact repeated {repeat}x per pose.")  # fmt: skip
+          f"exact repeated {repeat}x per pose; load average {load} on {os.cpu_count()} cores "
+          f"(a shared machine's load slows both columns alike).")  # fmt: skip
     head = (f"{'case':<30} {'poses':>5} {'former s/pic':>13} {'exact s/pic':>12} {'speed-up':>9}"
             f" {'mean |diff| grey':>17}")  # fmt: skip
     print(head)
