@@ -8,6 +8,7 @@ independently rendered devices for the honesty of the prediction.
 
 from __future__ import annotations
 
+import html
 import json
 from dataclasses import dataclass, replace
 
@@ -20,6 +21,7 @@ from scipy.spatial.transform import Rotation
 from spherical_calib.cli.main import main
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.kinematics.mechanism import FiveBar
+from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.planning import (
     Constraints,
     default_scene,
@@ -27,6 +29,7 @@ from spherical_calib.planning import (
     picture_information,
     plan_pictures,
     predict,
+    scene_at,
     scene_from_result,
 )
 from spherical_calib.planning.design import exchange, greedy, order_poses, path_length
@@ -444,7 +447,8 @@ class PanTilt:
 
 def test_a_serial_chain_can_be_planned():
     mech = PanTilt()
-    scene = default_scene(default_camera(), default_target(), mechanism=mech)
+    X, Y = default_T_cam_base(), default_T_M_target(default_target().size)
+    scene = scene_at(default_camera(), default_target(), mech, X, Y)
     p = plan_pictures(scene, 12, n_candidates=100)
     assert p.criterion == "D"
     assert p.prediction.pointing_rms_arcmin is None
@@ -520,12 +524,305 @@ def test_depth_of_field_is_respected(scene):
 
 def test_cli_compare_json(files, capsys):
     argv = ["plan", "--camera", str(files / "camera.json"), "--target",
-            str(files / "target.json"), "--pictures", "6", "--candidates", "50", "--compare",
+            str(files / "target.json"), "--pictures", "7", "--candidates", "50", "--compare",
             "--target-arcmin", "1.0", "--json"]  # fmt: skip
     assert main(argv) == 0
     data = json.loads(capsys.readouterr().out)
     rows = {r["label"]: r for r in data["compare"]}
-    assert any(k.startswith("plan of 6") for k in rows)
+    assert any(k.startswith("plan of 7") for k in rows)
     assert any("focal length" in k for k in rows) and any("from O" in k for k in rows)
     n = data["pictures_needed"]["n"]
     assert isinstance(n, int) and n >= 1
+
+
+# -- sequential planning: the placement margin from a first result (issue 15) --
+
+
+@pytest.fixture(scope="module")
+def first_result(tmp_path_factory):
+    """A first pose-level calibration (16 poses, 20 um / 0.1 mrad) written as result.json."""
+    from spherical_calib.api import calibrate
+    from spherical_calib.io.result_json import write_json
+    from spherical_calib.simulation import simulate_observations
+    from spherical_calib.workflow import default_device
+
+    device = default_device(4)
+    q0 = grid_over(default_scene(default_camera(), default_target()), 4, 40 / 45)
+    obs, _ = simulate_observations(device, q0, 20e-6, 1e-4, np.random.default_rng(1))
+    path = tmp_path_factory.mktemp("first") / "result.json"
+    write_json(calibrate(obs).to_json_dict(), path)
+    return path
+
+
+def _board_pose_jacobian_oracle(scene, q) -> np.ndarray:
+    """d [board centre in {C}; Log(R R_hat^T)] / d unknowns (6, 26) by central differences of
+    the oracle's loop closure, the poses perturbed in result.json's chart (oracle)."""
+    X, Y, e0 = np.asarray(scene.T_cam_base), np.asarray(scene.T_M_target), np.asarray(scene.params)
+    c = np.array([scene.target.size[0] / 2, scene.target.size[1] / 2, 0.0, 1.0])
+
+    def pose(d):
+        Xp = oracle.perturb_pose_body(X, d[14:20])
+        Yp = oracle.perturb_pose_body(Y, d[20:26])
+        return Xp @ oracle.platform_pose(q, e0 + d[:14]) @ Yp
+
+    T0 = pose(np.zeros(26))
+    cols = []
+    for i in range(26):
+        d = np.zeros(26)
+        d[i] = 1e-7
+        Tp, Tm = pose(d), pose(-d)
+        dp = (Tp @ c)[:3] - (Tm @ c)[:3]
+        dr = oracle.rotvec_from_matrix(Tp[:3, :3] @ T0[:3, :3].T) - oracle.rotvec_from_matrix(
+            Tm[:3, :3] @ T0[:3, :3].T
+        )
+        cols.append(np.concatenate([dp, dr]) / 2e-7)
+    return np.array(cols).T
+
+
+def test_board_pose_sigma_matches_the_oracle(first_result):
+    """The board's pose uncertainty in the camera frame, propagated from the whole result
+    covariance, equals an independent propagation through the oracle's kinematics."""
+    from spherical_calib.planning.constraints import board_pose_sigma
+
+    scene = scene_from_result(first_result, default_camera(), default_target())
+    C = scene.known_covariance()
+    q = np.radians([[30.0, -20.0], [-45.0, 45.0], [0.0, 0.0]])
+    st, sr = board_pose_sigma(scene, q, C)
+    for k, qk in enumerate(q):
+        J = _board_pose_jacobian_oracle(scene, qk)
+        S = J @ C @ J.T
+        assert st[k] == pytest.approx(np.sqrt(np.linalg.eigvalsh(S[:3, :3])[-1]), rel=1e-4)
+        assert sr[k] == pytest.approx(np.sqrt(np.linalg.eigvalsh(S[3:, 3:])[-1]), rel=1e-4)
+    # T_cam_base alone is known far worse than the board pose it combines into (correlations).
+    cam_rot = np.sqrt(np.linalg.eigvalsh(C[17:20, 17:20])[-1])
+    assert sr.max() < cam_rot
+
+
+def test_margin_from_the_covariance_is_used_and_reported(first_result, files, tmp_path, capsys):
+    from spherical_calib.planning.constraints import (
+        PLACEMENT_FLOOR_DEG,
+        PLACEMENT_FLOOR_M,
+        board_pose_sigma,
+    )
+    from spherical_calib.planning.plan import candidate_grid
+
+    scene = scene_from_result(first_result, default_camera(), default_target())
+    plan = plan_pictures(scene, 4, with_map=False)
+    cand = candidate_grid(scene)
+    st, sr = board_pose_sigma(scene, cand, scene.known_covariance())
+    m = plan.placement
+    assert m.placement_m == pytest.approx(max(3 * st.max(), PLACEMENT_FLOOR_M), rel=1e-9)
+    assert m.placement_deg == pytest.approx(
+        max(3 * np.degrees(sr.max()), PLACEMENT_FLOOR_DEG), rel=1e-9
+    )
+    assert m.source_m == "covariance" and m.placement_m < 3e-3  # not the rough 3 mm
+    assert plan.constraints.placement_m == m.placement_m  # the constraints applied it
+    # A rough scene keeps the rough default.
+    rough = plan_pictures(default_scene(default_camera(), default_target()), 7, with_map=False)
+    assert (rough.placement.placement_m, rough.placement.placement_deg) == (3e-3, 0.5)
+    assert rough.placement.source_m == "rough"
+    base = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--model", str(first_result),
+            "--pictures", "4"]  # fmt: skip
+    report = tmp_path / "plan.html"
+    assert main([*base, "--report", str(report)]) == 0
+    text = capsys.readouterr().out
+    assert f"placement margin +-{m.placement_m * 1e3:.3g} mm" in text
+    assert "first calibration's covariance" in text
+    assert "first calibration's covariance" in html.unescape(report.read_text())
+    assert main([*base, "--json"]) == 0
+    pm = json.loads(capsys.readouterr().out)["placement_margin"]
+    assert pm["mm"] == pytest.approx(m.placement_m * 1e3)
+    assert pm["deg"] == pytest.approx(m.placement_deg)
+    assert pm["source_mm"] == "covariance" and pm["n_sigma"] == 3
+
+
+def test_explicit_placement_options_win(first_result, files, capsys):
+    base = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--model", str(first_result), "--pictures", "4",
+            "--json", "--candidates", "64"]  # fmt: skip
+    assert main([*base, "--placement-mm", "0.5", "--placement-deg", "0.2"]) == 0
+    pm = json.loads(capsys.readouterr().out)["placement_margin"]
+    assert (pm["mm"], pm["deg"], pm["source_mm"], pm["source_deg"]) == (0.5, 0.2, "given", "given")
+    assert main([*base, "--placement-mm", "0.5"]) == 0  # the angle still from the covariance
+    pm = json.loads(capsys.readouterr().out)["placement_margin"]
+    assert (pm["mm"], pm["source_mm"]) == (0.5, "given") and pm["source_deg"] == "covariance"
+    assert 0.01 <= pm["deg"] < 0.5
+
+
+# -- a batch too small to calibrate is refused (issue 15) --
+
+
+def _oracle_jacobian(scene, q) -> np.ndarray:
+    """The corner Jacobian (N, 2M, 26) by central differences of OpenCV pixels through the
+    oracle, the poses perturbed in result.json's chart, columns in mm and mrad."""
+    X, Y = np.asarray(scene.T_cam_base), np.asarray(scene.T_M_target)
+    out = []
+    for qk in q:
+        cols = []
+        for i in range(26):
+            h = 1e-7 if i < 14 or (i - 14) % 6 < 3 else 1e-6
+            r = []
+            for sgn in (1.0, -1.0):
+                d = np.zeros(26)
+                d[i] = sgn * h
+                Xp = oracle.perturb_pose_body(X, d[14:20])
+                Yp = oracle.perturb_pose_body(Y, d[20:26])
+                r.append(_pixels(scene, qk, d[:14], Xp, Yp))
+            cols.append((r[0] - r[1]) / (2 * h))
+        out.append(np.array(cols).T * scene.unknown_scale())
+    return np.array(out)
+
+
+def _rank(A: np.ndarray) -> int:
+    """Numerical rank with the package identifiability's relative threshold."""
+    from spherical_calib.kinematics.identifiability import UNOBSERVABLE_RCOND
+
+    sv = np.linalg.svd(A.reshape(-1, A.shape[-1]), compute_uv=False)
+    return int(np.sum(sv > UNOBSERVABLE_RCOND * sv[0]))
+
+
+def test_the_rank_rule_on_closed_form_cases():
+    from spherical_calib.planning.information import undetermined
+
+    s = np.ones(3)
+    assert undetermined(np.eye(3), ("a", "b", "c"), s) == ()
+    # Columns c = a + b: the direction (1, 1, -1) is undetermined; all three take part.
+    A = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [2.0, 1.0, 3.0]])
+    assert set(undetermined(A, ("a", "b", "c"), s)) == {"a", "b", "c"}
+    # An unknown no row sees is the only one named.
+    assert undetermined(np.array([[1.0, 0, 0], [0, 1.0, 0]]), ("a", "b", "c"), s) == ("c",)
+    assert undetermined(np.zeros((0, 3)), ("a", "b", "c"), s) == ("a", "b", "c")
+
+
+def test_small_batch_refused_when_rank_deficient_and_accepted_when_full(scene, files, capsys):
+    """A picture determines at most 6 combinations (its pixels depend on the unknowns only
+    through the board pose): 4 pictures can never determine the 26 unknowns. For the five-bar
+    6 pictures cannot either (rank 24 by the oracle's Jacobian), 7 can: the planner's rule
+    agrees with the oracle on both, refuses 6 and accepts 7."""
+    from spherical_calib.planning import batch_is_calibratable, undetermined_unknowns
+    from spherical_calib.planning.information import determined_rank
+
+    same = np.tile(np.radians([[20.0, -10.0]]), (10, 1))  # ten copies of one picture
+    assert determined_rank(scene, same) == 6 and not batch_is_calibratable(scene, same)
+    rng = np.random.default_rng(3)
+    q7 = rng.uniform(-np.radians(40), np.radians(40), (7, 2))
+    A = _oracle_jacobian(scene, q7)
+    assert determined_rank(scene, q7[:6]) == _rank(A[:6]) == 24
+    assert determined_rank(scene, q7) == _rank(A) == 26
+    assert undetermined_unknowns(scene, q7[:6]) and not undetermined_unknowns(scene, q7)
+    base = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--candidates", "100"]  # fmt: skip
+    for n in (4, 6):
+        assert main([*base, "--pictures", str(n)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err
+        assert f"{n} pictures cannot be calibrated" in err and "--pictures 7" in err
+    assert main([*base, "--pictures", "7", "--json"]) == 0
+    q = np.array(json.loads(capsys.readouterr().out)["joints"])
+    assert q.shape == (7, 2) and _rank(_oracle_jacobian(scene, q)) == 26
+
+
+def test_next_batch_of_one_is_accepted_with_a_first_result(first_result):
+    """With --model the first calibration's information counts: one more picture is fine."""
+    scene = scene_from_result(first_result, default_camera(), default_target())
+    p = plan_pictures(scene, 1, n_candidates=64, with_map=False)
+    assert p.joints.shape == (1, 2) and p.undetermined == ()
+
+
+# -- bad set-ups (issue 15) --
+
+
+def test_a_mechanism_without_a_default_placement_needs_a_scene(files, tmp_path, capsys):
+    from spherical_calib.kinematics.mechanism import load_mechanism
+    from spherical_calib.kinematics.scene import scene_facing
+
+    toml = tmp_path / "pantilt.toml"
+    toml.write_text(
+        '[mechanism]\ntype = "serial"\nname = "pan-tilt"\n'
+        '[[mechanism.joint]]\ntype = "revolute"\ntheta_deg = 0.0\nd_m = 0.0\na_m = 0.0\n'
+        "alpha_deg = -90.0\nlimits_deg = [-30.0, 30.0]\n"
+        '[[mechanism.joint]]\ntype = "revolute"\ntheta_deg = 0.0\nd_m = 0.0\na_m = 0.05\n'
+        "alpha_deg = 0.0\nlimits_deg = [-30.0, 30.0]\n"
+    )
+    base = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--mechanism", str(toml), "--pictures", "12",
+            "--candidates", "64"]  # fmt: skip
+    assert main(base) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "pantilt.toml" in err and "--scene" in err
+    with pytest.raises(Exception, match="no built-in placement"):
+        default_scene(default_camera(), default_target(), load_mechanism(toml))
+    # With its placement given it plans.
+    mech = load_mechanism(toml)
+    T = mech.pose_and_jacobian(np.zeros(mech.n_params), mech.workspace_grid(5))[0]
+    cam = default_camera()
+    X, Y = scene_facing(T, default_target().size, float(cam.K[0, 0]), float(cam.width))
+    scene_json = tmp_path / "scene.json"
+    scene_json.write_text(json.dumps({"T_cam_base": {"matrix": X.tolist()},
+                                      "T_M_target": {"matrix": Y.tolist()}}))  # fmt: skip
+    assert main([*base, "--scene", str(scene_json)]) == 0
+
+
+def test_model_of_a_mechanism_without_joint_space_is_refused(first_result, files, tmp_path, capsys):
+    from spherical_calib.kinematics.mechanism import KnownPoses
+
+    d = json.loads(first_result.read_text())
+    d["mechanism"] = KnownPoses().to_toml_dict()["mechanism"]
+    d["error_parameters"] = {}
+    keep = [i for i, n in enumerate(d["covariance"]["order"]) if n.startswith("T_")]
+    C = np.array(d["covariance"]["matrix"])
+    d["covariance"] = {"order": [d["covariance"]["order"][i] for i in keep],
+                       "matrix": C[np.ix_(keep, keep)].tolist()}  # fmt: skip
+    for key in ("nominal_geometry", "calibrated_geometry"):
+        d.pop(key, None)
+    path = tmp_path / "known.json"
+    path.write_text(json.dumps(d))
+    out = tmp_path / "plan.csv"
+    argv = ["plan", "--camera", str(files / "camera.json"), "--target",
+            str(files / "target.json"), "--model", str(path), "-o", str(out)]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "known.json" in err and "no joint space" in err
+    assert "Traceback" not in err and not out.exists()
+
+
+# -- the set-up comparison shows a grid's risk (issue 15) --
+
+
+def test_compare_shows_the_grid_pictures_lost_and_at_risk(scene):
+    """A long lens: the grid over +-45 deg loses pictures at the expected placement (counted
+    against OpenCV's projection of the board's outline through the oracle's kinematics) and
+    has more at risk under the plan's constraints (20 px border, 3 mm / 0.5 deg)."""
+    from spherical_calib.planning import compare_setups
+
+    K = np.array(scene.camera.K)
+    K[0, 0] = K[1, 1] = 5500.0
+    tele = replace(scene, camera=Camera(scene.camera.image_size, K, scene.camera.dist))
+    table = compare_setups(tele, 8, grids=(6,), fractions=(1.0,), distance_factors=(),
+                           focal_factors=(), square_factors=(), n_candidates=100)  # fmt: skip
+    row = next(r for r in table.rows if "grid" in r.label)
+    q = grid_over(tele, 6, 1.0)
+    w, h = tele.camera.image_size
+    margins = []
+    for qk in q:
+        uv = board_pixels_cv2(tele.T_cam_base @ oracle.platform_pose(qk) @ tele.T_M_target,
+                              tele.camera, tele.target)  # fmt: skip
+        margins.append(min(uv[:, 0].min() + 0.5, w - 0.5 - uv[:, 0].max(),
+                           uv[:, 1].min() + 0.5, h - 0.5 - uv[:, 1].max()))  # fmt: skip
+    margins = np.array(margins)
+    assert row.n_lost == np.count_nonzero(margins < 0) > 0
+    assert row.n_pictures == len(q) - row.n_lost
+    # Inside but within the 20 px border: at risk for sure; the 3 mm / 0.5 deg perturbations
+    # move the board by at most f * (0.5 deg + 2 * 3 mm / 0.2 m) + a little ~ 220 px.
+    assert row.n_at_risk >= np.count_nonzero((margins >= 0) & (margins < 20))
+    assert row.n_at_risk <= np.count_nonzero((margins >= 0) & (margins < 250))
+    assert row.n_at_risk > np.count_nonzero((margins >= 0) & (margins < 20))
+    # Losing the pictures at risk can only lose information.
+    assert row.pointing_rms_safe_arcmin is None or (
+        row.pointing_rms_safe_arcmin >= row.pointing_rms_arcmin
+    )
+    plan_row = next(r for r in table.rows if r.label.startswith("plan"))
+    assert (plan_row.n_lost, plan_row.n_at_risk) == (0, 0)
+    text = table.table()
+    assert "at risk" in text and "lost" in text and "placement margin +-3 mm" in text

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import replace
 
 from spherical_calib.exceptions import InputError
 
@@ -17,8 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Plan N pictures from the corner-level information of candidate poses: "
         "the whole board inside the image under placement errors, facing the camera; chosen "
         "to minimise the predicted pointing RMS (D-optimality for a non-pointing mechanism); "
-        "ordered for short joint travel. With --model, the next N pictures after a first "
-        "calibration.",
+        "ordered for short joint travel. Two stages: a first batch from the rough placement "
+        "(--scene), then, after detect and calibrate, --model result.json for the next N "
+        "pictures, the placement margin taken from the first calibration's covariance. A plan "
+        "too small to calibrate is refused.",
     )
     g = p.add_argument_group("set-up")
     g.add_argument("--camera", required=True, metavar="JSON", help="camera.json (SPEC §2.2)")
@@ -30,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument(
         "--scene",
         metavar="JSON",
-        help="expected placement: {T_cam_base, T_M_target} (default: built-in)",
+        help="expected placement: {T_cam_base, T_M_target} (default: built-in, five-bar only)",
     )
     s.add_argument(
         "--model",
@@ -42,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="PX",
-        help="corner noise std per image axis, px (default 0.0185)",
+        help="corner noise std per image axis, px (default 0.0185; with --model, the noise "
+        "the first calibration measured)",
     )
     d = p.add_argument_group("plan")
     d.add_argument("--pictures", type=int, default=16, metavar="N", help="pictures (default 16)")
@@ -84,16 +88,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument(
         "--placement-mm",
         type=float,
-        default=3.0,
+        default=None,
         metavar="MM",
-        help="placement uncertainty per axis, mm (default 3)",
+        help="placement uncertainty per axis, mm (default: 3 for a placement measured by hand; "
+        "with --model, 3 sigma of the board pose from its covariance, at least 0.05)",
     )
     d.add_argument(
         "--placement-deg",
         type=float,
-        default=0.5,
+        default=None,
         metavar="DEG",
-        help="placement uncertainty per axis, deg (default 0.5)",
+        help="placement uncertainty per axis, deg (default: 0.5; with --model, 3 sigma, at "
+        "least 0.01)",
     )
     o = p.add_argument_group("output")
     o.add_argument("-o", "--output", metavar="CSV", help="write plan.csv (joint columns)")
@@ -125,7 +131,7 @@ def _check(args: argparse.Namespace) -> None:
         )
     for name in ("margin_px", "placement_mm", "placement_deg"):
         v = getattr(args, name)
-        if not (math.isfinite(v) and v >= 0):
+        if v is not None and not (math.isfinite(v) and v >= 0):
             raise InputError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
     if not (0 < args.max_obliqueness_deg < 90):
         raise InputError("--max-obliqueness-deg must be between 0 and 90")
@@ -168,18 +174,23 @@ def run(args: argparse.Namespace) -> int:
         )
     sigma = DEFAULT_SIGMA_PX if args.sigma_px is None else args.sigma_px
     if args.model:
-        scene = scene_from_result(args.model, camera, target, mechanism, sigma)
+        scene = scene_from_result(args.model, camera, target, mechanism, args.sigma_px)
     elif args.scene:
         scene = load_scene(args.scene, camera, target, mechanism, sigma)
     else:
-        scene = default_scene(camera, target, mechanism, sigma)
+        try:
+            scene = default_scene(camera, target, mechanism, sigma)
+        except InputError as e:  # a mechanism without a built-in placement
+            raise InputError(e.message, args.mechanism) from None
+    if args.sigma_px is not None:
+        scene = replace(scene, sigma_source="given")
     if args.target_arcmin is not None and not scene.mechanism.is_pointing:
         raise InputError("--target-arcmin needs a pointing device")
     constraints = Constraints(
         margin_px=args.margin_px,
         max_obliqueness_deg=args.max_obliqueness_deg,
         depth_of_field_m=tuple(args.depth_of_field) if args.depth_of_field else None,
-        placement_m=args.placement_mm * 1e-3,
+        placement_m=None if args.placement_mm is None else args.placement_mm * 1e-3,
         placement_deg=args.placement_deg,
     )
     progress = not args.json and sys.stderr.isatty()
@@ -272,9 +283,10 @@ def _summary(plan) -> str:
     if p.pointing_rms_arcmin is not None:
         lines.append(
             f"predicted pointing RMS {p.pointing_rms_arcmin:.3f} arcmin, max "
-            f"{p.pointing_max_arcmin:.3f} arcmin (corner noise {plan.scene.sigma_px:g} "
-            "px)"
+            f"{p.pointing_max_arcmin:.3f} arcmin (corner noise {plan.scene.sigma_px:.3g} "
+            f"px, {plan.scene.sigma_source})"
         )
+    lines.append(plan.placement.describe())
     lines.append(
         f"criterion {plan.criterion}: {plan.value:.4g} (greedy start "
         f"{plan.greedy_value:.4g}, {plan.swaps} exchanges); planned in "

@@ -12,8 +12,19 @@ This layer sits above calibration (like :mod:`spherical_calib.workflow`); it use
 layer's camera and board descriptions but never cv2 itself.
 """
 
-from spherical_calib.planning.constraints import Constraints, visibility
-from spherical_calib.planning.information import CRITERIA, picture_information, pointing_sigma
+from spherical_calib.planning.constraints import (
+    Constraints,
+    PlacementMargin,
+    resolve_placement,
+    visibility,
+)
+from spherical_calib.planning.information import (
+    CRITERIA,
+    batch_is_calibratable,
+    picture_information,
+    pointing_sigma,
+    undetermined_unknowns,
+)
 from spherical_calib.planning.plan import (
     Comparison,
     Plan,
@@ -31,6 +42,7 @@ from spherical_calib.planning.scene import (
     PlanningScene,
     default_scene,
     load_scene,
+    scene_at,
     scene_from_result,
 )
 
@@ -39,9 +51,11 @@ __all__ = [
     "Comparison",
     "Constraints",
     "DEFAULT_SIGMA_PX",
+    "PlacementMargin",
     "Plan",
     "PlanningScene",
     "Prediction",
+    "batch_is_calibratable",
     "candidate_grid",
     "compare_setups",
     "default_criterion",
@@ -53,6 +67,9 @@ __all__ = [
     "plan_pictures",
     "pointing_sigma",
     "predict",
+    "resolve_placement",
+    "scene_at",
     "scene_from_result",
+    "undetermined_unknowns",
     "visibility",
 ]

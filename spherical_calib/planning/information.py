@@ -27,6 +27,17 @@ criterion, linear in C).
   parameters, the default for other mechanisms);
 - ``"A"``: sqrt(trace C / P), the RMS parameter sigma (A-optimality).
 
+**Can a batch be calibrated at all?** (:func:`undetermined_unknowns`) Only if its corners
+(plus the information already in hand) determine every free unknown: the whitened corner
+Jacobian, its columns in mm and mrad, with the square root of the prior information appended,
+must have full numerical rank, with the relative threshold of the package's identifiability
+(:data:`~spherical_calib.kinematics.identifiability.UNOBSERVABLE_RCOND` on the singular values).
+A picture's pixels depend on the unknowns only through the board pose T_C_T, so its
+information has rank at most 6 and a first batch needs at least ceil(n / 6) pictures; the
+mechanism's structure may need more. For the five-bar the rank of N >= 3 pictures is at most
+12 + 2 N (each picture after the third adds two combinations, at the corner level as at the
+pose level), so its 26 unknowns need at least 7 pictures.
+
 A vague prior (:data:`RIDGE`, i.e. 1 m or 1 rad on every unknown) keeps the information of a
 few pictures invertible during the greedy start; on a determined unknown (sigma of microns or
 microradians) it changes the prediction by less than one part in 10^9.
@@ -41,6 +52,7 @@ import numpy as np
 from factors.camera import intrinsics_vector
 from factors.corner_factor import corner_jacobian
 from factors.mechanism import FreeSubset
+from spherical_calib.kinematics.identifiability import UNOBSERVABLE_RCOND
 from spherical_calib.kinematics.lie import skew
 from spherical_calib.kinematics.observation import axis_sigma
 from spherical_calib.planning.scene import PlanningScene
@@ -89,6 +101,92 @@ def picture_information(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
     """Corner-level Fisher information of each picture, SI units. Shape (N, n, n)."""
     A = corner_jacobians(scene, joints)
     return np.einsum("kri,krj->kij", A, A) / scene.sigma_px**2
+
+
+#: An unknown is named undetermined when its unit vector's projection on the undetermined
+#: subspace is at least this fraction of the largest one's (as identifiability names terms).
+PARTICIPATION = 0.15
+
+
+def _rank_and_participation(
+    A: np.ndarray, n: int, scales: np.ndarray, rcond: float
+) -> tuple[int, np.ndarray]:
+    """Numerical rank of A (.., n) with scaled columns, and each unknown's projection on the
+    null space (n,)."""
+    A = np.asarray(A, dtype=float).reshape(-1, n) * np.asarray(scales, dtype=float)
+    if A.shape[0] == 0:
+        return 0, np.ones(n)
+    _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    rank = int(np.count_nonzero(sv > rcond * sv[0])) if sv[0] > 0 else 0
+    # Projection of each unit vector on the null space, the complement of the row space.
+    part = np.sqrt(np.maximum(1.0 - np.sum(Vt[:rank] ** 2, axis=0), 0.0))
+    return rank, part
+
+
+def undetermined(
+    A: np.ndarray, names: tuple[str, ...], scales: np.ndarray, rcond: float = UNOBSERVABLE_RCOND
+) -> tuple[str, ...]:
+    """The unknowns that whitened Jacobian rows cannot determine (empty: full rank).
+
+    Numpy only and independent of the planning scene, so that a calibration can apply the
+    same rule to its own Jacobian.
+
+    Args:
+        A: Whitened Jacobian rows (or any square root of the information), SI columns; any
+            leading shape, last axis the n unknowns.
+        names: The n unknowns' names. scales: their units for the rank test (n,), e.g. 1 mm
+            and 1 mrad.
+        rcond: Singular values at or below ``rcond`` times the largest count as zero.
+
+    Returns:
+        The names taking part in the undetermined directions (their projection on the null
+        space at least :data:`PARTICIPATION` of the largest), most involved first.
+    """
+    rank, part = _rank_and_participation(A, len(names), scales, rcond)
+    if rank == len(names):
+        return ()
+    order = np.argsort(-part, kind="stable")
+    return tuple(names[i] for i in order if part[i] >= PARTICIPATION * part[order[0]])
+
+
+def information_square_root(M: np.ndarray) -> np.ndarray:
+    """Rows R (r, n) with R^T R = M for a symmetric PSD matrix M (n, n) (eigen-decomposition;
+    zero directions dropped)."""
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    keep = w > 0
+    return np.sqrt(w[keep])[:, None] * V[:, keep].T
+
+
+def _whitened_rows(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:
+    """The corner Jacobian whitened by sigma_px, then the prior's square root; SI (R, n)."""
+    A = corner_jacobians(scene, joints).reshape(-1, scene.n_unknowns) / scene.sigma_px
+    s = scene.unknown_scale()
+    prior = information_square_root(scene.prior() * np.outer(s, s)) / s  # back to SI columns
+    return np.concatenate([A, prior])
+
+
+def undetermined_unknowns(scene: PlanningScene, joints: np.ndarray) -> tuple[str, ...]:
+    """The free unknowns that pictures at ``joints`` (N, J), with the information already in
+    hand (the scene's prior), cannot determine; empty when the batch can be calibrated.
+
+    The corner-level Jacobian (:func:`corner_jacobians`) whitened by ``sigma_px``, with the
+    square root of :meth:`PlanningScene.prior` appended, in mm and mrad, must have full
+    numerical rank (:func:`undetermined`; see the module docstring).
+    """
+    return undetermined(_whitened_rows(scene, joints), scene.unknown_names, scene.unknown_scale())
+
+
+def determined_rank(scene: PlanningScene, joints: np.ndarray) -> int:
+    """How many combinations of the unknowns those pictures (and the prior) determine."""
+    rows = _whitened_rows(scene, joints)
+    rank, _ = _rank_and_participation(rows, scene.n_unknowns, scene.unknown_scale(),
+                                      UNOBSERVABLE_RCOND)  # fmt: skip
+    return rank
+
+
+def batch_is_calibratable(scene: PlanningScene, joints: np.ndarray) -> bool:
+    """Whether pictures at ``joints`` (with the scene's prior) determine every free unknown."""
+    return not undetermined_unknowns(scene, joints)
 
 
 def grid_weights(scene: PlanningScene, n_grid: int = 15) -> tuple[np.ndarray, np.ndarray]:
@@ -256,8 +354,23 @@ def _forward_substitution(L: np.ndarray, G: np.ndarray) -> np.ndarray:
     return Y
 
 
-def make_criterion(scene: PlanningScene, name: str, n_grid: int = 15) -> Criterion:
-    """The criterion ``name`` for a scene, its weights in scaled units."""
+#: Weight of the guard, relative to the mean diagonal of a linear criterion's weight.
+GUARD = 1e-6
+
+
+def make_criterion(
+    scene: PlanningScene, name: str, n_grid: int = 15, guard: bool = False
+) -> Criterion:
+    """The criterion ``name`` for a scene, its weights in scaled units.
+
+    ``guard`` (linear criteria only) adds ``GUARD * mean(diag W)`` times the identity to the
+    weight: each parameter's variance counts a little. A direction the pictures leave
+    undetermined has the vague prior's variance, 1 / :data:`RIDGE` = 10^6 (mm or mrad)^2, so it
+    costs about as much as a parameter error of 1 mm or mrad in the criterion itself, far
+    above any plan's (a pointing RMS of tenths of an arcmin is below 0.1 mrad); a determined
+    one of sigma <= 0.1 mm or mrad changes the criterion by under 10^-8 of that. The planner uses
+    it only when the pure criterion picked a set that cannot be calibrated.
+    """
     if name not in CRITERIA:
         raise ValueError(f"unknown criterion {name!r}; choose from {', '.join(CRITERIA)}")
     p = int(np.count_nonzero(scene.free))
@@ -265,5 +378,7 @@ def make_criterion(scene: PlanningScene, name: str, n_grid: int = 15) -> Criteri
         return Criterion(name, p)
     W_point, W_pose = grid_weights(scene, n_grid)
     s = scene.unknown_scale()[:p]
-    W = W_point if name == "pointing" else W_pose
-    return Criterion(name, p, W * np.outer(s, s))  # C_SI = s C_scaled s
+    W = (W_point if name == "pointing" else W_pose) * np.outer(s, s)  # C_SI = s C_scaled s
+    if guard:
+        W = W + GUARD * np.mean(np.diag(W)) * np.eye(p)
+    return Criterion(name, p, W)

@@ -10,7 +10,11 @@ that no candidate set could determine (a serial chain's redundant ones), chooses
 start and Fedorov exchange on the criterion (pointing RMS for a pointing device, D-optimality
 otherwise; a few exchanges from random starts too, the best kept), and orders them for short
 joint travel. With a scene from a first calibration (:func:`~.scene.scene_from_result`) the
-prior information is that result's, so the plan is the *next* N pictures.
+prior information is that result's, so the plan is the *next* N pictures, and the placement
+uncertainty the constraints allow for comes from that result's covariance
+(:func:`~.constraints.resolve_placement`) unless given. A plan that cannot be calibrated —
+whose corners, with the information in hand, leave some unknown undetermined
+(:func:`~.information.undetermined_unknowns`) — is refused.
 
 :func:`compare_setups` answers the set-up question: grids of several sizes and ranges against
 the plan, alternative camera distances, focal lengths and board sizes, and the number of
@@ -27,15 +31,23 @@ import numpy as np
 import scipy.linalg
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.planning.constraints import Constraints, Visibility, visibility
+from spherical_calib.planning.constraints import (
+    Constraints,
+    PlacementMargin,
+    Visibility,
+    resolve_placement,
+    visibility,
+)
 from spherical_calib.planning.design import exchange, greedy, order_poses, path_length
 from spherical_calib.planning.information import (
     RAD_TO_ARCMIN,
     RIDGE,
     Criterion,
+    determined_rank,
     make_criterion,
     picture_information,
     pointing_sigma,
+    undetermined_unknowns,
 )
 from spherical_calib.planning.scene import PlanningScene
 
@@ -187,8 +199,11 @@ class Plan:
         chosen: Indices of the planned pictures into ``candidates``, in order.
         map_joints, map_sigma_rad: the predicted pointing std over a fine grid of the joint
             limits (G, J), (G,) (for J = 2 and a pointing device; else empty).
-        scene: The set-up planned for. constraints: the constraints applied.
+        scene: The set-up planned for. constraints: the constraints applied (placement
+            resolved). placement: which placement margin that is and why.
         seconds: Wall time of the planning.
+        undetermined: Unknowns the planned pictures (with the prior) cannot determine; empty
+            unless planned with ``require_calibratable=False``.
     """
 
     joints: np.ndarray
@@ -206,6 +221,8 @@ class Plan:
     scene: PlanningScene
     constraints: Constraints
     seconds: float
+    placement: PlacementMargin | None = None
+    undetermined: tuple[str, ...] = ()
     info: dict = field(default_factory=dict)
 
     def to_json_dict(self) -> dict:
@@ -236,7 +253,10 @@ class Plan:
                 "swaps": self.swaps,
             },
             "sigma_px": self.scene.sigma_px,
+            "sigma_px_source": self.scene.sigma_source,
             "placement": self.scene.source,
+            "placement_margin": None if self.placement is None else self.placement.to_json_dict(),
+            "undetermined": list(self.undetermined),
             "candidates": {
                 "n": int(len(self.candidates)),
                 "usable": int(np.count_nonzero(self.visibility.ok)),
@@ -259,6 +279,7 @@ def plan_pictures(
     restarts: int = 3,
     seed: int = 0,
     progress: bool = False,
+    require_calibratable: bool = True,
 ) -> Plan:
     """Choose ``n`` pictures (see the module docstring).
 
@@ -266,7 +287,8 @@ def plan_pictures(
         scene: The set-up (with a prior for sequential planning).
         n: Number of pictures to plan.
         criterion: ``"pointing"``, ``"pose"``, ``"D"`` or ``"A"`` (default by mechanism).
-        constraints: Visibility constraints (default :class:`Constraints`()).
+        constraints: Visibility constraints (default :class:`Constraints`()); a placement
+            uncertainty left None comes from the scene (:func:`~.constraints.resolve_placement`).
         n_candidates: Size of the candidate grid (ignored when ``candidates`` is given).
         candidates: Explicit candidate joint poses (K, J).
         n_grid: Grid per joint of the pointing / pose criteria.
@@ -275,12 +297,14 @@ def plan_pictures(
             greedy-started one unless a restart beats it).
         seed: Seeds those starts.
         progress: Show a tqdm bar on stderr.
+        require_calibratable: Refuse a plan whose pictures (with the scene's prior) leave an
+            unknown undetermined; when False such a plan is returned with ``undetermined`` set.
 
     Raises:
-        InputError: fewer usable candidates than ``n``, or n < 1.
+        InputError: fewer usable candidates than ``n``, n < 1, or (``require_calibratable``)
+            a plan too small to calibrate.
     """
     t0 = time.perf_counter()
-    c = constraints or Constraints()
     name = criterion or default_criterion(scene)
     if n < 1:
         raise InputError(f"the number of pictures must be at least 1, got {n}")
@@ -289,6 +313,7 @@ def plan_pictures(
         if candidates is None
         else np.asarray(candidates, float).reshape(-1, len(scene.mechanism.joint_names))
     )
+    c, margin = resolve_placement(scene, constraints or Constraints(), cand)
     vis = visibility(scene, cand, c)
     ok = np.flatnonzero(vis.ok)
     if ok.size < n:
@@ -312,17 +337,21 @@ def plan_pictures(
 
         bar = tqdm(total=n, desc="plan", unit="step", leave=False)
     try:
-        start = greedy(F, M0, n, crit, bar.update if bar else None)
-        g_value = float(crit(M0 + F[start].sum(axis=0)))
-        chosen, swaps = exchange(F, M0, start, crit, progress=bar.update if bar else None)
-        best = float(crit(M0 + F[chosen].sum(axis=0)))
-        # Exchange finds a local optimum; a few random starts sometimes find a better one.
-        rng = np.random.default_rng(seed)
-        for _ in range(restarts):
-            other, k = exchange(F, M0, list(rng.choice(len(F), n, replace=False)), crit)
-            v = float(crit(M0 + F[other].sum(axis=0)))
-            if v < best:
-                chosen, swaps, best = other, k, v
+        chosen, swaps, g_value = _design(F, M0, n, crit, restarts, seed, bar)
+        missing = undetermined_unknowns(scene, cand[ok][chosen])
+        guarded = make_criterion(scene, name, n_grid, guard=True)
+        if missing and crit.name in ("pointing", "pose"):
+            # The criterion ignores what does not move the axis (or the platform): the vague
+            # prior makes such directions look harmless. Design again with a guard that makes
+            # an undetermined direction cost far more than any pointing error (see
+            # information.make_criterion); a full-rank result keeps its pure criterion values.
+            other, k, _ = _design(F, M0, n, guarded, restarts, seed, None)
+            if not undetermined_unknowns(scene, cand[ok][other]):
+                chosen, swaps, missing = other, k, ()
+                g_value = float(crit(M0 + F[greedy(F, M0, n, guarded)].sum(axis=0)))
+        if missing and require_calibratable:
+            least = _least_calibratable(scene, F, M0, guarded, cand[ok], n)
+            _refuse_small_batch(scene, cand[ok][chosen], missing, least)
     finally:
         if bar is not None:
             bar.close()
@@ -350,6 +379,55 @@ def plan_pictures(
         scene,
         c,
         time.perf_counter() - t0,
+        margin,
+        missing,
+    )
+
+
+def _design(F, M0, n, crit, restarts, seed, bar) -> tuple[list[int], int, float]:
+    """Greedy start, exchange, and exchanges from ``restarts`` seeded random starts: the best
+    (chosen indices into F, its swaps, the criterion at the greedy start)."""
+    start = greedy(F, M0, n, crit, bar.update if bar else None)
+    g_value = float(crit(M0 + F[start].sum(axis=0)))
+    chosen, swaps = exchange(F, M0, start, crit, progress=bar.update if bar else None)
+    best = float(crit(M0 + F[chosen].sum(axis=0)))
+    # Exchange finds a local optimum; a few random starts sometimes find a better one.
+    rng = np.random.default_rng(seed)
+    for _ in range(restarts):
+        other, k = exchange(F, M0, list(rng.choice(len(F), n, replace=False)), crit)
+        v = float(crit(M0 + F[other].sum(axis=0)))
+        if v < best:
+            chosen, swaps, best = other, k, v
+    return list(chosen), swaps, g_value
+
+
+def _least_calibratable(
+    scene: PlanningScene, F: np.ndarray, M0: np.ndarray, crit: Criterion, cand: np.ndarray, n: int
+) -> int | None:
+    """The fewest pictures, above n, whose greedy choice can be calibrated (None: not within
+    the usable candidates, or 24 more)."""
+    for m in range(n + 1, min(len(cand), n + 24) + 1):
+        if not undetermined_unknowns(scene, cand[greedy(F, M0, m, crit)]):
+            return m
+    return None
+
+
+def _refuse_small_batch(
+    scene: PlanningScene, q: np.ndarray, missing: tuple[str, ...], least: int | None
+) -> None:
+    """Raise the InputError for planned pictures q (N, J) that cannot be calibrated."""
+    k = scene.n_unknowns
+    shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    known = " with the information already in hand" if np.any(scene.prior()) else ""
+    rank = determined_rank(scene, q)
+    hint = (
+        f"plan at least {least} (--pictures {least})"
+        if least is not None
+        else "no plan of the usable candidates can: add candidates, fix parameters or add priors"
+    )
+    raise InputError(
+        f"{len(q)} pictures cannot be calibrated: their corners{known} determine only {rank} of "
+        f"the {k} unknowns (not {shown}); {hint}"
     )
 
 
@@ -386,27 +464,32 @@ def pictures_needed(
 ) -> tuple[int | None, Plan | None]:
     """Fewest planned pictures whose predicted pointing RMS is at most ``target_arcmin``.
 
-    Doubling then bisection on N, each N planned afresh. Returns (None, None) if even
-    ``max_pictures`` (or all usable candidates) cannot reach it.
+    Doubling then bisection on N, each N planned afresh; a plan too small to calibrate
+    (:func:`~.information.undetermined_unknowns`) does not reach any target. Returns
+    (None, None) if even ``max_pictures`` (or all usable candidates) cannot reach it.
     """
     if not scene.mechanism.is_pointing:
         raise InputError("--target-arcmin needs a pointing device")
     if not (target_arcmin > 0):
         raise InputError(f"the target accuracy must be positive, got {target_arcmin}")
+    cand = candidate_grid(scene, n_candidates)
+    c, _ = resolve_placement(scene, constraints or Constraints(), cand)
     kw = dict(
-        criterion="pointing", constraints=constraints, n_candidates=n_candidates, with_map=False
+        criterion="pointing",
+        constraints=c,
+        candidates=cand,
+        with_map=False,
+        require_calibratable=False,
     )
-    usable = int(
-        np.count_nonzero(
-            visibility(scene, candidate_grid(scene, n_candidates), constraints or Constraints()).ok
-        )
-    )
+    usable = int(np.count_nonzero(visibility(scene, cand, c).ok))
     hi_cap = min(max_pictures, usable)
     plans: dict[int, Plan] = {}
 
     def rms(k: int) -> float:
         if k not in plans:
             plans[k] = plan_pictures(scene, k, **kw)
+        if plans[k].undetermined:
+            return math.inf
         return plans[k].prediction.pointing_rms_arcmin
 
     lo, hi = 0, 4
@@ -430,8 +513,16 @@ class SetupRow:
 
     Attributes:
         group: ``"poses"``, ``"set-up"`` or ``"target"``. label: what was tried.
-        n_pictures: Pictures used. n_requested: pictures asked for (a grid's size).
-        pointing_rms_arcmin, pointing_max_arcmin: predicted (None if not pointing).
+        n_pictures: Pictures used (a grid's: those whose board is inside the image at the
+            expected placement). n_requested: pictures asked for (a grid's size).
+        n_lost: A grid's pictures whose board leaves the image at the expected placement.
+        n_at_risk: A grid's pictures inside at the expected placement that fail the plan's
+            constraints (free border, obliqueness, depth of field, placement uncertainty):
+            lost if the placement is off by the uncertainty. 0 for a plan by construction.
+        pointing_rms_arcmin, pointing_max_arcmin: predicted from the pictures used (None if not
+            pointing, or if they cannot be calibrated).
+        pointing_rms_safe_arcmin: predicted from the pictures that are neither lost nor at risk
+            (None likewise).
         criterion: The plan's criterion value (display units).
     """
 
@@ -442,6 +533,9 @@ class SetupRow:
     pointing_rms_arcmin: float | None
     pointing_max_arcmin: float | None
     criterion: float
+    n_lost: int = 0
+    n_at_risk: int = 0
+    pointing_rms_safe_arcmin: float | None = None
 
 
 @dataclass(frozen=True)
@@ -451,42 +545,51 @@ class Comparison:
     Attributes:
         rows: The lines. criterion: criterion name of the plans. needed: pictures needed for
             the target (None if not asked or not reachable). target_arcmin: the target.
+        constraints: The plan's constraints (placement resolved) the grids' risk is judged by.
+        placement: Which placement margin that is and why.
     """
 
     rows: tuple[SetupRow, ...]
     criterion: str
     needed: int | None = None
     target_arcmin: float | None = None
+    constraints: Constraints | None = None
+    placement: PlacementMargin | None = None
 
     def table(self) -> str:
         """A readable table."""
         unit = "arcmin" if self.criterion == "pointing" else "mm|mrad"
+        f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         lines = [
-            f"{'set-up':<52} {'pictures':>9} {'pointing RMS':>13} {'max':>7} "
-            f"{self.criterion + ' (' + unit + ')':>18}"
+            f"{'set-up':<44} {'pictures':>8} {'lost':>5} {'at risk':>7} {'pointing RMS':>13} "
+            f"{'max':>7} {'if at risk lost':>16} {self.criterion + ' (' + unit + ')':>16}"
         ]
         group = None
         for r in self.rows:
             if r.group != group:
                 lines.append(f"-- {r.group}")
                 group = r.group
-            pics = (
-                f"{r.n_pictures}"
-                if r.n_pictures == r.n_requested
-                else f"{r.n_pictures}/{r.n_requested}"
+            lines.append(
+                f"{r.label:<44} {r.n_requested:>8} {r.n_lost:>5} {r.n_at_risk:>7} "
+                f"{f(r.pointing_rms_arcmin):>13} {f(r.pointing_max_arcmin):>7} "
+                f"{f(r.pointing_rms_safe_arcmin):>16} {r.criterion:16.4g}"
             )
-            rms = "-" if r.pointing_rms_arcmin is None else f"{r.pointing_rms_arcmin:.3f}"
-            mx = "-" if r.pointing_max_arcmin is None else f"{r.pointing_max_arcmin:.3f}"
-            lines.append(f"{r.label:<52} {pics:>9} {rms:>13} {mx:>7} {r.criterion:18.4g}")
         if self.target_arcmin is not None:
             lines.append(
                 f"pictures needed for a pointing RMS <= {self.target_arcmin:g} arcmin: "
                 + ("not reachable" if self.needed is None else str(self.needed))
             )
         lines.append(
-            "grid pictures whose board leaves the image (at the expected placement) "
-            "count as lost: n/N."
+            "lost: the board leaves the image at the expected placement (the grid's pointing RMS "
+            "is of the rest); at risk: inside there, but not under the plan's constraints"
         )
+        if self.constraints is not None:
+            c = self.constraints
+            lines.append(
+                f"  ({c.margin_px:g} px free border, obliqueness <= {c.max_obliqueness_deg:g} "
+                f"deg, {self.placement.describe() if self.placement else ''}); "
+                "'if at risk lost': the pointing RMS of the safe pictures only."
+            )
         return "\n".join(lines)
 
 
@@ -498,34 +601,46 @@ def _range_label(scene: PlanningScene, fraction: float) -> str:
     return f"{fraction * 100:.0f}% of the joint ranges"
 
 
-def _grid_row(scene: PlanningScene, q: np.ndarray, label: str, crit_name: str) -> SetupRow:
-    loose = Constraints(
-        margin_px=0.0, placement_m=0.0, placement_deg=0.0, n_random=0, max_obliqueness_deg=89.0
-    )
-    seen = q[visibility(scene, q, loose).ok]
-    p = predict(scene, seen)
+#: "Inside the image at the expected placement": no border, no placement error, any tilt
+#: short of edge-on.
+EXPECTED_ONLY = Constraints(
+    margin_px=0.0, placement_m=0.0, placement_deg=0.0, n_random=0, max_obliqueness_deg=89.0
+)
+
+
+def _pointing(scene: PlanningScene, q: np.ndarray) -> tuple[Prediction, bool]:
+    """The prediction from pictures q, and whether they (with the prior) can be calibrated."""
+    return predict(scene, q), not undetermined_unknowns(scene, q)
+
+
+def _grid_row(
+    scene: PlanningScene, q: np.ndarray, label: str, crit_name: str, c: Constraints
+) -> SetupRow:
+    """A grid's line: its prediction from the pictures inside the image at the expected
+    placement, and how many are lost there or at risk under the constraints ``c``."""
+    seen = visibility(scene, q, EXPECTED_ONLY).ok
+    safe = visibility(scene, q, c).ok & seen
+    p, ok = _pointing(scene, q[seen])
+    p_safe, ok_safe = _pointing(scene, q[safe])
     return SetupRow(
         "poses",
         label,
-        len(seen),
+        int(seen.sum()),
         len(q),
-        p.pointing_rms_arcmin,
-        p.pointing_max_arcmin,
+        p.pointing_rms_arcmin if ok else None,
+        p.pointing_max_arcmin if ok else None,
         p.criteria[crit_name],
+        int(np.count_nonzero(~seen)),
+        int(np.count_nonzero(seen & ~safe)),
+        p_safe.pointing_rms_arcmin if ok_safe else None,
     )
 
 
 def _plan_row(group: str, label: str, plan: Plan) -> SetupRow:
     p = plan.prediction
-    return SetupRow(
-        group,
-        label,
-        len(plan.joints),
-        len(plan.joints),
-        p.pointing_rms_arcmin,
-        p.pointing_max_arcmin,
-        plan.value,
-    )
+    n = len(plan.joints)
+    return SetupRow(group, label, n, n, p.pointing_rms_arcmin, p.pointing_max_arcmin,
+                    plan.value, 0, 0, p.pointing_rms_arcmin)  # fmt: skip
 
 
 def compare_setups(
@@ -543,10 +658,19 @@ def compare_setups(
     square_factors: tuple[float, ...] = (0.75, 1.5),
     progress: bool = False,
 ) -> Comparison:
-    """The set-up table (see the module docstring). Grids count only the pictures whose board
-    is inside the image at the expected placement; plans obey ``constraints``."""
+    """The set-up table (see the module docstring).
+
+    Grids count only the pictures whose board is inside the image at the expected placement,
+    and show how many of those are at risk: they fail the plan's constraints (with the
+    placement uncertainty resolved as the plan's, :func:`~.constraints.resolve_placement`).
+    Plans obey the constraints; the set-up alternatives (a moved camera, another lens or
+    board) resolve their own placement uncertainty (the rough default unless given: the
+    placement of a changed set-up is not known from a first calibration).
+    """
     name = criterion or default_criterion(scene)
-    kw = dict(criterion=name, constraints=constraints, n_candidates=n_candidates, with_map=False)
+    c0 = constraints or Constraints()
+    c, margin = resolve_placement(scene, c0, candidate_grid(scene, n_candidates))
+    kw = dict(criterion=name, n_candidates=n_candidates, with_map=False)
     jobs = [("grid", g, f) for g in grids for f in fractions]
     jobs += [("plan", None, None)]
     jobs += [("distance", k, None) for k in distance_factors]
@@ -564,12 +688,12 @@ def compare_setups(
     for kind, a, b in it:
         if kind == "grid":
             q = grid_over(scene, a, b)
-            rows.append(
-                _grid_row(scene, q, f"{a}^{len(q[0])} grid over {_range_label(scene, b)}", name)
-            )
+            label = f"{a}^{len(q[0])} grid over {_range_label(scene, b)}"
+            rows.append(_grid_row(scene, q, label, name, c))
             continue
         if kind == "plan":
-            rows.append(_plan_row("poses", f"plan of {n} ({name})", plan_pictures(scene, n, **kw)))
+            plan = plan_pictures(scene, n, constraints=c, **kw)
+            rows.append(_plan_row("poses", f"plan of {n} ({name})", plan))
             continue
         if kind == "distance":
             s, label = scene.with_camera_distance(a), f"camera {d0 * a * 1e3:.0f} mm from O"
@@ -577,26 +701,22 @@ def compare_setups(
             s, label = scene.with_focal_length(a), f"focal length {f0 * a:.0f} px"
         else:
             s, label = scene.with_square_length(a), f"board squares {s0 * a * 1e3:.1f} mm"
+        group = f"set-up (plan of {n})"
         try:
-            rows.append(_plan_row(f"set-up (plan of {n})", label, plan_pictures(s, n, **kw)))
-        except InputError:
-            rows.append(
-                SetupRow(
-                    f"set-up (plan of {n})",
-                    label + " (too few usable poses)",
-                    0,
-                    n,
-                    None,
-                    None,
-                    math.inf,
-                )
-            )
+            alt = plan_pictures(s, n, constraints=c0, require_calibratable=False, **kw)
+        except InputError:  # fewer usable candidates than n
+            rows.append(SetupRow(group, label + " (too few usable poses)", 0, n, None, None,
+                                 math.inf))  # fmt: skip
+            continue
+        if alt.undetermined:
+            rows.append(SetupRow(group, label + " (cannot be calibrated)", n, n, None, None,
+                                 math.inf))  # fmt: skip
+        else:
+            rows.append(_plan_row(group, label, alt))
     needed = None
     if target_arcmin is not None:
-        needed, _ = pictures_needed(
-            scene, target_arcmin, constraints=constraints, n_candidates=n_candidates
-        )
-    return Comparison(tuple(rows), name, needed, target_arcmin)
+        needed, _ = pictures_needed(scene, target_arcmin, constraints=c, n_candidates=n_candidates)
+    return Comparison(tuple(rows), name, needed, target_arcmin, c, margin)
 
 
 __all__ = [

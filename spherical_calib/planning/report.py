@@ -126,12 +126,13 @@ def plan_html(plan: Plan, comparison: Comparison | None = None) -> str:
     )
     summary = [
         f"mechanism: {e(mech.name)}; placement: {e(plan.scene.source)}",
-        f"corner noise {plan.scene.sigma_px:g} px per axis; criterion {e(plan.criterion)}: "
+        f"corner noise {plan.scene.sigma_px:.3g} px per axis ({e(plan.scene.sigma_source)}); "
+        f"criterion {e(plan.criterion)}: "
         f"{plan.value:.4g} (greedy start {plan.greedy_value:.4g}, {plan.swaps} exchanges)",
         f"{int(plan.visibility.ok.sum())} of {len(plan.candidates)} candidates usable (margin "
         f"{plan.constraints.margin_px:g} px, obliqueness <= "
-        f"{plan.constraints.max_obliqueness_deg:g} deg, placement +-"
-        f"{plan.constraints.placement_m * 1e3:g} mm / {plan.constraints.placement_deg:g} deg)",
+        f"{plan.constraints.max_obliqueness_deg:g} deg, "
+        f"{e(plan.placement.describe() if plan.placement else '')})",
         f"joint travel {plan.travel:.3f}; planned in {plan.seconds:.2f} s",
     ]
     if p.pointing_rms_arcmin is not None:

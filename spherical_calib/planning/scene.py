@@ -50,6 +50,7 @@ class PlanningScene:
         params: Mechanism parameters to linearise at (rad, m). Shape (P,).
         free: True where a parameter is estimated; fixed ones are held. Shape (P,).
         sigma_px: Corner noise std per image axis, px.
+        sigma_source: Where ``sigma_px`` came from (for reports).
         prior_information: Information already known about the unknowns (free parameters then
             12 pose tangents), SI units, or None. Shape (n, n).
         prior_sigma: Gaussian priors (mean at params) on parameters: name -> std (rad or m).
@@ -67,6 +68,7 @@ class PlanningScene:
     prior_information: np.ndarray | None = None
     prior_sigma: dict = field(default_factory=dict)
     source: str = "default scene"
+    sigma_source: str = "default"
 
     def __post_init__(self) -> None:
         for name in ("T_cam_base", "T_M_target", "params", "free"):
@@ -85,6 +87,11 @@ class PlanningScene:
         unknown = sorted(set(self.prior_sigma) - set(self.mechanism.parameter_names))
         if unknown:
             raise InputError(f"prior on unknown parameter(s) {', '.join(unknown)}")
+        if self.mechanism.joint_limits is None:
+            raise InputError(
+                f"a {self.mechanism.kind} mechanism has no joint space: there are no poses to "
+                "plan pictures at"
+            )
 
     # -- unknowns -------------------------------------------------------------------------------
 
@@ -128,6 +135,16 @@ class PlanningScene:
                 M[k, k] += 1.0 / float(sigma) ** 2
         return M
 
+    def known_covariance(self) -> np.ndarray | None:
+        """Covariance of the unknowns from the information in hand (a first calibration's,
+        plus any priors), SI, (n, n); None when nothing is known (no ``prior_information``:
+        the placement is only as good as it was measured)."""
+        if self.prior_information is None:
+            return None
+        s = self.unknown_scale()
+        C = np.linalg.inv(self.prior() * np.outer(s, s)) * np.outer(s, s)
+        return 0.5 * (C + C.T)
+
     # -- variants (for the set-up comparison) ---------------------------------------------------
 
     def with_camera_distance(self, factor: float) -> PlanningScene:
@@ -164,6 +181,21 @@ class PlanningScene:
         return replace(self, target=new, T_M_target=Y, prior_information=None)
 
 
+def scene_at(
+    camera: Camera,
+    target: CharucoTarget,
+    mechanism: Mechanism,
+    T_cam_base: np.ndarray,
+    T_M_target: np.ndarray,
+    sigma_px: float = DEFAULT_SIGMA_PX,
+    source: str = "given placement",
+) -> PlanningScene:
+    """A new device (zero errors, every parameter free) at a given placement (4, 4) each."""
+    P = mechanism.n_params
+    return PlanningScene(camera, target, mechanism, T_cam_base, T_M_target, np.zeros(P),
+                         np.ones(P, bool), sigma_px, source=source)  # fmt: skip
+
+
 def default_scene(
     camera: Camera,
     target: CharucoTarget,
@@ -171,21 +203,21 @@ def default_scene(
     sigma_px: float = DEFAULT_SIGMA_PX,
     distance_m: float = 0.25,
 ) -> PlanningScene:
-    """The package's default placement (:mod:`spherical_calib.kinematics.scene`): the camera
-    ``distance_m`` from O on the home axis, the board centred on the platform axis."""
+    """The package's default placement of the five-bar (:mod:`spherical_calib.kinematics.
+    scene`): the camera ``distance_m`` from O on the home axis, the board centred on the
+    platform axis.
+
+    Raises:
+        InputError: another mechanism (it has no built-in placement: give a scene.json).
+    """
     mechanism = mechanism or FiveBar(Geometry.nominal())
-    P = mechanism.n_params
-    return PlanningScene(
-        camera,
-        target,
-        mechanism,
-        default_T_cam_base(distance_m),
-        default_T_M_target(target.size),
-        np.zeros(P),
-        np.ones(P, bool),
-        sigma_px,
-        source="default scene",
-    )
+    if mechanism.kind != "five-bar":
+        raise InputError(
+            f"a {mechanism.kind} mechanism has no built-in placement: give where the camera and "
+            "the board are with --scene scene.json (or a first calibration with --model)"
+        )
+    return scene_at(camera, target, mechanism, default_T_cam_base(distance_m),
+                    default_T_M_target(target.size), sigma_px, "default scene")  # fmt: skip
 
 
 def load_scene(
@@ -202,8 +234,8 @@ def load_scene(
     """
     path = str(path)
     X, Y = read_pose_file(path)  # validated SE(3) poses
-    base = default_scene(camera, target, mechanism, sigma_px)
-    return replace(base, T_cam_base=X, T_M_target=Y, source=path)
+    mechanism = mechanism or FiveBar(Geometry.nominal())
+    return scene_at(camera, target, mechanism, X, Y, sigma_px, path)
 
 
 def scene_from_result(
@@ -211,13 +243,17 @@ def scene_from_result(
     camera: Camera,
     target: CharucoTarget,
     mechanism: Mechanism | None = None,
-    sigma_px: float = DEFAULT_SIGMA_PX,
+    sigma_px: float | None = None,
 ) -> PlanningScene:
     """Sequential planning: the placement, parameters and information of a first calibration.
 
     The covariance of result.json (``covariance.order`` names its rows) is inverted over the
     estimated unknowns to give the prior information; parameters marked ``"fixed"`` (or with a
-    zero variance) stay held. The mechanism comes from the result unless given.
+    zero variance) stay held. The mechanism comes from the result unless given. The corner
+    noise of the next pictures is ``sigma_px`` if given, else the one the first calibration
+    measured (a corner-level result's ``info.sigma_px``, the RMS over its pictures): the same
+    noise as the information the prior holds, so that the two add up consistently; else
+    :data:`DEFAULT_SIGMA_PX`.
 
     Raises:
         InputError: not a calibration result, a covariance that is not positive definite, or
@@ -234,10 +270,22 @@ def scene_from_result(
             path,
         )
     mechanism = mechanism or model.mechanism
+    if mechanism.joint_limits is None:
+        raise InputError(
+            f"the result is of a {mechanism.kind} mechanism, which has no joint space: there are "
+            "no poses to plan pictures at",
+            path,
+        )
     names = mechanism.parameter_names
     cov = model.covariance
     order = list(model.covariance_names)
     free = np.array([n not in model.fixed and cov[k, k] > 0 for k, n in enumerate(names)])
+    sigma_source = "given"
+    if sigma_px is None:
+        measured = (model.data.get("info") or {}).get("sigma_px")
+        ok = isinstance(measured, (int, float)) and np.isfinite(measured) and measured > 0
+        sigma_px = float(measured) if ok else DEFAULT_SIGMA_PX
+        sigma_source = "measured by the first calibration" if ok else "default"
     scene = PlanningScene(
         camera,
         target,
@@ -248,6 +296,7 @@ def scene_from_result(
         free,
         sigma_px,
         source=path,
+        sigma_source=sigma_source,
     )
     idx = [order.index(n) for n in scene.unknown_names]
     C = cov[np.ix_(idx, idx)]
