@@ -337,24 +337,25 @@ def plan_pictures(
 
         bar = tqdm(total=n, desc="plan", unit="step", leave=False)
     try:
-        chosen, swaps, g_value = _design(F, M0, n, crit, restarts, seed, bar)
+        chosen, swaps, start = _design(F, M0, n, crit, restarts, seed, bar)
         missing = undetermined_unknowns(scene, cand[ok][chosen])
-        guarded = make_criterion(scene, name, n_grid, guard=True)
-        if missing and crit.name in ("pointing", "pose"):
-            # The criterion ignores what does not move the axis (or the platform): the vague
-            # prior makes such directions look harmless. Design again with a guard that makes
-            # an undetermined direction cost far more than any pointing error (see
-            # information.make_criterion); a full-rank result keeps its pure criterion values.
-            other, k, _ = _design(F, M0, n, guarded, restarts, seed, None)
-            if not undetermined_unknowns(scene, cand[ok][other]):
-                chosen, swaps, missing = other, k, ()
-                g_value = float(crit(M0 + F[greedy(F, M0, n, guarded)].sum(axis=0)))
-        if missing and require_calibratable:
-            least = _least_calibratable(scene, F, M0, guarded, cand[ok], n)
-            _refuse_small_batch(scene, cand[ok][chosen], missing, least)
+        if missing:
+            # A linear criterion ignores what does not move the axis (or the platform): the
+            # vague prior makes such directions look harmless. Design again with a guard that
+            # makes an undetermined direction cost far more than any pointing error (see
+            # information.make_criterion); the plan's values stay those of the pure criterion.
+            guarded = make_criterion(scene, name, n_grid, guard=True)
+            if crit.name in ("pointing", "pose"):
+                other, k, other_start = _design(F, M0, n, guarded, restarts, seed, None)
+                if not undetermined_unknowns(scene, cand[ok][other]):
+                    chosen, swaps, start, missing = other, k, other_start, ()
+            if missing and require_calibratable:
+                least = _least_calibratable(scene, F, M0, guarded, cand[ok], n)
+                _refuse_small_batch(scene, cand[ok][chosen], missing, least)
     finally:
         if bar is not None:
             bar.close()
+    g_value = float(crit(M0 + F[start].sum(axis=0)))
     M = M0 + F[chosen].sum(axis=0)
     value = float(crit(M))
     q = cand[ok][chosen]
@@ -384,11 +385,10 @@ def plan_pictures(
     )
 
 
-def _design(F, M0, n, crit, restarts, seed, bar) -> tuple[list[int], int, float]:
+def _design(F, M0, n, crit, restarts, seed, bar) -> tuple[list[int], int, list[int]]:
     """Greedy start, exchange, and exchanges from ``restarts`` seeded random starts: the best
-    (chosen indices into F, its swaps, the criterion at the greedy start)."""
-    start = greedy(F, M0, n, crit, bar.update if bar else None)
-    g_value = float(crit(M0 + F[start].sum(axis=0)))
+    (chosen indices into F, its swaps, the greedy start)."""
+    start = list(greedy(F, M0, n, crit, bar.update if bar else None))
     chosen, swaps = exchange(F, M0, start, crit, progress=bar.update if bar else None)
     best = float(crit(M0 + F[chosen].sum(axis=0)))
     # Exchange finds a local optimum; a few random starts sometimes find a better one.
@@ -398,7 +398,7 @@ def _design(F, M0, n, crit, restarts, seed, bar) -> tuple[list[int], int, float]
         v = float(crit(M0 + F[other].sum(axis=0)))
         if v < best:
             chosen, swaps, best = other, k, v
-    return list(chosen), swaps, g_value
+    return list(chosen), swaps, start
 
 
 def _least_calibratable(
