@@ -45,6 +45,11 @@ pictures is 12 + 2 N, so 6 pictures never can (24 of 26) and 7 is the smallest. 
 accepted plan is calibrated at the corner level over independent devices; its NEES against
 the plan's prediction.
 
+Measured (seed 0, 20 draws): the 8 + 8 from ``plan --model`` 0.539x the grid (rough default
+0.615x, hand-given 0.2 mm / 0.05 deg 0.539x, as ``plan --model`` did before 0.633x), every board
+inside; Monte Carlo / predicted pointing RMS 0.92 +- 0.13; the 6-picture first batch refused,
+the 7-picture one calibrated with NEES 246 in the 99% band [223, 345].
+
 Run: ``python benchmarks/planning.py [--draws 40] [--mc-scene default|issue] [--seq-draws 20]
 [--first-draws 20]``. Asserts nothing.
 """
