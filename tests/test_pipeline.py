@@ -127,20 +127,26 @@ def test_demo_small(tmp_path):
     shutil.rmtree(tmp_path / "demo")
 
 
-def test_corner_level_noise_model_is_honest_small(tmp_path):
-    """Issue 8.2's study at a small size (benchmarks/corner_level.py runs >= 30 devices): three
-    independent devices and placements of 16 rendered pictures. The mean of D draws of
-    NSE/14 or NEES/14 has a standard error of about sqrt(2 / (14 D)) = 0.22 when efficient and
-    honest; the bounds are 3 standard errors. A 99.9% test names 0.05 of 48 clean pictures."""
-    from spherical_calib.validation.corner_study import SOLVES, corner_study
+@pytest.mark.parametrize("case", ["clean", "robot"])
+def test_corner_level_noise_model_is_honest_small(tmp_path, case):
+    """Issue 13's study at a small size (benchmarks/corner_level.py runs >= 30 devices a case):
+    four independent devices and placements. The mean of D draws of NEES/n (n = 14 for the
+    five-bar, 12 pose unknowns for the robot) has a standard error of about sqrt(2 / (n D))
+    (0.19 and 0.20) when honest, the mean of D draws of the held-out chi2/6 (10 pictures a
+    draw) about sqrt(2 / (60 D)) = 0.09; the bounds are 3 standard errors. The tests name
+    0.2% of clean pictures: at most one of these 100 or 64."""
+    from spherical_calib.validation.corner_study import corner_study
 
-    s = corner_study(tmp_path, n_draws=3, grid=4, seed=2)
-    per_picture = SOLVES[0]
-    assert np.mean(s.nse[per_picture]) <= 1.2 + 0.66
-    assert 1.0 - 0.66 <= np.mean(s.nees[per_picture]) <= 1.0 + 0.66
-    assert np.sum(s.false_outliers[per_picture]) <= 1
-    assert np.mean(s.nse[SOLVES[2]]) > np.mean(s.nse[per_picture])  # poses lose information
-    assert 0.003 < np.mean(s.detector_sigma_px) < 0.05
+    s = corner_study(tmp_path, case=case, n_draws=4, grid=5, n_robot=12, n_holdout=10, seed=2)
+    se = np.sqrt(2 / (s.n_params * 4))
+    assert 1.0 - 3 * se <= np.mean(s.nees) <= 1.0 + 3 * se
+    assert np.mean(s.nse) <= 1.2 + 3 * se
+    assert 1.0 - 0.27 <= np.mean(s.predictive) <= 1.0 + 0.27
+    assert np.sum(s.false_outliers) <= 1
+    assert 0.002 < np.mean(s.detector_sigma_px) < 0.05
+    if case == "robot":  # 2 mm and 0.2 deg per pose: found every time, within its precision
+        for term, z in s.per_pose_z.items():
+            assert np.all(s.per_pose_found[term]) and np.all(np.abs(z) < 3.5), (term, z)
 
 
 def test_report_of_a_dataset_with_its_measurement_and_validation(detected, held_out, tmp_path,

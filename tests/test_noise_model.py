@@ -1,0 +1,180 @@
+"""The noise model's statistics against closed forms and known truths (issue 13).
+
+- REML against the balanced one-way random-effects model's closed form (ANOVA estimates);
+- the projection of a row onto its components' span leaves the REML fit and the row tests
+  unchanged;
+- the row tests are chi2(d) under the null (their size) in a linear Gaussian model;
+- the likelihood-ratio selection keeps a component about 1% of the time when it is absent;
+- the corner noise prior recovers its hyper-parameters and its test has its size;
+- the distribution functions against scipy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.special as sp
+import scipy.stats as st
+
+from spherical_calib import stats
+from spherical_calib.calibration.variance import (
+    LRT_THRESHOLD,
+    Rows,
+    moderated_variances,
+    orthogonal_terms,
+    project_rows,
+    reml,
+    row_tests,
+    select,
+)
+
+
+def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0):
+    """Rows of the one-way model y_kj = mu + a_k + e_kj, with mu the one unknown."""
+    y = mean + rng.normal(0, math.sqrt(theta_a), (n_groups, 1))
+    y = y + rng.normal(0, math.sqrt(theta_e), (n_groups, m))
+    C = np.stack([np.broadcast_to(np.ones((m, m)), (n_groups, m, m)),
+                  np.broadcast_to(np.eye(m), (n_groups, m, m))])  # fmt: skip
+    return y, Rows(y, np.ones((n_groups, m, 1)), np.zeros((n_groups, m, m)), C, ("a", "e"),
+                   np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reml_is_the_anova_estimate_of_the_balanced_one_way_model(seed):
+    rng = np.random.default_rng(seed)
+    y, rows = _one_way(rng, 40, 6, 2.0, 0.5)
+    fit = reml(rows, np.array([1.0, 1.0]))
+    g, m = y.shape
+    msw = np.sum((y - y.mean(1, keepdims=True)) ** 2) / (g * (m - 1))
+    msb = m * np.sum((y.mean(1) - y.mean()) ** 2) / (g - 1)
+    assert fit.converged
+    np.testing.assert_allclose(fit.theta, [(msb - msw) / m, msw], rtol=1e-8)
+    # The information's inverse is the textbook variance of the ANOVA estimators.
+    var_e = 2 * msw**2 / (g * (m - 1))
+    np.testing.assert_allclose(fit.covariance[1, 1], var_e, rtol=1e-6)
+
+
+def test_reml_holds_a_component_at_zero_when_the_data_want_it_negative():
+    rng = np.random.default_rng(3)
+    y, rows = _one_way(rng, 30, 5, 0.0, 1.0)
+    g, m = y.shape
+    msw = np.sum((y - y.mean(1, keepdims=True)) ** 2) / (g * (m - 1))
+    msb = m * np.sum((y.mean(1) - y.mean()) ** 2) / (g - 1)
+    if msb >= msw:  # this seed's ANOVA estimate is negative: REML must stop at the boundary
+        pytest.skip("seed gives a positive estimate")
+    fit = reml(rows, np.array([0.5, 1.0]))
+    assert fit.theta[0] == 0.0 and not fit.active[0]
+    # with a at 0 the model is iid: the REML variance is the ordinary unbiased one
+    np.testing.assert_allclose(fit.theta[1], np.var(y, ddof=1), rtol=1e-8)
+
+
+def test_selection_keeps_an_absent_component_at_about_its_level():
+    """Under the null (no group effect) the LRT selection keeps the component in ~1% of data
+    sets: 400 independent data sets, binomial(400, 0.01): at most 11 (P = 0.999)."""
+    rng = np.random.default_rng(4)
+    kept = 0
+    for _ in range(400):
+        _, rows = _one_way(rng, 25, 4, 0.0, 1.0)
+        kept += bool(select(rows, np.array([0.1, 1.0])).active[0])
+    assert kept <= 11
+    assert LRT_THRESHOLD == pytest.approx(st.chi2.ppf(0.98, 1))
+
+
+def test_selection_keeps_a_present_component():
+    rng = np.random.default_rng(5)
+    _, rows = _one_way(rng, 25, 4, 1.0, 1.0)
+    fit = select(rows, np.array([0.1, 1.0]))
+    assert fit.active[0] and fit.lrt[0] > LRT_THRESHOLD
+
+
+def _pixel_like(rng, N=30, m=20, d=3, n=4):
+    """Rows sigma^2 I + B S B^T with the components acting in the span of B."""
+    B = rng.normal(size=(N, m, d))
+    H = rng.normal(size=(N, m, n))
+    sig2 = rng.uniform(0.5, 2.0, N)
+    S = np.diag([0.3, 0.0, 1.2])
+    e = np.stack([rng.multivariate_normal(np.zeros(m), sig2[k] * np.eye(m) + B[k] @ S @ B[k].T)
+                  for k in range(N)])  # fmt: skip
+    v = np.einsum("kma,a->km", H, rng.normal(size=n)) + e
+    C = np.stack([B[:, :, [i]] @ np.swapaxes(B[:, :, [i]], -1, -2) for i in range(d)])
+    return v, H, B, sig2, C
+
+
+def test_projection_onto_the_components_span_is_exact():
+    rng = np.random.default_rng(1)
+    v, H, B, sig2, C = _pixel_like(rng)
+    N, m, d = B.shape
+    n = H.shape[-1]
+    names = ("a", "b", "c")
+    req = np.zeros(d, bool)
+    full = Rows(v, H, sig2[:, None, None] * np.eye(m), C, names, req, np.zeros((n, n)),
+                np.zeros(n))  # fmt: skip
+    vr, Hr, R, ssr, HtH, Htv = project_rows(v, H, B)
+    info, grad, const = orthogonal_terms(ssr, HtH, Htv, sig2)
+    Cr = np.stack([R[:, :, [i]] @ np.swapaxes(R[:, :, [i]], -1, -2) for i in range(d)])
+    red = Rows(vr, Hr, sig2[:, None, None] * np.eye(d), Cr, names, req, info, grad, const)
+    f_full, f_red = reml(full, np.full(d, 0.5)), reml(red, np.full(d, 0.5))
+    np.testing.assert_allclose(f_full.theta, f_red.theta, rtol=1e-9, atol=1e-12)
+    t_full = row_tests(full, f_full.theta, [B])[0]
+    t_red = row_tests(red, f_red.theta, [R])[0]
+    np.testing.assert_allclose(t_full, t_red, rtol=1e-9)
+
+
+def test_row_tests_are_chi2_of_their_dof_under_the_null():
+    """A linear Gaussian model with the variances known: each row's statistic for a d = 3
+    alternative, and for d = 1, is chi2(d). 3000 rows: the means within 4 SE of d and the
+    0.99 tail rate within 4 SE of 1%."""
+    rng = np.random.default_rng(7)
+    N, m, n = 3000, 6, 5
+    H = rng.normal(size=(N, m, n))
+    L = rng.normal(size=(N, m, m)) * 0.3 + np.eye(m)
+    V = L @ np.swapaxes(L, -1, -2)
+    e = np.einsum("kab,kb->ka", L, rng.normal(size=(N, m)))
+    v = np.einsum("kma,a->km", H, rng.normal(size=n)) + e
+    rows = Rows(v, H, V, np.zeros((0, N, m, m)), (), np.zeros(0, bool), np.zeros((n, n)),
+                np.zeros(n))  # fmt: skip
+    A3 = rng.normal(size=(N, m, 3))
+    A1 = rng.normal(size=(N, m, 1))
+    for A, d in ((A3, 3), (A1, 1)):
+        T = row_tests(rows, np.zeros(0), [A])[0]
+        assert abs(np.mean(T) - d) < 4 * math.sqrt(2 * d / N)
+        rate = np.mean(T > st.chi2.ppf(0.99, d))
+        assert abs(rate - 0.01) < 4 * math.sqrt(0.01 * 0.99 / N)
+
+
+def test_corner_noise_prior_recovers_its_hyper_parameters_and_its_test_has_its_size():
+    """Pictures drawn from the model (1/sigma_k^2 ~ chi2(nu0)/(nu0 s0^2), s_k^2 ~ sigma_k^2
+    chi2(nu_k)/nu_k): s0 within 5% and nu0 within a factor 1.5 of the truth over 2000
+    pictures, and the F test's p-values uniform (KS at 1%)."""
+    rng = np.random.default_rng(11)
+    n, s0, nu0 = 2000, 0.01, 20.0
+    dof = rng.integers(30, 90, n).astype(float)
+    sigma2 = nu0 * s0**2 / rng.chisquare(nu0, n)
+    s2 = sigma2 * rng.chisquare(dof) / dof
+    prior = moderated_variances(s2, dof)
+    assert abs(prior.s0_px / s0 - 1) < 0.05
+    assert nu0 / 1.5 < prior.prior_dof < nu0 * 1.5
+    assert st.kstest(prior.p_value, "uniform").pvalue > 0.01
+    # one picture with three corners moved by 1 px (variance up by 3 px^2 / dof): rejected
+    s2_bad = s2.copy()
+    s2_bad[0] += 3.0 / dof[0]
+    assert 0 in moderated_variances(s2_bad, dof).rejected
+
+
+def test_distribution_functions_match_scipy():
+    x = np.array([0.3, 1.0, 2.5, 7.7, 30.0, 200.0])
+    np.testing.assert_allclose(stats.digamma(x), sp.digamma(x), atol=1e-11)
+    np.testing.assert_allclose(stats.trigamma(x), sp.polygamma(1, x), atol=1e-10)
+    for y in (0.01, 0.5, 3.0, 50.0):
+        assert sp.polygamma(1, stats.trigamma_inverse(y)) == pytest.approx(y, rel=1e-9)
+    a = np.array([0.5, 2, 10, 80, 300])
+    b = np.array([3, 0.7, 50, 5, 400])
+    z = np.array([0.1, 0.9, 0.2, 0.95, 0.45])
+    np.testing.assert_allclose(stats.betainc(a, b, z), sp.betainc(a, b, z), atol=1e-12)
+    q, d1, d2 = np.array([1.5, 3.0, 0.5]), np.array([90, 40, 10]), np.array([8.3, np.inf, 200])
+    expected = st.f.sf(q, d1, np.where(np.isinf(d2), 1e12, d2))
+    np.testing.assert_allclose(stats.f_sf(q, d1, d2), expected, rtol=1e-7)
+    np.testing.assert_allclose(stats.f_quantile(0.999, [90, 40], [8.3, np.inf]),
+                               st.f.ppf(0.999, [90, 40], [8.3, 1e15]), rtol=1e-7)  # fmt: skip

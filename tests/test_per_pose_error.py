@@ -1,0 +1,143 @@
+"""The device's per-pose error on rendered pictures, and the outlier tests' power (issue 13).
+
+A rendered five-bar whose joint readings carry 0.003° of noise per joint, coherent per picture
+(the pictures show the true joints, joints.csv holds the readings): the corner level finds the
+two reading terms and lands within their stated precision of the truth; the outlier tests
+find a joint reading offset by a few per-pose sigmas, and a picture with three corners moved
+by 1 px, and name no clean picture. The full Monte Carlo (>= 95% power over independent
+devices) is ``-m slow``; ``benchmarks/corner_level.py`` has the other cases' figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from spherical_calib.calibration import noise_model, prepare
+from spherical_calib.calibration.corners import solve_corner_level
+from spherical_calib.io.detections import read_corner_data
+from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+from spherical_calib.kinematics.scene import workspace_grid
+from spherical_calib.pipeline import detect_dataset
+from spherical_calib.simulation import random_device
+from spherical_calib.stats import chi2_quantile
+from spherical_calib.workflow import simulate_dataset
+
+SIGMA_Q = math.radians(0.003)
+
+
+def _rendered(root, seed: int, grid: int = 6):
+    rng = np.random.default_rng([seed, 13])
+    device = random_device(rng, scene_jitter=0.03)
+    q = workspace_grid(grid, 40.0)
+    q_true = q + rng.normal(0, SIGMA_Q, q.shape)
+    simulate_dataset(root, device=device, q=q, q_true=q_true, seed=seed, progress=False)
+    obs = detect_dataset(root, progress=False).observations
+    return device, obs, read_corner_data(root, obs)
+
+
+@pytest.fixture(scope="module")
+def joint_noise(tmp_path_factory):
+    return _rendered(tmp_path_factory.mktemp("ppe") / "ds", seed=3)
+
+
+def _calibrate(obs, corners):
+    return solve_corner_level(prepare(obs, check_identifiability=False), corners)
+
+
+def test_joint_reading_noise_is_found_within_its_stated_precision(joint_noise):
+    device, obs, corners = joint_noise
+    res = _calibrate(obs, corners)
+    ppe = res.per_pose_error
+    assert set(ppe.estimated) >= {"q1", "q5"}
+    for name, s in zip(ppe.joint_names, ppe.joint_sigma, strict=True):
+        p = ppe.precision[name]
+        assert 0.05 < p < 0.3  # 36 pictures: about 1 / sqrt(2 * 36)
+        assert abs(s - SIGMA_Q) < 3 * p * s, (name, math.degrees(s), p)
+    e = res.errors.vector - device.errors.vector
+    nees = float(e @ np.linalg.solve(res.covariance[:14, :14], e))
+    assert nees < chi2_quantile(14, 0.999), dict(zip(PARAMETER_NAMES, e / res.sigma, strict=True))
+    assert res.outliers == () and res.converged
+    data = res.to_json_dict()
+    assert data["per_pose_error"]["description"].startswith("per-pose error q1 reading")
+    assert "q1 reading" in res.info["noise"]
+
+
+def _faults(obs, corners, offset_rad: float):
+    """A reading of picture 4 off by ``offset_rad`` in q1, one of picture 20 in q5, and three
+    corners of picture 11 moved by 1 px."""
+    q = obs.joints.copy()
+    q[4, 0] += offset_rad
+    q[20, 1] -= offset_rad
+    pixels = corners.pixels.copy()
+    idx = np.flatnonzero(corners.picture == 11)[[2, 9, 15]]
+    pixels[idx] += np.array([[1.0, 0.0], [0.0, -1.0], [0.7071, 0.7071]])
+    return dataclasses.replace(obs, joints=q), dataclasses.replace(corners, pixels=pixels)
+
+
+def test_outlier_tests_find_a_joint_reading_off_and_moved_corners(joint_noise):
+    """A few per-pose sigmas: 6 sigma_q (the power at 99.9% / 3 is 0.99 when the reading's
+    noise dominates its direction)."""
+    _, obs, corners = joint_noise
+    bad_obs, bad_corners = _faults(obs, corners, 6 * SIGMA_Q)
+    res = _calibrate(bad_obs, bad_corners)
+    assert {4, 11, 20} <= set(res.outliers), res.outliers
+    tests = res.info["row_tests"]
+    names = [t["name"] for t in tests["tests"]]
+    stat, limit = np.array(tests["statistic"]), np.array(tests["threshold"])
+    assert stat[4, names.index("q1 reading")] > limit[4, names.index("q1 reading")]
+    assert stat[20, names.index("q5 reading")] > limit[20, names.index("q5 reading")]
+    assert stat[11, names.index("corners")] > limit[11, names.index("corners")]
+    assert len(set(res.outliers) - {4, 11, 20}) <= 1  # clean pictures: 0.2% a picture
+    assert "jointly" in res.info["outlier_rule"] and "F(2M-6" in res.info["outlier_rule"]
+
+
+def test_a_noise_model_that_does_not_settle_is_not_converged(joint_noise, monkeypatch):
+    _, obs, corners = joint_noise
+    monkeypatch.setattr(noise_model, "NOISE_ROUNDS", 1)
+    res = _calibrate(obs, corners)
+    assert not res.converged and "did not settle in 1 rounds" in res.convergence
+    assert res.to_json_dict()["converged"] is False
+
+
+def test_robust_kernels_give_the_gaussian_answer_with_the_per_pose_error(joint_noise):
+    _, obs, corners = joint_noise
+    p = prepare(obs, check_identifiability=False)
+    gauss = solve_corner_level(p, corners)
+    for kernel in ("huber", "cauchy"):
+        rob = solve_corner_level(p, corners, robust_kernel=kernel)
+        assert rob.outliers == gauss.outliers == ()
+        np.testing.assert_allclose(rob.sigma, gauss.sigma, rtol=0.01)
+        np.testing.assert_allclose(rob.per_pose_error.sigmas, gauss.per_pose_error.sigmas,
+                                   rtol=0.01)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_outlier_power_over_independent_devices(tmp_path):
+    """>= 95% power for each fault over 20 independent devices and placements (each draw's
+    faults in other pictures), and the clean pictures' false outliers near their 0.2%:
+    40 faults of each kind, binomial: at most 2 misses of 40 at 95%."""
+    missed = {"reading": 0, "corners": 0}
+    false = clean = 0
+    for d in range(20):
+        _, obs, corners = _rendered(tmp_path / f"d{d}", seed=100 + d)
+        rng = np.random.default_rng(d)
+        for _ in range(2):
+            k_read, k_corner = rng.choice(len(obs), 2, replace=False)
+            q = obs.joints.copy()
+            q[k_read, rng.integers(2)] += rng.choice([-1, 1]) * 6 * SIGMA_Q
+            pixels = corners.pixels.copy()
+            idx = rng.choice(np.flatnonzero(corners.picture == k_corner), 3, replace=False)
+            ang = rng.uniform(0, 2 * np.pi, 3)
+            pixels[idx] += np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+            res = _calibrate(dataclasses.replace(obs, joints=q),
+                             dataclasses.replace(corners, pixels=pixels))  # fmt: skip
+            missed["reading"] += k_read not in res.outliers
+            missed["corners"] += k_corner not in res.outliers
+            false += len(set(res.outliers) - {k_read, k_corner})
+            clean += len(obs) - 2
+    assert missed["reading"] <= 2 and missed["corners"] <= 2, missed
+    assert false / clean < 0.01, (false, clean)
