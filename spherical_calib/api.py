@@ -12,19 +12,15 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from spherical_calib.calibration import METHODS, CalibrationResult
+from spherical_calib.calibration import LEVELS, METHODS, CalibrationResult, calibrate_rows
 from spherical_calib.calibration import calibrate as calibrate_observations
-from spherical_calib.calibration.corners import solve_corner_level
-from spherical_calib.calibration.problem import as_mechanism, prepare
-from spherical_calib.calibration.solve import solve
+from spherical_calib.calibration.problem import as_mechanism
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.detections import read_corner_data
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.mechanism import Mechanism
 from spherical_calib.measurements import Observations
-
-LEVELS = ("corner", "pose")
 
 
 def calibrate(
@@ -80,15 +76,11 @@ def calibrate_dataset(
     root = Path(dataset)
     obs = read_observations(root / "observations.csv", mech.joint_names)
     pose_only = level == "pose" or method == "first-order"
-    problem = prepare(obs, mech, fix=fix, prior_sigma=prior_sigma,
-                      check_identifiability=pose_only)  # fmt: skip
-    if pose_only:
-        return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,
-                     per_pose_error=per_pose_error)  # fmt: skip
-    corners = read_corner_data(root, obs)
-    return solve_corner_level(
-        problem, corners, None, sigma_px, robust, max_iterations, refine_intrinsics,
-        noise_model, per_pose_error=per_pose_error,
+    corners = None if pose_only else read_corner_data(root, obs)
+    return calibrate_rows(
+        obs, corners, method, level=level, mechanism=mech, sigma_px=sigma_px,
+        refine_intrinsics=refine_intrinsics, robust=robust, prior_sigma=prior_sigma, fix=fix,
+        max_iterations=max_iterations, noise_model=noise_model, per_pose_error=per_pose_error,
     )  # fmt: skip
 
 

@@ -174,6 +174,9 @@ class MeasurementNoise:
         sigma_t_m, sigma_r_rad: For "given" and "estimated".
         s0_px, prior_dof: For "corners" (prior_dof inf: one common variance).
         sigma_px: For "corners given".
+        coherent_factor: Corner level: how much more a picture's pose varies than its corners'
+            noise says (1 + the coherent corner error's relative variance), applied to a new
+            picture's PnP covariance too.
     """
 
     kind: str
@@ -182,6 +185,7 @@ class MeasurementNoise:
     s0_px: float = math.nan
     prior_dof: float = math.inf
     sigma_px: float = math.nan
+    coherent_factor: float = 1.0
 
     def pose_covariance(
         self,
@@ -219,7 +223,7 @@ class MeasurementNoise:
         else:
             nu = np.asarray(dof, float)
             target = (self.prior_dof * self.s0_px**2 + nu * s2) / (self.prior_dof + nu)
-        return cov * (target / s2)[:, None, None]
+        return cov * (self.coherent_factor * target / s2)[:, None, None]
 
     def to_json_dict(self) -> dict:
         out: dict = {"kind": self.kind}
@@ -229,6 +233,8 @@ class MeasurementNoise:
                 out[key] = v
         if self.kind == "corners":
             out["prior_dof"] = self.prior_dof if math.isfinite(self.prior_dof) else "inf"
+        if self.kind.startswith("corners"):
+            out["coherent_factor"] = self.coherent_factor
         return out
 
     @staticmethod
@@ -248,7 +254,7 @@ class MeasurementNoise:
 
         return MeasurementNoise(kind, num("sigma_t_m", math.nan), num("sigma_r_rad", math.nan),
                                 num("s0_px", math.nan), num("prior_dof", math.inf),
-                                num("sigma_px", math.nan))  # fmt: skip
+                                num("sigma_px", math.nan), num("coherent_factor", 1.0))  # fmt: skip
 
 
 __all__ = ["FIVE_BAR_JOINTS", "CornerData", "MeasurementNoise", "Observations"]

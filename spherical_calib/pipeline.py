@@ -152,7 +152,8 @@ def detect_dataset(
         workers: Parallel workers (1: in this thread only).
         progress: Show a progress bar on stderr when it is a terminal.
         options: Detection settings and rejection thresholds.
-        min_pictures: Fewest usable pictures; fewer raise InputError (default 3).
+        min_pictures: Fewest usable pictures; fewer raise InputError (default 3; a data set
+            of fewer pictures, e.g. held out for validation, needs all of them).
         write: Write the two files (False: only return the result).
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
         joint_names: The mechanism's joint columns of joints.csv (default the five-bar's).
@@ -186,6 +187,8 @@ def detect_dataset(
     )
     elapsed = time.perf_counter() - start
     ok = [i for i, d in enumerate(detections) if d.ok]
+    # A data set of fewer pictures (e.g. one held out for validation) needs all of them.
+    min_pictures = min(min_pictures, len(detections))
     if len(ok) < min_pictures:
         reasons = format_rejections([(d.image, d.reason or "") for d in detections if not d.ok])
         raise InputError(

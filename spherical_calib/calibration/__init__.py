@@ -19,9 +19,10 @@ from spherical_calib.calibration.solve import solve
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.mechanism import Mechanism
-from spherical_calib.measurements import Observations
+from spherical_calib.measurements import CornerData, Observations
 
 METHODS = ("factor-graph", "first-order")
+LEVELS = ("corner", "pose")
 
 
 def calibrate(
@@ -80,12 +81,60 @@ def calibrate(
                  refit_inliers=refit_inliers, per_pose_error=per_pose_error)  # fmt: skip
 
 
+def calibrate_rows(
+    observations: Observations,
+    corners: CornerData | None = None,
+    method: str = "factor-graph",
+    *,
+    level: str = "corner",
+    mechanism: Mechanism | None = None,
+    sigma_t: float | None = None,
+    sigma_r: float | None = None,
+    sigma_px: float | None = None,
+    refine_intrinsics: bool = False,
+    robust: str = "none",
+    prior_sigma: Mapping[str, float] | None = None,
+    fix: Sequence[str] = (),
+    max_iterations: int = 100,
+    noise_model: str = "per-picture",
+    per_pose_error: str = "estimate",
+) -> CalibrationResult:
+    """The one calibration path for rows of a data set: the corner level when ``corners`` are
+    given (and ``level="corner"``, factor graph), else the pose level. Whole data sets
+    (:func:`spherical_calib.api.calibrate_dataset`) and every fold of a cross-validation
+    (:mod:`spherical_calib.validation.crossval`) go through it.
+
+    At the corner level whether the pictures determine the unknowns is judged from their
+    corners (:func:`~.corners.solve_corner_level`); the pose level refuses data its poses
+    cannot determine. Options as for :func:`calibrate` and
+    :func:`~.corners.solve_corner_level`.
+    """
+    from spherical_calib.calibration.corners import solve_corner_level
+
+    if level not in LEVELS:
+        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    pose_only = level == "pose" or method == "first-order" or corners is None
+    problem = prepare(observations, mechanism, sigma_t, sigma_r, fix=fix,
+                      prior_sigma=prior_sigma, check_identifiability=pose_only)  # fmt: skip
+    if pose_only:
+        return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,
+                     per_pose_error=per_pose_error)  # fmt: skip
+    return solve_corner_level(
+        problem, corners, None, sigma_px, robust, max_iterations, refine_intrinsics,
+        noise_model, per_pose_error=per_pose_error,
+    )  # fmt: skip
+
+
 __all__ = [
+    "LEVELS",
     "METHODS",
     "CalibrationResult",
     "Problem",
     "Residuals",
     "calibrate",
+    "calibrate_rows",
     "prepare",
     "solve_factor_graph",
     "solve",

@@ -75,7 +75,12 @@ from spherical_calib.calibration.solve import (
     tests_in_order,
     with_context,
 )
-from spherical_calib.calibration.variance import CornerNoisePrior, moderated_variances, select
+from spherical_calib.calibration.variance import (
+    CornerNoisePrior,
+    covariance_correction,
+    moderated_variances,
+    select,
+)
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.identifiability import (
     identifiability_of_jacobian,
@@ -150,6 +155,53 @@ def corner_identifiability(problem: Problem, corners: CornerData, start, sigma2:
                                        corners.n_rows, free, prior)  # fmt: skip
 
 
+@dataclass(frozen=True)
+class FreePoses:
+    """Each picture's pose fitted to its own corners alone (PnP by Gauss–Newton, numpy).
+
+    Attributes:
+        T_cam_target: The poses T_C_T (N, 4, 4).
+        covariance: Their covariance over [t; r] (camera frame, t' = t + dt, R' = Exp(dr) R:
+            the observation noise convention), from each picture's own residual (N, 6, 6).
+        variance_px2: Each picture's residual variance per coordinate, SSR / (2 M - 6) (N,).
+        dof: 2 M - 6 (N,).
+    """
+
+    T_cam_target: np.ndarray
+    covariance: np.ndarray
+    variance_px2: np.ndarray
+    dof: np.ndarray
+
+
+def free_pose_fit(corners: CornerData, T_start: np.ndarray, iterations: int = 20) -> FreePoses:
+    """Fit every picture's pose to its corners with the corners' camera (``corners.intrinsics``,
+    e.g. a calibration's refined ones), by Gauss–Newton from ``T_start`` (N, 4, 4)."""
+    from factors.camera import pixel_from_camera_point
+    from spherical_calib.kinematics.lie import skew, so3_exp
+
+    T = np.array(T_start, dtype=float)
+    pic, N = corners.picture, corners.n_rows
+    for _ in range(iterations):
+        q = np.einsum("cij,cj->ci", T[pic, :3, :3], corners.points_target)
+        uv, D_p, _ = pixel_from_camera_point(q + T[pic, :3, 3], corners.intrinsics, True)
+        r = uv - corners.pixels
+        G = np.concatenate([D_p, -D_p @ skew(q)], axis=-1)  # (C, 2, 6)
+        GtG = np.zeros((N, 6, 6))
+        Gtr = np.zeros((N, 6))
+        np.add.at(GtG, pic, np.einsum("cma,cmb->cab", G, G))
+        np.add.at(Gtr, pic, np.einsum("cma,cm->ca", G, r))
+        step = -np.linalg.solve(GtG, Gtr[..., None])[..., 0]
+        T[:, :3, 3] += step[:, :3]
+        T[:, :3, :3] = so3_exp(step[:, 3:]) @ T[:, :3, :3]
+        if np.max(np.abs(step)) < 1e-13:
+            break
+    q = np.einsum("cij,cj->ci", T[pic, :3, :3], corners.points_target)
+    r = pixel_from_camera_point(q + T[pic, :3, 3], corners.intrinsics) - corners.pixels
+    dof = (2 * corners.corners_per_picture() - 6).astype(float)
+    s2 = np.bincount(pic, np.sum(r * r, axis=-1), N) / dof
+    return FreePoses(T, s2[:, None, None] * np.linalg.inv(GtG), s2, dof)
+
+
 def _intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
     k = result.info.get("intrinsics")
     return np.array([k[n] for n in INTRINSIC_NAMES]) if k else corners.intrinsics
@@ -199,12 +251,18 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
 
 def pixel_covariances(lin: Linearisation, terms: Terms, theta: np.ndarray,
                       sigma2: np.ndarray, m: np.ndarray) -> list[np.ndarray]:  # fmt: skip
-    """V_k = sigma_k^2 I + D_k Sigma_de,k D_k^T per picture, (2 M_k, 2 M_k) each."""
+    """V_k = sigma_k^2 (I + theta_c Q_k Q_k^T) + D_k Sigma_de,k D_k^T per picture, (2 M_k,
+    2 M_k) each (Q_k an orthonormal basis of the picture's pose directions D_k)."""
     S = terms.covariance_de(theta, lin.J)
+    c = terms.coherent_factor(theta) - 1.0
     out = []
     for k in range(len(m)):
         Dk = lin.D[k, : 2 * m[k]]
-        out.append(sigma2[k] * np.eye(2 * m[k]) + Dk @ S[k] @ Dk.T)
+        V = sigma2[k] * np.eye(2 * m[k]) + Dk @ S[k] @ Dk.T
+        if c > 0:
+            Q, _ = np.linalg.qr(Dk)
+            V += c * sigma2[k] * (Q @ Q.T)
+        out.append(V)
     return out
 
 
@@ -261,7 +319,7 @@ def solve_corner_level(
     dof = 2 * m - 6
     n = corners.n_rows
     terms = Terms.of(problem.mechanism, per_pose=per_pose_error == "estimate", platform=True,
-                     measurement=False)  # fmt: skip
+                     measurement=False, coherent=True)  # fmt: skip
 
     def corner_noise(cr: CornerRows) -> tuple[np.ndarray, CornerNoisePrior | None]:
         if sigma_px is not None:
@@ -278,9 +336,10 @@ def solve_corner_level(
         lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
         cr = CornerRows.of(lin)
         sigma2, prior = corner_noise(cr)
-        reml = select(cr.rows(terms, sigma2, rows, lin.extra), prev.theta)
+        model = cr.rows(terms, sigma2, rows, lin.extra)
+        reml = select(model, prev.theta)
         return NoiseState(reml.theta, reml, pixel_covariances(lin, terms, reml.theta, sigma2, m),
-                          sigma2, prior)  # fmt: skip
+                          sigma2, prior, covariance_correction(model, reml))  # fmt: skip
 
     def test(result, state: NoiseState, rows) -> RowTests:
         lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
@@ -316,16 +375,25 @@ def solve_corner_level(
     settled = settle(fit, estimate, test, state0, n, robust_kernel, refit_inliers,
                      min_rows=fewest_rows(problem.mechanism))  # fmt: skip
     state = settled.state
+    factor = terms.coherent_factor(state.theta)
     if sigma_px is not None:
-        measurement = MeasurementNoise("corners given", sigma_px=float(sigma_px))
+        measurement = MeasurementNoise("corners given", sigma_px=float(sigma_px),
+                                       coherent_factor=factor)  # fmt: skip
         text = f"corner noise given: sigma_px = {float(sigma_px):.4g} px"
     else:
         p = state.corner_prior
-        measurement = MeasurementNoise("corners", s0_px=p.s0_px, prior_dof=p.prior_dof)
+        measurement = MeasurementNoise("corners", s0_px=p.s0_px, prior_dof=p.prior_dof,
+                                       coherent_factor=factor)  # fmt: skip
         text = _describe_corners(p, noise_model)
     result = with_noise_info(settled.result, settled, terms,
                              {"corner_noise": None if state.corner_prior is None
                               else state.corner_prior.to_json_dict()})  # fmt: skip
+    if factor > 1:
+        i = terms.kinds.index("coherent")
+        p = state.fit.relative_precision[i] if state.fit is not None else math.nan
+        text += (f"; coherent corner error: each picture's pose varies {math.sqrt(factor):.3g}x "
+                 f"as much as its corners' noise says (the variance's excess ± "
+                 f"{200 * p:.0f}%)")  # fmt: skip
     info = dict(result.info, noise=describe_noise(text, result.per_pose_error, problem.mechanism))
     result = dataclasses.replace(result, info=info, measurement_noise=measurement,
                                  robust=robust_kernel)  # fmt: skip

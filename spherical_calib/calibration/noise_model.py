@@ -81,6 +81,7 @@ TEST_SIZE = 1e-3
 PER_POSE_MODES = ("estimate", "none")
 
 PLATFORM_T, PLATFORM_R = "platform translation", "platform rotation"
+COHERENT = "coherent corner error"
 MEASUREMENT_T, MEASUREMENT_R = "measurement translation", "measurement rotation"
 
 
@@ -92,7 +93,8 @@ class Terms:
     Attributes:
         names: Component names (c,): "<joint> reading", the two platform terms, the two
             measurement terms.
-        kinds: "joint", "platform t", "platform r", "measurement t" or "measurement r" (c,).
+        kinds: "joint", "platform t", "platform r", "measurement t", "measurement r" or
+            "coherent" (c,).
         parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
         required: Components that are always estimated (c,).
         joint_names: The mechanism's joint readings (none for known poses), tested for
@@ -108,7 +110,11 @@ class Terms:
     joint_index: tuple[int, ...]
 
     @staticmethod
-    def of(mechanism, *, per_pose: bool, platform: bool, measurement: bool) -> Terms:
+    def of(mechanism, *, per_pose: bool, platform: bool, measurement: bool,
+           coherent: bool = False) -> Terms:  # fmt: skip
+        """The components of a solve: the mechanism's joint readings and the platform's two
+        terms (``per_pose``, ``platform``), the estimated measurement noise's two
+        (``measurement``), and the corner level's coherent corner error (``coherent``)."""
         names, kinds, index, req = [], [], [], []
         jidx = tuple(int(i) for i in mechanism.joint_parameter_index)
         joint_names = tuple(mechanism.joint_names) if jidx else ()
@@ -128,6 +134,11 @@ class Terms:
             kinds += ["measurement t", "measurement r"]
             index += [-1, -1]
             req += [True, True]
+        if coherent:
+            names.append(COHERENT)
+            kinds.append("coherent")
+            index.append(-1)
+            req.append(False)
         return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), joint_names,
                      jidx)  # fmt: skip
 
@@ -135,13 +146,18 @@ class Terms:
     def n(self) -> int:
         return len(self.names)
 
-    def matrices(self, D: np.ndarray, J: np.ndarray) -> np.ndarray:
+    def matrices(self, D: np.ndarray, J: np.ndarray, sigma2: np.ndarray | None = None):
         """Unit covariances C_i (c, N, m, m) of the components in rows whose residual moves by
-        D (N, m, 6) per platform error de, at poses with parameter Jacobians J (N, 6, P)."""
+        D (N, m, 6) per platform error de, at poses with parameter Jacobians J (N, 6, P); the
+        coherent corner error's is sigma_k^2 times the projector onto the span of D_k (the
+        picture's pose directions), sigma2 (N,) the pictures' corner variances."""
         N, m = D.shape[:2]
         out = np.zeros((self.n, N, m, m))
         for i, (kind, idx) in enumerate(zip(self.kinds, self.parameter_index, strict=True)):
-            if kind == "joint":
+            if kind == "coherent":
+                Q, _ = np.linalg.qr(D)
+                out[i] = sigma2[:, None, None] * (Q @ np.swapaxes(Q, -1, -2))
+            elif kind == "joint":
                 a = np.einsum("kmd,kd->km", D, J[:, :, idx])
                 out[i] = a[:, :, None] * a[:, None, :]
             elif kind in ("platform t", "platform r"):
@@ -170,7 +186,7 @@ class Terms:
         sr = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform r"), 0.0)
         precision, estimated = {}, []
         for n, k, s, p in zip(self.names, self.kinds, sig, prec, strict=True):
-            if k.startswith("measurement"):
+            if k.startswith("measurement") or k == "coherent":
                 continue
             key = n[: -len(" reading")] if k == "joint" else n
             if s > 0:
@@ -183,6 +199,12 @@ class Terms:
     def covariance_de(self, theta: np.ndarray, J: np.ndarray) -> np.ndarray:
         """Sigma_de (N, 6, 6) of the per-pose terms at poses with Jacobians J (N, 6, P)."""
         return self.per_pose_error(theta, None).covariance_de(J, self.joint_index)
+
+    def coherent_factor(self, theta: np.ndarray) -> float:
+        """1 + the coherent corner error's variance (relative to the corner noise): how much
+        more a picture's pose varies than its corners' own noise says (1 without it)."""
+        return 1.0 + sum(float(t) for k, t in zip(self.kinds, theta, strict=True)
+                         if k == "coherent")  # fmt: skip
 
     def measurement_covariance(self, theta: np.ndarray, n: int) -> np.ndarray:
         """The estimated measurement part (n, 6, 6) (zero without measurement terms)."""
@@ -207,6 +229,9 @@ class NoiseState:
             (N, 6, 6); corner level a list of (2 M_k, 2 M_k) arrays).
         corner_sigma2: Corner level: each picture's corner variance, px^2 (N,).
         corner_prior: Corner level: the corner noise prior, when estimated.
+        correction: Kenward and Roger's correction of the estimate's covariance for the
+            estimated components (:func:`~.variance.covariance_correction`) over the rows'
+            unknowns (free parameters, T_cam_base, T_M_target, ...), or None.
     """
 
     theta: np.ndarray
@@ -214,6 +239,7 @@ class NoiseState:
     covariances: object
     corner_sigma2: np.ndarray | None = None
     corner_prior: CornerNoisePrior | None = None
+    correction: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -266,7 +292,8 @@ class CornerRows:
         info, grad, const = orthogonal_terms(self.ssr[rows], self.HtH[rows], self.Htv[rows],
                                              sigma2[rows])  # fmt: skip
         V0 = sigma2[rows, None, None] * np.eye(6)
-        return Rows(self.v[rows], self.H[rows], V0, terms.matrices(self.R[rows], self.J[rows]),
+        C = terms.matrices(self.R[rows], self.J[rows], sigma2[rows])
+        return Rows(self.v[rows], self.H[rows], V0, C,
                     terms.names, terms.required, info + extra[0], grad + extra[1],
                     const + extra[2])  # fmt: skip
 
@@ -380,6 +407,10 @@ class Settled:
 
 def settled_change(old: NoiseState, new: NoiseState) -> float:
     """How far the noise moved, in units of the settle tolerances (< 1: settled)."""
+    if np.array_equal(old.theta, new.theta) and (
+        old.corner_sigma2 is None or np.array_equal(old.corner_sigma2, new.corner_sigma2)
+    ):
+        return 0.0  # nothing moved: the rows' covariances are the same
     change = 0.0
     if new.fit is not None:
         if old.fit is not None and not np.array_equal(old.fit.active, new.fit.active):
@@ -432,6 +463,7 @@ def settle(
         iterations += int(out.iterations)
         return out
 
+    change = math.inf
     for outer in range(OUTER_ROUNDS):
         rows = np.setdiff1d(everything, excluded)
         if rows.size < min_rows:
@@ -454,7 +486,8 @@ def settle(
                 converged = False
                 reason = (f"the noise model did not settle in {NOISE_ROUNDS} rounds "
                           f"(last change {change:.3g} of the tolerance)")  # fmt: skip
-        result = run(state, rows, "none", start)
+        if not (estimate_noise and change == 0.0):  # the last round's solve is at ``state``
+            result = run(state, rows, "none", start)
         start = result
         tests = test(result, state, rows)
         if robust_kernel == "none":
@@ -514,11 +547,27 @@ def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None =
     converged = out.converged and settled.converged
     convergence = out.convergence if settled.converged else (
         f"{out.convergence}; {settled.reason}")  # fmt: skip
+    if settled.state.correction is not None and settled.state.fit is not None:
+        out = _corrected(out, settled.state.correction)
+        info["covariance_correction"] = (
+            "Kenward-Roger: the estimate's covariance includes the effect of the estimated "
+            "variance components")  # fmt: skip
+        new_info["noise_model"] = info
     if rob is not None and settled.result is not rob and not rob.converged:
         converged = False
         convergence = f"{convergence}; robust stage {rob.convergence}"
     return dataclasses.replace(out, info=new_info, per_pose_error=ppe, converged=converged,
                                convergence=convergence, iterations=settled.iterations)  # fmt: skip
+
+
+def _corrected(result, correction: np.ndarray):
+    """The result with ``correction`` (over the free parameters and the two poses first)
+    added to its covariance."""
+    P = result.n_params
+    idx = np.concatenate([np.flatnonzero(result.estimated), P + np.arange(12)])
+    cov = result.covariance.copy()
+    cov[np.ix_(idx, idx)] += correction[: idx.size, : idx.size]
+    return dataclasses.replace(result, covariance=0.5 * (cov + cov.T))
 
 
 __all__ = [

@@ -43,7 +43,7 @@ from spherical_calib.calibration.noise_model import (
 )
 from spherical_calib.calibration.problem import Problem, fewest_rows
 from spherical_calib.calibration.result import CalibrationResult
-from spherical_calib.calibration.variance import select
+from spherical_calib.calibration.variance import covariance_correction, select
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.observation import pose_residual, predict, residual_jacobians
 from spherical_calib.measurements import MeasurementNoise
@@ -179,8 +179,10 @@ def solve(
 
     def estimate(result, rows, prev: NoiseState) -> NoiseState:
         lin = pose_linearisation(problem, result, M)
-        reml = select(pose_rows(lin, terms, rows), prev.theta)
-        return NoiseState(reml.theta, reml, _covariances(lin, terms, reml.theta))
+        model = pose_rows(lin, terms, rows)
+        reml = select(model, prev.theta)
+        return NoiseState(reml.theta, reml, _covariances(lin, terms, reml.theta),
+                          correction=covariance_correction(model, reml))  # fmt: skip
 
     def test(result, state: NoiseState, rows) -> RowTests:
         lin = pose_linearisation(problem, result, M)

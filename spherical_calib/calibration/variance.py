@@ -72,6 +72,8 @@ from spherical_calib.stats import (
 
 #: 99% point of 1/2 chi2(0) + 1/2 chi2(1): a component is kept above it.
 LRT_THRESHOLD = float(chi2_quantile(1, 0.98))
+#: The threshold :func:`select` applies (see its docstring).
+SELECTION_THRESHOLD = LRT_THRESHOLD
 #: Fisher scoring stops when every step is below this fraction of the component's sd.
 STEP_TOLERANCE = 1e-6
 MAX_ITERATIONS = 200
@@ -282,10 +284,11 @@ def reml(
     return _fit_from(theta, act, info, st, iterations, converged)
 
 
-def select(rows: Rows, theta0: np.ndarray, threshold: float = LRT_THRESHOLD) -> Reml:
+def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None) -> Reml:
     """REML with only the components the data support (module docstring): the optional
     components whose likelihood-ratio statistic falls below ``threshold`` are dropped (the
     weakest first, refitting after each drop)."""
+    threshold = SELECTION_THRESHOLD if threshold is None else threshold
     fit = reml(rows, theta0)
     lrt = np.full(rows.n_components, np.nan)
     while True:
@@ -307,6 +310,37 @@ def select(rows: Rows, theta0: np.ndarray, threshold: float = LRT_THRESHOLD) -> 
     lrt[~fit.active | rows.required] = np.nan
     return Reml(fit.theta, fit.active, fit.covariance, fit.loglik, fit.iterations,
                 fit.converged, lrt)  # fmt: skip
+
+
+def covariance_correction(rows: Rows, fit: Reml) -> np.ndarray:
+    """Kenward and Roger's small-sample correction of the estimate's covariance, 2 Lambda.
+
+    The covariance of the unknowns at the estimated variances, Phi = N^-1, understates their
+    error when the variances are themselves estimated from few rows: the estimate's weights
+    vary with theta_hat, and Phi(theta_hat) is a biased estimate of Phi(theta). To first
+    order in Cov(theta_hat) = W (the REML information's inverse) the covariance is
+    Phi + 2 Lambda with (components linear in theta)
+
+        Lambda = Phi [ sum_ij W_ij (Q_ij - P_i Phi P_j) ] Phi,
+        P_i = sum_k H^T W C_i W H,   Q_ij = sum_k H^T W C_i W C_j W H
+
+    (Kenward & Roger 1997). It vanishes as the rows grow (W -> 0) and without estimated
+    components. Returns 2 Lambda over the unknowns (n, n).
+    """
+    n = rows.H.shape[-1]
+    active = np.flatnonzero(fit.active)
+    if active.size == 0:
+        return np.zeros((n, n))
+    st = _state(rows, fit.theta)
+    if st is None:
+        raise ValueError("the variance components do not give positive definite covariances")
+    C = rows.C[active]
+    W = fit.covariance[np.ix_(active, active)]
+    X = C @ st.WH[None]  # C_i W H
+    P = np.einsum("kma,ikmb->iab", st.WH, X)
+    Q = np.einsum("ikma,jkmb->ijab", X, st.W[None] @ X)
+    inner = np.einsum("ij,ijab->ab", W, Q) - np.einsum("ij,iab,bc,jcd->ad", W, P, st.Ni, P)
+    return 2.0 * st.Ni @ inner @ st.Ni
 
 
 def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
@@ -469,6 +503,7 @@ __all__ = [
     "CornerNoisePrior",
     "Reml",
     "Rows",
+    "covariance_correction",
     "moderated_variances",
     "orthogonal_terms",
     "project_rows",

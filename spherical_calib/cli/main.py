@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "plan_commands",
     "acquire_commands",
     "compare_commands",
+    "crossval_commands",
 )
 
 

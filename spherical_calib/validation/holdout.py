@@ -83,13 +83,14 @@ class ValidationResult:
 
     Attributes:
         residuals_before: Per-row residuals of the nominal model (errors 0) with T_cam_base and
-            T_M_target re-fitted to these data; camera frame, m and rad.
+            T_M_target re-fitted to these data; camera frame, m and rad. None for fewer than
+            :data:`MIN_ROWS` rows (too few to re-fit the two poses).
         residuals_after: Per-row residuals of the calibrated model, nothing re-fitted.
         pointing_before_rad: Angle between the measured platform axis and the nominal model's
             axis at the commanded q, rad; empty for a device that does not point. Shape (N,).
         pointing_after_rad: The same with the calibrated model, rad. Shape (N,).
-        T_cam_base_nominal: T_C_0 re-fitted with the nominal model (4, 4).
-        T_M_target_nominal: T_M_T re-fitted with the nominal model (4, 4).
+        T_cam_base_nominal: T_C_0 re-fitted with the nominal model (4, 4) (None with too few
+            rows). T_M_target_nominal: T_M_T likewise.
         source: Where the observations came from.
         predicted_covariance: The covariance the calibration predicts for each "after"
             residual (module docstring). Shape (N, 6, 6).
@@ -99,12 +100,12 @@ class ValidationResult:
         in_sample_rows: The rows that were fitted (0-based), when in-sample.
     """
 
-    residuals_before: Residuals
+    residuals_before: Residuals | None
     residuals_after: Residuals
     pointing_before_rad: np.ndarray
     pointing_after_rad: np.ndarray
-    T_cam_base_nominal: np.ndarray
-    T_M_target_nominal: np.ndarray
+    T_cam_base_nominal: np.ndarray | None
+    T_M_target_nominal: np.ndarray | None
     source: str = "<memory>"
     predicted_covariance: np.ndarray | None = None
     chi2: np.ndarray | None = None
@@ -136,30 +137,27 @@ class ValidationResult:
         return self.pointing_after_rad * RAD_TO_ARCMIN
 
     def to_json_dict(self) -> dict:
-        """JSON-ready figures (RMS over all rows)."""
+        """JSON-ready figures (RMS over all rows; "before" is None without a nominal re-fit)."""
         b, a = self.residuals_before, self.residuals_after
         pb, pa = self.pointing_before_arcmin, self.pointing_after_arcmin
+
+        def pair(f_before, f_after):
+            return {"before": None if b is None else f_before(b), "after": f_after(a)}
+
         out = {
             "n_poses": self.n_poses,
-            "position_rms_um": {"before": b.rms_position_um(), "after": a.rms_position_um()},
-            "position_mean_um": {
-                "before": float(np.mean(b.position_um)),
-                "after": float(np.mean(a.position_um)),
-            },
-            "rotation_rms_arcsec": {
-                "before": b.rms_rotation_arcsec(),
-                "after": a.rms_rotation_arcsec(),
-            },
-            "rotation_mean_arcsec": {
-                "before": float(np.mean(b.rotation_arcsec)),
-                "after": float(np.mean(a.rotation_arcsec)),
-            },
+            "position_rms_um": pair(Residuals.rms_position_um, Residuals.rms_position_um),
+            "position_mean_um": pair(lambda x: float(np.mean(x.position_um)),
+                                     lambda x: float(np.mean(x.position_um))),  # fmt: skip
+            "rotation_rms_arcsec": pair(Residuals.rms_rotation_arcsec,
+                                        Residuals.rms_rotation_arcsec),  # fmt: skip
+            "rotation_mean_arcsec": pair(lambda x: float(np.mean(x.rotation_arcsec)),
+                                         lambda x: float(np.mean(x.rotation_arcsec))),  # fmt: skip
             "per_row": {
-                "position_um": {"before": b.position_um.tolist(), "after": a.position_um.tolist()},
-                "rotation_arcsec": {
-                    "before": b.rotation_arcsec.tolist(),
-                    "after": a.rotation_arcsec.tolist(),
-                },
+                "position_um": pair(lambda x: x.position_um.tolist(),
+                                    lambda x: x.position_um.tolist()),  # fmt: skip
+                "rotation_arcsec": pair(lambda x: x.rotation_arcsec.tolist(),
+                                        lambda x: x.rotation_arcsec.tolist()),  # fmt: skip
             },
             "conventions": {
                 "residual": "r = [t_pred - t_meas; Log(R_pred R_meas^T)] in the camera frame",
@@ -188,26 +186,33 @@ class ValidationResult:
                 "noise, over the residual [t; r]; chi2 = r^T S^-1 r (6 dof)"
             )
         if self.has_pointing:
-            out["pointing_arcmin"] = {"before": pb.tolist(), "after": pa.tolist()}
-            out["pointing_rms_arcmin"] = {"before": _rms(pb), "after": _rms(pa)}
-            out["pointing_max_arcmin"] = {"before": float(np.max(pb)), "after": float(np.max(pa))}
+            before = b is not None and pb.size
+            out["pointing_arcmin"] = {"before": pb.tolist() if before else None,
+                                      "after": pa.tolist()}  # fmt: skip
+            out["pointing_rms_arcmin"] = {"before": _rms(pb) if before else None,
+                                          "after": _rms(pa)}  # fmt: skip
+            out["pointing_max_arcmin"] = {"before": float(np.max(pb)) if before else None,
+                                          "after": float(np.max(pa))}  # fmt: skip
         return out
 
     def table(self) -> str:
         """A readable summary table."""
         b, a = self.residuals_before, self.residuals_after
         pb, pa = self.pointing_before_arcmin, self.pointing_after_arcmin
+        nan = math.nan
         rows = [
-            ("position mean", "µm", float(np.mean(b.position_um)), float(np.mean(a.position_um))),
-            ("position RMS", "µm", b.rms_position_um(), a.rms_position_um()),
-            ("rotation mean", "arcsec", float(np.mean(b.rotation_arcsec)),
+            ("position mean", "µm", float(np.mean(b.position_um)) if b else nan,
+             float(np.mean(a.position_um))),
+            ("position RMS", "µm", b.rms_position_um() if b else nan, a.rms_position_um()),
+            ("rotation mean", "arcsec", float(np.mean(b.rotation_arcsec)) if b else nan,
              float(np.mean(a.rotation_arcsec))),
-            ("rotation RMS", "arcsec", b.rms_rotation_arcsec(), a.rms_rotation_arcsec()),
+            ("rotation RMS", "arcsec", b.rms_rotation_arcsec() if b else nan,
+             a.rms_rotation_arcsec()),
         ]  # fmt: skip
         if self.has_pointing:
             rows += [
-                ("pointing RMS", "arcmin", _rms(pb), _rms(pa)),
-                ("pointing max", "arcmin", float(np.max(pb)), float(np.max(pa))),
+                ("pointing RMS", "arcmin", _rms(pb) if b else nan, _rms(pa)),
+                ("pointing max", "arcmin", float(np.max(pb)) if b else nan, float(np.max(pa))),
             ]
         where = ("held-out poses" if self.label == "held-out"
                  else "poses, IN-SAMPLE (rows the calibration was fitted to)")  # fmt: skip
@@ -215,7 +220,8 @@ class ValidationResult:
             f"Validation on {self.n_poses} {where} ({self.source})",
             f"{'':<16}{'unit':<8}{'before':>12}{'after':>12}",
         ]
-        lines += [f"{n:<16}{u:<8}{x:12.3f}{y:12.3f}" for n, u, x, y in rows]
+        lines += [f"{n:<16}{u:<8}{x:12.3f}{y:12.3f}".replace("         nan", "           —")
+                  for n, u, x, y in rows]  # fmt: skip
         lines.append(
             "before: nominal model, T_cam_base/T_M_target re-fitted; after: calibrated, fixed"
         )
@@ -369,8 +375,8 @@ def validate(
     X = np.asarray(model.T_cam_base, dtype=float)
     Y = np.asarray(model.T_M_target, dtype=float)
     A = obs.T_cam_target
-    T_nominal = checked_platform_poses(obs, mech, min_rows=MIN_ROWS)
-    T_model = checked_platform_poses(obs, mech, errors, min_rows=MIN_ROWS)
+    T_nominal = checked_platform_poses(obs, mech, min_rows=1)
+    T_model = checked_platform_poses(obs, mech, errors, min_rows=1)
     meas = measurement_covariance(model, obs, sigma_t, sigma_r, corner_variance)
     residual, S = predicted_covariance(model, obs.joints, A, meas, mech)
     chi2 = np.einsum("ni,ni->n", residual, np.linalg.solve(S, residual[..., None])[..., 0])
@@ -386,11 +392,14 @@ def validate(
         rw = np.einsum("nij,nj->ni", whiten, r)
         return Residuals(r=r, mahalanobis2=np.sum(rw * rw, axis=-1))
 
-    try:
-        X0, Y0 = robot_world_hand_eye(A, T_nominal)
-        X0, Y0, _ = refine_poses(A, T_nominal, X0, Y0, whiten)
-    except (ConvergenceError, np.linalg.LinAlgError) as exc:
-        raise InputError(f"cannot fit T_cam_base / T_M_target to these data ({exc})", src) from None
+    X0 = Y0 = None
+    if len(obs) >= MIN_ROWS:
+        try:
+            X0, Y0 = robot_world_hand_eye(A, T_nominal)
+            X0, Y0, _ = refine_poses(A, T_nominal, X0, Y0, whiten)
+        except (ConvergenceError, np.linalg.LinAlgError) as exc:
+            raise InputError(f"cannot fit T_cam_base / T_M_target to these data ({exc})",
+                             src) from None  # fmt: skip
 
     if mech.is_pointing:
         u_measured = pointing_direction(pose_inverse(X) @ A @ pose_inverse(Y))
@@ -399,7 +408,7 @@ def validate(
     else:
         before = after = np.zeros(0)
     return ValidationResult(
-        residuals_before=residuals(T_nominal, X0, Y0),
+        residuals_before=None if X0 is None else residuals(T_nominal, X0, Y0),
         residuals_after=residuals(T_model, X, Y),
         pointing_before_rad=before,
         pointing_after_rad=after,
