@@ -208,3 +208,19 @@ def test_serial_chain_end_to_end_from_rendered_pictures(tmp_path):
     assert main(["validate", "--model", str(result_path), str(root), "-q"]) == 2  # fitted rows
     assert main(["validate", "--model", str(result_path), str(root), "--in-sample", "-q"]) == 0
     assert main(["report", str(result_path), "-o", str(tmp_path / "r.html"), "-q"]) == 0
+
+
+def test_crossval_of_a_rendered_dataset_at_the_corner_level(detected, capsys):
+    """The command on a simulated DATASET (24 usable pictures, 4 folds spread over the grid):
+    SPEC §7's keys with the pointing figure of a pointing device, every picture held out once,
+    and the held-out chi2/6 of 24 rows (sd sqrt(2/6)/sqrt(24) = 0.12 when honest) within 4 sd
+    of 1."""
+    root, _ = detected
+    assert main(["crossval", str(root), "--folds", "4", "--workers", "1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data["pointing_rms_arcmin"]) == {"mean", "sd"}
+    assert sorted(r for f in data["folds"] for r in f["rows"]) == list(range(24))
+    assert abs(data["rows_mean_chi2_per_dof"] - 1.0) < 4 * 0.12
+    assert (
+        data["pointing_rms_arcmin"]["mean"] < 0.1 * data["nominal"]["pointing_rms_arcmin"]["mean"]
+    )

@@ -17,8 +17,9 @@
   cannot tell apart, and the estimated "measurement" noise then holds both.
 
 **The solve** alternates Levenberg–Marquardt (or the first-order method) at fixed V_k and a
-REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring,
-each optional component kept only when a likelihood-ratio test at 99% supports it), with V_k
+REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring;
+each of the device's per-pose terms kept only when a likelihood-ratio test at 99% supports it,
+the coherent corner error always estimated, 0 at the boundary), with V_k
 re-linearised at each solution, until the components settle (every change below 1% of its
 standard error and the corner noise below 0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting
 the cap is ``converged: false`` with the reason. A last solve at the settled noise gives the
@@ -97,6 +98,9 @@ class Terms:
             "coherent" (c,).
         parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
         required: Components that are always estimated (c,).
+        tested: Components kept only where a likelihood-ratio test supports them (the
+            device's per-pose terms); the others (the coherent corner error, which every
+            detector has in some measure) keep their REML estimate, 0 at the boundary (c,).
         joint_names: The mechanism's joint readings (none for known poses), tested for
             offsets whether or not their noise is a component.
         joint_index: The parameter each reading adds to.
@@ -106,6 +110,7 @@ class Terms:
     kinds: tuple[str, ...]
     parameter_index: tuple[int, ...]
     required: np.ndarray
+    tested: np.ndarray
     joint_names: tuple[str, ...]
     joint_index: tuple[int, ...]
 
@@ -139,8 +144,9 @@ class Terms:
             kinds.append("coherent")
             index.append(-1)
             req.append(False)
-        return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), joint_names,
-                     jidx)  # fmt: skip
+        tested = np.array([k in ("joint", "platform t", "platform r") for k in kinds], bool)
+        return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), tested,
+                     joint_names, jidx)  # fmt: skip
 
     @property
     def n(self) -> int:

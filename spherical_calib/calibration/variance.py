@@ -284,15 +284,18 @@ def reml(
     return _fit_from(theta, act, info, st, iterations, converged)
 
 
-def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None) -> Reml:
-    """REML with only the components the data support (module docstring): the optional
-    components whose likelihood-ratio statistic falls below ``threshold`` are dropped (the
-    weakest first, refitting after each drop)."""
+def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
+           tested: np.ndarray | None = None) -> Reml:  # fmt: skip
+    """REML with only the components the data support (module docstring): the ``tested``
+    components (default: every one that is not required) whose likelihood-ratio statistic
+    falls below ``threshold`` are dropped (the weakest first, refitting after each drop); the
+    others keep their REML estimate (0 at the boundary)."""
     threshold = SELECTION_THRESHOLD if threshold is None else threshold
+    tested = ~rows.required if tested is None else np.asarray(tested, bool) & ~rows.required
     fit = reml(rows, theta0)
     lrt = np.full(rows.n_components, np.nan)
     while True:
-        candidates = [i for i in np.flatnonzero(fit.active) if not rows.required[i]]
+        candidates = [i for i in np.flatnonzero(fit.active) if tested[i]]
         if not candidates:
             break
         trials = {}
@@ -307,7 +310,7 @@ def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None) -> Re
             break
         fit = trials[weakest]
         lrt[weakest] = np.nan
-    lrt[~fit.active | rows.required] = np.nan
+    lrt[~fit.active | ~tested] = np.nan
     return Reml(fit.theta, fit.active, fit.covariance, fit.loglik, fit.iterations,
                 fit.converged, lrt)  # fmt: skip
 

@@ -1,0 +1,112 @@
+"""Cross-validation (issue 14): folds spread over joint space that are disjoint and cover every
+row, predictive chi-square near its dof on a simulated device, the command's SPEC §7 JSON and
+its report, and bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spherical_calib.cli.main import main
+from spherical_calib.kinematics.scene import workspace_grid
+from spherical_calib.simulation import random_device, simulate_observations
+from spherical_calib.validation.crossval import cross_validate_rows, spread_folds
+
+POSITIONER = Path(__file__).parent / "data" / "real_positioner"
+
+
+def test_folds_are_disjoint_cover_every_row_and_are_spread_over_joint_space():
+    q = workspace_grid(10, 40.0)
+    rng = np.random.default_rng(0)
+    folds = spread_folds(q, 10, rng)
+    rows = np.concatenate(folds)
+    assert sorted(rows) == list(range(len(q)))  # disjoint and covering
+    assert {len(f) for f in folds} == {10}
+    for f in folds:  # every fold has rows in all four quadrants of the grid
+        quadrants = {(a > 0, b > 0) for a, b in q[f]}
+        assert len(quadrants) == 4
+        assert np.all(np.abs(q[f].mean(axis=0)) < np.radians(15))
+    # halves of the grid (the split the spread avoids) would not: a control for the check
+    half = np.flatnonzero(q[:, 0] < 0)
+    assert len({(a > 0, b > 0) for a, b in q[half]}) == 2
+    # 103 rows into 10 folds: sizes 10 or 11; a new dealing differs
+    q2 = np.random.default_rng(1).uniform(-1, 1, (103, 2))
+    f1, f2 = spread_folds(q2, 10, np.random.default_rng(2)), spread_folds(q2, 10, rng)
+    assert {len(f) for f in f1} <= {10, 11} and sum(len(f) for f in f1) == 103
+    assert any(not np.array_equal(a, b) for a, b in zip(f1, f2, strict=True))
+
+
+def test_small_sets_are_left_out_one_row_at_a_time_and_seven_columns_work():
+    q = np.random.default_rng(3).normal(size=(7, 7))
+    folds = spread_folds(q, 7, np.random.default_rng(0))
+    assert [list(f) for f in folds] == [[i] for i in range(7)]
+    f = spread_folds(np.random.default_rng(4).normal(size=(40, 7)), 5, np.random.default_rng(0))
+    assert sorted(np.concatenate(f)) == list(range(40))
+
+
+def test_predictive_chi2_of_a_simulated_device_is_near_its_dof():
+    """A five-bar with known pose noise (the rows' sigmas) and no per-pose error: 10 folds
+    dealt 3 times over 64 rows; the held-out rows' chi2/6 has mean 1 and sd sqrt(2/6) each,
+    so the mean of 192 is within 4 x 0.042 of 1. The calibration predicts far better than
+    the nominal model (errors of tenths of a mm and a degree)."""
+    rng = np.random.default_rng(5)
+    device = random_device(rng)
+    q = workspace_grid(8, 40.0)
+    obs, _ = simulate_observations(device, q, 20e-6, 1e-4, rng)
+    cv = cross_validate_rows(obs, level="pose", folds=10, repeat=3, seed=1, workers=1)
+    chi = cv.rows_chi2()
+    assert chi.size == 3 * 64
+    assert abs(np.mean(chi) - 1.0) < 4 * math.sqrt(2 / 6 / chi.size)
+    for r in range(3):
+        rows = np.concatenate([f.rows for f in cv.folds if f.repeat == r])
+        assert sorted(rows) == list(range(64))
+    assert cv.figure("position_mean_m")["mean"] < 0.2 * cv.nominal_figure("position_mean_m")["mean"]
+    data = cv.to_json_dict()
+    assert data["pointing_rms_arcmin"]["mean"] > 0 and "nominal" in data
+
+
+def test_crossval_command_json_follows_the_spec(tmp_path, capsys):
+    out, html = tmp_path / "cv.json", tmp_path / "cv.html"
+    argv = ["crossval", str(POSITIONER / "observations.csv"), "--mechanism",
+            str(POSITIONER / "mechanism.toml"), "--folds", "5", "--workers", "1", "--json",
+            "-o", str(out), "--report", str(html)]  # fmt: skip
+    assert main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data == json.loads(out.read_text())
+    for key in ("position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof"):
+        assert set(data[key]) == {"mean", "sd"} and data[key]["mean"] > 0
+    assert "pointing_rms_arcmin" not in data  # the positioner does not point
+    assert len(data["folds"]) == 5
+    for f in data["folds"]:
+        assert {"rows", "position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof"} <= set(f)
+    rows = sorted(r for f in data["folds"] for r in f["rows"])
+    assert rows == list(range(103))
+    page = html.read_text()
+    assert "Cross-validation" in page and "Predicted against actual" in page
+    assert "http://" not in page.replace("http://www.w3.org", "")
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--folds", "1"], "--folds must be at least 2"),
+        (["--repeat", "0"], "--repeat must be at least 1"),
+        (["--refine-intrinsics"], "--refine-intrinsics needs a DATASET"),
+        (["--level", "corner"], "--level corner needs a DATASET"),
+    ],
+)
+def test_crossval_bad_options_exit_2(extra, message, capsys):
+    argv = ["crossval", str(POSITIONER / "observations.csv"), "--mechanism",
+            str(POSITIONER / "mechanism.toml"), "--workers", "1", *extra]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_crossval_of_a_missing_file_exits_2(tmp_path, capsys):
+    assert main(["crossval", str(tmp_path / "none.csv")]) == 2
+    assert "none.csv" in capsys.readouterr().err
