@@ -39,10 +39,20 @@ def gaussian(
 ) -> gtsam.noiseModel.Base:
     """Gaussian noise over [t (3, m); r (3, rad)]: isotropic sigmas or a full 6x6 covariance."""
     if covariance is not None:
-        return gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
+        return full_covariance(covariance)
     if sigma_t is None or sigma_r is None or not (sigma_t > 0 and sigma_r > 0):
         raise ValueError("need positive sigma_t and sigma_r, or a covariance")
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_t] * 3 + [sigma_r] * 3, dtype=float))
+
+
+def full_covariance(covariance) -> gtsam.noiseModel.Gaussian:
+    """A Gaussian noise model of a full covariance, its correlations kept whatever its scale.
+
+    ``Gaussian.Covariance``'s default ("smart") construction replaces a covariance it judges
+    diagonal by a diagonal model, and it judges by an absolute tolerance: a PnP pose covariance
+    (entries of 1e-14 m^2) loses its correlations, and its whitened norm can be off by 2x.
+    ``smart=False`` keeps the matrix as given."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float), False)
 
 
 def robust(

@@ -174,9 +174,10 @@ class MeasurementNoise:
         sigma_t_m, sigma_r_rad: For "given" and "estimated".
         s0_px, prior_dof: For "corners" (prior_dof inf: one common variance).
         sigma_px: For "corners given".
-        coherent_factor: Corner level: how much more a picture's pose varies than its corners'
-            noise says (1 + the coherent corner error's relative variance), applied to a new
-            picture's PnP covariance too.
+        covariance_factor: How much more a row's pose varies than its own covariance says
+            (1 + the estimated excess): at the corner level the coherent corner error, at the
+            pose level the scale of the rows' given (PnP) covariances; applied to a new row's
+            covariance too.
     """
 
     kind: str
@@ -185,7 +186,7 @@ class MeasurementNoise:
     s0_px: float = math.nan
     prior_dof: float = math.inf
     sigma_px: float = math.nan
-    coherent_factor: float = 1.0
+    covariance_factor: float = 1.0
 
     def pose_covariance(
         self,
@@ -214,7 +215,7 @@ class MeasurementNoise:
             raise ValueError(f"the measurement noise ({self.kind}) needs the rows' covariance")
         cov = np.asarray(row_covariance, float).reshape(n, 6, 6)
         if self.kind == "rows" or own_variance_px2 is None:
-            return cov
+            return self.covariance_factor * cov
         s2 = np.asarray(own_variance_px2, float)
         if self.kind == "corners given":
             target = np.full(n, self.sigma_px**2)
@@ -223,7 +224,7 @@ class MeasurementNoise:
         else:
             nu = np.asarray(dof, float)
             target = (self.prior_dof * self.s0_px**2 + nu * s2) / (self.prior_dof + nu)
-        return cov * (self.coherent_factor * target / s2)[:, None, None]
+        return cov * (self.covariance_factor * target / s2)[:, None, None]
 
     def to_json_dict(self) -> dict:
         out: dict = {"kind": self.kind}
@@ -233,8 +234,8 @@ class MeasurementNoise:
                 out[key] = v
         if self.kind == "corners":
             out["prior_dof"] = self.prior_dof if math.isfinite(self.prior_dof) else "inf"
-        if self.kind.startswith("corners"):
-            out["coherent_factor"] = self.coherent_factor
+        if self.kind in ("rows", "corners", "corners given"):
+            out["covariance_factor"] = self.covariance_factor
         return out
 
     @staticmethod
@@ -254,7 +255,8 @@ class MeasurementNoise:
 
         return MeasurementNoise(kind, num("sigma_t_m", math.nan), num("sigma_r_rad", math.nan),
                                 num("s0_px", math.nan), num("prior_dof", math.inf),
-                                num("sigma_px", math.nan), num("coherent_factor", 1.0))  # fmt: skip
+                                num("sigma_px", math.nan),
+                                num("covariance_factor", 1.0))  # fmt: skip
 
 
 __all__ = ["FIVE_BAR_JOINTS", "CornerData", "MeasurementNoise", "Observations"]

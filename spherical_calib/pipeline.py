@@ -132,7 +132,7 @@ def detect_dataset(
     progress: bool = True,
     options: DetectionOptions | None = None,
     *,
-    min_pictures: int = MIN_PICTURES,
+    min_pictures: int | None = None,
     write: bool = True,
     backend: str = "thread",
     joint_names: Sequence[str] | None = None,
@@ -152,8 +152,9 @@ def detect_dataset(
         workers: Parallel workers (1: in this thread only).
         progress: Show a progress bar on stderr when it is a terminal.
         options: Detection settings and rejection thresholds.
-        min_pictures: Fewest usable pictures; fewer raise InputError (default 3; a data set
-            of fewer pictures, e.g. held out for validation, needs all of them).
+        min_pictures: Fewest usable pictures; fewer raise InputError (default
+            :data:`MIN_PICTURES`, or every picture of a smaller data set, e.g. one held out for
+            validation).
         write: Write the two files (False: only return the result).
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
         joint_names: The mechanism's joint columns of joints.csv (default the five-bar's).
@@ -187,8 +188,8 @@ def detect_dataset(
     )
     elapsed = time.perf_counter() - start
     ok = [i for i, d in enumerate(detections) if d.ok]
-    # A data set of fewer pictures (e.g. one held out for validation) needs all of them.
-    min_pictures = min(min_pictures, len(detections))
+    if min_pictures is None:
+        min_pictures = min(MIN_PICTURES, len(detections))
     if len(ok) < min_pictures:
         reasons = format_rejections([(d.image, d.reason or "") for d in detections if not d.ok])
         raise InputError(

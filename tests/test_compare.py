@@ -16,7 +16,6 @@ import copy
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -279,17 +278,17 @@ def test_a_small_camera_move_is_seen_by_the_camera_block_only():
 # ---- real data ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def positioner_halves(tmp_path_factory) -> tuple[Path, Path]:
-    """The real positioner calibrated on the two checkerboard halves of its rows (the split of
-    examples/real_positioner.py: both halves see every q1 and every q2)."""
+    """The real positioner calibrated on two disjoint halves of its rows: a checkerboard over
+    its 13 x 8 joint grid (parity flipped every other block of 8 rows), so both halves see
+    every q1 and every q2."""
     from spherical_calib.api import calibrate
     from spherical_calib.io.observations import read_observations
     from spherical_calib.kinematics.mechanism import load_mechanism
 
-    sys.path.insert(0, str(Path(__file__).parent.parent / "examples"))
-    try:
-        from real_positioner import checkerboard
-    finally:
-        sys.path.pop(0)
+    def checkerboard(n: int, block: int = 8):
+        first = (np.arange(n) + np.arange(n) // block) % 2 == 0
+        return first, ~first
+
     folder = tmp_path_factory.mktemp("positioner")
     mech = load_mechanism(DATA / "mechanism.toml")
     obs = read_observations(DATA / "observations.csv", mech.joint_names)

@@ -131,3 +131,22 @@ def test_noise_models_whiten_as_documented():
         robust(iso, "tukey")
     # Huber leaves small residuals alone and down-weights large ones as k / |r|.
     np.testing.assert_allclose(robust_weight(np.array([1.0, 100.0]), "huber", 4.1), [1.0, 0.41])
+
+
+def test_a_tiny_correlated_covariance_keeps_its_correlations():
+    """A PnP-like pose covariance (entries ~1e-14 m^2, correlated): the noise model's whitened
+    norm is r^T C^-1 r (GTSAM's default "smart" construction would judge it diagonal and
+    drop the correlations: a factor 2 off here)."""
+    from factors.noise import full_covariance, gaussian
+
+    rng = np.random.default_rng(0)
+    s = np.array([2e-7, 2e-7, 2e-6, 1.3e-5, 1.3e-5, 8e-6])
+    A = rng.normal(size=(6, 6))
+    corr = A @ A.T + 0.5 * np.eye(6)
+    corr /= np.sqrt(np.outer(np.diag(corr), np.diag(corr)))
+    C = corr * np.outer(s, s)
+    for _ in range(5):
+        r = rng.multivariate_normal(np.zeros(6), C)
+        exact = r @ np.linalg.solve(C, r)
+        for model in (full_covariance(C), gaussian(covariance=C)):
+            assert np.sum(model.whiten(r) ** 2) == pytest.approx(exact, rel=1e-9)

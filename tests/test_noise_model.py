@@ -117,9 +117,20 @@ def test_projection_onto_the_components_span_is_exact():
     red = Rows(vr, Hr, sig2[:, None, None] * np.eye(d), Cr, names, req, info, grad, const)
     f_full, f_red = reml(full, np.full(d, 0.5)), reml(red, np.full(d, 0.5))
     np.testing.assert_allclose(f_full.theta, f_red.theta, rtol=1e-9, atol=1e-12)
-    t_full = row_tests(full, f_full.theta, [B])[0]
-    t_red = row_tests(red, f_red.theta, [R])[0]
+    t_full = row_tests(_at_solution(full, f_full.theta), f_full.theta, [B])[0]
+    t_red = row_tests(_at_solution(red, f_red.theta), f_red.theta, [R])[0]
     np.testing.assert_allclose(t_full, t_red, rtol=1e-9)
+
+
+def _at_solution(rows: Rows, theta) -> Rows:
+    """The rows linearised at their GLS solution for these variances."""
+    import dataclasses
+
+    V = rows.V0 + np.einsum("i,ikab->kab", theta, rows.C)
+    WH = np.linalg.inv(V) @ rows.H
+    N = np.einsum("kma,kmb->ab", rows.H, WH) + rows.extra_information
+    delta = -np.linalg.solve(N, np.einsum("kma,km->a", WH, rows.v) + rows.extra_gradient)
+    return dataclasses.replace(rows, v=rows.v + np.einsum("kma,a->km", rows.H, delta))
 
 
 def test_row_tests_are_chi2_of_their_dof_under_the_null():
@@ -133,6 +144,11 @@ def test_row_tests_are_chi2_of_their_dof_under_the_null():
     V = L @ np.swapaxes(L, -1, -2)
     e = np.einsum("kab,kb->ka", L, rng.normal(size=(N, m)))
     v = np.einsum("kma,a->km", H, rng.normal(size=n)) + e
+    # linearised at the GLS solution, as the solve's rows are
+    W = np.linalg.inv(V)
+    WH = W @ H
+    x = np.linalg.solve(np.einsum("kma,kmb->ab", H, WH), np.einsum("kma,km->a", WH, v))
+    v = v - np.einsum("kma,a->km", H, x)
     rows = Rows(v, H, V, np.zeros((0, N, m, m)), (), np.zeros(0, bool), np.zeros((n, n)),
                 np.zeros(n))  # fmt: skip
     A3 = rng.normal(size=(N, m, 3))

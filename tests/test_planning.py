@@ -774,8 +774,8 @@ def test_model_of_a_mechanism_without_joint_space_is_refused(first_result, files
     C = np.array(d["covariance"]["matrix"])
     d["covariance"] = {"order": [d["covariance"]["order"][i] for i in keep],
                        "matrix": C[np.ix_(keep, keep)].tolist()}  # fmt: skip
-    for key in ("nominal_geometry", "calibrated_geometry"):
-        d.pop(key, None)
+    for key in ("nominal_geometry", "calibrated_geometry", "fitted_rows"):
+        d.pop(key, None)  # the five-bar's, not this mechanism's
     path = tmp_path / "known.json"
     path.write_text(json.dumps(d))
     out = tmp_path / "plan.csv"

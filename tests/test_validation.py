@@ -98,7 +98,7 @@ def test_validate_cli_on_a_dataset(scenario, tmp_path, capsys):
         (None, "file not found"),
         ("DIR", "no observations.csv"),
         ("q1,q5\n0,0\n", "header lacks"),
-        ("FEW", "at least"),
+        ("q1,q5,tx,ty,tz,qw,qx,qy,qz\n", "no observations"),
         ("FAR", "outside the limits"),
     ],
 )
@@ -108,8 +108,6 @@ def test_validate_cli_bad_input_exits_2(content, expected, scenario, tmp_path, c
     if content == "DIR":
         path = tmp_path / "EMPTYSET"
         path.mkdir()
-    elif content == "FEW":
-        write_observations(held.subset([0, 1]), path)
     elif content == "FAR":
         lines = (dataset / "observations.csv").read_text().splitlines()
         cells = lines[2].split(",")
@@ -124,3 +122,16 @@ def test_validate_cli_bad_input_exits_2(content, expected, scenario, tmp_path, c
     if content == "FAR":
         assert "row 2" in err[0]
     assert not out.exists()
+
+
+def test_a_held_out_set_of_two_rows_validates_without_the_nominal_refit(scenario, tmp_path,
+                                                                       capsys):  # fmt: skip
+    """Two rows are too few to re-fit the nominal model's two poses ("before" is absent), but
+    each row's prediction, covariance and chi2 are there."""
+    _, _, held, model, _ = scenario
+    path = tmp_path / "two.csv"
+    write_observations(held.subset([0, 1]), path)
+    assert main(["validate", "--model", str(model), str(path), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["n_poses"] == 2 and data["position_rms_um"]["before"] is None
+    assert len(data["rows"]) == 2 and all(np.isfinite(r["chi2"]) for r in data["rows"])

@@ -47,7 +47,7 @@ import numpy as np
 
 from factors import keys
 from factors.corner_factor import CornerBatch, corner_factor, corner_jacobian, corner_linearisation
-from factors.noise import robust
+from factors.noise import full_covariance, robust
 from spherical_calib.calibration.graph import (
     add_parameter_priors,
     free_parameters,
@@ -254,7 +254,7 @@ def pixel_covariances(lin: Linearisation, terms: Terms, theta: np.ndarray,
     """V_k = sigma_k^2 (I + theta_c Q_k Q_k^T) + D_k Sigma_de,k D_k^T per picture, (2 M_k,
     2 M_k) each (Q_k an orthonormal basis of the picture's pose directions D_k)."""
     S = terms.covariance_de(theta, lin.J)
-    c = terms.coherent_factor(theta) - 1.0
+    c = terms.covariance_factor(theta) - 1.0
     out = []
     for k in range(len(m)):
         Dk = lin.D[k, : 2 * m[k]]
@@ -375,15 +375,15 @@ def solve_corner_level(
     settled = settle(fit, estimate, test, state0, n, robust_kernel, refit_inliers,
                      min_rows=fewest_rows(problem.mechanism))  # fmt: skip
     state = settled.state
-    factor = terms.coherent_factor(state.theta)
+    factor = terms.covariance_factor(state.theta)
     if sigma_px is not None:
         measurement = MeasurementNoise("corners given", sigma_px=float(sigma_px),
-                                       coherent_factor=factor)  # fmt: skip
+                                       covariance_factor=factor)  # fmt: skip
         text = f"corner noise given: sigma_px = {float(sigma_px):.4g} px"
     else:
         p = state.corner_prior
         measurement = MeasurementNoise("corners", s0_px=p.s0_px, prior_dof=p.prior_dof,
-                                       coherent_factor=factor)  # fmt: skip
+                                       covariance_factor=factor)  # fmt: skip
         text = _describe_corners(p, noise_model)
     result = with_noise_info(settled.result, settled, terms,
                              {"corner_noise": None if state.corner_prior is None
@@ -451,7 +451,7 @@ def _fit(
         if np.allclose(V, V[0, 0] * np.eye(len(V)), rtol=0, atol=1e-15 * V[0, 0]):
             base = gtsam.noiseModel.Isotropic.Sigma(int(2 * m[k]), float(math.sqrt(V[0, 0])))
         else:
-            base = gtsam.noiseModel.Gaussian.Covariance(V)
+            base = full_covariance(V)
         graph.add(corner_factor(batch, k, robust(base, robust_kernel)))
     add_parameter_priors(graph, problem)
     values = initial_values(problem, start.errors.vector, (start.T_cam_base, start.T_M_target))

@@ -44,9 +44,11 @@ A row is an outlier when one of its tests rejects. Rows the estimate was not fit
 outliers of a robust solve) are tested as predictions.
 
 **Robust solves** settle the noise first (Gaussian, all rows), then run the kernel at that noise
-to name outliers, refit without them and settle the noise again, until the outlier set is
-stable: the kernel never works at a noise level that the outliers set, and on clean data the
-answer is the Gaussian one.
+to name outliers, refit without them and settle the noise again, and run the kernel again at
+the new noise, until the rows it names are stable: the kernel never works at the starting
+noise (which the device's own error can make far too small, so that every row fails), and the
+outliers' inflation of the first noise estimate shrinks as they leave (one outlier cannot mask
+another for good). On clean data the answer is the Gaussian one.
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ PER_POSE_MODES = ("estimate", "none")
 
 PLATFORM_T, PLATFORM_R = "platform translation", "platform rotation"
 COHERENT = "coherent corner error"
+SCALE = "measurement covariance scale"
 MEASUREMENT_T, MEASUREMENT_R = "measurement translation", "measurement rotation"
 
 
@@ -94,8 +97,8 @@ class Terms:
     Attributes:
         names: Component names (c,): "<joint> reading", the two platform terms, the two
             measurement terms.
-        kinds: "joint", "platform t", "platform r", "measurement t", "measurement r" or
-            "coherent" (c,).
+        kinds: "joint", "platform t", "platform r", "measurement t", "measurement r",
+            "coherent" or "scale" (c,).
         parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
         required: Components that are always estimated (c,).
         tested: Components kept only where a likelihood-ratio test supports them (the
@@ -116,10 +119,11 @@ class Terms:
 
     @staticmethod
     def of(mechanism, *, per_pose: bool, platform: bool, measurement: bool,
-           coherent: bool = False) -> Terms:  # fmt: skip
+           coherent: bool = False, scale: bool = False) -> Terms:  # fmt: skip
         """The components of a solve: the mechanism's joint readings and the platform's two
         terms (``per_pose``, ``platform``), the estimated measurement noise's two
-        (``measurement``), and the corner level's coherent corner error (``coherent``)."""
+        (``measurement``), the corner level's coherent corner error (``coherent``) and the
+        pose level's scale of the rows' own (PnP) covariances (``scale``)."""
         names, kinds, index, req = [], [], [], []
         jidx = tuple(int(i) for i in mechanism.joint_parameter_index)
         joint_names = tuple(mechanism.joint_names) if jidx else ()
@@ -144,6 +148,11 @@ class Terms:
             kinds.append("coherent")
             index.append(-1)
             req.append(False)
+        if scale:
+            names.append(SCALE)
+            kinds.append("scale")
+            index.append(-1)
+            req.append(False)
         tested = np.array([k in ("joint", "platform t", "platform r") for k in kinds], bool)
         return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), tested,
                      joint_names, jidx)  # fmt: skip
@@ -152,15 +161,19 @@ class Terms:
     def n(self) -> int:
         return len(self.names)
 
-    def matrices(self, D: np.ndarray, J: np.ndarray, sigma2: np.ndarray | None = None):
+    def matrices(self, D: np.ndarray, J: np.ndarray, sigma2: np.ndarray | None = None,
+                 M: np.ndarray | None = None):  # fmt: skip
         """Unit covariances C_i (c, N, m, m) of the components in rows whose residual moves by
         D (N, m, 6) per platform error de, at poses with parameter Jacobians J (N, 6, P); the
         coherent corner error's is sigma_k^2 times the projector onto the span of D_k (the
-        picture's pose directions), sigma2 (N,) the pictures' corner variances."""
+        picture's pose directions), sigma2 (N,) the pictures' corner variances; the scale's is
+        the rows' own covariance M (N, m, m)."""
         N, m = D.shape[:2]
         out = np.zeros((self.n, N, m, m))
         for i, (kind, idx) in enumerate(zip(self.kinds, self.parameter_index, strict=True)):
-            if kind == "coherent":
+            if kind == "scale":
+                out[i] = M
+            elif kind == "coherent":
                 Q, _ = np.linalg.qr(D)
                 out[i] = sigma2[:, None, None] * (Q @ np.swapaxes(Q, -1, -2))
             elif kind == "joint":
@@ -192,7 +205,7 @@ class Terms:
         sr = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform r"), 0.0)
         precision, estimated = {}, []
         for n, k, s, p in zip(self.names, self.kinds, sig, prec, strict=True):
-            if k.startswith("measurement") or k == "coherent":
+            if k.startswith("measurement") or k in ("coherent", "scale"):
                 continue
             key = n[: -len(" reading")] if k == "joint" else n
             if s > 0:
@@ -206,11 +219,12 @@ class Terms:
         """Sigma_de (N, 6, 6) of the per-pose terms at poses with Jacobians J (N, 6, P)."""
         return self.per_pose_error(theta, None).covariance_de(J, self.joint_index)
 
-    def coherent_factor(self, theta: np.ndarray) -> float:
-        """1 + the coherent corner error's variance (relative to the corner noise): how much
-        more a picture's pose varies than its corners' own noise says (1 without it)."""
+    def covariance_factor(self, theta: np.ndarray) -> float:
+        """1 + the coherent corner error's or the covariance scale's variance (relative to the
+        rows' own noise): how much more a row's pose varies than its own noise says (1
+        without them)."""
         return 1.0 + sum(float(t) for k, t in zip(self.kinds, theta, strict=True)
-                         if k == "coherent")  # fmt: skip
+                         if k in ("coherent", "scale"))  # fmt: skip
 
     def measurement_covariance(self, theta: np.ndarray, n: int) -> np.ndarray:
         """The estimated measurement part (n, 6, 6) (zero without measurement terms)."""
@@ -273,7 +287,8 @@ def pose_rows(lin: Linearisation, terms: Terms, rows: np.ndarray) -> Rows:
     """The REML model of some pose-level rows."""
     D, J = lin.D[rows], lin.J[rows]
     info, grad, const = lin.extra
-    return Rows(lin.v[rows], lin.H[rows], lin.M[rows], terms.matrices(D, J), terms.names,
+    C = terms.matrices(D, J, M=lin.M[rows])
+    return Rows(lin.v[rows], lin.H[rows], lin.M[rows], C, terms.names,
                 terms.required, info, grad, const)  # fmt: skip
 
 
@@ -481,6 +496,9 @@ def settle(
         if estimate_noise:
             for rnd in range(NOISE_ROUNDS):
                 result = run(state, rows, "none", start)
+                if not result.converged:  # no noise from a solve that did not converge
+                    change = 0.0
+                    break
                 new = estimate(result, rows, state)
                 change = settled_change(state, new)
                 history.append({"outer": outer, "round": rnd, "theta": new.theta.tolist(),
@@ -498,15 +516,15 @@ def settle(
         tests = test(result, state, rows)
         if robust_kernel == "none":
             break
-        if outer == 0:
-            robust = run(state, everything, robust_kernel, result)
-            robust_tests = test(robust, state, everything)
-            if not refit:
-                return Settled(robust, state, robust_tests, everything, excluded, history,
-                               converged, reason, robust, iterations)  # fmt: skip
-            named = robust_tests.failing
-        else:
-            named = tests.failing
+        # The kernel at the noise settled so far, from the method's own start (outliers pull
+        # the Gaussian solve): the rows its estimate's tests reject are left out of the refit.
+        # As the outliers leave, the settled noise shrinks and the next kernel run sees more.
+        robust = run(state, everything, robust_kernel, None)
+        robust_tests = test(robust, state, everything)
+        if not refit:
+            return Settled(robust, state, robust_tests, everything, excluded, history,
+                           converged, reason, robust, iterations)  # fmt: skip
+        named = robust_tests.failing
         if np.array_equal(named, excluded):
             break
         excluded = named

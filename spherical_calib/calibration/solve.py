@@ -114,7 +114,8 @@ def pose_linearisation(problem: Problem, result: CalibrationResult, M: np.ndarra
 def _covariances(lin: Linearisation, terms: Terms, theta: np.ndarray) -> np.ndarray:
     """V_k = M_k + estimated measurement + D_k Sigma_de D_k^T (N, 6, 6)."""
     S = terms.covariance_de(theta, lin.J)
-    return (lin.M + terms.measurement_covariance(theta, len(lin.v))
+    measurement = terms.measurement_covariance(theta, len(lin.v))
+    return (terms.covariance_factor(theta) * lin.M + measurement
             + lin.D @ S @ np.swapaxes(lin.D, -1, -2))  # fmt: skip
 
 
@@ -158,8 +159,11 @@ def solve(
     solver = SOLVERS[method]
     n = len(problem.observations)
     estimated = problem.noise_estimated
+    # Rows whose own full covariance is their noise (cov_ij: a detector's PnP covariance, which
+    # its coherent errors make optimistic) get its scale estimated, as the corner level does.
+    scale = problem.observations.covariance is not None and not estimated
     terms = Terms.of(problem.mechanism, per_pose=per_pose_error == "estimate",
-                     platform=not estimated, measurement=estimated)  # fmt: skip
+                     platform=not estimated, measurement=estimated, scale=scale)  # fmt: skip
     M = np.zeros((n, 6, 6)) if estimated else problem.covariances
     theta0 = np.zeros(terms.n)
     for i, kind in enumerate(terms.kinds):
@@ -219,9 +223,15 @@ def solve(
         obs = problem.observations
         given = obs.covariance is None and not np.any(np.isfinite(obs.sigma_t)
                                                       | np.isfinite(obs.sigma_r))  # fmt: skip
-        measurement = (MeasurementNoise("given", float(np.sqrt(problem.covariances[0, 0, 0])),
-                                        float(np.sqrt(problem.covariances[0, 3, 3])))
-                       if given else MeasurementNoise("rows"))  # fmt: skip
+        factor = terms.covariance_factor(theta)
+        if given:
+            measurement = MeasurementNoise("given", float(np.sqrt(problem.covariances[0, 0, 0])),
+                                           float(np.sqrt(problem.covariances[0, 3, 3])))  # fmt: skip
+        else:
+            measurement = MeasurementNoise("rows", covariance_factor=factor)
+        if factor > 1:
+            source += (f"; the rows' covariances scaled by {factor:.3g} (their errors are "
+                       f"larger than they say)")  # fmt: skip
         extra = {}
     result = with_noise_info(settled.result, settled, terms, extra)
     info = dict(result.info, noise=describe_noise(source, result.per_pose_error,

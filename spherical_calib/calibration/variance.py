@@ -351,7 +351,8 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
     """The test statistic T_k of each alternative for every row (module docstring).
 
     Args:
-        rows: The linearised model of the fitted rows.
+        rows: The fitted rows, linearised at the estimate: their residuals are the estimate's
+            (a GLS solution's, or a robust kernel's, which are not re-solved here).
         theta: The variance components.
         alternatives: Each (N, m, d) (N the rows of ``rows``, then of ``others``): the
             directions of the extra error in every row.
@@ -364,17 +365,14 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
     st = _state(rows, theta)
     if st is None:
         raise ValueError("the variance components do not give positive definite covariances")
-    groups = [(rows, st.W, st.Wv, -1.0)]
+    groups = [(rows, st.W, -1.0)]
     if others is not None and len(others.v):
-        g = np.einsum("kma,km->a", st.WH, rows.v) + rows.extra_gradient
-        delta = -st.Ni @ g
         Vo = others.V0 + np.einsum("i,ikab->kab", theta, others.C)
-        Wo = np.linalg.inv(Vo)
-        vo = others.v + np.einsum("kma,a->km", others.H, delta)
-        groups.append((others, Wo, np.einsum("kab,kb->ka", Wo, vo), 1.0))
+        groups.append((others, np.linalg.inv(Vo), 1.0))
     out = [[] for _ in alternatives]
     start = 0
-    for grp, W, Wv, sign in groups:
+    for grp, W, sign in groups:
+        Wv = np.einsum("kab,kb->ka", W, grp.v)
         V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
         Q = V + sign * grp.H @ st.Ni @ np.swapaxes(grp.H, -1, -2)
         n = len(grp.v)

@@ -82,7 +82,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="fixed corner noise for the pose covariance (default: from the residuals)",
     )
     group.add_argument(
-        "--min-pictures", type=int, default=3, help="fewest usable pictures (default 3)"
+        "--min-pictures",
+        type=int,
+        default=None,
+        help="fewest usable pictures (default 3, or every picture of a smaller data set, e.g. "
+        "one held out for validation)",
     )
     detect.add_argument("--mechanism", metavar="FILE",
                         help="mechanism TOML whose joint columns joints.csv has (SPEC §5; "
