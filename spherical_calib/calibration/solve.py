@@ -225,8 +225,8 @@ def solve(
                                                       | np.isfinite(obs.sigma_r))  # fmt: skip
         factor = terms.covariance_factor(theta)
         if given:
-            measurement = MeasurementNoise("given", float(np.sqrt(problem.covariances[0, 0, 0])),
-                                           float(np.sqrt(problem.covariances[0, 3, 3])))  # fmt: skip
+            cov0 = problem.covariances[0]
+            measurement = MeasurementNoise("given", math.sqrt(cov0[0, 0]), math.sqrt(cov0[3, 3]))
         else:
             measurement = MeasurementNoise("rows", covariance_factor=factor)
         if factor > 1:
