@@ -3,7 +3,7 @@
 - The statistics against closed forms (scipy, an explicit weighted least-squares fit).
 - Simulated devices (:mod:`spherical_calib.validation.compare_study`; every draw a new device,
   placement, poses and PnP-like noise at the demo's level): the same device twice is called
-  consistent at the nominal rate, a 20 µm change of da2 is found and named first, a moved
+  consistent at the nominal rate, a 10 µm change of da2 is found and named first, a moved
   camera is a moved camera with the device consistent. The default run is small; the big runs
   are ``slow``. ``benchmarks/compare.py`` prints the rates over many draws.
 - Real data: the real positioner's two checkerboard halves are consistent.
@@ -224,20 +224,21 @@ def _check_change(summary) -> None:
     assert summary.camera_moved <= binomial_max(n, 1e-3)
 
 
-def test_a_20_micrometre_change_of_da2_is_found_and_named_first():
-    """8 draws, da2 + 20 µm (about 6 sigma of the difference at the demo's noise): the device
-    test says "changed" and da2 comes first by |z| in at least 7 (at a true rate of 99%, fewer
-    has a chance below 1e-3), the camera stays put."""
-    s = study("device", 8, seed=21, size=20e-6)
-    assert 3.0 < 20e-6 / s.changed_sigma < 10.0  # "a few sigma"
+def test_a_10_micrometre_change_of_da2_is_found_and_named_first():
+    """8 draws, da2 + 10 µm (about 8 sigma of the difference at the demo's noise, da2 known
+    to 0.9 µm in each calibration): the device test says "changed" and da2 comes first by |z|
+    in at least 7 (at a true rate of 99%, fewer has a chance below 1e-3), the camera stays
+    put."""
+    s = study("device", 8, seed=21, size=10e-6)
+    assert 3.0 < 10e-6 / s.changed_sigma < 10.0  # "a few sigma"
     _check_change(s)
 
 
 @pytest.mark.slow
-def test_a_20_micrometre_change_of_da2_many_draws():
+def test_a_10_micrometre_change_of_da2_many_draws():
     """200 draws: >= 95% detected and named first (the issue's target), and as many as a true
-    rate of 99% gives with chance 1 - 1e-3 (the benchmark measures 99/100 named first)."""
-    s = study("device", 200, seed=22, size=20e-6)
+    rate of 99% gives with chance 1 - 1e-3."""
+    s = study("device", 200, seed=22, size=10e-6)
     assert s.device_changed >= 190 and s.named_first >= 190
     _check_change(s)
 
@@ -425,9 +426,11 @@ def test_series_by_timestamp(files, tmp_path, capsys):
 def test_the_same_in_the_python_api(files):
     from spherical_calib.api import compare as api_compare
 
-    c = api_compare([files["A"], files["C"]], tolerance_arcmin=0.01)
+    # da2 is a length: it moves the platform (by its 20 µm) and hardly turns its axis
+    c = api_compare([files["A"], files["C"]], tolerance_arcmin=1.0, tolerance_mm=0.01)
     assert c.verdict == "changed" and c.parameters[0].name == "da2"
-    assert c.tolerances[0].quantity == "pointing" and c.tolerances[0].verdict == "matters"
+    verdicts = {t.quantity: t.verdict for t in c.tolerances}
+    assert verdicts == {"pointing": "does not matter", "platform position": "matters"}
     s = api_compare([files["A"], files["B"], files["D"]])
     assert s.changed_between == [] and s.consecutive[1].camera_moved
     assert "series of 3" in s.table() and "first against last" in s.table()

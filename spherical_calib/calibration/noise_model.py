@@ -44,11 +44,12 @@ A row is an outlier when one of its tests rejects. Rows the estimate was not fit
 outliers of a robust solve) are tested as predictions.
 
 **Robust solves** settle the noise first (Gaussian, all rows), then run the kernel at that noise
-to name outliers, refit without them and settle the noise again, and run the kernel again at
-the new noise, until the rows it names are stable: the kernel never works at the starting
-noise (which the device's own error can make far too small, so that every row fails), and the
-outliers' inflation of the first noise estimate shrinks as they leave (one outlier cannot mask
-another for good). On clean data the answer is the Gaussian one.
+to name outliers, and refit without them with the noise settled again; then, one row at a time
+(Baarda's iterative data snooping), the fitted row its test rejects most is left out and the
+noise settled again, and left-out rows that pass as predictions come back, until no fitted row
+fails. The kernel never works at the starting noise (which the device's own error can make far
+too small, so that every row fails), and an outlier hidden by the others' inflation of the
+noise shows once they are gone. On clean data the answer is the Gaussian one.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ SETTLE_FRACTION = 0.01
 #: ... and the corner noise less than this relative change.
 SETTLE_CORNER = 1e-3
 #: Outlier sets are re-examined at most this many times in a robust solve.
-OUTER_ROUNDS = 6
+OUTER_ROUNDS = 25
 #: Size of each row's family of pose tests and of its corner test.
 TEST_SIZE = 1e-3
 PER_POSE_MODES = ("estimate", "none")
@@ -343,6 +344,11 @@ class RowTests:
         """Rows where some test rejects, sorted. Shape (k,)."""
         return np.flatnonzero(np.any(self.statistic > self.threshold, axis=1))
 
+    @property
+    def ratio(self) -> np.ndarray:
+        """Each row's largest statistic / critical value (> 1: rejected). Shape (N,)."""
+        return np.max(self.statistic / self.threshold, axis=1)
+
     def rule(self) -> str:
         """The rule in words, with each test's critical value."""
 
@@ -485,6 +491,7 @@ def settle(
         return out
 
     change = math.inf
+    seen: set[tuple] = set()
     for outer in range(OUTER_ROUNDS):
         rows = np.setdiff1d(everything, excluded)
         if rows.size < min_rows:
@@ -516,17 +523,29 @@ def settle(
         tests = test(result, state, rows)
         if robust_kernel == "none":
             break
-        # The kernel at the noise settled so far, from the method's own start (outliers pull
-        # the Gaussian solve): the rows its estimate's tests reject are left out of the refit.
-        # As the outliers leave, the settled noise shrinks and the next kernel run sees more.
-        robust = run(state, everything, robust_kernel, None)
-        robust_tests = test(robust, state, everything)
-        if not refit:
-            return Settled(robust, state, robust_tests, everything, excluded, history,
-                           converged, reason, robust, iterations)  # fmt: skip
-        named = robust_tests.failing
-        if np.array_equal(named, excluded):
+        if robust is None:
+            # The kernel at the settled noise, from the method's own start (outliers pull the
+            # Gaussian solve): the rows its estimate's tests reject are left out of the refit.
+            robust = run(state, everything, robust_kernel, None)
+            robust_tests = test(robust, state, everything)
+            if not refit:
+                return Settled(robust, state, robust_tests, everything, excluded, history,
+                               converged, reason, robust, iterations)  # fmt: skip
+            named = robust_tests.failing
+        else:
+            # Then one row at a time (Baarda's iterative data snooping): the fitted row its
+            # test rejects most is left out and the noise settled again, so an outlier that the
+            # others' inflation of the noise hid shows once they are gone; left-out rows that
+            # now pass as predictions come back.
+            ratio = tests.ratio
+            inside = [k for k in rows if ratio[k] > 1.0]
+            if inside:
+                named = np.union1d(excluded, [max(inside, key=lambda k: ratio[k])])
+            else:
+                named = np.array([k for k in excluded if ratio[k] > 1.0], int)
+        if np.array_equal(named, excluded) or tuple(named) in seen:
             break
+        seen.add(tuple(excluded))
         excluded = named
     return Settled(result, state, tests, np.setdiff1d(everything, excluded), excluded,
                    history, converged, reason, robust, iterations)  # fmt: skip

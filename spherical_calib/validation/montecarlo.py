@@ -91,7 +91,7 @@ class MonteCarloResult:
 
 
 def _one_draw(q, T_true, sigma_t, sigma_r, seed, methods, robust, n_outliers, geometry,
-              refit_inliers):  # fmt: skip
+              refit_inliers, per_pose_error="estimate"):  # fmt: skip
     rng = np.random.default_rng(seed)
     T = add_pose_noise(T_true, sigma_t, sigma_r, rng)
     rows = (
@@ -102,7 +102,8 @@ def _one_draw(q, T_true, sigma_t, sigma_r, seed, methods, robust, n_outliers, ge
     out = {}
     for m in methods:
         t0 = time.perf_counter()
-        res = solve(problem, m, robust_kernel=robust, refit_inliers=refit_inliers)
+        res = solve(problem, m, robust_kernel=robust, refit_inliers=refit_inliers,
+                    per_pose_error=per_pose_error)  # fmt: skip
         found = set(res.outliers)
         out[m] = (
             res.errors.vector, res.covariance[:14, :14], res.iterations,
@@ -127,6 +128,7 @@ def monte_carlo(
     T_cam_target_true: np.ndarray | None = None,
     progress: bool = False,
     refit_inliers: bool = True,
+    per_pose_error: str = "estimate",
 ) -> MonteCarloResult:
     """Run the study (see the module docstring).
 
@@ -139,6 +141,8 @@ def monte_carlo(
         T_cam_target_true: Noise-free poses from elsewhere (e.g. an independent simulator);
             default: from the device.
         progress: Show a progress bar.
+        per_pose_error: The device's per-pose error, ``"estimate"`` (default) or ``"none"``
+            (the simulated devices have none).
         refit_inliers: With a robust kernel, refit the inliers (see
             :mod:`spherical_calib.calibration.solve`).
     """
@@ -148,7 +152,8 @@ def monte_carlo(
                           device.geometry, sigma_t, sigma_r).crb_covariance[:14, :14]  # fmt: skip
     seeds = [np.random.SeedSequence([seed, d]) for d in range(n_draws)]
     jobs = (delayed(_one_draw)(q, T_true, sigma_t, sigma_r, s, tuple(methods), robust, n_outliers,
-                               device.geometry, refit_inliers) for s in seeds)  # fmt: skip
+                               device.geometry, refit_inliers, per_pose_error)
+            for s in seeds)  # fmt: skip
     parallel = Parallel(n_jobs=n_jobs, return_as="generator")
     results = parallel(jobs)
     if progress:
