@@ -135,3 +135,19 @@ def test_a_held_out_set_of_two_rows_validates_without_the_nominal_refit(scenario
     data = json.loads(capsys.readouterr().out)
     assert data["n_poses"] == 2 and data["position_rms_um"]["before"] is None
     assert len(data["rows"]) == 2 and all(np.isfinite(r["chi2"]) for r in data["rows"])
+
+
+def test_validate_takes_the_results_own_mechanism_and_refuses_another(scenario, tmp_path,
+                                                                      capsys):  # fmt: skip
+    _, _, held, model, _ = scenario
+    path = tmp_path / "held.csv"
+    write_observations(held, path)
+    same = tmp_path / "five_bar.toml"
+    same.write_text('[mechanism]\ntype = "five-bar"\n')
+    assert main(["validate", "--model", str(model), str(path), "--mechanism", str(same),
+                 "-q"]) == 0  # fmt: skip
+    other = tmp_path / "known.toml"
+    other.write_text('[mechanism]\ntype = "known-poses"\n')
+    assert main(["validate", "--model", str(model), str(path), "--mechanism", str(other)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "known.toml" in err[0] and "five-bar" in err[0]

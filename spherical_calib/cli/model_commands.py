@@ -93,6 +93,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="rotation noise std in rad where rows give none (default 1e-4)",
     )
     p.add_argument(
+        "--mechanism",
+        metavar="FILE",
+        help="the mechanism TOML (SPEC §7; the result records its own: this must be it)",
+    )
+    p.add_argument(
         "--in-sample",
         action="store_true",
         help="accept rows the calibration was fitted to (the figures are then labelled "
@@ -297,6 +302,17 @@ def run_validate(args: argparse.Namespace) -> int:
                 str(source),
             )
     model = read_result(args.model)
+    if args.mechanism:
+        from spherical_calib.kinematics.mechanism import load_mechanism
+
+        given = load_mechanism(args.mechanism)
+        if given.to_toml_dict() != model.mechanism.to_toml_dict():
+            raise InputError(
+                f"--mechanism is a {given.kind} mechanism ({given.name}) but the result is of "
+                f"a {model.mechanism.kind} mechanism ({model.mechanism.name}); the result "
+                f"records its own, leave --mechanism out",
+                args.mechanism,
+            )
     data_in = read_validation_input(model, source)
     if data_in.note and not args.quiet:
         print(data_in.note, file=sys.stderr)
