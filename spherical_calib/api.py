@@ -12,10 +12,14 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from spherical_calib.calibration import LEVELS, METHODS, CalibrationResult, calibrate_rows
+from spherical_calib.calibration import (
+    LEVELS,
+    CalibrationResult,
+    calibrate_rows,
+    pose_level_only,
+)
 from spherical_calib.calibration import calibrate as calibrate_observations
 from spherical_calib.calibration.problem import as_mechanism
-from spherical_calib.exceptions import InputError
 from spherical_calib.io.detections import read_corner_data
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.geometry import Geometry
@@ -68,14 +72,10 @@ def calibrate_dataset(
     ``"estimate"`` (the device's per-pose error, :mod:`spherical_calib.calibration
     .noise_model`) or ``"none"``.
     """
-    if level not in LEVELS:
-        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    pose_only = pose_level_only(level, method)
     mech = as_mechanism(mechanism if mechanism is not None else geometry)
     root = Path(dataset)
     obs = read_observations(root / "observations.csv", mech.joint_names)
-    pose_only = level == "pose" or method == "first-order"
     corners = None if pose_only else read_corner_data(root, obs)
     return calibrate_rows(
         obs, corners, method, level=level, mechanism=mech, sigma_px=sigma_px,

@@ -81,6 +81,16 @@ def calibrate(
                  refit_inliers=refit_inliers, per_pose_error=per_pose_error)  # fmt: skip
 
 
+def pose_level_only(level: str, method: str) -> bool:
+    """Whether a calibration of these options fits poses only (the pose level, or the
+    first-order method); InputError for an unknown level or method."""
+    if level not in LEVELS:
+        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    return level == "pose" or method == "first-order"
+
+
 def calibrate_rows(
     observations: Observations,
     corners: CornerData | None = None,
@@ -111,11 +121,7 @@ def calibrate_rows(
     """
     from spherical_calib.calibration.corners import solve_corner_level
 
-    if level not in LEVELS:
-        raise InputError(f"unknown level {level!r}; choose from {', '.join(LEVELS)}")
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    pose_only = level == "pose" or method == "first-order" or corners is None
+    pose_only = pose_level_only(level, method) or corners is None
     problem = prepare(observations, mechanism, sigma_t, sigma_r, fix=fix,
                       prior_sigma=prior_sigma, check_identifiability=pose_only)  # fmt: skip
     if pose_only:
@@ -135,6 +141,7 @@ __all__ = [
     "Residuals",
     "calibrate",
     "calibrate_rows",
+    "pose_level_only",
     "prepare",
     "solve_factor_graph",
     "solve",

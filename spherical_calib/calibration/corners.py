@@ -84,7 +84,6 @@ from spherical_calib.calibration.variance import (
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.identifiability import (
     identifiability_of_jacobian,
-    information,
 )
 from spherical_calib.kinematics.mechanism import Parameters
 from spherical_calib.measurements import CornerData, MeasurementNoise
@@ -100,20 +99,6 @@ NOISE_MODELS = ("per-picture", "pooled")
 def _batch(problem: Problem, corners: CornerData, refine_intrinsics: bool) -> CornerBatch:
     return CornerBatch(problem.model, problem.q, corners.picture, corners.points_target,
                        corners.pixels, corners.intrinsics, refine_intrinsics)  # fmt: skip
-
-
-def corner_fisher(problem: Problem, corners: CornerData, errors, T_cam_base, T_M_target,
-                  sigma_px) -> np.ndarray:  # fmt: skip
-    """Fisher information of the P + 12 unknowns from the corners ([dt; dr] pose order).
-
-    ``sigma_px`` is a scalar or one std per picture (N,).
-    """
-    A = corner_jacobian(
-        problem.mechanism, np.asarray(errors, float), T_cam_base, T_M_target,
-        corners.intrinsics, problem.q, corners.picture, corners.points_target,
-    )  # fmt: skip
-    s = np.broadcast_to(np.asarray(sigma_px, float), (corners.n_rows,))[corners.picture]
-    return information(A / s[:, None, None])
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 - :mod:`.holdout`: :func:`validate`, a calibrated model against observations it was not
   fitted to (numpy only);
-- :mod:`.pnp_check`: a corner-level result's poses against per-picture PnP;
+- :mod:`.crossval`: cross-validation over folds spread over joint space;
+- :mod:`.sources`: validation inputs from files (observations.csv, a DATASET);
 - :mod:`.montecarlo`: pose-level Monte Carlo over noise draws against the Cramér–Rao bound;
 - :mod:`.corner_study`: the corner-level study over independent rendered devices.
 
