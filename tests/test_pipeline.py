@@ -224,3 +224,25 @@ def test_crossval_of_a_rendered_dataset_at_the_corner_level(detected, capsys):
     assert (
         data["pointing_rms_arcmin"]["mean"] < 0.1 * data["nominal"]["pointing_rms_arcmin"]["mean"]
     )
+
+
+def test_a_first_batch_calibrates_at_the_corner_level_from_its_corners_alone(tmp_path, capsys):
+    """Issue 15: the corner level starts from the nominal model and the closed-form hand-eye
+    poses and judges the data by its corners. The five-bar's 26 unknowns need 7 pictures (each
+    after the third adds two combinations; planning.information finds the same): 6 are
+    refused with the undetermined unknowns named, 7 calibrate and land within 5 sigma."""
+    q = np.radians(np.random.default_rng(3).uniform(-40, 40, (7, 2)))
+    root = tmp_path / "ds"
+    simulate_dataset(root, q=q, seed=5, progress=False)
+    assert main(["detect", str(root), "-q"]) == 0
+    res = calibrate_dataset(root)
+    z = (res.errors.vector - _truth(root)) / res.sigma
+    assert res.info["level"] == "corner" and np.max(np.abs(z)) < 5.0
+    six = tmp_path / "six"
+    simulate_dataset(six, q=q[:6], seed=5, progress=False)
+    assert main(["detect", str(six), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(six), "-o", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err
+    assert "corners of these 6 pictures cannot determine 2 combination(s)" in err
+    assert "dtheta1" in err and not (tmp_path / "r.json").exists()
