@@ -52,7 +52,7 @@ def build_summary(cv: CrossValidation) -> dict:
 def build_folds(cv: CrossValidation) -> dict:
     rows = []
     for f in cv.folds:
-        d = f.to_json_dict()
+        d = f.figures()
         row = [str(f.repeat + 1), str(f.index + 1), str(len(f.rows)),
                fmt(d["position_mean_m"] * 1e3, ".3f"),
                fmt(d["rotation_mean_rad"] * RAD_TO_DEG, ".4f")]  # fmt: skip

@@ -119,23 +119,15 @@ class Fold:
     def mean_chi2_per_dof(self) -> float:
         return float(np.mean(self.chi2) / 6.0)
 
-    def to_json_dict(self) -> dict:
+    def figures(self) -> dict:
+        """The fold's figures: "position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof",
+        "pointing_rms_arcmin" (a pointing device), and the nominal model's under "nominal"
+        (a mechanism with parameters)."""
         out = {
-            "repeat": self.repeat,
-            "fold": self.index,
-            "rows": [int(i) for i in self.rows],
             "position_mean_m": float(np.mean(self.position_m)),
             "rotation_mean_rad": float(np.mean(self.rotation_rad)),
             "mean_chi2_per_dof": self.mean_chi2_per_dof,
-            "per_pose_error": self.per_pose_error,
-            "held_out": [
-                {"row": int(r), "image": None if self.images is None else self.images[i],
-                 "residual": self.residual[i].tolist(),
-                 "predicted_covariance": self.predicted_covariance[i].tolist(),
-                 "chi2": float(self.chi2[i])}
-                for i, r in enumerate(self.rows)
-            ],
-        }  # fmt: skip
+        }
         if self.pointing_rad.size:
             out["pointing_rms_arcmin"] = _rms(self.pointing_rad) * RAD_TO_ARCMIN
         if self.baseline_position_m.size:
@@ -147,6 +139,22 @@ class Fold:
                 out["nominal"]["pointing_rms_arcmin"] = (_rms(self.baseline_pointing_rad)
                                                          * RAD_TO_ARCMIN)  # fmt: skip
         return out
+
+    def to_json_dict(self) -> dict:
+        return {
+            "repeat": self.repeat,
+            "fold": self.index,
+            "rows": [int(i) for i in self.rows],
+            **self.figures(),
+            "per_pose_error": self.per_pose_error,
+            "held_out": [
+                {"row": int(r), "image": None if self.images is None else self.images[i],
+                 "residual": self.residual[i].tolist(),
+                 "predicted_covariance": self.predicted_covariance[i].tolist(),
+                 "chi2": float(self.chi2[i])}
+                for i, r in enumerate(self.rows)
+            ],
+        }  # fmt: skip
 
 
 def _rms(x: np.ndarray) -> float:
@@ -179,10 +187,10 @@ class CrossValidation:
     def figure(self, name: str) -> dict:
         """mean and sd over folds of one of "position_mean_m", "rotation_mean_rad",
         "mean_chi2_per_dof", "pointing_rms_arcmin"."""
-        return _mean_sd([f.to_json_dict()[name] for f in self.folds])
+        return _mean_sd([f.figures()[name] for f in self.folds])
 
     def nominal_figure(self, name: str) -> dict | None:
-        folds = [f.to_json_dict() for f in self.folds]
+        folds = [f.figures() for f in self.folds]
         if not all("nominal" in f for f in folds):
             return None
         return _mean_sd([f["nominal"][name] for f in folds])
