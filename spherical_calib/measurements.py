@@ -242,15 +242,24 @@ class MeasurementNoise:
     def from_json_dict(data) -> MeasurementNoise:
         """Read the result.json form (raises KeyError / ValueError / TypeError if malformed)."""
         kind = str(data["kind"])
-        if kind not in ("rows", "given", "estimated", "corners", "corners given"):
+        needed = {"rows": (), "given": ("sigma_t_m", "sigma_r_rad"),
+                  "estimated": ("sigma_t_m", "sigma_r_rad"), "corners": ("s0_px", "prior_dof"),
+                  "corners given": ("sigma_px",)}  # fmt: skip
+        if kind not in needed:
             raise ValueError(f"unknown measurement noise kind {kind!r}")
+        missing = [k for k in needed[kind] if k not in data]
+        if missing:
+            raise KeyError(", ".join(missing))
 
         def num(key: str, default: float) -> float:
-            v = data.get(key, default)
+            if key not in data:
+                return default
+            v = data[key]
+            if isinstance(v, bool) or not (v == "inf" or isinstance(v, int | float)):
+                raise TypeError(f"{key} must be a number")
             v = math.inf if v == "inf" else float(v)
-            if math.isnan(v) or v <= 0:
-                if key in data:
-                    raise ValueError(f"{key} must be positive")
+            if not v > 0:
+                raise ValueError(f"{key} must be positive")
             return v
 
         return MeasurementNoise(kind, num("sigma_t_m", math.nan), num("sigma_r_rad", math.nan),

@@ -380,6 +380,14 @@ def _mutate(data: dict, case: str) -> dict:
         d["covariance"]["matrix"] = [r[:k] + r[k + 1 :] for r in C[:k] + C[k + 1 :]]
     elif case == "wrong mechanism":
         d["mechanism"] = KnownPoses().to_toml_dict()
+    elif case == "negative per-pose sigma":
+        d["per_pose_error"]["terms"][0]["sigma"] = -1e-5
+    elif case == "unknown measurement kind":
+        d["measurement_noise"] = {"kind": "guessed"}
+    elif case == "measurement lacks its sigma":
+        d["measurement_noise"] = {"kind": "estimated", "sigma_t_m": 1e-5}
+    elif case == "fitted rows without joints":
+        d["fitted_rows"] = [{"image": "a.png"}]
     else:
         raise AssertionError(case)
     return d
@@ -403,6 +411,10 @@ MALFORMED = {
     "held with a sigma": "dd1 is held (fixed) but its sigma is 1e-06",
     "order lacks a tangent": "covariance.order lacks T_M_target.rz",
     "wrong mechanism": "not a parameter of the known platform poses",
+    "negative per-pose sigma": "per_pose_error is malformed",
+    "unknown measurement kind": "unknown measurement noise kind 'guessed'",
+    "measurement lacks its sigma": "measurement_noise is malformed ('sigma_r_rad')",
+    "fitted rows without joints": "fitted_rows must list rows with the mechanism's joint values",
 }
 
 
