@@ -144,6 +144,26 @@ def noise_free_sweep(n_shifts: int, camera: Camera) -> dict:
     return out
 
 
+def lattice_convergence(n_shifts: int, camera: Camera, samples=(6, 12, 24)) -> dict:
+    """The head-on board's coherent error (max over the shifts, px) of the lattice renderer at
+    S x S samples per pixel, and of the exact renderer: the lattice's figure goes to the exact
+    one as its samples grow (its 6 x 6 default's sampling error offsets part of the physical
+    aliasing)."""
+    detector = Detector(TARGET, camera)
+    out = {}
+    for label, method, s in [*((f"lattice {s} x {s}", "lattice", s) for s in samples),
+                             ("exact", "exact", 6)]:  # fmt: skip
+        worst = 0.0
+        for shift in shifts(n_shifts):
+            T = board_pose(0.0, 0.0, 0.0, shift, camera)
+            image = render_target(T, TARGET, camera, noise_std=0, illumination=0,
+                                  method=method, supersample=s)  # fmt: skip
+            e = corner_errors(detector, image, T, camera).mean(axis=0)
+            worst = max(worst, float(np.linalg.norm(e)))
+        out[label] = worst
+    return out
+
+
 def diagnosis(n_shifts: int, camera: Camera) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """For the head-on board at its worst shift (old renderer): the coherent error with OpenCV's
     start or the truth + 0.3 px as start, and with the window halved, bilinear vs spline."""
@@ -243,6 +263,10 @@ def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 5.0, seed: int = 
     mean_a = sweep["head-on", "after"][3]
     print(f"head-on worst mean error vector: before ({mean_b[0]:+.4f}, {mean_b[1]:+.4f}) px, "
           f"after ({mean_a[0]:+.4f}, {mean_a[1]:+.4f}) px")  # fmt: skip
+
+    conv = lattice_convergence(n_shifts, camera)
+    print("\nHead-on coherent error (max over the shifts, px) against the lattice's samples per "
+          "pixel, optical blur, spline: " + ", ".join(f"{k} {v:.4f}" for k, v in conv.items()))
 
     print("\nDiagnosis, head-on board at its worst shift, old renderer (mean error vector, px):")
     print(f"{'refinement':<44} {'bilinear':>20} {'spline':>20}")
