@@ -474,6 +474,9 @@ def demo_table(demo: DemoResult) -> str:
         f"{'compensated pointing RMS (arcmin)':<34}"
         f"{c['before_arcmin']['rms']:12.3f}{c['after_arcmin']['rms']:12.3f}"
         f"   ({c['ratio_rms']:.0f}x, true device, {c['n']} held-out directions)",
+        f"{'held-out predictive chi2/6':<34}{'':>12}{demo.validation.mean_chi2_per_dof:12.3f}"
+        f"   (1 when the uncertainty the result states for a new pose holds)",
+        f"noise model: {fg.per_pose_error.describe()}",
         f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -418,6 +419,7 @@ class Settled:
         reason: In words.
         robust: The kernel's own solve (None without a kernel).
         iterations: Solver iterations over every solve.
+        seconds: Wall time of the whole (every solve, the noise model and the tests).
     """
 
     result: object
@@ -430,6 +432,7 @@ class Settled:
     reason: str = ""
     robust: object = None
     iterations: int = 0
+    seconds: float = 0.0
 
 
 def settled_change(old: NoiseState, new: NoiseState) -> float:
@@ -477,6 +480,7 @@ def settle(
         estimate_noise: False: keep ``state0`` (nothing to estimate).
         min_rows: Fewest rows a refit may keep.
     """
+    t0 = time.perf_counter()
     everything = np.arange(n_rows)
     excluded = np.zeros(0, int)
     state, start, history = state0, None, []
@@ -530,7 +534,8 @@ def settle(
             robust_tests = test(robust, state, everything)
             if not refit:
                 return Settled(robust, state, robust_tests, everything, excluded, history,
-                               converged, reason, robust, iterations)  # fmt: skip
+                               converged, reason, robust, iterations,
+                               time.perf_counter() - t0)  # fmt: skip
             named = robust_tests.failing
         else:
             # Then one row at a time (Baarda's iterative data snooping): the fitted row its
@@ -548,7 +553,8 @@ def settle(
         seen.add(tuple(excluded))
         excluded = named
     return Settled(result, state, tests, np.setdiff1d(everything, excluded), excluded,
-                   history, converged, reason, robust, iterations)  # fmt: skip
+                   history, converged, reason, robust, iterations,
+                   time.perf_counter() - t0)  # fmt: skip
 
 
 def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None = None):
@@ -579,6 +585,9 @@ def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None =
     info.update(extra or {})
     out = with_tests(result, settled.tests, settled.rows)
     new_info = dict(out.info, noise_model=info)
+    # The whole solve's time (every round's solve, the noise model, the tests), the last
+    # marginals apart.
+    new_info["time_solve_s"] = settled.seconds - float(out.info.get("time_marginals_s", 0.0))
     rob = settled.robust
     if rob is not None:
         new_info["robust_stage"] = {"kernel": rob.robust, "iterations": rob.iterations,
