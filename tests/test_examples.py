@@ -152,3 +152,23 @@ def test_validate_re_solves_the_poses_with_a_refined_camera(tmp_path, capsys):
     assert v["position_mean_um"]["before"] is None  # one picture: no nominal re-fit
     assert v["position_mean_um"]["after"] < 1.5 * 2860
     assert np.isfinite(v["mean_chi2_per_dof"])
+
+
+def test_robust_kernels_work_on_the_real_hand_eye_set(tmp_path):
+    """Issue 13.4: huber and cauchy on the real photographs (the noise settled before the
+    kernel, so the robot's per-pose error does not make every picture an outlier): no picture
+    named, and the Gaussian answer (sigmas within 1%)."""
+    from spherical_calib.api import calibrate_dataset
+    from spherical_calib.kinematics.mechanism import KnownPoses
+    from spherical_calib.pipeline import detect_dataset
+
+    example = load("real_charuco_hand_eye")
+    root = example.make_dataset(example.DATA, tmp_path / "ds")
+    mech = KnownPoses()
+    detect_dataset(root, progress=False, joint_names=mech.joint_names)
+    gauss = calibrate_dataset(root, mechanism=mech, refine_intrinsics=True)
+    for kernel in ("huber", "cauchy"):
+        res = calibrate_dataset(root, mechanism=mech, refine_intrinsics=True, robust=kernel)
+        assert res.outliers == gauss.outliers == ()
+        np.testing.assert_allclose(res.covariance.diagonal(), gauss.covariance.diagonal(),
+                                   rtol=0.02)  # fmt: skip
