@@ -194,3 +194,25 @@ def test_distribution_functions_match_scipy():
     np.testing.assert_allclose(stats.f_sf(q, d1, d2), expected, rtol=1e-7)
     np.testing.assert_allclose(stats.f_quantile(0.999, [90, 40], [8.3, np.inf]),
                                st.f.ppf(0.999, [90, 40], [8.3, 1e15]), rtol=1e-7)  # fmt: skip
+
+
+def test_leave_one_out_variances_match_a_refit_without_the_row():
+    """The one-step deletion update against REML refitted without each row, on the one-way
+    model with one group made an outlier (its mean off by 6 sd of the group effect): within
+    a few % of the group variance, and the outlier's own estimate drops back."""
+    from spherical_calib.calibration.variance import leave_one_out
+
+    rng = np.random.default_rng(8)
+    y, rows = _one_way(rng, 30, 5, 1.0, 1.0)
+    y[3] += 6.0
+    rows = Rows(y, rows.H, rows.V0, rows.C, rows.names, rows.required, rows.extra_information,
+                rows.extra_gradient)  # fmt: skip
+    fit = reml(rows, np.array([1.0, 1.0]))
+    approx = leave_one_out(rows, fit)
+    for k in (0, 3, 17):
+        keep = np.setdiff1d(np.arange(30), [k])
+        sub = Rows(y[keep], rows.H[keep], rows.V0[keep], rows.C[:, keep], rows.names,
+                   rows.required, rows.extra_information, rows.extra_gradient)  # fmt: skip
+        exact = reml(sub, fit.theta).theta
+        np.testing.assert_allclose(approx[k], exact, rtol=0.06, atol=0.02)
+    assert approx[3, 0] < 0.7 * fit.theta[0]  # the outlier's own inflation is removed

@@ -32,7 +32,9 @@ picture's own free-pose fit at the current intrinsics, which makes the fits nest
 the intrinsics are refined (no separate PnP enters).
 
 **Outlier tests**, each at its stated size, on the linearised model at the solution
-(:func:`~.variance.row_tests`, exact chi-square under the null with the noise known):
+(:func:`~.variance.row_tests`, exact chi-square under the null with the noise known), each row
+under the variance components estimated without it (:func:`~.variance.leave_one_out`: a bad
+row does not get to inflate the noise that judges it):
 
 - *the row's pose against the model*, under the per-pose error: the pose shift of the row
   (d = 6), and each joint reading's offset (d = 1, Baarda's w-test), at 99.9% jointly
@@ -66,6 +68,7 @@ from spherical_calib.calibration.variance import (
     CornerNoisePrior,
     Reml,
     Rows,
+    leave_one_out,
     orthogonal_terms,
     project_rows,
     row_tests,
@@ -387,10 +390,13 @@ class RowTests:
 
 
 def pose_tests(terms: Terms, fitted: Rows, others: Rows | None, D: np.ndarray, J: np.ndarray,
-               theta: np.ndarray) -> RowTests:  # fmt: skip
-    """The pose tests of every row (fitted rows first, then ``others``; D, J in that order)."""
+               theta: np.ndarray, fit: Reml | None = None) -> RowTests:  # fmt: skip
+    """The pose tests of every row (fitted rows first, then ``others``; D, J in that order);
+    each fitted row under the variance components estimated without it
+    (:func:`~.variance.leave_one_out` of ``fit``)."""
     alts = terms.alternatives(D, J)
-    stats = row_tests(fitted, theta, [a for _, a in alts], others)
+    own = leave_one_out(fitted, fit) if fit is not None else None
+    stats = row_tests(fitted, theta, [a for _, a in alts], others, own)
     k = len(alts)
     level = TEST_SIZE / k
     dofs = [a.shape[-1] if a.ndim == 3 else 1 for _, a in alts]

@@ -195,7 +195,7 @@ def solve(
             order = np.concatenate([fitted, others])
             return pose_tests(terms, pose_rows(lin, terms, fitted),
                               pose_rows(lin, terms, others) if others.size else None,
-                              lin.D[order], lin.J[order], state.theta)  # fmt: skip
+                              lin.D[order], lin.J[order], state.theta, state.fit)  # fmt: skip
 
         return tests_in_order(tests_of, np.asarray(rows, int), n)
 

@@ -346,8 +346,37 @@ def covariance_correction(rows: Rows, fit: Reml) -> np.ndarray:
     return 2.0 * st.Ni @ inner @ st.Ni
 
 
+def leave_one_out(rows: Rows, fit: Reml) -> np.ndarray:
+    """Each row's variance components estimated without it, to first order (the one-step
+    deletion update of the REML estimate, theta_(-k) = theta - I^-1 s_k, s_k the row's share
+    of the score; clipped at 0). A row then is not judged by a noise level it inflated itself:
+    one reading off by 6 sigma among 36 pictures doubles that reading's estimated variance.
+
+    Returns:
+        (N, c) variances, one row per row of ``rows``.
+    """
+    theta = fit.theta
+    N = len(rows.v)
+    active = np.flatnonzero(fit.active)
+    if active.size == 0:
+        return np.tile(theta, (N, 1))
+    st = _state(rows, theta)
+    C = rows.C[active]
+    WCW = st.W[None] @ C @ st.W[None]  # (a, N, m, m)
+    q = np.einsum("km,ikmn,kn->ki", st.v, WCW, st.v)
+    tr = np.einsum("ikaa->ki", st.W[None] @ C)
+    tr -= np.einsum("ab,kma,ikmn,knb->ki", st.Ni, rows.H, WCW, rows.H)
+    score = 0.5 * (q - tr)  # (N, a)
+    _, info = _score_information(rows, st)
+    step = score @ np.linalg.pinv(info[np.ix_(active, active)]).T
+    out = np.tile(theta, (N, 1))
+    out[:, active] = np.maximum(theta[active] - step, 0.0)
+    return out
+
+
 def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
-              others: Rows | None = None) -> list[np.ndarray]:  # fmt: skip
+              others: Rows | None = None, theta_rows: np.ndarray | None = None,
+              ) -> list[np.ndarray]:  # fmt: skip
     """The test statistic T_k of each alternative for every row (module docstring).
 
     Args:
@@ -358,6 +387,8 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
             directions of the extra error in every row.
         others: Rows linearised at the same point that the estimate was not fitted to (e.g.
             named outliers): they are tested as predictions, with Q = V + H N^-1 H^T.
+        theta_rows: Each fitted row's own variance components (N, c) (e.g.
+            :func:`leave_one_out`); default ``theta`` for every row.
 
     Returns:
         One (N,) array of statistics per alternative, chi2(d) under the null.
@@ -365,15 +396,21 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
     st = _state(rows, theta)
     if st is None:
         raise ValueError("the variance components do not give positive definite covariances")
-    groups = [(rows, st.W, -1.0)]
+    if theta_rows is None:
+        W, V = st.W, None
+    else:
+        V = rows.V0 + np.einsum("ki,ikab->kab", theta_rows, rows.C)
+        W = np.linalg.inv(V)
+    groups = [(rows, W, V, -1.0)]
     if others is not None and len(others.v):
         Vo = others.V0 + np.einsum("i,ikab->kab", theta, others.C)
-        groups.append((others, np.linalg.inv(Vo), 1.0))
+        groups.append((others, np.linalg.inv(Vo), Vo, 1.0))
     out = [[] for _ in alternatives]
     start = 0
-    for grp, W, sign in groups:
+    for grp, W, V, sign in groups:
         Wv = np.einsum("kab,kb->ka", W, grp.v)
-        V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
+        if V is None:
+            V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
         Q = V + sign * grp.H @ st.Ni @ np.swapaxes(grp.H, -1, -2)
         n = len(grp.v)
         for j, A_all in enumerate(alternatives):
@@ -505,6 +542,7 @@ __all__ = [
     "Reml",
     "Rows",
     "covariance_correction",
+    "leave_one_out",
     "moderated_variances",
     "orthogonal_terms",
     "project_rows",
