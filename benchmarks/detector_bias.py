@@ -265,8 +265,10 @@ def main(n_shifts: int = 8, draws: int = 8, noise_std: float = 5.0, seed: int = 
           f"after ({mean_a[0]:+.4f}, {mean_a[1]:+.4f}) px")  # fmt: skip
 
     conv = lattice_convergence(n_shifts, camera)
-    print("\nHead-on coherent error (max over the shifts, px) against the lattice's samples per "
-          "pixel, optical blur, spline: " + ", ".join(f"{k} {v:.4f}" for k, v in conv.items()))
+    print(
+        "\nHead-on coherent error (max over the shifts, px) against the lattice's samples per "
+        "pixel, optical blur, spline: " + ", ".join(f"{k} {v:.4f}" for k, v in conv.items())
+    )
 
     print("\nDiagnosis, head-on board at its worst shift, old renderer (mean error vector, px):")
     print(f"{'refinement':<44} {'bilinear':>20} {'spline':>20}")

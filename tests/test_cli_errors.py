@@ -422,8 +422,15 @@ def _commands(model: Path, good_csv: Path, out: Path, other: Path) -> dict[str, 
     return {
         "compare": ["compare", other, model, "--report", out / "compare.html"],
         "report": ["report", model, "-o", out / "report.html"],
-        "validate": ["validate", good_csv, "--model", model, "-o", out / "validation.json",
-                     "--in-sample"],  # fmt: skip
+        "validate": [
+            "validate",
+            good_csv,
+            "--model",
+            model,
+            "-o",
+            out / "validation.json",
+            "--in-sample",
+        ],  # fmt: skip
         "compensate": ["compensate", "--model", model, "--direction=-1,0.1,0"],
         "export-geometry": ["export-geometry", "--model", model, "-o", out / "geometry.toml"],
         "identifiability": ["identifiability", "--model", model, "--grid", "3"],

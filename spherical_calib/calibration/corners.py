@@ -335,8 +335,9 @@ def solve_corner_level(
             fit_rows = cr.rows(terms, state.corner_sigma2, fitted, lin.extra)
             other_rows = cr.rows(terms, state.corner_sigma2, others, lin.extra) if others.size \
                 else None  # fmt: skip
-            return pose_tests(terms, fit_rows, other_rows, cr.R[order], cr.J[order], state.theta,
-                              state.fit)
+            return pose_tests(
+                terms, fit_rows, other_rows, cr.R[order], cr.J[order], state.theta, state.fit
+            )
 
         t = tests_in_order(tests_of, np.asarray(rows, int), n)
         return _with_corner_test(t, cr.ssr / dof, dof, state, sigma_px)

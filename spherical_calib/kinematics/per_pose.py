@@ -109,8 +109,9 @@ class PerPoseError:
         ):  # fmt: skip
             if s > 0:
                 parts.append(f"{name} {_fmt(s, is_angle)}{self._pm(name)}")
-        return "per-pose error " + ("; ".join(parts) if parts else "none found (no term the data "
-                                                                 "support)")
+        return "per-pose error " + (
+            "; ".join(parts) if parts else "none found (no term the data support)"
+        )
 
     def _pm(self, name: str) -> str:
         p = self.precision.get(name)

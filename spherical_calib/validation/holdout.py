@@ -147,17 +147,23 @@ class ValidationResult:
         out = {
             "n_poses": self.n_poses,
             "position_rms_um": pair(Residuals.rms_position_um, Residuals.rms_position_um),
-            "position_mean_um": pair(lambda x: float(np.mean(x.position_um)),
-                                     lambda x: float(np.mean(x.position_um))),  # fmt: skip
-            "rotation_rms_arcsec": pair(Residuals.rms_rotation_arcsec,
-                                        Residuals.rms_rotation_arcsec),  # fmt: skip
-            "rotation_mean_arcsec": pair(lambda x: float(np.mean(x.rotation_arcsec)),
-                                         lambda x: float(np.mean(x.rotation_arcsec))),  # fmt: skip
+            "position_mean_um": pair(
+                lambda x: float(np.mean(x.position_um)), lambda x: float(np.mean(x.position_um))
+            ),  # fmt: skip
+            "rotation_rms_arcsec": pair(
+                Residuals.rms_rotation_arcsec, Residuals.rms_rotation_arcsec
+            ),  # fmt: skip
+            "rotation_mean_arcsec": pair(
+                lambda x: float(np.mean(x.rotation_arcsec)),
+                lambda x: float(np.mean(x.rotation_arcsec)),
+            ),  # fmt: skip
             "per_row": {
-                "position_um": pair(lambda x: x.position_um.tolist(),
-                                    lambda x: x.position_um.tolist()),  # fmt: skip
-                "rotation_arcsec": pair(lambda x: x.rotation_arcsec.tolist(),
-                                        lambda x: x.rotation_arcsec.tolist()),  # fmt: skip
+                "position_um": pair(
+                    lambda x: x.position_um.tolist(), lambda x: x.position_um.tolist()
+                ),  # fmt: skip
+                "rotation_arcsec": pair(
+                    lambda x: x.rotation_arcsec.tolist(), lambda x: x.rotation_arcsec.tolist()
+                ),  # fmt: skip
             },
             "conventions": {
                 "residual": "r = [t_pred - t_meas; Log(R_pred R_meas^T)] in the camera frame",
