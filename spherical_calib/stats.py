@@ -155,12 +155,17 @@ def _lgamma(v: np.ndarray) -> np.ndarray:
     return np.vectorize(math.lgamma, otypes=[float])(v)
 
 
+#: Beyond this d2, F(d1, d2) is taken as chi2(d1) / d1 (the two differ by O(1 / d2), and the
+#: continued fraction loses accuracy for d2 far above it).
+F_AS_CHI2_DOF = 1e7
+
+
 def f_sf(x, d1, d2) -> np.ndarray:
     """Survival function P(F > x) of Fisher's F(d1, d2); d2 may be inf (then chi2(d1) / d1,
-    d1 an integer there)."""
+    d1 an integer there; so too beyond :data:`F_AS_CHI2_DOF`)."""
     x, d1, d2 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, d1, d2)))
     out = np.empty(x.shape)
-    inf = ~np.isfinite(d2)
+    inf = ~(d2 <= F_AS_CHI2_DOF)
     if np.any(inf):
         out[inf] = chi2_sf(d1[inf] * np.maximum(x[inf], 0.0), np.rint(d1[inf]).astype(int))
     fin = ~inf
@@ -171,17 +176,21 @@ def f_sf(x, d1, d2) -> np.ndarray:
 
 
 def f_quantile(probability: float, d1, d2) -> np.ndarray:
-    """The F(d1, d2) quantile (d2 may be inf), by bisection on :func:`f_sf`."""
+    """The F(d1, d2) quantile (d2 may be inf), by bisection on :func:`f_sf`; inf where it
+    exceeds 1e300 (d2 far below 1: a scale known so poorly that no statistic rejects)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
     lo, hi = np.zeros(d1.shape), np.full(d1.shape, 1.0)
     target = 1.0 - probability
-    while np.any(grow := f_sf(hi, d1, d2) > target):
-        hi = np.where(grow, 2.0 * hi, hi)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        above = f_sf(mid, d1, d2) > target
-        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
-    return 0.5 * (lo + hi)
+    huge = np.zeros(d1.shape, bool)
+    with np.errstate(under="ignore"):
+        while np.any(grow := ~huge & (f_sf(hi, d1, d2) > target)):
+            hi = np.where(grow, 2.0 * hi, hi)
+            huge |= hi > 1e300
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            above = f_sf(mid, d1, d2) > target
+            lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    return np.where(huge, np.inf, 0.5 * (lo + hi))
 
 
 __all__ = [

@@ -194,6 +194,12 @@ def test_distribution_functions_match_scipy():
     np.testing.assert_allclose(stats.f_sf(q, d1, d2), expected, rtol=1e-7)
     np.testing.assert_allclose(stats.f_quantile(0.999, [90, 40], [8.3, np.inf]),
                                st.f.ppf(0.999, [90, 40], [8.3, 1e15]), rtol=1e-7)  # fmt: skip
+    # Satterthwaite's nu can be anything: huge (the chi2 limit), small, or far below 1 (inf)
+    nu = np.array([3e12, 1e9, 2e6, 0.7, 0.2, 1e-3])
+    with np.errstate(all="raise"):
+        got = stats.f_quantile(1 - 0.001 / 3, 6, nu)
+    np.testing.assert_allclose(got[:5], st.f.ppf(1 - 0.001 / 3, 6, nu[:5]), rtol=1e-5)
+    assert got[5] == np.inf
 
 
 def test_leave_one_out_variances_match_a_refit_without_the_row():
@@ -216,3 +222,27 @@ def test_leave_one_out_variances_match_a_refit_without_the_row():
         exact = reml(sub, fit.theta).theta
         np.testing.assert_allclose(approx[k], exact, rtol=0.06, atol=0.02)
     assert approx[3, 0] < 0.7 * fit.theta[0]  # the outlier's own inflation is removed
+
+
+def test_outlier_tests_under_deletion_estimates_have_their_size():
+    """The one-way model with 12 groups of 4 and both variances estimated, each group tested
+    for a shift of its mean (the direction of its own random effect, as a joint reading's test
+    is): with the variances estimated without the group (externally studentised) against
+    F(1, nu) with nu Satterthwaite's, the 1% test rejects 1% of 4800 groups (within 4 SE);
+    against chi2(1) it would reject 2.4%, and with the variances fitted to the group too
+    (internally studentised, chi2(1)) 0.3%."""
+    from spherical_calib.calibration.variance import leave_one_out, row_statistics
+
+    rng = np.random.default_rng(5)
+    g, m, reps = 12, 4, 400
+    rejected = 0
+    for _ in range(reps):
+        _, rows = _one_way(rng, g, m, 1.0, 1.0)
+        fit = reml(rows, np.array([1.0, 1.0]))
+        rows = _at_solution(rows, fit.theta)
+        rs = row_statistics(rows, fit.theta, [np.ones((g, m, 1))], None,
+                            leave_one_out(rows, fit), fit.covariance)  # fmt: skip
+        assert np.all(rs.dof[0] > 1.0)
+        rejected += int(np.sum(rs.statistic[0] > st.f.ppf(0.99, 1, rs.dof[0])))
+    n = g * reps
+    assert abs(rejected / n - 0.01) < 4 * math.sqrt(0.01 * 0.99 / n), rejected / n

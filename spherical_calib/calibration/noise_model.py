@@ -32,13 +32,15 @@ picture's own free-pose fit at the current intrinsics, which makes the fits nest
 the intrinsics are refined (no separate PnP enters).
 
 **Outlier tests**, each at its stated size, on the linearised model at the solution
-(:func:`~.variance.row_tests`, exact chi-square under the null with the noise known), each row
-under the variance components estimated without it (:func:`~.variance.leave_one_out`: a bad
-row does not get to inflate the noise that judges it):
+(:func:`~.variance.row_statistics`), each row under the variance components estimated without
+it (:func:`~.variance.leave_one_out`: a bad row does not get to inflate the noise that judges
+it):
 
 - *the row's pose against the model*, under the per-pose error: the pose shift of the row
   (d = 6), and each joint reading's offset (d = 1, Baarda's w-test), at 99.9% jointly
-  (Bonferroni: each of the 1 + J tests at 0.1% / (1 + J));
+  (Bonferroni: each of the 1 + J tests at 0.1% / (1 + J)); T / d against F(d, nu_k), nu_k
+  the Satterthwaite degrees of freedom of the estimated variances (chi2(d) when the noise is
+  given);
 - *a picture's corners against its own pose* (corner level): s_k^2 / s0^2 against
   F(2 M_k - 6, nu0) at 99.9%, s0 and nu0 from the other pictures (the corner noise prior).
 
@@ -71,11 +73,11 @@ from spherical_calib.calibration.variance import (
     leave_one_out,
     orthogonal_terms,
     project_rows,
-    row_tests,
+    row_statistics,
 )
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.per_pose import PerPoseError
-from spherical_calib.stats import chi2_quantile
+from spherical_calib.stats import f_quantile
 
 NOISE_ROUNDS = 12
 #: A round has settled when each component moved less than this fraction of its sd.
@@ -392,21 +394,28 @@ class RowTests:
 def pose_tests(terms: Terms, fitted: Rows, others: Rows | None, D: np.ndarray, J: np.ndarray,
                theta: np.ndarray, fit: Reml | None = None) -> RowTests:  # fmt: skip
     """The pose tests of every row (fitted rows first, then ``others``; D, J in that order);
-    each fitted row under the variance components estimated without it
-    (:func:`~.variance.leave_one_out` of ``fit``)."""
+    with ``fit`` (the noise estimated), each fitted row under the variance components
+    estimated without it (:func:`~.variance.leave_one_out`) and each statistic against
+    d F(d, nu_k), nu_k the Satterthwaite degrees of freedom of those estimates
+    (:func:`~.variance.row_statistics`); without, chi2(d)."""
     alts = terms.alternatives(D, J)
     own = leave_one_out(fitted, fit) if fit is not None else None
-    stats = row_tests(fitted, theta, [a for _, a in alts], others, own)
+    rs = row_statistics(fitted, theta, [a for _, a in alts], others, own,
+                        None if fit is None else fit.covariance)  # fmt: skip
     k = len(alts)
     level = TEST_SIZE / k
     dofs = [a.shape[-1] if a.ndim == 3 else 1 for _, a in alts]
-    q = [float(chi2_quantile(d, 1 - level)) for d in dofs]
-    n = len(stats[0])
+    limits, words = [], []
+    for d, nu in zip(dofs, rs.dof, strict=True):
+        limits.append(d * f_quantile(1 - level, d, nu))
+        fin = nu[np.isfinite(nu)]
+        words.append(f"chi2({d})" if fin.size == 0 else
+                     f"{d}·F({d}, ν {np.min(fin):.3g}–{np.max(fin):.3g})")  # fmt: skip
     return RowTests(
         tuple(nm for nm, _ in alts),
-        np.stack(stats, axis=1),
-        np.tile(q, (n, 1)),
-        tuple(f"chi2({d})" for d in dofs),
+        np.stack(rs.statistic, axis=1),
+        np.stack(limits, axis=1),
+        tuple(words),
         np.full(k, level),
     )
 

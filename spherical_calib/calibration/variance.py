@@ -39,8 +39,14 @@ statistic is
     T_k = b^T (A^T W Q_vv W A)^-1 b,   b = A^T W v_k,   Q_vv,k = V_k - H_k N^-1 H_k^T
 
 (Teunissen's test of a specified alternative; Baarda's w-test when d = 1). In the linear
-Gaussian model T_k ~ chi2(d) exactly under the null, with the variances known; with them
-estimated from N rows the size holds to O(1/N).
+Gaussian model T_k ~ chi2(d) exactly under the null, with the variances known. With them
+estimated, the row is judged under the variances estimated without it (:func:`leave_one_out`,
+the externally studentised statistic: otherwise a bad row inflates the noise that judges it
+and its test loses power, while against chi2(d) the deletion estimate's own scatter makes the
+test too liberal), and T_k / d is referred to F(d, nu_k), nu_k Satterthwaite's degrees of
+freedom of the estimated scale (:func:`row_statistics`; on a one-way model with 12 groups
+the 1% test rejects 1.1%, against 2.4% with chi2 and 0.3% with the variances fitted to the
+row too).
 
 **Corner noise prior** (:func:`moderated_variances`). A picture's own free-pose residual gives
 its corner variance s_k^2 with nu_k = 2 M_k - 6 degrees of freedom. The pictures' true
@@ -374,10 +380,25 @@ def leave_one_out(rows: Rows, fit: Reml) -> np.ndarray:
     return out
 
 
-def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
-              others: Rows | None = None, theta_rows: np.ndarray | None = None,
-              ) -> list[np.ndarray]:  # fmt: skip
-    """The test statistic T_k of each alternative for every row (module docstring).
+@dataclass(frozen=True)
+class RowStatistics:
+    """What :func:`row_statistics` gives, one entry per alternative.
+
+    Attributes:
+        statistic: (N,) statistics T_k, chi2(d) under the null with the variances known.
+        dof: (N,) Satterthwaite degrees of freedom nu_k of the variances the statistic is
+            scaled by (inf when they are known): T_k / d ~ F(d, nu_k) under the null.
+    """
+
+    statistic: list[np.ndarray]
+    dof: list[np.ndarray]
+
+
+def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
+                   others: Rows | None = None, theta_rows: np.ndarray | None = None,
+                   theta_covariance: np.ndarray | None = None) -> RowStatistics:  # fmt: skip
+    """The test statistic T_k of each alternative for every row (module docstring), and the
+    degrees of freedom of its reference distribution.
 
     Args:
         rows: The fitted rows, linearised at the estimate: their residuals are the estimate's
@@ -389,9 +410,16 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
             named outliers): they are tested as predictions, with Q = V + H N^-1 H^T.
         theta_rows: Each fitted row's own variance components (N, c) (e.g.
             :func:`leave_one_out`); default ``theta`` for every row.
+        theta_covariance: Covariance of the estimated components (c, c) (``Reml.covariance``;
+            None: known). With it each statistic's scale S_k = (A^T W Q W A)^-1 is an
+            estimate, and nu_k = 2 d / sum_ij Cov(theta)_ij tr(M^-1 dM_i M^-1 dM_j),
+            M = S_k^-1, dM_i its derivative by theta_i (Satterthwaite's match of the
+            variance of S_k to a scaled chi-square's; d = 1 gives 2 S^2 / Var(S)). The
+            deletion estimates of ``theta_rows`` are independent of their row, so T_k / d is
+            then F(d, nu_k) to that order: the statistic is externally studentised.
 
     Returns:
-        One (N,) array of statistics per alternative, chi2(d) under the null.
+        The statistics and their degrees of freedom.
     """
     st = _state(rows, theta)
     if st is None:
@@ -401,27 +429,61 @@ def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
     else:
         V = rows.V0 + np.einsum("ki,ikab->kab", theta_rows, rows.C)
         W = np.linalg.inv(V)
-    groups = [(rows, W, V, -1.0)]
+    groups = [(rows, W, V, st.W, -1.0)]
     if others is not None and len(others.v):
         Vo = others.V0 + np.einsum("i,ikab->kab", theta, others.C)
-        groups.append((others, np.linalg.inv(Vo), Vo, 1.0))
-    out = [[] for _ in alternatives]
+        Wo = np.linalg.inv(Vo)
+        groups.append((others, Wo, Vo, Wo, 1.0))
+    active = np.zeros(0, int)
+    if theta_covariance is not None:
+        active = np.flatnonzero(np.any(theta_covariance != 0.0, axis=1))
+        cov = theta_covariance[np.ix_(active, active)]
+    stats, dofs = [[] for _ in alternatives], [[] for _ in alternatives]
     start = 0
-    for grp, W, V, sign in groups:
+    HNH = [g[0].H @ st.Ni @ np.swapaxes(g[0].H, -1, -2) for g in groups]
+    for (grp, W, V, W_theta, sign), hnh in zip(groups, HNH, strict=True):
         Wv = np.einsum("kab,kb->ka", W, grp.v)
         if V is None:
             V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
-        Q = V + sign * grp.H @ st.Ni @ np.swapaxes(grp.H, -1, -2)
+        Q = V + sign * hnh
         n = len(grp.v)
+        if active.size:
+            # The degrees of freedom are the design's, at theta (not at a row's own deletion
+            # estimate, which a large residual lowers). d(W Q W)/d theta_i with N held (its
+            # change is O(1/N) of the row's): W C W - W C P - P C W, P = W Q W (the same for
+            # fitted rows and predictions).
+            Wt = W_theta
+            Qt = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C) + sign * hnh
+            P = Wt @ Qt @ Wt
+            WC = Wt[None] @ grp.C[active]  # (a, n, m, m)
+            dP = WC @ Wt[None] - WC @ P[None] - np.swapaxes(WC @ P[None], -1, -2)
         for j, A_all in enumerate(alternatives):
             A = A_all[start : start + n]
             WA = W @ A  # (n, m, d)
             b = np.einsum("kmd,km->kd", A, Wv)
             M = np.swapaxes(WA, -1, -2) @ Q @ WA
-            x = np.einsum("kde,ke->kd", np.linalg.pinv(M, rcond=1e-10, hermitian=True), b)
-            out[j].append(np.einsum("kd,kd->k", b, x))
+            Mi = np.linalg.pinv(M, rcond=1e-10, hermitian=True)
+            stats[j].append(np.einsum("kd,kd->k", b, np.einsum("kde,ke->kd", Mi, b)))
+            if not active.size:
+                dofs[j].append(np.full(n, np.inf))
+                continue
+            At = np.swapaxes(A, -1, -2)
+            Mt = np.linalg.pinv(At @ P @ A, rcond=1e-10, hermitian=True)
+            X = Mt[None] @ (At[None] @ dP @ A[None])  # M^-1 dM_i (a, n, d, d)
+            G = np.einsum("ikab,jkba->kij", X, X)
+            rel = np.einsum("kij,ij->k", G, cov) / A.shape[-1]  # 2 / nu
+            with np.errstate(divide="ignore"):
+                dofs[j].append(np.where(rel > 1e-12, 2.0 / np.maximum(rel, 1e-300), np.inf))
         start += n
-    return [np.concatenate(o) for o in out]
+    return RowStatistics([np.concatenate(o) for o in stats], [np.concatenate(o) for o in dofs])
+
+
+def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
+              others: Rows | None = None, theta_rows: np.ndarray | None = None,
+              ) -> list[np.ndarray]:  # fmt: skip
+    """The statistics of :func:`row_statistics` alone: one (N,) array per alternative,
+    chi2(d) under the null with the variances known."""
+    return row_statistics(rows, theta, alternatives, others, theta_rows).statistic
 
 
 def project_rows(v: np.ndarray, H: np.ndarray, B: np.ndarray):
@@ -543,6 +605,8 @@ __all__ = [
     "Rows",
     "covariance_correction",
     "leave_one_out",
+    "RowStatistics",
+    "row_statistics",
     "moderated_variances",
     "orthogonal_terms",
     "project_rows",

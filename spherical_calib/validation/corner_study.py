@@ -63,6 +63,8 @@ class CornerStudy:
             (all draws).
         n_pictures: Calibration pictures per draw. n_holdout: held-out pictures per draw.
         truth: term -> its true sigma (rad or m).
+        false_by_test: test name -> how many of the false outliers it rejected (a row can be
+            rejected by several).
     """
 
     case: str
@@ -77,6 +79,7 @@ class CornerStudy:
     n_pictures: int
     n_holdout: int
     truth: dict = field(default_factory=dict)
+    false_by_test: dict = field(default_factory=dict)
 
     def table(self) -> str:
         d = len(self.nees)
@@ -88,7 +91,14 @@ class CornerStudy:
             f"  NEES/{self.n_params}  {np.mean(self.nees):.3f} (median {np.median(self.nees):.3f}, "
             f"largest {np.max(self.nees):.2f}; SE of the mean when honest {se:.3f})",
             f"  NSE/{self.n_params}   {np.mean(self.nse):.3f}",
-            f"  false outliers per set  {np.mean(self.false_outliers):.2f}",
+            f"  false outliers per set  {np.mean(self.false_outliers):.2f}"
+            + (
+                " (rejected by "
+                + ", ".join(f"{n} {c}" for n, c in self.false_by_test.items())
+                + ")"
+                if self.false_by_test
+                else ""
+            ),
             f"  held-out predictive chi2/6  {np.mean(self.predictive):.3f} ± "
             f"{np.std(self.predictive, ddof=1) / math.sqrt(d) if d > 1 else math.nan:.3f}",
         ]
@@ -190,6 +200,7 @@ def corner_study(
     z: dict[str, list] = {}
     found: dict[str, list] = {}
     truth: dict = {}
+    by_test: dict[str, int] = {}
     n_fit = n_params = 0
     draws = range(n_draws)
     if progress:
@@ -224,6 +235,11 @@ def corner_study(
         B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth)
         nse.append(float(e @ np.linalg.solve(B[np.ix_(sel, sel)], e)) / sel.size)
         false.append(len(res.outliers))
+        tests = res.info.get("row_tests")
+        for k in res.outliers:
+            for j, name in enumerate(t["name"] for t in tests["tests"]):
+                if tests["statistic"][k][j] > tests["threshold"][k][j]:
+                    by_test[name] = by_test.get(name, 0) + 1
         held = corners.subset(hold)
         v = validate(res, obs.subset(hold), corner_variance=(held.pnp_ssr_px2 / held.pnp_dof,
                                                              held.pnp_dof))  # fmt: skip
@@ -241,7 +257,7 @@ def corner_study(
     return CornerStudy(
         case, n_params, np.array(nees), np.array(nse), np.array(false), np.array(pred),
         {k: np.array(v) for k, v in z.items()}, {k: np.array(v) for k, v in found.items()},
-        np.concatenate(det_sigma), n_fit, n_holdout, truth,
+        np.concatenate(det_sigma), n_fit, n_holdout, truth, by_test,
     )  # fmt: skip
 
 
