@@ -15,6 +15,7 @@ always come from a Gaussian solve on the inliers (see ``spherical_calib.calibrat
 
 from __future__ import annotations
 
+import functools
 import math
 
 import gtsam
@@ -29,6 +30,7 @@ ROBUST_K = 4.10
 ROBUST_KERNELS = ("none", "huber", "cauchy")
 
 
+@functools.cache
 def robust_threshold(dim: int) -> float:
     """k(dim) = sqrt of the 99% chi-square quantile with ``dim`` dof (4.10 for dim = 6)."""
     return math.sqrt(float(chi2_quantile(int(dim), ROBUST_PROBABILITY)))

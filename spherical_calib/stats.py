@@ -53,15 +53,10 @@ def chi2_sf(x: np.ndarray, dof: np.ndarray) -> np.ndarray:
 
 
 def chi2_quantile(dof, probability: float) -> np.ndarray:
-    """The chi-square quantile for integer dof >= 1, by bisection on :func:`chi2_sf`."""
+    """The chi-square quantile for integer dof >= 1: dof times F(dof, inf)'s
+    (:func:`f_quantile`, Newton's method on :func:`chi2_sf`)."""
     k = np.atleast_1d(np.asarray(dof, dtype=int))
-    lo, hi = np.zeros(k.shape), np.maximum(10.0 * k, 60.0)
-    target = 1.0 - probability
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        above = chi2_sf(mid, k) > target
-        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
-    q = 0.5 * (lo + hi)
+    q = k * f_quantile(probability, k, np.inf)
     return q if np.ndim(dof) else q[0]
 
 
@@ -155,9 +150,10 @@ def _lgamma(v: np.ndarray) -> np.ndarray:
     return np.vectorize(math.lgamma, otypes=[float])(v)
 
 
-#: Beyond this d2, F(d1, d2) is taken as chi2(d1) / d1 (the two differ by O(1 / d2), and the
-#: continued fraction loses accuracy for d2 far above it).
-F_AS_CHI2_DOF = 1e7
+#: Beyond this d2, F(d1, d2) is taken as chi2(d1) / d1: their quantiles differ by O(1 / d2)
+#: (below 1e-4 of the value there), and the continued fraction slows and loses accuracy for
+#: d2 far above it.
+F_AS_CHI2_DOF = 1e6
 
 
 def f_sf(x, d1, d2) -> np.ndarray:
@@ -175,22 +171,58 @@ def f_sf(x, d1, d2) -> np.ndarray:
     return out
 
 
+def _f_log_pdf(x, d1, d2) -> np.ndarray:
+    """log of the F(d1, d2) density at x > 0 (chi2(d1) / d1 beyond :data:`F_AS_CHI2_DOF`)."""
+    h = 0.5 * d1
+    chi = ~(d2 <= F_AS_CHI2_DOF)
+    d2f = np.where(chi, 1.0, d2)
+    with np.errstate(divide="ignore"):
+        f = (h * np.log(d1 / d2f) + (h - 1.0) * np.log(x)
+             - (h + 0.5 * d2f) * np.log1p(d1 * x / d2f)
+             - (_lgamma(h) + _lgamma(0.5 * d2f) - _lgamma(h + 0.5 * d2f)))  # fmt: skip
+        y = d1 * x
+        c = np.log(d1) + (h - 1.0) * np.log(y) - 0.5 * y - h * math.log(2.0) - _lgamma(h)
+    return np.where(chi, c, f)
+
+
 def f_quantile(probability: float, d1, d2) -> np.ndarray:
-    """The F(d1, d2) quantile (d2 may be inf), by bisection on :func:`f_sf`; inf where it
-    exceeds 1e300 (d2 far below 1: a scale known so poorly that no statistic rejects)."""
+    """The F(d1, d2) quantile (d2 may be inf): Newton's method on log P(F > x) in log x, kept
+    inside the bracket the iterates establish (bisection where a step would leave it); inf
+    where it exceeds 1e300 (d2 far below 1: a scale known so poorly that no statistic
+    rejects)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
-    lo, hi = np.zeros(d1.shape), np.full(d1.shape, 1.0)
-    target = 1.0 - probability
-    huge = np.zeros(d1.shape, bool)
-    with np.errstate(under="ignore"):
-        while np.any(grow := ~huge & (f_sf(hi, d1, d2) > target)):
-            hi = np.where(grow, 2.0 * hi, hi)
-            huge |= hi > 1e300
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            above = f_sf(mid, d1, d2) > target
-            lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
-    return np.where(huge, np.inf, 0.5 * (lo + hi))
+    d1, d2 = d1.astype(float), d2.astype(float)
+    log_target = math.log(1.0 - probability)
+    x = np.ones(d1.shape)
+    lo, hi = np.zeros(d1.shape), np.full(d1.shape, np.inf)
+    with np.errstate(under="ignore", over="ignore"):
+        beyond = f_sf(np.full(d1.shape, 1e300), d1, d2) > 1.0 - probability
+        active = ~beyond
+        for _ in range(200):
+            i = np.flatnonzero(active)
+            if not i.size:
+                break
+            xi, a, b = x[i], d1[i], d2[i]
+            with np.errstate(divide="ignore"):
+                log_sf = np.log(f_sf(xi, a, b))
+            small = log_sf > log_target  # x below the quantile
+            lo[i] = np.where(small, xi, lo[i])
+            hi[i] = np.where(small, hi[i], xi)
+            # d log sf / d log x = -x pdf / sf
+            slope = -np.exp(np.log(xi) + _f_log_pdf(xi, a, b) - log_sf)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = np.clip((log_target - log_sf) / slope, -3.0, 3.0)
+            step = np.where(np.isfinite(step), step, np.where(small, 3.0, -3.0))
+            new = xi * np.exp(step)
+            lo_i, hi_i = lo[i], hi[i]
+            settled = np.abs(step) < 1e-10
+            outside = ~settled & ~((new >= lo_i) & (new <= hi_i))
+            bisect = np.where(np.isinf(hi_i), 8.0 * lo_i,
+                              np.where(lo_i > 0, np.sqrt(lo_i * hi_i), hi_i / 8.0))  # fmt: skip
+            x[i] = np.where(outside, bisect, new)
+            settled |= hi_i <= lo_i * (1 + 1e-13)
+            active[i] = ~settled
+    return np.where(beyond, np.inf, x)
 
 
 __all__ = [

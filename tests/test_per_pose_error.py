@@ -137,7 +137,9 @@ def test_outlier_power_over_independent_devices(tmp_path):
 
     7 sigma and not 6: the fit absorbs part of a reading's offset (its redundancy), which
     lowers the test's non-centrality below 36; over these draws a reading alone off by
-    6 sigma is found in 37 of 40, by 7 in 39, by 8 in 40. Both faults in one set under the
+    6 sigma is found in 37 of 40, by 7 in 39, by 8 in 40 (against chi2; against the
+    slightly more conservative F reference the test now uses, 37 of 40 at 6 sigma and the
+    bound below holds at 7). Both faults in one set under the
     Gaussian fit: the moved corners inflate the noise model and 5 of 40 readings go unseen;
     the robust path's one-at-a-time snooping finds all."""
     missed = {"reading": 0, "corners": 0, "both, robust": 0}
