@@ -202,6 +202,67 @@ def test_distribution_functions_match_scipy():
     assert got[5] == np.inf
 
 
+def test_a_rows_own_variance_estimate_enters_the_tests_dof():
+    """Each group's mean tested against its known mean, with the group's variance estimated
+    from its own 6 samples (5 dof, independent of its mean, as a picture's corner variance is
+    of its pose): the statistic is then exactly Student's t^2 with 5 dof. Satterthwaite's nu
+    with the own estimate's dof is 5, and the 1% test rejects 1% of 8000 groups (within
+    4 SE); against chi2(1), as without it, about 4.7%. (With the mean fitted by weights from
+    those same variances the statistic is no longer exactly t^2: a row's weight depends on
+    its variance, and the rows that carry the fit are approximated.)"""
+    from spherical_calib.calibration.variance import row_statistics
+
+    rng = np.random.default_rng(12)
+    g, n, reps = 40, 6, 200
+    rejected = naive = 0
+    for _ in range(reps):
+        y = rng.normal(0, 1, (g, n))
+        V0 = (y.var(1, ddof=1) / n)[:, None, None]
+        # the mean known: an unknown the rows do not see, held by a prior
+        rows = Rows(y.mean(1)[:, None], np.zeros((g, 1, 1)), V0, np.zeros((1, g, 1, 1)),
+                    ("a",), np.array([False]), np.ones((1, 1)), np.zeros(1))  # fmt: skip
+        theta = np.zeros(1)
+        rs = row_statistics(rows, theta, [np.ones((g, 1, 1))], None, None, None,
+                            (V0, np.full(g, 2.0 / (n - 1))))  # fmt: skip
+        np.testing.assert_allclose(rs.dof[0], n - 1, rtol=1e-9)
+        rejected += int(np.sum(rs.statistic[0] > st.f.ppf(0.99, 1, rs.dof[0])))
+        naive += int(np.sum(rs.statistic[0] > st.chi2.ppf(0.99, 1)))
+    total = g * reps
+    se = math.sqrt(0.01 * 0.99 / total)
+    assert abs(rejected / total - 0.01) < 4 * se, rejected / total
+    assert naive / total > 0.035, naive / total
+
+
+def test_own_scale_dof_matches_a_numerical_derivative():
+    """nu_k = 2 / (r_k (d log M_k / d tau_k)^2) for d = 1, M_k = a^T W Q W a the statistic's
+    information, tau_k the relative change of row k's own variance: with the mean fitted
+    (so that the row's variance moves the fit's normal matrix as well) against central
+    differences of M_k recomputed from scratch."""
+    from spherical_calib.calibration.variance import row_statistics
+
+    rng = np.random.default_rng(4)
+    g, n = 15, 6
+    y = rng.normal(0, 1, (g, n))
+    V0 = (y.var(1, ddof=1) / n)[:, None, None]
+    H = np.ones((g, 1, 1))
+    rows = Rows(y.mean(1)[:, None], H, V0, np.zeros((1, g, 1, 1)), ("a",),
+                np.array([False]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
+    r = np.full(g, 2.0 / (n - 1))
+    rs = row_statistics(rows, np.zeros(1), [np.ones((g, 1, 1))], None, None, None, (V0, r))
+
+    def info(k, tau):
+        v = V0[:, 0, 0].copy()
+        v[k] *= 1.0 + tau
+        w = 1.0 / v
+        q = v[k] - 1.0 / w.sum()  # V - H N^-1 H^T
+        return w[k] * q * w[k]
+
+    eps = 1e-6
+    for k in (int(np.argmin(V0[:, 0, 0])), int(np.argmax(V0[:, 0, 0])), 3):
+        dlog = (math.log(info(k, eps)) - math.log(info(k, -eps))) / (2 * eps)
+        assert rs.dof[0][k] == pytest.approx(2.0 / (r[k] * dlog**2), rel=1e-6)
+
+
 def test_leave_one_out_variances_match_a_refit_without_the_row():
     """The one-step deletion update against REML refitted without each row, on the one-way
     model with one group made an outlier (its mean off by 6 sd of the group effect): within

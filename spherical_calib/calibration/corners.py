@@ -335,9 +335,12 @@ def solve_corner_level(
             fit_rows = cr.rows(terms, state.corner_sigma2, fitted, lin.extra)
             other_rows = cr.rows(terms, state.corner_sigma2, others, lin.extra) if others.size \
                 else None  # fmt: skip
-            return pose_tests(
-                terms, fit_rows, other_rows, cr.R[order], cr.J[order], state.theta, state.fit
-            )
+            # each picture's corner variance is its own estimate (its residual orthogonal to
+            # its pose, shrunk to the prior): 2 M_k - 6 + nu0 dof
+            scale_dof = None if state.corner_prior is None else \
+                dof[order] + state.corner_prior.prior_dof  # fmt: skip
+            return pose_tests(terms, fit_rows, other_rows, cr.R[order], cr.J[order],
+                              state.theta, state.fit, scale_dof)  # fmt: skip
 
         t = tests_in_order(tests_of, np.asarray(rows, int), n)
         return _with_corner_test(t, cr.ssr / dof, dof, state, sigma_px)

@@ -40,7 +40,9 @@ it):
   (d = 6), and each joint reading's offset (d = 1, Baarda's w-test), at 99.9% jointly
   (Bonferroni: each of the 1 + J tests at 0.1% / (1 + J)); T / d against F(d, nu_k), nu_k
   the Satterthwaite degrees of freedom of the estimated variances (chi2(d) when the noise is
-  given);
+  given), at the corner level with the picture's own corner variance among them (its
+  2 M_k - 6 dof plus the prior's nu0: against chi2 the pose test with nu = 173 would reject
+  1.8 times its size);
 - *a picture's corners against its own pose* (corner level): s_k^2 / s0^2 against
   F(2 M_k - 6, nu0) at 99.9%, s0 and nu0 from the other pictures (the corner noise prior).
 
@@ -392,16 +394,28 @@ class RowTests:
 
 
 def pose_tests(terms: Terms, fitted: Rows, others: Rows | None, D: np.ndarray, J: np.ndarray,
-               theta: np.ndarray, fit: Reml | None = None) -> RowTests:  # fmt: skip
+               theta: np.ndarray, fit: Reml | None = None,
+               scale_dof: np.ndarray | None = None) -> RowTests:  # fmt: skip
     """The pose tests of every row (fitted rows first, then ``others``; D, J in that order);
     with ``fit`` (the noise estimated), each fitted row under the variance components
     estimated without it (:func:`~.variance.leave_one_out`) and each statistic against
     d F(d, nu_k), nu_k the Satterthwaite degrees of freedom of those estimates
-    (:func:`~.variance.row_statistics`); without, chi2(d)."""
+    (:func:`~.variance.row_statistics`); without, chi2(d).
+
+    ``scale_dof`` (same order): the degrees of freedom of each row's own variance estimate
+    (a picture's corner variance, which ``V0`` and the coherent term scale with), when it is
+    estimated; they enter nu_k too."""
     alts = terms.alternatives(D, J)
     own = leave_one_out(fitted, fit) if fit is not None else None
+    own_scale = None
+    if scale_dof is not None:
+        coherent = [i for i, k in enumerate(terms.kinds) if k == "coherent"]
+        dV = [r.V0 + np.einsum("i,ikab->kab", theta[coherent], r.C[coherent])
+              for r in (fitted, others) if r is not None and len(r.v)]  # fmt: skip
+        with np.errstate(divide="ignore"):
+            own_scale = (np.concatenate(dV), 2.0 / np.asarray(scale_dof, float))
     rs = row_statistics(fitted, theta, [a for _, a in alts], others, own,
-                        None if fit is None else fit.covariance)  # fmt: skip
+                        None if fit is None else fit.covariance, own_scale)  # fmt: skip
     k = len(alts)
     level = TEST_SIZE / k
     dofs = [a.shape[-1] if a.ndim == 3 else 1 for _, a in alts]

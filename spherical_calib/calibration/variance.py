@@ -396,7 +396,9 @@ class RowStatistics:
 
 def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
                    others: Rows | None = None, theta_rows: np.ndarray | None = None,
-                   theta_covariance: np.ndarray | None = None) -> RowStatistics:  # fmt: skip
+                   theta_covariance: np.ndarray | None = None,
+                   own_scale: tuple[np.ndarray, np.ndarray] | None = None,
+                   ) -> RowStatistics:  # fmt: skip
     """The test statistic T_k of each alternative for every row (module docstring), and the
     degrees of freedom of its reference distribution.
 
@@ -417,6 +419,12 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
             variance of S_k to a scaled chi-square's; d = 1 gives 2 S^2 / Var(S)). The
             deletion estimates of ``theta_rows`` are independent of their row, so T_k / d is
             then F(d, nu_k) to that order: the statistic is externally studentised.
+        own_scale: (dV (N + N_o, m, m), r (N + N_o,)): each row's covariance also scales with
+            a variance estimated from that row's own data, independently of its residual
+            (a picture's corner variance, from the residual orthogonal to its pose): V_k
+            moves by dV_k per unit relative change of that estimate, whose relative variance
+            is r_k (2 / its dof). It enters nu_k as one more independent term,
+            r_k tr((M^-1 dM)^2) / d.
 
     Returns:
         The statistics and their degrees of freedom.
@@ -438,6 +446,11 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
     if theta_covariance is not None:
         active = np.flatnonzero(np.any(theta_covariance != 0.0, axis=1))
         cov = theta_covariance[np.ix_(active, active)]
+    if own_scale is not None:
+        own_dV, own_r = (np.asarray(a, float) for a in own_scale)
+        if own_dV.shape[0] != own_r.shape[0]:
+            raise ValueError("own_scale: dV and r must have one entry per row")
+    scaled = active.size > 0 or own_scale is not None
     stats, dofs = [[] for _ in alternatives], [[] for _ in alternatives]
     start = 0
     HNH = [g[0].H @ st.Ni @ np.swapaxes(g[0].H, -1, -2) for g in groups]
@@ -447,7 +460,7 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
             V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
         Q = V + sign * hnh
         n = len(grp.v)
-        if active.size:
+        if scaled:
             # The degrees of freedom are the design's, at theta (not at a row's own deletion
             # estimate, which a large residual lowers). d(W Q W)/d theta_i with N held (its
             # change is O(1/N) of the row's): W C W - W C P - P C W, P = W Q W (the same for
@@ -455,8 +468,17 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
             Wt = W_theta
             Qt = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C) + sign * hnh
             P = Wt @ Qt @ Wt
-            WC = Wt[None] @ grp.C[active]  # (a, n, m, m)
+            dV = grp.C[active]  # (a, n, m, m)
+            if own_scale is not None:
+                dV = np.concatenate([dV, own_dV[None, start : start + n]])
+            WC = Wt[None] @ dV
             dP = WC @ Wt[None] - WC @ P[None] - np.swapaxes(WC @ P[None], -1, -2)
+            if own_scale is not None and sign < 0:
+                # a fitted row's own scale also moves N through that row alone, exactly:
+                # dQ = dV - h W dV W h, h = H N^-1 H^T (a row that carries much of the fit's
+                # weight needs it)
+                WhW = Wt @ hnh @ Wt
+                dP[-1] = dP[-1] - WhW @ dV[-1] @ WhW
         for j, A_all in enumerate(alternatives):
             A = A_all[start : start + n]
             WA = W @ A  # (n, m, d)
@@ -464,14 +486,18 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
             M = np.swapaxes(WA, -1, -2) @ Q @ WA
             Mi = np.linalg.pinv(M, rcond=1e-10, hermitian=True)
             stats[j].append(np.einsum("kd,kd->k", b, np.einsum("kde,ke->kd", Mi, b)))
-            if not active.size:
+            if not scaled:
                 dofs[j].append(np.full(n, np.inf))
                 continue
             At = np.swapaxes(A, -1, -2)
             Mt = np.linalg.pinv(At @ P @ A, rcond=1e-10, hermitian=True)
-            X = Mt[None] @ (At[None] @ dP @ A[None])  # M^-1 dM_i (a, n, d, d)
+            X = Mt[None] @ (At[None] @ dP @ A[None])  # M^-1 dM_i (a [+ 1], n, d, d)
             G = np.einsum("ikab,jkba->kij", X, X)
-            rel = np.einsum("kij,ij->k", G, cov) / A.shape[-1]  # 2 / nu
+            a = active.size
+            rel = np.einsum("kij,ij->k", G[:, :a, :a], cov) if a else np.zeros(n)
+            if own_scale is not None:
+                rel = rel + G[:, a, a] * own_r[start : start + n]
+            rel = rel / A.shape[-1]  # 2 / nu
             with np.errstate(divide="ignore"):
                 dofs[j].append(np.where(rel > 1e-12, 2.0 / np.maximum(rel, 1e-300), np.inf))
         start += n
