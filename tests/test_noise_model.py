@@ -200,6 +200,15 @@ def test_distribution_functions_match_scipy():
         got = stats.f_quantile(1 - 0.001 / 3, 6, nu)
     np.testing.assert_allclose(got[:5], st.f.ppf(1 - 0.001 / 3, 6, nu[:5]), rtol=1e-5)
     assert got[5] == np.inf
+    # the quantiles over the range the tests meet
+    nu = np.concatenate([np.logspace(-0.5, 5.9, 14), [np.inf]])
+    for p in (0.9, 0.999, 1 - 1e-9):
+        for d1 in (1, 2, 6, 40, 1000):
+            np.testing.assert_allclose(stats.f_quantile(p, d1, nu),
+                                       st.f.ppf(p, d1, np.where(np.isinf(nu), 1e15, nu)),
+                                       rtol=1e-8)  # fmt: skip
+        k = np.array([1, 2, 5, 6, 13, 80, 1001])
+        np.testing.assert_allclose(stats.chi2_quantile(k, p), st.chi2.ppf(p, k), rtol=1e-9)
 
 
 def test_a_rows_own_variance_estimate_enters_the_tests_dof():
