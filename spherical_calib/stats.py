@@ -191,7 +191,6 @@ def f_quantile(probability: float, d1, d2) -> np.ndarray:
     where it exceeds 1e300 (d2 far below 1: a scale known so poorly that no statistic
     rejects)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
-    d1, d2 = d1.astype(float), d2.astype(float)
     log_target = math.log(1.0 - probability)
     x = np.ones(d1.shape)
     lo, hi = np.zeros(d1.shape), np.full(d1.shape, np.inf)

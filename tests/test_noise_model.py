@@ -26,7 +26,7 @@ from spherical_calib.calibration.variance import (
     orthogonal_terms,
     project_rows,
     reml,
-    row_tests,
+    row_statistics,
     select,
 )
 
@@ -117,8 +117,8 @@ def test_projection_onto_the_components_span_is_exact():
     red = Rows(vr, Hr, sig2[:, None, None] * np.eye(d), Cr, names, req, info, grad, const)
     f_full, f_red = reml(full, np.full(d, 0.5)), reml(red, np.full(d, 0.5))
     np.testing.assert_allclose(f_full.theta, f_red.theta, rtol=1e-9, atol=1e-12)
-    t_full = row_tests(_at_solution(full, f_full.theta), f_full.theta, [B])[0]
-    t_red = row_tests(_at_solution(red, f_red.theta), f_red.theta, [R])[0]
+    t_full = row_statistics(_at_solution(full, f_full.theta), f_full.theta, [B]).statistic[0]
+    t_red = row_statistics(_at_solution(red, f_red.theta), f_red.theta, [R]).statistic[0]
     np.testing.assert_allclose(t_full, t_red, rtol=1e-9)
 
 
@@ -154,7 +154,7 @@ def test_row_tests_are_chi2_of_their_dof_under_the_null():
     A3 = rng.normal(size=(N, m, 3))
     A1 = rng.normal(size=(N, m, 1))
     for A, d in ((A3, 3), (A1, 1)):
-        T = row_tests(rows, np.zeros(0), [A])[0]
+        T = row_statistics(rows, np.zeros(0), [A]).statistic[0]
         assert abs(np.mean(T) - d) < 4 * math.sqrt(2 * d / N)
         rate = np.mean(T > st.chi2.ppf(0.99, d))
         assert abs(rate - 0.01) < 4 * math.sqrt(0.01 * 0.99 / N)
@@ -219,8 +219,6 @@ def test_a_rows_own_variance_estimate_enters_the_tests_dof():
     4 SE); against chi2(1), as without it, about 4.7%. (With the mean fitted by weights from
     those same variances the statistic is no longer exactly t^2: a row's weight depends on
     its variance, and the rows that carry the fit are approximated.)"""
-    from spherical_calib.calibration.variance import row_statistics
-
     rng = np.random.default_rng(12)
     g, n, reps = 40, 6, 200
     rejected = naive = 0
@@ -247,8 +245,6 @@ def test_own_scale_dof_matches_a_numerical_derivative():
     information, tau_k the relative change of row k's own variance: with the mean fitted
     (so that the row's variance moves the fit's normal matrix as well) against central
     differences of M_k recomputed from scratch."""
-    from spherical_calib.calibration.variance import row_statistics
-
     rng = np.random.default_rng(4)
     g, n = 15, 6
     y = rng.normal(0, 1, (g, n))
@@ -301,7 +297,7 @@ def test_outlier_tests_under_deletion_estimates_have_their_size():
     F(1, nu) with nu Satterthwaite's, the 1% test rejects 1% of 4800 groups (within 4 SE);
     against chi2(1) it would reject 2.4%, and with the variances fitted to the group too
     (internally studentised, chi2(1)) 0.3%."""
-    from spherical_calib.calibration.variance import leave_one_out, row_statistics
+    from spherical_calib.calibration.variance import leave_one_out
 
     rng = np.random.default_rng(5)
     g, m, reps = 12, 4, 400

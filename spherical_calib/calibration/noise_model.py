@@ -412,8 +412,7 @@ def pose_tests(terms: Terms, fitted: Rows, others: Rows | None, D: np.ndarray, J
         coherent = [i for i, k in enumerate(terms.kinds) if k == "coherent"]
         dV = [r.V0 + np.einsum("i,ikab->kab", theta[coherent], r.C[coherent])
               for r in (fitted, others) if r is not None and len(r.v)]  # fmt: skip
-        with np.errstate(divide="ignore"):
-            own_scale = (np.concatenate(dV), 2.0 / np.asarray(scale_dof, float))
+        own_scale = (np.concatenate(dV), 2.0 / np.asarray(scale_dof, float))
     rs = row_statistics(fitted, theta, [a for _, a in alts], others, own,
                         None if fit is None else fit.covariance, own_scale)  # fmt: skip
     k = len(alts)

@@ -32,7 +32,7 @@ when the likelihood-ratio statistic 2 (l_R(all) - l_R(without it)) exceeds
 and chi2(1) (a variance tested at its boundary): on data without that error term it is kept
 in 1% of data sets.
 
-**Row tests** (:func:`row_tests`). For an alternative in which row k has an extra error
+**Row tests** (:func:`row_statistics`). For an alternative in which row k has an extra error
 A_k nabla (A_k (m_k, d): a pose shift, a joint reading offset), the generalised likelihood ratio
 statistic is
 
@@ -504,14 +504,6 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
     return RowStatistics([np.concatenate(o) for o in stats], [np.concatenate(o) for o in dofs])
 
 
-def row_tests(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray],
-              others: Rows | None = None, theta_rows: np.ndarray | None = None,
-              ) -> list[np.ndarray]:  # fmt: skip
-    """The statistics of :func:`row_statistics` alone: one (N,) array per alternative,
-    chi2(d) under the null with the variances known."""
-    return row_statistics(rows, theta, alternatives, others, theta_rows).statistic
-
-
 def project_rows(v: np.ndarray, H: np.ndarray, B: np.ndarray):
     """Reduce rows whose covariance is sigma_k^2 I + B_k S_k B_k^T to the span of B_k, exactly.
 
@@ -637,6 +629,5 @@ __all__ = [
     "orthogonal_terms",
     "project_rows",
     "reml",
-    "row_tests",
     "select",
 ]
