@@ -190,12 +190,34 @@ def f_quantile(probability: float, d1, d2) -> np.ndarray:
     inside the bracket the iterates establish (bisection where a step would leave it); inf
     where it exceeds 1e300 (d2 far below 1: a scale known so poorly that no statistic
     rejects)."""
+    return _f_quantile_log(math.log(1.0 - probability), d1, d2)
+
+
+def f_as_chi2(x, d1, d2) -> np.ndarray:
+    """The chi2(d1) / d1 value with the upper tail probability that x has under F(d1, d2): a
+    statistic referred to F(d1, d2) put on the chi-square scale (its mean is 1 when x is
+    F(d1, d2)); x itself where d2 is inf. Far tails (P below 1e-300) stay x."""
+    x, d1, d2 = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, float)) for v in (x, d1, d2)))
+    out = x.copy()
+    fin = d2 <= F_AS_CHI2_DOF
+    with np.errstate(divide="ignore"):
+        log_sf = np.log(f_sf(x[fin], d1[fin], d2[fin]))
+    ok = np.isfinite(log_sf) & (log_sf < 0)
+    idx = np.flatnonzero(fin)
+    out[idx[ok]] = _f_quantile_log(log_sf[ok], d1[fin][ok], np.inf)
+    out[idx[~ok & (log_sf >= 0)]] = 0.0
+    return out
+
+
+def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
+    """:func:`f_quantile` at a target log P(F > x) (array or scalar)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
-    log_target = math.log(1.0 - probability)
+    log_target = np.broadcast_to(np.asarray(log_target, float), d1.shape)
     x = np.ones(d1.shape)
     lo, hi = np.zeros(d1.shape), np.full(d1.shape, np.inf)
     with np.errstate(under="ignore", over="ignore"):
-        beyond = f_sf(np.full(d1.shape, 1e300), d1, d2) > 1.0 - probability
+        with np.errstate(divide="ignore"):
+            beyond = np.log(f_sf(np.full(d1.shape, 1e300), d1, d2)) > log_target
         active = ~beyond
         for _ in range(200):
             i = np.flatnonzero(active)
@@ -204,13 +226,13 @@ def f_quantile(probability: float, d1, d2) -> np.ndarray:
             xi, a, b = x[i], d1[i], d2[i]
             with np.errstate(divide="ignore"):
                 log_sf = np.log(f_sf(xi, a, b))
-            small = log_sf > log_target  # x below the quantile
+            small = log_sf > log_target[i]  # x below the quantile
             lo[i] = np.where(small, xi, lo[i])
             hi[i] = np.where(small, hi[i], xi)
             # d log sf / d log x = -x pdf / sf
             slope = -np.exp(np.log(xi) + _f_log_pdf(xi, a, b) - log_sf)
             with np.errstate(divide="ignore", invalid="ignore"):
-                step = np.clip((log_target - log_sf) / slope, -3.0, 3.0)
+                step = np.clip((log_target[i] - log_sf) / slope, -3.0, 3.0)
             step = np.where(np.isfinite(step), step, np.where(small, 3.0, -3.0))
             new = xi * np.exp(step)
             lo_i, hi_i = lo[i], hi[i]
@@ -229,6 +251,7 @@ __all__ = [
     "chi2_quantile",
     "chi2_sf",
     "digamma",
+    "f_as_chi2",
     "f_quantile",
     "f_sf",
     "trigamma",

@@ -6,7 +6,9 @@
 - the row tests are chi2(d) under the null (their size) in a linear Gaussian model;
 - the likelihood-ratio selection keeps a component about 1% of the time when it is absent;
 - the corner noise prior recovers its hyper-parameters and its test has its size;
-- the distribution functions against scipy.
+- the distribution functions against scipy;
+- a new row's chi2 against F(m, nu), nu from the estimated components (closed form, and its
+  size by Monte Carlo).
 """
 
 from __future__ import annotations
@@ -209,6 +211,11 @@ def test_distribution_functions_match_scipy():
                                        rtol=1e-8)  # fmt: skip
         k = np.array([1, 2, 5, 6, 13, 80, 1001])
         np.testing.assert_allclose(stats.chi2_quantile(k, p), st.chi2.ppf(p, k), rtol=1e-9)
+    # a statistic referred to F(d1, d2), put on the chi2(d1) / d1 scale
+    x = np.array([0.05, 0.8, 2.0, 9.0, 60.0, 3.0])
+    d2 = np.array([2.5, 6.0, 30.0, 400.0, 4.0, np.inf])
+    want = st.chi2.isf(st.f.sf(x, 6, np.where(np.isinf(d2), 1e15, d2)), 6) / 6
+    np.testing.assert_allclose(stats.f_as_chi2(x, 6, d2), want, rtol=1e-8)
 
 
 def test_a_rows_own_variance_estimate_enters_the_tests_dof():
@@ -312,3 +319,61 @@ def test_outlier_tests_under_deletion_estimates_have_their_size():
         rejected += int(np.sum(rs.statistic[0] > st.f.ppf(0.99, 1, rs.dof[0])))
     n = g * reps
     assert abs(rejected / n - 0.01) < 4 * math.sqrt(0.01 * 0.99 / n), rejected / n
+
+
+def test_prediction_dof_of_a_variance_from_nu_dof_is_nu():
+    """A new row's covariance is theta G with theta estimated from nu dof (Var(theta) =
+    2 theta^2 / nu), or it scales with the row's own variance estimate of nu dof: either way
+    chi2 / m is exactly F(m, nu), and Satterthwaite's nu is nu (closed form)."""
+    from spherical_calib.calibration.variance import prediction_dof
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(5, 6, 6))
+    G = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(6)
+    theta, nu = 2.5, np.array([3.0, 7.5, 40.0, 1e3, 0.8])
+    for k, n in enumerate(nu):
+        got = prediction_dof(theta * G[k : k + 1], G[None, k : k + 1],
+                             np.array([[2 * theta**2 / n]]))  # fmt: skip
+        assert got[0] == pytest.approx(n, rel=1e-10)
+    own = prediction_dof(theta * G, np.zeros((0, 5, 6, 6)), np.zeros((0, 0)),
+                         (theta * G, 2.0 / nu))  # fmt: skip
+    np.testing.assert_allclose(own, nu, rtol=1e-10)
+    # nothing estimated: chi2(m), nu infinite
+    assert np.all(np.isinf(prediction_dof(G, np.zeros((1, 5, 6, 6)), np.ones((1, 1)))))
+
+
+def test_predictions_under_estimated_variances_have_their_size():
+    """A new group of the one-way model (8 groups of 4, both variances estimated by REML)
+    predicted from the others: residual y_new - mu_hat (4,), its covariance S = theta_a 11^T +
+    theta_e I + Var(mu_hat) 11^T at the estimates. chi2 / 4 against F(4, nu), nu from the
+    REML Cov(theta) (median 17), rejects 5% of 3000 draws (4.7%; within 4 SE), and its
+    chi2-scale equivalent has mean 1 (0.99; within 4 SE); against chi2(4) the test rejects
+    8.8%, and the mean chi2 / 4 is 1.11 (nu / (nu - 2) is 1.13 at nu = 17)."""
+    from spherical_calib.calibration.variance import prediction_dof
+
+    rng = np.random.default_rng(21)
+    g, m, reps = 8, 4, 3000
+    one = np.ones((m, m))
+    stat, dof = np.zeros(reps), np.zeros(reps)
+    for i in range(reps):
+        _, rows = _one_way(rng, g, m, 1.0, 1.0)
+        fit = reml(rows, np.array([1.0, 1.0]))
+        ta, te = fit.theta
+        V = ta * one + te * np.eye(m)
+        Vi = np.linalg.inv(V)
+        info = g * np.sum(Vi)
+        mu = np.sum(Vi @ rows.v.T) / info  # GLS mean of the groups
+        y_new = 3.0 + rng.normal(0, 1.0) + rng.normal(0, 1.0, m)
+        S = V + one / info
+        r = y_new - mu
+        stat[i] = r @ np.linalg.solve(S, r) / m
+        dof[i] = prediction_dof(S[None], np.stack([one, np.eye(m)])[:, None], fit.covariance)[0]
+    assert np.median(dof) < 30  # the estimate's few dof matter here
+    p = stats.f_sf(stat, m, dof)
+    se = math.sqrt(0.05 * 0.95 / reps)
+    assert abs(np.mean(p < 0.05) - 0.05) < 4 * se, np.mean(p < 0.05)
+    naive = np.mean(stat > st.chi2.ppf(0.95, m) / m)
+    assert naive > 0.05 + 6 * se, naive
+    eq = stats.f_as_chi2(stat, m, dof)
+    assert abs(np.mean(eq) - 1.0) < 4 * math.sqrt(2 / m / reps), np.mean(eq)
+    assert np.mean(stat) > 1.05

@@ -504,6 +504,46 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
     return RowStatistics([np.concatenate(o) for o in stats], [np.concatenate(o) for o in dofs])
 
 
+def prediction_dof(
+    S: np.ndarray,
+    dS: np.ndarray,
+    theta_covariance: np.ndarray,
+    own_scale: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """Degrees of freedom nu_k of a new row's statistic r_k^T S_k^-1 r_k / m under estimated
+    variance components: the row's own case of :func:`row_statistics` (a prediction tested for
+    a shift in every direction, d = m), for rows the estimate never saw.
+
+    S_k = S_0 + sum_i theta_i dS_i,k is the predicted covariance. With the components'
+    covariance Cov(theta), Satterthwaite's match of Var(S_k) to a scaled Wishart's gives
+    nu_k = 2 m / (sum_ij Cov_ij tr(S^-1 dS_i S^-1 dS_j) + r_k tr((S^-1 dV_k)^2)); the estimates
+    are independent of the new row, so the statistic / m is then F(m, nu_k) to that order
+    (inf: nothing in S_k is estimated, chi2(m) / m).
+
+    Args:
+        S: Predicted covariances (N, m, m).
+        dS: dS_k / dtheta_i (c, N, m, m).
+        theta_covariance: Cov(theta) (c, c).
+        own_scale: (dV (N, m, m), r (N,)): a part of S_k that scales with a variance estimated
+            from the row's own data (a picture's corner variance), dV its derivative by that
+            estimate's relative change, r its relative variance (2 / its dof).
+    """
+    S = np.asarray(S, float)
+    m = S.shape[-1]
+    Si = np.linalg.inv(S)
+    X = Si[None] @ np.asarray(dS, float)  # (c, N, m, m)
+    G = np.einsum("ikab,jkba->kij", X, X)
+    rel = np.einsum("kij,ij->k", G, np.asarray(theta_covariance, float)) if len(X) else 0.0
+    rel = np.zeros(len(S)) + rel
+    if own_scale is not None:
+        dV, r = (np.asarray(a, float) for a in own_scale)
+        Y = Si @ dV
+        rel = rel + np.asarray(r) * np.einsum("kab,kba->k", Y, Y)
+    rel = rel / m
+    with np.errstate(divide="ignore"):
+        return np.where(rel > 1e-12, 2.0 / np.maximum(rel, 1e-300), np.inf)
+
+
 def project_rows(v: np.ndarray, H: np.ndarray, B: np.ndarray):
     """Reduce rows whose covariance is sigma_k^2 I + B_k S_k B_k^T to the span of B_k, exactly.
 
@@ -627,6 +667,7 @@ __all__ = [
     "row_statistics",
     "moderated_variances",
     "orthogonal_terms",
+    "prediction_dof",
     "project_rows",
     "reml",
     "select",
