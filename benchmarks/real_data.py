@@ -38,12 +38,12 @@ def _example(name: str):
     return module
 
 
-def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0) -> None:
+def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0, workers: int = 2) -> dict:
     from spherical_calib.pipeline import detect_dataset
     from spherical_calib.validation.crossval import cross_validate
     from spherical_calib.workflow import robot_scene, simulate_dataset
 
-    pos, rot, chi, rows = [], [], [], []
+    pos, rot, chi, rows, eq = [], [], [], [], []
     for d in range(n_robots):
         scene = robot_scene(np.random.default_rng([seed, d]), n_pictures)
         with tempfile.TemporaryDirectory() as tmp:
@@ -52,12 +52,13 @@ def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0) -> None
                              camera=scene.camera, target=scene.target, seed=d,
                              progress=False)  # fmt: skip
             detect_dataset(root, progress=False, joint_names=scene.device.model.joint_names)
-            cv = cross_validate(root, mechanism=scene.device.model, workers=2)
+            cv = cross_validate(root, mechanism=scene.device.model, workers=workers)
         pos.append(cv.figure("position_mean_m")["mean"])
         rot.append(cv.figure("rotation_mean_rad")["mean"])
         chi.append(cv.figure("mean_chi2_per_dof")["mean"])
         rows.append(cv.rows_chi2())
-    allrows = np.concatenate(rows)
+        eq.append(cv.rows_chi2_equivalent())
+    allrows, alleq = np.concatenate(rows), np.concatenate(eq)
     se = np.sqrt(2 / 6 / allrows.size)
     print(f"simulated robot, {n_pictures} pictures, per-pose error 2 mm / 0.2 deg, each left out "
           f"in turn, {n_robots} independent robots:")  # fmt: skip
@@ -67,6 +68,14 @@ def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0) -> None
     print(f"  predictive chi2/6 {np.mean(chi):.3f} ± {np.std(chi, ddof=1):.3f} over robots; "
           f"over all {allrows.size} held-out pictures {np.mean(allrows):.3f} (SE {se:.3f} when "
           f"honest), median {np.median(allrows):.3f}")  # fmt: skip
+    print(f"  referred to F(6, nu), chi2(6) equivalent: over all held-out pictures "
+          f"{np.mean(alleq):.3f}, median {np.median(alleq):.3f}")  # fmt: skip
+    return {
+        "position_m": np.array(pos),
+        "rotation_rad": np.array(rot),
+        "chi2": allrows,
+        "equivalent": alleq,
+    }
 
 
 def main(repeat: int = 5, robots: int = 10) -> None:

@@ -80,6 +80,7 @@ def main(data: Path = DATA, workdir: Path | None = None) -> dict:
         "position_sd_mm": pos["sd"] * 1e3,
         "mean_rotation_deg": float(np.degrees(rot["mean"])),
         "chi2_per_dof": cv.figure("mean_chi2_per_dof")["mean"],
+        "chi2_equivalent_per_dof": cv.figure("mean_chi2_equivalent_per_dof")["mean"],
         "n_folds": len(cv.folds),
         "per_pose_error": result.per_pose_error.describe(),
         "k1": k["k1"],

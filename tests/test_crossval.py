@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats as st
 
 from spherical_calib.cli.main import main
 from spherical_calib.kinematics.scene import workspace_grid
@@ -85,8 +86,19 @@ def test_crossval_command_json_follows_the_spec(tmp_path, capsys):
         assert {"rows", "position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof"} <= set(f)
     rows = sorted(r for f in data["folds"] for r in f["rows"])
     assert rows == list(range(103))
+    # the noise is estimated: each held-out row is referred to F(6, nu) (scipy's F and chi2)
+    for f in data["folds"]:
+        chi2 = np.array([r["chi2"] for r in f["held_out"]])
+        nu = np.array([r["reference_dof"] for r in f["held_out"]], float)
+        assert np.all(np.isfinite(nu) & (nu > 6))
+        p = st.f.sf(chi2 / 6, 6, nu)
+        np.testing.assert_allclose([r["p_value"] for r in f["held_out"]], p, rtol=1e-7)
+        assert f["mean_chi2_equivalent_per_dof"] == pytest.approx(
+            np.mean(st.chi2.isf(p, 6) / 6), rel=1e-7)  # fmt: skip
+    assert set(data["mean_chi2_equivalent_per_dof"]) == {"mean", "sd"}
     page = html.read_text()
     assert "Cross-validation" in page and "Predicted against actual" in page
+    assert "referred to F(6, ν)" in page
     assert "http://" not in page.replace("http://www.w3.org", "")
 
 

@@ -151,3 +151,42 @@ def test_validate_takes_the_results_own_mechanism_and_refuses_another(scenario, 
     assert main(["validate", "--model", str(model), str(path), "--mechanism", str(other)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "known.toml" in err[0] and "five-bar" in err[0]
+
+
+def test_held_out_rows_are_referred_to_f_with_the_noise_models_dof(scenario):
+    """Each held-out row's chi2 / 6 against F(6, nu), nu from what the noise model estimated
+    (here the measurement noise, from 24 rows without sigmas): the p-value and the chi2
+    equivalent are scipy's F and chi2 of that nu, the same after result.json is read back
+    (Cov(theta) is recorded), and with nothing estimated nu is infinite (chi2(6))."""
+    import scipy.stats as st
+
+    device, _, held, _, _ = scenario
+    rng = np.random.default_rng(5)
+    fit, _ = simulate_observations(device, workspace_grid(5, 40.0), SIGMA_T, SIGMA_R, rng)
+
+    def bare(o):
+        return Observations.from_arrays(o.q, o.T_cam_target, math.nan, math.nan)
+
+    result = calibrate(bare(fit), "factor-graph")
+    assert result.measurement_noise.kind == "estimated"
+    path = scenario[3].parent / "estimated.json"
+    write_json(result.to_json_dict(), path)
+    held = bare(held)
+    v = validate(result, held)
+    j = v.to_json_dict()
+    nu = np.array([r["reference_dof"] for r in j["rows"]], float)
+    chi2 = np.array([r["chi2"] for r in j["rows"]])
+    assert np.all(np.isfinite(nu)) and np.all((nu > 6) & (nu < 500)), nu
+    p = st.f.sf(chi2 / 6, 6, nu)
+    np.testing.assert_allclose([r["p_value"] for r in j["rows"]], p, rtol=1e-7)
+    np.testing.assert_allclose([r["chi2_equivalent_per_dof"] for r in j["rows"]],
+                               st.chi2.isf(p, 6) / 6, rtol=1e-7)  # fmt: skip
+    assert j["mean_chi2_equivalent_per_dof"] == pytest.approx(np.mean(st.chi2.isf(p, 6) / 6))
+    again = validate(read_result(path), held)
+    np.testing.assert_allclose(again.chi2_dof, v.chi2_dof, rtol=1e-9)
+    assert "referred to F(6, nu)" in v.table()
+    none = calibrate(scenario[2], "factor-graph", per_pose_error="none")  # sigmas given
+    w = validate(none, scenario[2].subset(np.arange(5)), in_sample=True)
+    assert np.all(np.isinf(w.chi2_dof))
+    assert all(r["reference_dof"] == "inf" for r in w.to_json_dict()["rows"])
+    np.testing.assert_allclose(w.p_value, st.chi2.sf(w.chi2, 6), rtol=1e-9)

@@ -29,7 +29,9 @@ with the priors :data:`INTRINSICS_PRIOR` around the given camera.
 
 **Outliers** follow the tests of :mod:`.noise_model`: a picture's pose against the model
 under the per-pose error (its pose shift, each joint reading's offset), and its corners
-against its own pose under the prior from the other pictures (F(2 M_k - 6, nu0)).
+against its own pose under the corner noise prior (F(2 M_k - 6, nu0); the prior is fitted to
+every picture the tests do not reject, the tested one included, which makes the test a little
+conservative for a bad picture).
 ``benchmarks/corner_level.py`` measures the NEES, the estimated per-pose error against the
 truth, the false-outlier rate and the held-out predictive chi-square on independent rendered
 devices.
@@ -381,9 +383,10 @@ def solve_corner_level(
     if factor > 1:
         i = terms.kinds.index("coherent")
         p = state.fit.relative_precision[i] if state.fit is not None else math.nan
+        excess = factor - 1.0  # the variance's excess, relative; sd(theta) = 2 p theta
         text += (f"; coherent corner error: each picture's pose varies {math.sqrt(factor):.3g}x "
-                 f"as much as its corners' noise says (the variance's excess ± "
-                 f"{200 * p:.0f}%)")  # fmt: skip
+                 f"as much as its corners' noise says (the variance's excess {excess:.2g} ± "
+                 f"{2 * p * excess:.2g})")  # fmt: skip
     info = dict(result.info, noise=describe_noise(text, result.per_pose_error, problem.mechanism))
     result = dataclasses.replace(result, info=info, measurement_noise=measurement,
                                  robust=robust_kernel)  # fmt: skip

@@ -18,8 +18,10 @@
 
 **The solve** alternates Levenberg–Marquardt (or the first-order method) at fixed V_k and a
 REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring;
-each of the device's per-pose terms kept only when a likelihood-ratio test at 99% supports it,
-the coherent corner error always estimated, 0 at the boundary), with V_k
+the device's per-pose error always estimated, 0 at the boundary: a known pose's 6-DoF error, a
+chain's joint readings; a chain's platform terms beyond its readings kept only when a
+likelihood-ratio test at 99% supports them; the coherent corner error always estimated), with
+V_k
 re-linearised at each solution, until the components settle (every change below 1% of its
 standard error and the corner noise below 0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting
 the cap is ``converged: false`` with the reason. A last solve at the settled noise gives the
@@ -44,7 +46,8 @@ it):
   2 M_k - 6 dof plus the prior's nu0: against chi2 the pose test with nu = 173 would reject
   1.8 times its size);
 - *a picture's corners against its own pose* (corner level): s_k^2 / s0^2 against
-  F(2 M_k - 6, nu0) at 99.9%, s0 and nu0 from the other pictures (the corner noise prior).
+  F(2 M_k - 6, nu0) at 99.9%, s0 and nu0 the corner noise prior (fitted to every picture the
+  tests do not reject, the tested one included: a little conservative for a bad picture).
 
 A row is an outlier when one of its tests rejects. Rows the estimate was not fitted to (named
 outliers of a robust solve) are tested as predictions.
@@ -110,9 +113,10 @@ class Terms:
             "coherent" or "scale" (c,).
         parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
         required: Components that are always estimated (c,).
-        tested: Components kept only where a likelihood-ratio test supports them (the
-            device's per-pose terms); the others (the coherent corner error, which every
-            detector has in some measure) keep their REML estimate, 0 at the boundary (c,).
+        tested: Components kept only where a likelihood-ratio test supports them (a chain's
+            platform terms, beyond its joint readings); the others (a known pose's 6-DoF
+            error, the joint readings, the coherent corner error, which every detector has in
+            some measure) keep their REML estimate, 0 at the boundary (c,).
         joint_names: The mechanism's joint readings (none for known poses), tested for
             offsets whether or not their noise is a component.
         joint_index: The parameter each reading adds to.
@@ -162,7 +166,11 @@ class Terms:
             kinds.append("scale")
             index.append(-1)
             req.append(False)
-        tested = np.array([k in ("joint", "platform t", "platform r") for k in kinds], bool)
+        # The device's per-pose error is always estimated (0 at the boundary): a known pose's
+        # 6-DoF error, a chain's joint readings. Only a chain's 6-DoF residual beyond its
+        # readings is kept where a likelihood-ratio test supports it.
+        chain = "joint" in kinds
+        tested = np.array([chain and k in ("platform t", "platform r") for k in kinds], bool)
         return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), tested,
                      joint_names, jidx)  # fmt: skip
 
@@ -610,6 +618,14 @@ def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None =
         "reason": settled.reason,
         "lrt_threshold": "99% point of 1/2 chi2(0) + 1/2 chi2(1)",
     }
+    if fit is not None:
+        # What a prediction's reference distribution needs (validate: F(6, nu) per new row).
+        info["covariance"] = {
+            "names": list(terms.names),
+            "matrix": np.asarray(fit.covariance, float).tolist(),
+            "convention": "Cov(theta) of the components' variances theta = sigma^2 (rad^2, "
+            "m^2; relative for the coherent corner error and the scale)",
+        }
     info.update(extra or {})
     out = with_tests(result, settled.tests, settled.rows)
     new_info = dict(out.info, noise_model=info)

@@ -7,8 +7,9 @@ until they settle (:mod:`.noise_model`). Each row's covariance is its measuremen
 rows' ``cov_ij`` or sigmas, or ``--sigma-t/--sigma-r``; when nothing gives it, an isotropic
 translation and rotation variance in the camera frame, estimated) plus the device's per-pose
 error D_k Sigma_de D_k^T: one variance per joint reading and, when the measurement noise is
-given, an isotropic platform translation and rotation error, each kept only where a
-likelihood-ratio test supports it (``per_pose_error="none"`` leaves the per-pose error out).
+given, an isotropic platform translation and rotation error (for known poses always estimated;
+for a chain, beyond its readings, kept only where a likelihood-ratio test supports it;
+``per_pose_error="none"`` leaves the per-pose error out).
 The result's ``info["noise"]`` says what was estimated, with each sigma's relative precision.
 
 **Robust kernels find outliers; they never set the reported uncertainty.** With a kernel the

@@ -37,6 +37,10 @@ def build_summary(cv: CrossValidation) -> dict:
             "predictive χ²/6", _pm(chi, 1.0, ".3f"), "" if 0.7 <= chi["mean"] <= 1.5 else "warn"
         ),  # fmt: skip
     ]
+    if np.any(np.isfinite(cv.rows_reference_dof())):
+        eq = cv.figure("mean_chi2_equivalent_per_dof")
+        cards.append(_card("χ²/6 referred to F(6, ν)", _pm(eq, 1.0, ".3f"),
+                           "" if 0.7 <= eq["mean"] <= 1.5 else "warn"))  # fmt: skip
     rows = [
         ["position mean (mm)", _pm(cv.figure("position_mean_m"), 1e3, ".3f"),
          _pm(cv.nominal_figure("position_mean_m"), 1e3, ".3f")],
@@ -59,10 +63,11 @@ def build_folds(cv: CrossValidation) -> dict:
         if cv.is_pointing:
             row.append(fmt(d.get("pointing_rms_arcmin"), ".3f"))
         row.append(fmt(d["mean_chi2_per_dof"], ".3f"))
+        row.append(fmt(d["mean_chi2_equivalent_per_dof"], ".3f"))
         rows.append(row)
     columns = ["repeat", "fold", "held out", "position mean (mm)", "rotation mean (deg)"]
     columns += ["pointing RMS (arcmin)"] if cv.is_pointing else []
-    return {"columns": columns + ["χ²/6"], "rows": rows}
+    return {"columns": columns + ["χ²/6", "χ²/6 referred to F(6, ν)"], "rows": rows}
 
 
 def build_predicted(cv: CrossValidation) -> dict:

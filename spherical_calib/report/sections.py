@@ -749,7 +749,8 @@ def build_validation(ctx: Context) -> dict | Note:
             png,
             f"Each row's actual error against the σ the calibration predicts for it (the "
             f"estimate's uncertainty, the device's per-pose error and the measurement's noise). "
-            f"Mean χ²/6 = {fmt(chi2, '.3g')}: 1 when the prediction is honest.",
+            f"Mean χ²/6 = {fmt(chi2, '.3g')}: 1 when the prediction is honest"
+            + _referred(v, per_row) + ".",
             "actual against predicted error of the validation rows",
         )
     return {
@@ -760,6 +761,18 @@ def build_validation(ctx: Context) -> dict | Note:
         "mean_chi2": fmt(chi2, ".3g") if math.isfinite(chi2) else None,
         "figure": figure,
     }
+
+
+def _referred(v: dict, per_row: list) -> str:
+    """"; referred to F(6, nu) (nu ...): X" where the rows' reference dof are finite."""
+    nu = np.array([math.inf if r.get("reference_dof", "inf") == "inf"
+                   else to_float(r["reference_dof"]) for r in per_row], float)  # fmt: skip
+    eq = to_float(v.get("mean_chi2_equivalent_per_dof"))
+    if not np.any(np.isfinite(nu)) or not math.isfinite(eq):
+        return ""
+    return (f"; referred to F(6, ν) (ν {fmt(float(np.min(nu)), '.3g')}–"
+            f"{fmt(float(np.max(nu)), '.3g')}, what the noise model estimated), "
+            f"{fmt(eq, '.3g')}")  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the list

@@ -38,6 +38,8 @@ import numpy as np
 
 from spherical_calib.exceptions import InputError
 from spherical_calib.measurements import CornerData, Observations
+from spherical_calib.stats import f_as_chi2, f_sf
+from spherical_calib.validation.holdout import dof_range_text
 
 #: Data sets of at most this many rows are left out one row at a time.
 LEAVE_ONE_OUT_ROWS = 20
@@ -98,6 +100,8 @@ class Fold:
         baseline_position_m, baseline_rotation_rad, baseline_pointing_rad: The nominal model's
             (empty without parameters).
         per_pose_error: The fold's estimated per-pose error, in words.
+        chi2_dof: Each row's reference dof nu (chi2 / 6 as F(6, nu); inf: chi2(6)), from what
+            the fold's noise model estimated (:func:`~.holdout.prediction_dof`) (n,).
     """
 
     repeat: int
@@ -114,10 +118,20 @@ class Fold:
     baseline_rotation_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     baseline_pointing_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     per_pose_error: str = ""
+    chi2_dof: np.ndarray | None = None
 
     @property
     def mean_chi2_per_dof(self) -> float:
         return float(np.mean(self.chi2) / 6.0)
+
+    def reference_dof(self) -> np.ndarray:
+        return (np.full(len(self.chi2), np.inf) if self.chi2_dof is None
+                else np.asarray(self.chi2_dof, float))  # fmt: skip
+
+    def chi2_equivalent(self) -> np.ndarray:
+        """Each row's chi2 / 6 referred to F(6, nu), on the chi2(6) / 6 scale (mean 1 when
+        honest; :func:`~spherical_calib.stats.f_as_chi2`)."""
+        return f_as_chi2(self.chi2 / 6.0, 6.0, self.reference_dof())
 
     def figures(self) -> dict:
         """The fold's figures: "position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof",
@@ -127,6 +141,7 @@ class Fold:
             "position_mean_m": float(np.mean(self.position_m)),
             "rotation_mean_rad": float(np.mean(self.rotation_rad)),
             "mean_chi2_per_dof": self.mean_chi2_per_dof,
+            "mean_chi2_equivalent_per_dof": float(np.mean(self.chi2_equivalent())),
         }
         if self.pointing_rad.size:
             out["pointing_rms_arcmin"] = _rms(self.pointing_rad) * RAD_TO_ARCMIN
@@ -141,6 +156,8 @@ class Fold:
         return out
 
     def to_json_dict(self) -> dict:
+        nu = self.reference_dof()
+        p = f_sf(self.chi2 / 6.0, 6.0, nu)
         return {
             "repeat": self.repeat,
             "fold": self.index,
@@ -151,7 +168,9 @@ class Fold:
                 {"row": int(r), "image": None if self.images is None else self.images[i],
                  "residual": self.residual[i].tolist(),
                  "predicted_covariance": self.predicted_covariance[i].tolist(),
-                 "chi2": float(self.chi2[i])}
+                 "chi2": float(self.chi2[i]),
+                 "reference_dof": float(nu[i]) if math.isfinite(nu[i]) else "inf",
+                 "p_value": float(p[i])}
                 for i, r in enumerate(self.rows)
             ],
         }  # fmt: skip
@@ -199,6 +218,13 @@ class CrossValidation:
         """Every held-out row's chi2 / 6 (over folds and repeats)."""
         return np.concatenate([f.chi2 for f in self.folds]) / 6.0
 
+    def rows_chi2_equivalent(self) -> np.ndarray:
+        """Every held-out row's chi2 / 6 referred to F(6, nu), on the chi2(6) / 6 scale."""
+        return np.concatenate([f.chi2_equivalent() for f in self.folds])
+
+    def rows_reference_dof(self) -> np.ndarray:
+        return np.concatenate([f.reference_dof() for f in self.folds])
+
     def to_json_dict(self) -> dict:
         out = {
             "folds": [f.to_json_dict() for f in self.folds],
@@ -211,12 +237,17 @@ class CrossValidation:
             "rotation_mean_rad": self.figure("rotation_mean_rad"),
             "mean_chi2_per_dof": self.figure("mean_chi2_per_dof"),
             "rows_mean_chi2_per_dof": float(np.mean(self.rows_chi2())),
+            "mean_chi2_equivalent_per_dof": self.figure("mean_chi2_equivalent_per_dof"),
+            "rows_mean_chi2_equivalent_per_dof": float(np.mean(self.rows_chi2_equivalent())),
             "source": self.source,
             "settings": self.settings,
             "conventions": {
                 "residual": "r = [t_pred - t_meas; Log(R_pred R_meas^T)] in the camera frame",
                 "predicted_covariance": "the fold's estimate's uncertainty + the device's "
                 "per-pose error + the measurement's noise; chi2 = r^T S^-1 r (6 dof)",
+                "reference": "chi2 / 6 against F(6, reference_dof), the dof of what the fold's "
+                "noise model estimated in S (inf: chi2(6)); chi2_equivalent: the chi2(6) / 6 "
+                "value of the same tail probability (mean 1 when honest)",
                 "spread": "mean and sd over folds and repeats",
             },
         }  # fmt: skip
@@ -255,6 +286,15 @@ class CrossValidation:
         lines.append(f"{'predictive chi2 / 6':<42}{c['mean']:>13.3f} ± {c['sd']:.3f}"
                      f"   (1 when the predicted uncertainty is honest; over all held-out rows "
                      f"{np.mean(every):.3f}, median {np.median(every):.3f})")  # fmt: skip
+        nu = self.rows_reference_dof()
+        if np.any(np.isfinite(nu)):
+            c = self.figure("mean_chi2_equivalent_per_dof")
+            eq = self.rows_chi2_equivalent()
+            label = "  referred to F(6, nu), chi2(6) equivalent"
+            lines.append(f"{label:<42}{c['mean']:>13.3f} ± {c['sd']:.3f}   (nu "
+                         f"{dof_range_text(nu)}: what the noise model estimated; over all "
+                         f"held-out rows {np.mean(eq):.3f}, median "
+                         f"{np.median(eq):.3f})")  # fmt: skip
         return "\n".join(lines)
 
 
@@ -368,7 +408,7 @@ def cross_validate_rows(
             np.zeros(0) if b is None else np.linalg.norm(b.residuals_after.r[:, :3], axis=1),
             np.zeros(0) if b is None else np.linalg.norm(b.residuals_after.r[:, 3:], axis=1),
             np.zeros(0) if b is None else b.pointing_after_rad,
-            res["per_pose_error"],
+            res["per_pose_error"], v.chi2_dof,
         ))  # fmt: skip
     settings = {k2: v for k2, v in options.items() if k2 != "mechanism"}
     settings["mechanism"] = mech.to_toml_dict()["mechanism"]

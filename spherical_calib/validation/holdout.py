@@ -29,6 +29,15 @@ covariance as the result's noise model applies it to a new row, e.g. a picture's
 covariance rescaled to its moderated corner noise). Its chi-square r^T S^-1 r has 6 degrees
 of freedom when the model is right: the mean chi2 / 6 over held-out rows is 1.
 
+**Its reference.** S holds estimates: the device's per-pose error and, where the noise is
+estimated, the measurement's (a picture's corner variance from its own 2 M - 6 dof and the
+prior's). With few dof behind them, chi2 / 6 of a new row is F(6, nu), not chi2(6) / 6:
+nu from Satterthwaite's match of S's variance, through the result's Cov(theta) of its variance
+components (:func:`prediction_dof`), as the outlier tests refer a fitted row. Each row then
+has its p-value and its chi2 / 6 *equivalent* (the chi2(6) / 6 value of the same p: mean 1
+when honest, whatever nu); mean chi2 / 6 itself is nu / (nu - 2) when honest, and infinite for
+nu <= 2. With many rows behind the noise model nu is large and the two agree.
+
 **Held out, or in sample.** A result records the rows it was fitted to (``fitted_rows``); a
 row is held out only when it is not one of them (the same joint values, and the same image
 where both have one). Validating on fitted rows is refused unless asked for (``in_sample``),
@@ -63,6 +72,7 @@ from spherical_calib.kinematics.observation import (
 )
 from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.measurements import MeasurementNoise, Observations
+from spherical_calib.stats import f_as_chi2, f_sf
 
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
@@ -95,6 +105,8 @@ class ValidationResult:
         predicted_covariance: The covariance the calibration predicts for each "after"
             residual (module docstring). Shape (N, 6, 6).
         chi2: Each row's r^T S^-1 r (6 dof). Shape (N,).
+        chi2_dof: The degrees of freedom nu of each row's chi2 / 6 as F(6, nu), from what the
+            noise model estimated (:func:`prediction_dof`; inf: chi2(6)). Shape (N,).
         images: The rows' pictures, where they have them.
         label: ``"held-out"`` or ``"in-sample"`` (some rows were fitted).
         in_sample_rows: The rows that were fitted (0-based), when in-sample.
@@ -109,6 +121,7 @@ class ValidationResult:
     source: str = "<memory>"
     predicted_covariance: np.ndarray | None = None
     chi2: np.ndarray | None = None
+    chi2_dof: np.ndarray | None = None
     images: tuple[str, ...] | None = None
     label: str = "held-out"
     in_sample_rows: tuple[int, ...] = ()
@@ -117,6 +130,30 @@ class ValidationResult:
     def mean_chi2_per_dof(self) -> float:
         """Mean of chi2 / 6 over the rows (1 when the predicted uncertainty is honest)."""
         return float(np.mean(self.chi2) / 6.0) if self.chi2 is not None else math.nan
+
+    @property
+    def p_value(self) -> np.ndarray | None:
+        """Each row's P(F(6, nu) > chi2 / 6): uniform when the predictions are honest."""
+        if self.chi2 is None:
+            return None
+        return f_sf(self.chi2 / 6.0, 6.0, self._dof())
+
+    @property
+    def chi2_equivalent(self) -> np.ndarray | None:
+        """Each row's chi2 / 6 referred to F(6, nu) and put on the chi2(6) / 6 scale
+        (:func:`~spherical_calib.stats.f_as_chi2`): mean 1 when honest, whatever nu."""
+        if self.chi2 is None:
+            return None
+        return f_as_chi2(self.chi2 / 6.0, 6.0, self._dof())
+
+    @property
+    def mean_chi2_equivalent_per_dof(self) -> float:
+        e = self.chi2_equivalent
+        return float(np.mean(e)) if e is not None else math.nan
+
+    def _dof(self) -> np.ndarray:
+        return (np.full(len(self.chi2), np.inf) if self.chi2_dof is None
+                else np.asarray(self.chi2_dof, float))  # fmt: skip
 
     @property
     def n_poses(self) -> int:
@@ -179,17 +216,28 @@ class ValidationResult:
         if self.in_sample_rows:
             out["in_sample_rows"] = list(self.in_sample_rows)
         if self.chi2 is not None:
+            nu, p, eq = self._dof(), self.p_value, self.chi2_equivalent
             out["rows"] = [
                 {"image": None if self.images is None else self.images[k],
                  "residual": a.r[k].tolist(),
                  "predicted_covariance": self.predicted_covariance[k].tolist(),
-                 "chi2": float(self.chi2[k])}
+                 "chi2": float(self.chi2[k]),
+                 "reference_dof": float(nu[k]) if math.isfinite(nu[k]) else "inf",
+                 "p_value": float(p[k]),
+                 "chi2_equivalent_per_dof": float(eq[k])}
                 for k in range(self.n_poses)
             ]  # fmt: skip
             out["mean_chi2_per_dof"] = self.mean_chi2_per_dof
+            out["mean_chi2_equivalent_per_dof"] = self.mean_chi2_equivalent_per_dof
             out["conventions"]["predicted_covariance"] = (
                 "the estimate's uncertainty + the device's per-pose error + the measurement's "
                 "noise, over the residual [t; r]; chi2 = r^T S^-1 r (6 dof)"
+            )
+            out["conventions"]["reference"] = (
+                "chi2 / 6 against F(6, reference_dof): the dof of what the noise model "
+                "estimated in S (Satterthwaite; inf: chi2(6)); p_value = P(F > chi2 / 6); "
+                "chi2_equivalent_per_dof: the chi2(6) / 6 value of the same p (mean 1 when "
+                "the predictions are honest)"
             )
         if self.has_pointing:
             before = b is not None and pb.size
@@ -237,7 +285,21 @@ class ValidationResult:
                 f"(1 when the predicted uncertainty is honest; median "
                 f"{np.median(self.chi2) / 6:.2f})"
             )
+            nu = self._dof()
+            if np.any(np.isfinite(nu)):
+                lines.append(
+                    f"  referred to F(6, nu) (what the noise model estimated, nu = "
+                    f"{dof_range_text(nu)}): mean chi2/6 equivalent "
+                    f"{self.mean_chi2_equivalent_per_dof:.2f} (1 when honest), smallest p "
+                    f"{np.min(self.p_value):.3g}"
+                )
         return "\n".join(lines)
+
+
+def dof_range_text(nu: np.ndarray) -> str:
+    lo, hi = float(np.min(nu)), float(np.max(nu))
+    a, b = ("inf" if not math.isfinite(v) else f"{v:.3g}" for v in (lo, hi))
+    return a if a == b else f"{a}–{b}"
 
 
 def _measurement(model) -> MeasurementNoise:
@@ -286,7 +348,15 @@ def predicted_covariance(
 
     A model without a covariance (e.g. a simulated truth) contributes none.
     """
-    mech = mechanism if mechanism is not None else model.mechanism
+    r, S, _, _ = _prediction(
+        model, joints, T_meas, measurement, mechanism if mechanism is not None else model.mechanism
+    )
+    return r, S
+
+
+def _prediction(model, joints, T_meas, measurement, mech):
+    """(r, S, D, J) of :func:`predicted_covariance`, with the residual's derivative D by the
+    platform error (N, 6, 6) and the parameter Jacobians J (N, 6, P)."""
     errors = _parameters(model)
     X = np.asarray(model.T_cam_base, float)
     Y = np.asarray(model.T_M_target, float)
@@ -299,7 +369,83 @@ def predicted_covariance(
     ppe = _per_pose(model)
     S_de = ppe.covariance_de(J, mech.joint_parameter_index if ppe.joint_names else ())
     S = H @ C @ np.swapaxes(H, -1, -2) + D @ S_de @ np.swapaxes(D, -1, -2) + measurement
-    return r, S
+    return r, S, D, J
+
+
+def _noise_components(model):
+    """(names, theta, Cov(theta)) of the variance components the result estimated, from its
+    noise model record; None for a result that does not record them (noise given, or written
+    before the package recorded Cov(theta))."""
+    info = getattr(model, "info", None)
+    if info is None:
+        info = (getattr(model, "data", None) or {}).get("info") or {}
+    record = (info or {}).get("noise_model") or {}
+    cov = record.get("covariance")
+    if not cov:
+        return None
+    names = [str(n) for n in cov["names"]]
+    C = np.asarray(cov["matrix"], float).reshape(len(names), len(names))
+    sigma = {c["name"]: float(c["sigma"]) for c in record.get("components", [])}
+    return names, np.array([sigma.get(n, 0.0) ** 2 for n in names]), C
+
+
+def prediction_dof(model, mech, S: np.ndarray, D: np.ndarray, J: np.ndarray,
+                   measurement: np.ndarray, corner_variance=None) -> np.ndarray:  # fmt: skip
+    """Degrees of freedom nu of each new row's chi2 / 6 as F(6, nu) (module docstring): what
+    the result's estimated variance components (their Cov(theta)) and, at the corner level,
+    the picture's own corner variance (its 2 M - 6 dof plus the prior's) leave uncertain in
+    its predicted covariance S (:func:`~spherical_calib.calibration.variance.prediction_dof`).
+    inf where nothing in S was estimated (chi2(6)); the estimate's own uncertainty H C H^T is
+    taken as known (its dependence on theta is O(1/N))."""
+    from spherical_calib.calibration.noise_model import (
+        COHERENT,
+        MEASUREMENT_R,
+        MEASUREMENT_T,
+        PLATFORM_R,
+        PLATFORM_T,
+        SCALE,
+    )
+    from spherical_calib.calibration.variance import prediction_dof as satterthwaite
+
+    n = len(S)
+    comps = _noise_components(model)
+    noise = _measurement(model)
+    joints = tuple(mech.joint_names) if mech.joint_parameter_index else ()
+    idx = mech.joint_parameter_index if joints else ()
+    Dt = np.swapaxes(D, -1, -2)
+    dS, keep = [], []
+    if comps is not None:
+        names, theta, C = comps
+        for i, name in enumerate(names):
+            unit = None
+            if name.endswith(" reading") and name[: -len(" reading")] in joints:
+                sig = np.zeros(len(joints))
+                sig[joints.index(name[: -len(" reading")])] = 1.0
+                unit = PerPoseError(joints, sig)
+            elif name in (PLATFORM_T, PLATFORM_R):
+                unit = PerPoseError(joints, np.zeros(len(joints)), float(name == PLATFORM_T),
+                                    float(name == PLATFORM_R))  # fmt: skip
+            if unit is not None:
+                dS.append(D @ unit.covariance_de(J, idx) @ Dt)
+            elif name in (MEASUREMENT_T, MEASUREMENT_R):
+                g = np.zeros((n, 6, 6))
+                sel = np.arange(3) if name == MEASUREMENT_T else np.arange(3, 6)
+                g[:, sel, sel] = 1.0
+                dS.append(g)
+            elif name in (COHERENT, SCALE):
+                dS.append(measurement / noise.covariance_factor)
+            else:
+                continue
+            keep.append(i)
+        C = C[np.ix_(keep, keep)]
+    else:
+        C = np.zeros((0, 0))
+    own = None
+    if (corner_variance is not None and noise.kind == "corners"
+            and math.isfinite(noise.prior_dof)):  # fmt: skip
+        dof = np.asarray(corner_variance[1], float)
+        own = (measurement, 2.0 / (dof + noise.prior_dof))
+    return satterthwaite(S, np.array(dS).reshape(len(dS), n, 6, 6), C, own)
 
 
 def _parameters(model) -> np.ndarray:
@@ -384,8 +530,9 @@ def validate(
     T_nominal = checked_platform_poses(obs, mech, min_rows=1)
     T_model = checked_platform_poses(obs, mech, errors, min_rows=1)
     meas = measurement_covariance(model, obs, sigma_t, sigma_r, corner_variance)
-    residual, S = predicted_covariance(model, obs.joints, A, meas, mech)
+    residual, S, D, J = _prediction(model, obs.joints, A, meas, mech)
     chi2 = np.einsum("ni,ni->n", residual, np.linalg.solve(S, residual[..., None])[..., 0])
+    chi2_dof = prediction_dof(model, mech, S, D, J, meas, corner_variance)
     # The nominal baseline's weights: the measurement noise plus the per-pose error at nominal.
     _, J0 = mech.pose_and_jacobian(np.zeros(mech.n_params), obs.joints)
     ppe = _per_pose(model)
@@ -423,6 +570,7 @@ def validate(
         source=src,
         predicted_covariance=S,
         chi2=chi2,
+        chi2_dof=chi2_dof,
         images=obs.image,
         label="in-sample" if overlap.size else "held-out",
         in_sample_rows=tuple(int(k) for k in overlap),
