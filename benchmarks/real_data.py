@@ -6,13 +6,15 @@
   intrinsics refined): each picture left out in turn;
 - **a simulated robot** like it (workflow.robot_scene: 16 pictures, the reported flange poses
   2 mm and 0.2° off the true ones), each picture left out in turn, over ``--robots``
-  independent robots and placements: what the real set would give with 16 photographs.
+  independent robots and placements: what the real set would give with 16 photographs
+  (``--robot-pictures 8``: a small set, where the held-out chi2 needs its F(6, nu) reference).
 
 Each table is the mean ± sd over folds of the held-out position and rotation errors, the
 nominal model's beside them, and the predictive chi2/6 (1 when the uncertainty the calibration
-predicts for a new row is honest). Asserts nothing.
+predicts for a new row is honest), raw and referred to F(6, nu) (the chi2(6) equivalent: 1
+when honest, whatever the dof behind the estimated noise). Asserts nothing.
 
-Run: ``python benchmarks/real_data.py [--repeat 5] [--robots 10]``.
+Run: ``python benchmarks/real_data.py [--repeat 5] [--robots 10] [--robot-pictures 16]``.
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0, workers
     }
 
 
-def main(repeat: int = 5, robots: int = 10) -> None:
+def main(repeat: int = 5, robots: int = 10, robot_pictures: int = 16) -> None:
     t0 = time.perf_counter()
     print("== real positioner ==")
     _example("real_positioner").main(repeat=repeat)
@@ -90,7 +92,7 @@ def main(repeat: int = 5, robots: int = 10) -> None:
     if robots:
         t0 = time.perf_counter()
         print("== simulated robot ==")
-        simulated_robots(robots)
+        simulated_robots(robots, robot_pictures)
         print(f"({time.perf_counter() - t0:.0f} s)")
 
 
@@ -98,5 +100,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--robots", type=int, default=10)
+    ap.add_argument("--robot-pictures", type=int, default=16,
+                    help="pictures per simulated robot (few: the small-set reference)")  # fmt: skip
     a = ap.parse_args()
-    main(a.repeat, a.robots)
+    main(a.repeat, a.robots, a.robot_pictures)
