@@ -53,9 +53,10 @@ def simulated(tmp_path_factory, truth_errors):
 
 @pytest.fixture(scope="module")
 def results(simulated):
-    """Both methods' calibrations of the simulated file."""
+    """Both methods' calibrations of the simulated file, under the oracle's model: the rows'
+    noise and no per-pose error (the bound the oracle computes is for that model)."""
     path, _ = simulated
-    return {m: calibrate(path, m) for m in METHODS}
+    return {m: calibrate(path, m, per_pose_error="none") for m in METHODS}
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +127,16 @@ def test_reported_sigmas_match_the_oracle_bound(results, crb_at_truth, method):
     assert 0.85 < ev.min() and ev.max() < 1.15, ev
 
 
+def test_estimating_an_absent_per_pose_error_only_costs_a_little(simulated, crb_at_truth):
+    """By default the joint readings' noise is estimated too (REML, 0 at the boundary). On these
+    data, which have none, its small positive estimate widens the sigmas over the bound by 4.3%
+    at most; never narrows them (gate 1.5x)."""
+    path, _ = simulated
+    res = calibrate(path)
+    ratio = np.sqrt(np.diag(res.covariance)) / np.sqrt(np.diag(crb_at_truth))
+    assert 0.99 < ratio.min() and ratio.max() < 1.065, ratio.round(4)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_reported_covariance_is_the_oracle_bound_at_the_estimate(simulated, results, method):
     """Linearised at the same point, the reported covariance is the oracle's bound to 1e-6."""
@@ -141,7 +152,7 @@ def test_fixed_parameters_bound(simulated, truth_errors):
     """With dd1, dd5 held at zero the free block's covariance is the oracle's bound with those
     two columns held known (at the estimate, so to 1e-6), and the held ones stay at zero."""
     path, truth = simulated
-    res = calibrate(path, fix=["dd1", "dd5"])
+    res = calibrate(path, fix=["dd1", "dd5"], per_pose_error="none")
     free = np.ones(26, bool)
     free[[1, 11]] = False
     assert res.errors.vector[1] == 0.0 and res.errors.vector[11] == 0.0

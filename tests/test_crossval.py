@@ -122,3 +122,24 @@ def test_crossval_bad_options_exit_2(extra, message, capsys):
 def test_crossval_of_a_missing_file_exits_2(tmp_path, capsys):
     assert main(["crossval", str(tmp_path / "none.csv")]) == 2
     assert "none.csv" in capsys.readouterr().err
+
+
+def test_a_fold_that_does_not_converge_is_named(monkeypatch):
+    """A fold whose calibration does not converge (a fake solve raises for the fold that holds
+    out row 3) stops the cross-validation with the fold's held-out rows in the message."""
+    import spherical_calib.calibration as calibration
+    from spherical_calib.exceptions import ConvergenceError
+
+    rng = np.random.default_rng(2)
+    device = random_device(rng)
+    obs, _ = simulate_observations(device, workspace_grid(4, 40.0), 20e-6, 1e-4, rng)
+    real = calibration.calibrate_rows
+
+    def flaky(observations, corners=None, **options):
+        if not np.any(np.all(np.isclose(observations.joints, obs.joints[2]), axis=1)):
+            raise ConvergenceError("hand-eye refinement did not converge in 50 iterations")
+        return real(observations, corners, **options)
+
+    monkeypatch.setattr(calibration, "calibrate_rows", flaky)
+    with pytest.raises(ConvergenceError, match=r"the fold holding out row 3 \(fitted to 15 rows\)"):
+        cross_validate_rows(obs, level="pose", workers=1, baseline=False)

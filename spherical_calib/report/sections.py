@@ -750,7 +750,7 @@ def build_validation(ctx: Context) -> dict | Note:
             f"Each row's actual error against the σ the calibration predicts for it (the "
             f"estimate's uncertainty, the device's per-pose error and the measurement's noise). "
             f"Mean χ²/6 = {fmt(chi2, '.3g')}: 1 when the prediction is honest"
-            + _referred(v, per_row) + ".",
+            f"{_referred(v, per_row)}.",
             "actual against predicted error of the validation rows",
         )
     return {
@@ -764,7 +764,7 @@ def build_validation(ctx: Context) -> dict | Note:
 
 
 def _referred(v: dict, per_row: list) -> str:
-    """"; referred to F(6, nu) (nu ...): X" where the rows' reference dof are finite."""
+    """The caption's "; referred to F(6, nu) (nu ...), X" where the rows' dof are finite."""
     nu = np.array([math.inf if r.get("reference_dof", "inf") == "inf"
                    else to_float(r["reference_dof"]) for r in per_row], float)  # fmt: skip
     eq = to_float(v.get("mean_chi2_equivalent_per_dof"))

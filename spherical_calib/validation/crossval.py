@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spherical_calib.exceptions import InputError
+from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.measurements import CornerData, Observations
 from spherical_calib.stats import f_as_chi2, f_sf
 from spherical_calib.validation.holdout import dof_range_text
@@ -315,7 +315,14 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
             ho, variance = _free_pose_rows(res, ho, corners.subset(held))
         return res, validate(res, ho, corner_variance=variance)
 
-    res, v = fit_and_predict(options)
+    try:
+        res, v = fit_and_predict(options)
+    except ConvergenceError as exc:
+        held_rows = (", ".join(obs.image[i] for i in held[:3]) if obs.image is not None
+                     else ", ".join(f"row {i + 1}" for i in held[:3]))  # fmt: skip
+        more = f" and {held.size - 3} more" if held.size > 3 else ""
+        raise ConvergenceError(f"the fold holding out {held_rows}{more} (fitted to "
+                               f"{fit.size} rows): {exc}") from exc  # fmt: skip
     out = {"validation": v, "per_pose_error": res.info.get("noise", "")}
     if baseline and mech.n_params:
         _, vb = fit_and_predict(dict(options, fix=tuple(mech.parameter_names)))
