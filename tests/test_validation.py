@@ -190,3 +190,16 @@ def test_held_out_rows_are_referred_to_f_with_the_noise_models_dof(scenario):
     assert np.all(np.isinf(w.chi2_dof))
     assert all(r["reference_dof"] == "inf" for r in w.to_json_dict()["rows"])
     np.testing.assert_allclose(w.p_value, st.chi2.sf(w.chi2, 6), rtol=1e-9)
+
+
+def test_a_malformed_noise_model_record_is_named(scenario, tmp_path):
+    """A hand-edited result.json whose Cov(theta) is not a matrix: validate names the key."""
+    from spherical_calib.exceptions import InputError
+
+    _, _, held, path, _ = scenario
+    data = json.loads(path.read_text())
+    data["info"]["noise_model"]["covariance"] = {"names": ["q1 reading"], "matrix": [[1, 2]]}
+    bad = tmp_path / "bad.json"
+    write_json(data, bad)
+    with pytest.raises(InputError, match="info.noise_model.covariance is malformed"):
+        validate(read_result(bad), held)

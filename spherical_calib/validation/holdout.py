@@ -373,9 +373,13 @@ def _prediction(model, joints, T_meas, measurement, mech):
 
 
 def _noise_components(model):
-    """(names, theta, Cov(theta)) of the variance components the result estimated, from its
-    noise model record; None for a result that does not record them (noise given, or written
-    before the package recorded Cov(theta))."""
+    """(names, Cov(theta)) of the variance components the result estimated, from its noise
+    model record; None for a result that does not record them (noise given, or written before
+    the package recorded Cov(theta)).
+
+    Raises:
+        InputError: the record is malformed (a hand-edited result.json).
+    """
     info = getattr(model, "info", None)
     if info is None:
         info = (getattr(model, "data", None) or {}).get("info") or {}
@@ -383,10 +387,13 @@ def _noise_components(model):
     cov = record.get("covariance")
     if not cov:
         return None
-    names = [str(n) for n in cov["names"]]
-    C = np.asarray(cov["matrix"], float).reshape(len(names), len(names))
-    sigma = {c["name"]: float(c["sigma"]) for c in record.get("components", [])}
-    return names, np.array([sigma.get(n, 0.0) ** 2 for n in names]), C
+    try:
+        names = [str(n) for n in cov["names"]]
+        C = np.asarray(cov["matrix"], float).reshape(len(names), len(names))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"info.noise_model.covariance is malformed ({exc})",
+                         getattr(model, "source", None)) from None  # fmt: skip
+    return names, C
 
 
 def prediction_dof(model, mech, S: np.ndarray, D: np.ndarray, J: np.ndarray,
@@ -415,7 +422,7 @@ def prediction_dof(model, mech, S: np.ndarray, D: np.ndarray, J: np.ndarray,
     Dt = np.swapaxes(D, -1, -2)
     dS, keep = [], []
     if comps is not None:
-        names, theta, C = comps
+        names, C = comps
         for i, name in enumerate(names):
             unit = None
             if name.endswith(" reading") and name[: -len(" reading")] in joints:
