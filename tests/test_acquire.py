@@ -260,7 +260,17 @@ def test_a_hanging_command_is_killed_with_its_children(kit, tmp_path, capsys):
 
 
 # ---- interruptions ----------------------------------------------------------------------------
-def test_ctrl_c_leaves_a_valid_dataset_and_resume_completes_it(kit, tmp_path, capsys):
+@pytest.fixture
+def sigint_delivered():
+    """Ctrl-C reaches Python as KeyboardInterrupt: a test command started as a background job
+    of a non-interactive shell inherits SIGINT ignored, and Python then leaves it so."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
+def test_ctrl_c_leaves_a_valid_dataset_and_resume_completes_it(kit, tmp_path, capsys,
+                                                               sigint_delivered):  # fmt: skip
     out = tmp_path / "ds"
     cmds = templates(kit, tmp_path)
     fake = shlex.quote(str(kit / "fake.py"))
