@@ -214,6 +214,11 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
     log_target = np.broadcast_to(np.asarray(log_target, float), d1.shape)
     x = np.ones(d1.shape)
+    large = (d2 > 30.0) & (d2 <= F_AS_CHI2_DOF)
+    if np.any(large):
+        # Start from the chi2(d1) / d1 limit (cheap closed forms), within O(1 / d2) of the
+        # answer: a few Newton steps then, where each F evaluation costs O(sqrt(d2)).
+        x[large] = _f_quantile_log(log_target[large], d1[large], np.inf)
     lo, hi = np.zeros(d1.shape), np.full(d1.shape, np.inf)
     with np.errstate(under="ignore", over="ignore"):
         with np.errstate(divide="ignore"):
