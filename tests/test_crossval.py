@@ -93,6 +93,8 @@ def test_crossval_command_json_follows_the_spec(tmp_path, capsys):
         assert np.all(np.isfinite(nu) & (nu > 6))
         p = st.f.sf(chi2 / 6, 6, nu)
         np.testing.assert_allclose([r["p_value"] for r in f["held_out"]], p, rtol=1e-7)
+        np.testing.assert_allclose([r["chi2_equivalent_per_dof"] for r in f["held_out"]],
+                                   st.chi2.isf(p, 6) / 6, rtol=1e-7)  # fmt: skip
         assert f["mean_chi2_equivalent_per_dof"] == pytest.approx(
             np.mean(st.chi2.isf(p, 6) / 6), rel=1e-7)  # fmt: skip
     assert set(data["mean_chi2_equivalent_per_dof"]) == {"mean", "sd"}

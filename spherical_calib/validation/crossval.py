@@ -158,6 +158,7 @@ class Fold:
     def to_json_dict(self) -> dict:
         nu = self.reference_dof()
         p = f_sf(self.chi2 / 6.0, 6.0, nu)
+        eq = self.chi2_equivalent()
         return {
             "repeat": self.repeat,
             "fold": self.index,
@@ -170,7 +171,8 @@ class Fold:
                  "predicted_covariance": self.predicted_covariance[i].tolist(),
                  "chi2": float(self.chi2[i]),
                  "reference_dof": float(nu[i]) if math.isfinite(nu[i]) else "inf",
-                 "p_value": float(p[i])}
+                 "p_value": float(p[i]),
+                 "chi2_equivalent_per_dof": float(eq[i])}
                 for i, r in enumerate(self.rows)
             ],
         }  # fmt: skip
