@@ -442,7 +442,7 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
         Vo = others.V0 + np.einsum("i,ikab->kab", theta, others.C)
         Wo = np.linalg.inv(Vo)
         groups.append((others, Wo, Vo, Wo, 1.0))
-    active = np.zeros(0, int)
+    active, cov = np.zeros(0, int), np.zeros((0, 0))
     if theta_covariance is not None:
         active = np.flatnonzero(np.any(theta_covariance != 0.0, axis=1))
         cov = theta_covariance[np.ix_(active, active)]
@@ -492,14 +492,8 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
             At = np.swapaxes(A, -1, -2)
             Mt = np.linalg.pinv(At @ P @ A, rcond=1e-10, hermitian=True)
             X = Mt[None] @ (At[None] @ dP @ A[None])  # M^-1 dM_i (a [+ 1], n, d, d)
-            G = np.einsum("ikab,jkba->kij", X, X)
-            a = active.size
-            rel = np.einsum("kij,ij->k", G[:, :a, :a], cov) if a else np.zeros(n)
-            if own_scale is not None:
-                rel = rel + G[:, a, a] * own_r[start : start + n]
-            rel = rel / A.shape[-1]  # 2 / nu
-            with np.errstate(divide="ignore"):
-                dofs[j].append(np.where(rel > 1e-12, 2.0 / np.maximum(rel, 1e-300), np.inf))
+            r = None if own_scale is None else own_r[start : start + n]
+            dofs[j].append(_satterthwaite_dof(X, cov, r, A.shape[-1]))
         start += n
     return RowStatistics([np.concatenate(o) for o in stats], [np.concatenate(o) for o in dofs])
 
@@ -529,17 +523,26 @@ def prediction_dof(
             estimate's relative change, r its relative variance (2 / its dof).
     """
     S = np.asarray(S, float)
-    m = S.shape[-1]
     Si = np.linalg.inv(S)
-    X = Si[None] @ np.asarray(dS, float)  # (c, N, m, m)
-    G = np.einsum("ikab,jkba->kij", X, X)
-    rel = np.einsum("kij,ij->k", G, np.asarray(theta_covariance, float)) if len(X) else 0.0
-    rel = np.zeros(len(S)) + rel
+    X = Si[None] @ np.asarray(dS, float).reshape(-1, *S.shape)  # (c, N, m, m)
+    r = None
     if own_scale is not None:
         dV, r = (np.asarray(a, float) for a in own_scale)
-        Y = Si @ dV
-        rel = rel + np.asarray(r) * np.einsum("kab,kba->k", Y, Y)
-    rel = rel / m
+        X = np.concatenate([X, (Si @ dV)[None]])
+    return _satterthwaite_dof(X, np.asarray(theta_covariance, float), r, S.shape[-1])
+
+
+def _satterthwaite_dof(X: np.ndarray, cov: np.ndarray, own_r: np.ndarray | None,
+                       d: int) -> np.ndarray:  # fmt: skip
+    """nu_k = 2 d / (sum_ij Cov_ij tr(X_i X_j) + r_k tr(X_o X_o)) with X (c [+ 1], n, d, d) a
+    scale's relative derivatives (M^-1 dM_i), the last one by the row's own variance estimate
+    when ``own_r`` (its relative variance, (n,)) is given; inf where nothing is estimated."""
+    G = np.einsum("ikab,jkba->kij", X, X)
+    a = cov.shape[0]
+    rel = np.einsum("kij,ij->k", G[:, :a, :a], cov) if a else np.zeros(X.shape[1])
+    if own_r is not None:
+        rel = rel + G[:, a, a] * own_r
+    rel = rel / d  # 2 / nu
     with np.errstate(divide="ignore"):
         return np.where(rel > 1e-12, 2.0 / np.maximum(rel, 1e-300), np.inf)
 
