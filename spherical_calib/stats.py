@@ -6,9 +6,11 @@ dependency).
   residual (6 for a pose, 1 for a joint reading, 2 M for a picture of M corners); for integer
   dof the survival function has closed forms;
 - Fisher's F with real degrees of freedom (:func:`f_sf`, :func:`f_quantile`), through the
-  regularized incomplete beta function (:func:`betainc`, Lentz's continued fraction): the
-  test of a picture's corner noise against the other pictures' (an empirical-Bayes prior with
-  real prior dof, :mod:`spherical_calib.calibration.variance`);
+  regularized incomplete beta function (a finite sum for even d1, else :func:`betainc`,
+  Lentz's continued fraction): the test of a picture's corner noise against the other
+  pictures' (an empirical-Bayes prior with real prior dof,
+  :mod:`spherical_calib.calibration.variance`), and every test and prediction whose scale
+  is estimated (d2 Satterthwaite's nu);
 - the digamma and trigamma functions and the trigamma's inverse, for that prior's moments.
 """
 
@@ -158,17 +160,54 @@ F_AS_CHI2_DOF = 1e6
 
 def f_sf(x, d1, d2) -> np.ndarray:
     """Survival function P(F > x) of Fisher's F(d1, d2); d2 may be inf (then chi2(d1) / d1,
-    d1 an integer there; so too beyond :data:`F_AS_CHI2_DOF`)."""
+    d1 an integer there; so too beyond :data:`F_AS_CHI2_DOF`). An even d1 up to
+    :data:`F_FINITE_SUM_DOF` takes the finite sum (:func:`_f_sf_even`), any other the
+    continued fraction (:func:`betainc`)."""
     x, d1, d2 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, d1, d2)))
     out = np.empty(x.shape)
     inf = ~(d2 <= F_AS_CHI2_DOF)
     if np.any(inf):
         out[inf] = chi2_sf(d1[inf] * np.maximum(x[inf], 0.0), np.rint(d1[inf]).astype(int))
-    fin = ~inf
+    even = ~inf & (d1 % 2 == 0) & (d1 <= F_FINITE_SUM_DOF)
+    if np.any(even):
+        out[even] = _f_sf_even(np.maximum(x[even], 0.0), d1[even], d2[even])
+    fin = ~inf & ~even
     if np.any(fin):
         xf = np.maximum(x[fin], 0.0)
         out[fin] = betainc(d2[fin] / 2, d1[fin] / 2, d2[fin] / (d2[fin] + d1[fin] * xf))
     return out
+
+
+#: Up to this even d1, :func:`f_sf` sums d1 / 2 terms (exact, and its cost does not grow with
+#: d2, where the continued fraction's does).
+F_FINITE_SUM_DOF = 2000
+
+
+def _f_sf_even(x, d1, d2) -> np.ndarray:
+    """P(F > x) for F(d1, d2) with d1 = 2 n even: the finite sum of the negative binomial,
+
+        I_y(a, n) = y^a sum_{i < n} (a)_i / i! (1 - y)^i,   a = d2 / 2, y = d2 / (d2 + d1 x)
+
+    (the chance of fewer than n successes before the a-th failure), its terms all positive,
+    summed in log space; log y and log(1 - y) are taken from x directly, so that a tail far
+    out and a huge d2 keep their relative accuracy."""
+    a = 0.5 * d2
+    n = np.rint(0.5 * d1).astype(int)
+    dx = d1 * x
+    with np.errstate(divide="ignore"):
+        log_y = -np.log1p(dx / d2)
+        log_1my = np.log(dx) - np.log(d2 + dx)
+    i = np.arange(int(n.max()))[:, None]  # (n_max, 1)
+    # log of (a)_i / i! = sum_{j < i} log((a + j) / (j + 1)), cumulated over i
+    steps = np.log((a[None] + i) / (i + 1.0))
+    log_coef = np.vstack([np.zeros((1, a.size)), np.cumsum(steps, axis=0)[:-1]])
+    with np.errstate(invalid="ignore"):
+        logs = a * log_y + log_coef + np.where(i > 0, i * log_1my, 0.0)
+    logs = np.where(i < n[None], logs, -np.inf)
+    m = np.max(logs, axis=0)
+    with np.errstate(invalid="ignore"):
+        total = np.exp(m) * np.sum(np.exp(logs - m[None]), axis=0)
+    return np.where(x > 0, np.minimum(total, 1.0), 1.0)
 
 
 def _f_log_pdf(x, d1, d2) -> np.ndarray:
@@ -209,6 +248,16 @@ def f_as_chi2(x, d1, d2) -> np.ndarray:
     return out
 
 
+def _t_expansion(z, nu):
+    """Student's t(nu) quantile from the normal quantile z, to O(1 / nu^5) (A&S 26.7.5)."""
+    z2 = z * z
+    g1 = z * (z2 + 1.0) / 4.0
+    g2 = z * ((5.0 * z2 + 16.0) * z2 + 3.0) / 96.0
+    g3 = z * (((3.0 * z2 + 19.0) * z2 + 17.0) * z2 - 15.0) / 384.0
+    g4 = z * ((((79.0 * z2 + 776.0) * z2 + 1482.0) * z2 - 1920.0) * z2 - 945.0) / 92160.0
+    return z + (g1 + (g2 + (g3 + g4 / nu) / nu) / nu) / nu
+
+
 def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
     """:func:`f_quantile` at a target log P(F > x) (array or scalar)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
@@ -216,9 +265,20 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
     x = np.ones(d1.shape)
     large = (d2 > 30.0) & (d2 <= F_AS_CHI2_DOF)
     if np.any(large):
-        # Start from the chi2(d1) / d1 limit (cheap closed forms), within O(1 / d2) of the
-        # answer: a few Newton steps then, where each F evaluation costs O(sqrt(d2)).
-        x[large] = _f_quantile_log(log_target[large], d1[large], np.inf)
+        # Start from the leading term of the large-d2 expansion of the incomplete beta
+        # function (DiDonato & Morris's, for a = d2 / 2 large against b = d1 / 2):
+        # P(F > x) ~ P(chi2(d1) > -2 T log y), T = d2 / 2 + (d1 - 2) / 4, y = d2 / (d2 + d1 x),
+        # whose quantile is closed given the chi2 one (cheap closed forms); it is within
+        # O(1 / d2^2) of the answer (1e-6 at d1 = 6, d2 = 1000), where the chi2 limit is
+        # O(1 / d2) off: one or two Newton steps then, each an F evaluation that can cost
+        # O(sqrt(d2)).
+        a, b = d1[large], d2[large]
+        c = a * _f_quantile_log(log_target[large], a, np.inf)
+        start = b * np.expm1(c / (b + 0.5 * (a - 2.0))) / a
+        # d1 = 1 is Student's t squared, whose quantile has the Cornish-Fisher expansion in
+        # 1 / d2 from the normal one, sqrt(c) (Abramowitz & Stegun 26.7.5): 2e-6 off at
+        # d2 = 30 and the 99.9% point, 1e-13 at d2 = 1000, so that Newton has nothing to do.
+        x[large] = np.where(a == 1.0, _t_expansion(np.sqrt(c), b) ** 2, start)
     lo, hi = np.zeros(d1.shape), np.full(d1.shape, np.inf)
     with np.errstate(under="ignore", over="ignore"):
         with np.errstate(divide="ignore"):
@@ -241,7 +301,9 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
             step = np.where(np.isfinite(step), step, np.where(small, 3.0, -3.0))
             new = xi * np.exp(step)
             lo_i, hi_i = lo[i], hi[i]
-            settled = np.abs(step) < 1e-10
+            # Newton converges quadratically: after a step below 1e-7 the new iterate is
+            # within about its square (1e-14) of the quantile.
+            settled = np.abs(step) < 1e-7
             outside = ~settled & ~((new >= lo_i) & (new <= hi_i))
             bisect = np.where(np.isinf(hi_i), 8.0 * lo_i,
                               np.where(lo_i > 0, np.sqrt(lo_i * hi_i), hi_i / 8.0))  # fmt: skip

@@ -218,6 +218,29 @@ def test_distribution_functions_match_scipy():
     np.testing.assert_allclose(stats.f_as_chi2(x, 6, d2), want, rtol=1e-8)
 
 
+def test_f_survival_keeps_its_relative_accuracy_in_far_tails_and_at_huge_dof():
+    """P(F > x) against scipy where the tests need it: the tail out to 1e-14, the dof from
+    far below 1 to near the chi2 limit, for the even d1 of the finite sum (the pose's 6, a
+    picture's 2 M - 6 corner dof) and the odd d1 of the continued fraction (a reading's 1)."""
+    worst = {}
+    for d1 in (1, 2, 3, 6, 80, 994):
+        for d2 in (0.3, 2.5, 8.3, 30.0, 1e3, 1e4, 1e5, 7.5e5):
+            p = np.array([0.9, 0.5, 1e-3, 1e-5, 1e-9, 1e-14])
+            x = st.f.isf(p, d1, d2)
+            got, want = stats.f_sf(x, d1, d2), st.f.sf(x, d1, d2)
+            worst[d1, d2] = float(np.max(np.abs(got / want - 1.0)))
+            # near P = 1 (the continued fraction's 1 - I there) to 1e-7 absolute
+            near_one = abs(stats.f_sf(1e-8, d1, d2)[()] - st.f.sf(1e-8, d1, d2))
+            worst[d1, d2] = max(worst[d1, d2], near_one / 10.0)
+    bad = {k: v for k, v in worst.items() if v > 1e-8}
+    assert not bad, bad
+    assert np.all(stats.f_sf(np.zeros(3), [6, 1, 80], [10.0, 10.0, 1e4]) == 1.0)
+    # one call routes each element: even d1 (finite sum), odd (continued fraction), chi2
+    x, d1, d2 = [2.0, 3.0, 1.4, 2.0, 0.7], [6, 1, 80, 6, 3], [10.0, 10.0, 1e4, np.inf, 5e3]
+    want = st.f.sf(x, d1, np.where(np.isinf(d2), 1e15, d2))
+    np.testing.assert_allclose(stats.f_sf(x, d1, d2), want, rtol=1e-9)
+
+
 def test_a_rows_own_variance_estimate_enters_the_tests_dof():
     """Each group's mean tested against its known mean, with the group's variance estimated
     from its own 6 samples (5 dof, independent of its mean, as a picture's corner variance is
