@@ -17,6 +17,7 @@ dependency).
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -194,9 +195,9 @@ def _f_sf_even(x, d1, d2) -> np.ndarray:
     a = 0.5 * d2
     n = np.rint(0.5 * d1).astype(int)
     dx = d1 * x
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         log_y = -np.log1p(dx / d2)
-        log_1my = np.log(dx) - np.log(d2 + dx)
+        log_1my = np.where(np.isinf(dx), 0.0, np.log(dx) - np.log(d2 + dx))
     i = np.arange(int(n.max()))[:, None]  # (n_max, 1)
     # log of (a)_i / i! = sum_{j < i} log((a + j) / (j + 1)), cumulated over i
     steps = np.log((a[None] + i) / (i + 1.0))
@@ -207,7 +208,7 @@ def _f_sf_even(x, d1, d2) -> np.ndarray:
     m = np.max(logs, axis=0)
     with np.errstate(invalid="ignore"):
         total = np.exp(m) * np.sum(np.exp(logs - m[None]), axis=0)
-    return np.where(x > 0, np.minimum(total, 1.0), 1.0)
+    return np.where(x > 0, np.where(np.isinf(x), 0.0, np.minimum(total, 1.0)), 1.0)
 
 
 def _f_log_pdf(x, d1, d2) -> np.ndarray:
@@ -215,7 +216,7 @@ def _f_log_pdf(x, d1, d2) -> np.ndarray:
     h = 0.5 * d1
     chi = ~(d2 <= F_AS_CHI2_DOF)
     d2f = np.where(chi, 1.0, d2)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         f = (h * np.log(d1 / d2f) + (h - 1.0) * np.log(x)
              - (h + 0.5 * d2f) * np.log1p(d1 * x / d2f)
              - (_lgamma(h) + _lgamma(0.5 * d2f) - _lgamma(h + 0.5 * d2f)))  # fmt: skip
@@ -248,6 +249,19 @@ def f_as_chi2(x, d1, d2) -> np.ndarray:
     return out
 
 
+def _normal_upper_quantile(log_p) -> np.ndarray:
+    """z with log P(Z > z) = log_p (the standard library's inverse normal; beyond its range,
+    the tail's leading asymptotic term)."""
+    log_p = np.atleast_1d(np.asarray(log_p, float))
+    out = np.empty(log_p.shape)
+    ok = log_p > -700.0
+    inv = NormalDist().inv_cdf
+    out[ok] = [-inv(min(max(math.exp(v), 1e-300), 1.0 - 1e-16)) for v in log_p[ok]]
+    t = -2.0 * log_p[~ok]
+    out[~ok] = np.sqrt(t - np.log(t) - math.log(2.0 * math.pi))
+    return out
+
+
 def _t_expansion(z, nu):
     """Student's t(nu) quantile from the normal quantile z, to O(1 / nu^5) (A&S 26.7.5)."""
     z2 = z * z
@@ -263,6 +277,13 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
     log_target = np.broadcast_to(np.asarray(log_target, float), d1.shape)
     x = np.ones(d1.shape)
+    chi = ~(d2 <= F_AS_CHI2_DOF)
+    if np.any(chi):
+        # chi2(d1) / d1: start from Wilson and Hilferty's cube-root normal approximation
+        # (within 1e-3 of the quantile for d1 of a few, 1e-5 for a picture's hundreds)
+        z = _normal_upper_quantile(log_target[chi])
+        h = 2.0 / (9.0 * d1[chi])
+        x[chi] = np.maximum(1.0 - h + z * np.sqrt(h), 0.1) ** 3
     large = (d2 > 30.0) & (d2 <= F_AS_CHI2_DOF)
     if np.any(large):
         # Start from the leading term of the large-d2 expansion of the incomplete beta
@@ -304,7 +325,8 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
             # Newton converges quadratically: after a step below 1e-7 the new iterate is
             # within about its square (1e-14) of the quantile.
             settled = np.abs(step) < 1e-7
-            outside = ~settled & ~((new >= lo_i) & (new <= hi_i))
+            # strictly inside: a step clipped at 3 can land back on a bracket end and cycle
+            outside = ~settled & ~((new > lo_i) & (new < hi_i))
             bisect = np.where(np.isinf(hi_i), 8.0 * lo_i,
                               np.where(lo_i > 0, np.sqrt(lo_i * hi_i), hi_i / 8.0))  # fmt: skip
             x[i] = np.where(outside, bisect, new)

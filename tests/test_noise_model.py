@@ -218,6 +218,47 @@ def test_distribution_functions_match_scipy():
     np.testing.assert_allclose(stats.f_as_chi2(x, 6, d2), want, rtol=1e-8)
 
 
+def test_a_variance_held_at_zero_still_counts_in_a_predictions_dof():
+    """Few groups (3 of 6, the group variance 0.3 against 1 within): REML puts the group
+    variance at 0 in about 30% of 2000 draws, though it is not 0. A new group predicted from
+    the others (as in the test above) is then predicted as if it were known to be absent, unless
+    that estimate's uncertainty (the information at 0) enters nu. With it, the 5% test rejects
+    4.4% of all draws and 6.3% of the 28% at the boundary (each within 4 SE of 5%); with the
+    boundary component's row of Cov(theta) left 0 (REML refitted with that component held
+    out), the boundary draws reject 11.2% (beyond 4 SE; 5.8% of all draws)."""
+    from spherical_calib.calibration.variance import prediction_dof
+
+    rng = np.random.default_rng(5)
+    g, m, reps = 3, 6, 2000
+    one = np.ones((m, m))
+    stat, nu_new, nu_old, boundary = (np.zeros(reps) for _ in range(4))
+    for i in range(reps):
+        _, rows = _one_way(rng, g, m, 0.3, 1.0)
+        fit = reml(rows, np.array([0.3, 1.0]))
+        ta, te = fit.theta
+        V = ta * one + te * np.eye(m)
+        Vi = np.linalg.inv(V)
+        info = g * np.sum(Vi)
+        mu = np.sum(Vi @ rows.v.T) / info
+        r = 3.0 + rng.normal(0, math.sqrt(0.3)) + rng.normal(0, 1.0, m) - mu
+        S = V + one / info
+        stat[i] = r @ np.linalg.solve(S, r) / m
+        dS = np.stack([one, np.eye(m)])[:, None]
+        nu_new[i] = prediction_dof(S[None], dS, fit.covariance)[0]
+        boundary[i] = ta == 0.0
+        held = reml(rows, fit.theta, active=fit.active) if ta == 0.0 else fit
+        assert np.all(held.covariance[0] == 0.0) or ta > 0
+        nu_old[i] = prediction_dof(S[None], dS, held.covariance)[0]
+    b = boundary.astype(bool)
+    assert 0.2 < b.mean() < 0.4, b.mean()
+    p_new, p_old = stats.f_sf(stat, m, nu_new), stats.f_sf(stat, m, nu_old)
+    se = math.sqrt(0.05 * 0.95 / reps)
+    assert abs(np.mean(p_new < 0.05) - 0.05) < 4 * se, np.mean(p_new < 0.05)
+    se_b = math.sqrt(0.05 * 0.95 / b.sum())
+    assert np.mean(p_new[b] < 0.05) < 0.05 + 4 * se_b, np.mean(p_new[b] < 0.05)
+    assert np.mean(p_old[b] < 0.05) > 0.05 + 4 * se_b, np.mean(p_old[b] < 0.05)
+
+
 def test_f_survival_keeps_its_relative_accuracy_in_far_tails_and_at_huge_dof():
     """P(F > x) against scipy where the tests need it: the tail out to 1e-14, the dof from
     far below 1 to near the chi2 limit, for the even d1 of the finite sum (the pose's 6, a
@@ -235,6 +276,16 @@ def test_f_survival_keeps_its_relative_accuracy_in_far_tails_and_at_huge_dof():
     bad = {k: v for k, v in worst.items() if v > 1e-8}
     assert not bad, bad
     assert np.all(stats.f_sf(np.zeros(3), [6, 1, 80], [10.0, 10.0, 1e4]) == 1.0)
+    # a held-out row far out (P = 1e-283) still gets its chi2 equivalent (the quantile's
+    # search once cycled between a bracket end and a clipped step there)
+    x, d2 = np.array([1.139e15, 236.0, 220.0]), np.array([40.0, 1e4, np.inf])
+    log_p = st.f.logsf(x, 6, np.where(np.isinf(d2), 1e15, d2))
+    assert np.all((log_p > -690) & (log_p < -640)), log_p
+    want = st.chi2.isf(np.exp(log_p), 6) / 6
+    want[2] = x[2]  # d2 = inf: already on the chi2 scale
+    with np.errstate(all="raise"):
+        got = stats.f_as_chi2(x, 6, d2)
+    np.testing.assert_allclose(got, want, rtol=1e-9)
     # one call routes each element: even d1 (finite sum), odd (continued fraction), chi2
     x, d1, d2 = [2.0, 3.0, 1.4, 2.0, 0.7], [6, 1, 80, 6, 3], [10.0, 10.0, 1e4, np.inf, 5e3]
     want = st.f.sf(x, d1, np.where(np.isinf(d2), 1e15, d2))
