@@ -4,6 +4,7 @@ failing loudly (no half-written file) when a section cannot be drawn."""
 from __future__ import annotations
 
 import copy
+from html import unescape as html_unescape
 import importlib.util
 import json
 import math
@@ -298,9 +299,22 @@ def test_outliers_are_named_with_their_pictures(full_result, full_html):
     assert full_result["outliers"]
     for i in full_result["outliers"]:
         assert f'<td class="n">{i + 1}</td>' in table and images[i] in table
-    # The rule with its critical values: the pose family at 99.9% jointly (a pose shift, chi2(6),
-    # and each joint reading, chi2(1), each at 0.1% / 3).
-    assert "99.9%" in table and "chi2(6) &gt; 25.06" in table and "chi2(1) &gt; 12.87" in table
+    # The rule with its critical values: the pose family at 99.9% jointly (a pose shift, d = 6,
+    # and each joint reading, d = 1, each at 0.1% / 3), each against d F(d, nu) over the range
+    # of nu its rows have (the readings' variances are estimated, at 0 here: the data leave
+    # them uncertain), or chi2(d); the limits printed are scipy's quantiles at the ends.
+    from scipy import stats as st
+
+    rule = full_result["info"]["row_tests"]["rule"]
+    assert "99.9% jointly" in rule and rule in html_unescape(table)
+    found = re.findall(r"(\w[\w ]*?) (\d)·F\(\d, ν ([\d.e+]+)–([\d.e+]+)\) > ([\d.]+)–([\d.]+)",
+                       rule)
+    assert {f[0] for f in found} == {"pose", "q1 reading", "q5 reading"}, rule
+    for _, d, nu_lo, nu_hi, lim_lo, lim_hi in found:
+        d = int(d)
+        want = d * st.f.ppf(1 - 0.001 / 3, d, [float(nu_hi), float(nu_lo)])
+        # (nu printed to 3 digits: at nu = 11 that moves the quantile by 0.3%)
+        np.testing.assert_allclose([float(lim_lo), float(lim_hi)], want, rtol=1e-2)
     for i in full_result["outliers"]:
         assert "&gt;" in table.split(images[i], 1)[1].split("</tr>", 1)[0]  # what rejected it
 

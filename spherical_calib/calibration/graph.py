@@ -24,10 +24,13 @@ to the package's pose tangent order [dt; dr].
 from __future__ import annotations
 
 import logging
+import re
 import time
 from dataclasses import dataclass
 
 import gtsam
+
+from spherical_calib.exceptions import ConvergenceError
 import numpy as np
 
 from factors import keys
@@ -65,6 +68,25 @@ class LMOutcome:
     lambda_final: float
 
 
+#: What GTSAM's variables are, for its errors (factors/keys.py's symbols).
+_VARIABLE_NAMES = {"e": "the error parameters", "c": "T_cam_base", "h": "T_M_target",
+                   "k": "the camera intrinsics"}  # fmt: skip
+
+
+def _indeterminate(exc: RuntimeError, what: str) -> Exception:
+    """GTSAM's indeterminate-system error as a :class:`ConvergenceError` naming the
+    variable in the package's terms; any other error as it is."""
+    text = str(exc)
+    if "ndetermin" not in text:
+        return exc
+    m = re.search(r"Symbol: ([a-z])\d+", text)
+    name = _VARIABLE_NAMES.get(m.group(1), m.group(0)) if m else "a variable"
+    return ConvergenceError(
+        f"{what} is indeterminate near {name}: these rows hardly "
+        f"determine it (too few pictures, or poses too alike); add pictures that turn about "
+        f"other axes, or hold parameters with --fix / --prior-sigma")
+
+
 def run_lm(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
@@ -88,7 +110,7 @@ def run_lm(
     params.iterationHook = hook
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     cost_initial = float(graph.error(values))
-    est = optimizer.optimize()
+    est = optimizer.optimize()  # (an indeterminate step only raises its damping)
     iterations = int(optimizer.iterations())
     cost_final = float(graph.error(est))
     lam = float(optimizer.lambda_())
@@ -121,14 +143,41 @@ def run_lm(
 
 
 def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int):
-    """Marginal covariance of (free parameters, T_cam_base, T_M_target), poses [dt; dr]."""
-    cov = (
-        gtsam.Marginals(graph, est)
-        .jointMarginalCovariance(gtsam.KeyVector(keys.unknown_keys(n_free)))
-        .fullMatrix()
-    )
+    """Marginal covariance of (free parameters, T_cam_base, T_M_target), poses [dt; dr].
+
+    GTSAM's Marginals (a sparse Cholesky factor) refuses an information matrix too poorly
+    conditioned for it (three pictures whose motions leave a pose nearly free); the inverse of
+    the dense information by its eigen-decomposition then gives the covariance, as wide as
+    those rows leave it, unless that matrix is singular to working precision."""
+    wanted = keys.unknown_keys(n_free)
+    try:
+        cov = (
+            gtsam.Marginals(graph, est)
+            .jointMarginalCovariance(gtsam.KeyVector(wanted))
+            .fullMatrix()
+        )
+    except RuntimeError as exc:
+        cov = _dense_marginal(graph, est, wanted, n_free + 12, exc)
     order = np.concatenate([np.arange(n_free), n_free + FROM_GTSAM, n_free + 6 + FROM_GTSAM])
     return cov[np.ix_(order, order)]
+
+
+def _dense_marginal(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, wanted: list[int],
+                    n: int, exc: RuntimeError) -> np.ndarray:  # fmt: skip
+    """The leading n x n block of the inverse dense information, ``wanted`` ordered first."""
+    if "ndetermin" not in str(exc):
+        raise exc
+    ordering = gtsam.Ordering()
+    for k in wanted:
+        ordering.push_back(k)
+    for k in est.keys():
+        if k not in wanted:
+            ordering.push_back(k)
+    H = graph.linearize(est).hessian(ordering)[0]
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    if w[0] <= 1e-14 * w[-1]:
+        raise _indeterminate(exc, "the estimate's information matrix") from exc
+    return ((V[:n] / w) @ V[:n].T)
 
 
 def add_parameter_priors(graph: gtsam.NonlinearFactorGraph, problem: Problem) -> None:

@@ -8,7 +8,7 @@ the current model), X = T_C_0 and Y = T_M_T unknown. Relative motions remove Y:
 so the rotation vectors satisfy alpha_ij = R_X beta_ij: R_X by orthogonal Procrustes (Kabsch)
 on all pairs (Park & Martin's solution; the vectors' lengths weight large motions), then t_X by
 linear least squares on (R_Aij - I) t_X = R_X t_Bij - t_Aij, and Y as the chordal mean of
-(X B_k)^-1 A_k. A Gauss–Newton refinement on the 12 pose parameters with the errors held fixed
+(X B_k)^-1 A_k. A Levenberg–Marquardt refinement on the 12 pose parameters with the errors held fixed
 (:func:`refine_poses`) follows; it is step 1 of the first-order method as well.
 """
 
@@ -80,7 +80,8 @@ def refine_poses(
     max_iterations: int = 50,
     tolerance: float = 1e-12,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Weighted Gauss–Newton on T_cam_base and T_M_target with the platform poses fixed.
+    """Weighted least squares on T_cam_base and T_M_target with the platform poses fixed
+    (Levenberg–Marquardt: Gauss–Newton steps, damped where they would raise the cost).
 
     Args:
         T_cam_target: Measured poses (N, 4, 4). T_base_M: modelled platform poses (N, 4, 4).
@@ -93,14 +94,33 @@ def refine_poses(
     """
     X, Y = T_cam_base.copy(), T_M_target.copy()
     zeroJ = np.zeros((len(T_base_M), 6, 0))
+
+    def whitened(X, Y):
+        r = pose_residual(T_cam_target, predict(X, T_base_M, Y))
+        return r, np.einsum("nij,nj->ni", whiten, r)
+
+    r, rw = whitened(X, Y)
+    cost = float(np.sum(rw**2))
+    lam = 1e-6
     for it in range(1, max_iterations + 1):
-        T_pred = predict(X, T_base_M, Y)
-        r = pose_residual(T_cam_target, T_pred)
         _, D_x, D_y = residual_jacobians(X, T_base_M, Y, zeroJ, r[:, 3:])
-        Jw = whiten @ np.concatenate([D_x, D_y], axis=-1)
-        rw = np.einsum("nij,nj->ni", whiten, r)
-        step = np.linalg.lstsq(Jw.reshape(-1, 12), -rw.reshape(-1), rcond=None)[0]
-        X, Y = _body_update(X, step[:6]), _body_update(Y, step[6:])
+        Jw = (whiten @ np.concatenate([D_x, D_y], axis=-1)).reshape(-1, 12)
+        H, g = Jw.T @ Jw, Jw.T @ rw.reshape(-1)
+        # Levenberg-Marquardt: the Gauss-Newton step, damped while it raises the cost. From
+        # a poor start (three pictures, the closed form on few motions) plain Gauss-Newton
+        # overshoots the rotations and crawls along the valley it lands in.
+        for _ in range(60):
+            step = np.linalg.lstsq(H + lam * np.diag(np.diag(H)), -g, rcond=None)[0]
+            Xn, Yn = _body_update(X, step[:6]), _body_update(Y, step[6:])
+            rn, rwn = whitened(Xn, Yn)
+            new_cost = float(np.sum(rwn**2))
+            if new_cost <= cost:
+                lam = max(lam / 3.0, 1e-12)
+                break
+            lam *= 4.0
+        else:
+            return X, Y, it  # no step lowers the cost: at the minimum to working precision
+        X, Y, r, rw, cost = Xn, Yn, rn, rwn, new_cost
         if np.max(np.abs(step)) < tolerance:
             return X, Y, it
     if np.max(np.abs(step)) > 1e-8:

@@ -23,8 +23,10 @@ score_i = 1/2 (y^T R C_i R y - tr(R C_i)), information I_ij = 1/2 tr(R C_i R C_j
 computed block by block (R couples the rows only through N^-1), with a line search on l_R and
 the constraint theta_i >= 0 kept by an active set (a component whose update would go negative
 is held at 0 while its score there is negative: the Kuhn–Tucker condition). The covariance of
-the estimate is I^-1 over the active components; a sigma's relative precision is
-sd(theta_i) / (2 theta_i).
+the estimate is I^-1 over the estimated components, those held at 0 included (a variance at
+its boundary is still an estimate, as uncertain as the information says: a new row's
+predicted covariance that leaves it out is itself uncertain, and its nu says so); a sigma's
+relative precision is sd(theta_i) / (2 theta_i).
 
 **Which components the data support** (:func:`select`): each optional component is kept only
 when the likelihood-ratio statistic 2 (l_R(all) - l_R(without it)) exceeds
@@ -130,8 +132,9 @@ class Reml:
     Attributes:
         theta: Variance of each component (0 where not active). Shape (c,).
         active: Components estimated (the others held at 0). Shape (c,).
-        covariance: Covariance of theta (inverse information over the active ones, 0
-            elsewhere). Shape (c, c).
+        covariance: Covariance of theta: the inverse information over the components
+            estimated, the active ones and those held at 0 by the boundary (0 for components
+            not estimated). Shape (c, c).
         loglik: The restricted log-likelihood at theta (up to a constant).
         iterations: Fisher scoring iterations. converged: the step tolerance was met.
         lrt: Likelihood-ratio statistic for dropping each kept optional component (NaN for
@@ -211,13 +214,23 @@ def _score_information(rows: Rows, st: _State) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (q - tr_rc), 0.5 * (s1 - 2.0 * s2 + s3)
 
 
-def _fit_from(theta: np.ndarray, active: np.ndarray, info: np.ndarray, st: _State,
-              iterations: int, converged: bool) -> Reml:  # fmt: skip
+def _fit_from(theta: np.ndarray, active: np.ndarray, allowed: np.ndarray, info: np.ndarray,
+              st: _State, iterations: int, converged: bool) -> Reml:  # fmt: skip
+    """The fit at ``theta``; its covariance is the inverse information over every estimated
+    component, those REML holds at 0 included: at the boundary the estimate is still an
+    estimate (from these data the variance could as well be the information's sd), so what
+    uses Cov(theta) (the tests' and predictions' nu) counts its uncertainty too. Components
+    not ``allowed`` (held out, or dropped by :func:`select`) have none."""
     c = len(theta)
     cov = np.zeros((c, c))
-    a = np.flatnonzero(active)
+    a = np.flatnonzero(allowed | active)
     if a.size:
-        cov[np.ix_(a, a)] = np.linalg.pinv(info[np.ix_(a, a)])
+        # inverted at unit diagonal: the components' units (rad^2, m^2, relative) spread the
+        # information over many decades, where a plain pseudo-inverse's cut is not
+        # scale-free and would drop the small ones
+        block = info[np.ix_(a, a)]
+        d = np.sqrt(np.maximum(np.diag(block), 1e-300))
+        cov[np.ix_(a, a)] = np.linalg.pinv(block / np.outer(d, d), hermitian=True) / np.outer(d, d)
     return Reml(theta, active, cov, st.loglik, iterations, converged, np.full(c, np.nan))
 
 
@@ -287,7 +300,7 @@ def reml(
             converged = True
             break
     score, info = _score_information(rows, st)
-    return _fit_from(theta, act, info, st, iterations, converged)
+    return _fit_from(theta, act, allowed, info, st, iterations, converged)
 
 
 def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
@@ -300,13 +313,14 @@ def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
     tested = ~rows.required if tested is None else np.asarray(tested, bool) & ~rows.required
     fit = reml(rows, theta0)
     lrt = np.full(rows.n_components, np.nan)
+    allowed = np.ones(rows.n_components, bool)  # estimated (active, or held at 0 by REML)
     while True:
         candidates = [i for i in np.flatnonzero(fit.active) if tested[i]]
         if not candidates:
             break
         trials = {}
         for i in candidates:
-            keep = fit.active.copy()
+            keep = allowed.copy()
             keep[i] = False
             sub = reml(rows, np.where(keep, fit.theta, 0.0), keep)
             lrt[i] = max(2.0 * (fit.loglik - sub.loglik), 0.0)
@@ -315,7 +329,13 @@ def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
         if lrt[weakest] >= threshold:
             break
         fit = trials[weakest]
+        allowed[weakest] = False
         lrt[weakest] = np.nan
+    at_zero = tested & ~fit.active & allowed
+    if np.any(at_zero):
+        # a tested component REML puts at 0 has likelihood ratio 0: dropped like those the
+        # test rejects (it carries no uncertainty then)
+        fit = reml(rows, fit.theta, allowed & ~at_zero)
     lrt[~fit.active | ~tested] = np.nan
     return Reml(fit.theta, fit.active, fit.covariance, fit.loglik, fit.iterations,
                 fit.converged, lrt)  # fmt: skip
