@@ -20,9 +20,9 @@
 REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring;
 the device's per-pose error always estimated, 0 at the boundary: a known pose's 6-DoF error, a
 chain's joint readings; a chain's platform terms beyond its readings kept only when a
-likelihood-ratio test at 99% supports them; the coherent corner error always estimated), with
-V_k
-re-linearised at each solution, until the components settle (every change below 1% of its
+likelihood-ratio test at 99% supports them; the coherent corner error always estimated; an
+estimate at 0 keeps the uncertainty the information there gives it, for the tests' and the
+predictions' nu), with V_k re-linearised at each solution, until the components settle (every change below 1% of its
 standard error and the corner noise below 0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting
 the cap is ``converged: false`` with the reason. A last solve at the settled noise gives the
 reported estimate and covariance.
