@@ -22,10 +22,10 @@ the device's per-pose error always estimated, 0 at the boundary: a known pose's 
 chain's joint readings; a chain's platform terms beyond its readings kept only when a
 likelihood-ratio test at 99% supports them; the coherent corner error always estimated; an
 estimate at 0 keeps the uncertainty the information there gives it, for the tests' and the
-predictions' nu), with V_k re-linearised at each solution, until the components settle (every change below 1% of its
-standard error and the corner noise below 0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting
-the cap is ``converged: false`` with the reason. A last solve at the settled noise gives the
-reported estimate and covariance.
+predictions' nu), with V_k re-linearised at each solution, until the components settle (every
+change below 1% of its standard error and the corner noise below 0.1%), at most
+:data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with the reason. The solve of the round whose estimate settles
+is the reported one (its noise is within the tolerances of the settled noise).
 
 At the corner level every per-pose term acts in the span of D_k (the picture's pose
 directions), so each picture reduces exactly to its 6 pose coordinates plus a fixed
@@ -552,6 +552,10 @@ def settle(
                                 "change": change})  # fmt: skip
                 state, start = new, result
                 if change < 1.0:
+                    # settled: this solve's noise is within the tolerances of the estimate at
+                    # its solution, so it is the solve to report; a last one at the new
+                    # estimate would move it by a small part of its own sigmas
+                    change = 0.0
                     break
             else:
                 converged = False
