@@ -4,7 +4,6 @@ failing loudly (no half-written file) when a section cannot be drawn."""
 from __future__ import annotations
 
 import copy
-from html import unescape as html_unescape
 import importlib.util
 import json
 import math
@@ -13,6 +12,7 @@ import subprocess
 import sys
 import tomllib
 from fnmatch import fnmatch
+from html import unescape as html_unescape
 from pathlib import Path
 
 import numpy as np
@@ -307,8 +307,9 @@ def test_outliers_are_named_with_their_pictures(full_result, full_html):
 
     rule = full_result["info"]["row_tests"]["rule"]
     assert "99.9% jointly" in rule and rule in html_unescape(table)
-    found = re.findall(r"(\w[\w ]*?) (\d)·F\(\d, ν ([\d.e+]+)–([\d.e+]+)\) > ([\d.]+)–([\d.]+)",
-                       rule)
+    found = re.findall(
+        r"(\w[\w ]*?) (\d)·F\(\d, ν ([\d.e+]+)–([\d.e+]+)\) > ([\d.]+)–([\d.]+)", rule
+    )
     assert {f[0] for f in found} == {"pose", "q1 reading", "q5 reading"}, rule
     for _, d, nu_lo, nu_hi, lim_lo, lim_hi in found:
         d = int(d)

@@ -29,8 +29,6 @@ import time
 from dataclasses import dataclass
 
 import gtsam
-
-from spherical_calib.exceptions import ConvergenceError
 import numpy as np
 
 from factors import keys
@@ -38,6 +36,7 @@ from factors.noise import gaussian, robust
 from factors.pose_factor import PoseBatch, parameter_prior, pose_factor
 from spherical_calib.calibration.problem import Problem
 from spherical_calib.calibration.result import CalibrationResult, build_result
+from spherical_calib.exceptions import ConvergenceError
 
 log = logging.getLogger(__name__)
 #: Pose tangent reorder: GTSAM [dr; dt] -> package [dt; dr] (an involution).
@@ -84,7 +83,8 @@ def _indeterminate(exc: RuntimeError, what: str) -> Exception:
     return ConvergenceError(
         f"{what} is indeterminate near {name}: these rows hardly "
         f"determine it (too few pictures, or poses too alike); add pictures that turn about "
-        f"other axes, or hold parameters with --fix / --prior-sigma")
+        f"other axes, or hold parameters with --fix / --prior-sigma"
+    )
 
 
 def run_lm(
@@ -177,7 +177,7 @@ def _dense_marginal(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, wanted
     w, V = np.linalg.eigh(0.5 * (H + H.T))
     if w[0] <= 1e-14 * w[-1]:
         raise _indeterminate(exc, "the estimate's information matrix") from exc
-    return ((V[:n] / w) @ V[:n].T)
+    return (V[:n] / w) @ V[:n].T
 
 
 def add_parameter_priors(graph: gtsam.NonlinearFactorGraph, problem: Problem) -> None:

@@ -8,8 +8,8 @@ the current model), X = T_C_0 and Y = T_M_T unknown. Relative motions remove Y:
 so the rotation vectors satisfy alpha_ij = R_X beta_ij: R_X by orthogonal Procrustes (Kabsch)
 on all pairs (Park & Martin's solution; the vectors' lengths weight large motions), then t_X by
 linear least squares on (R_Aij - I) t_X = R_X t_Bij - t_Aij, and Y as the chordal mean of
-(X B_k)^-1 A_k. A Levenberg–Marquardt refinement on the 12 pose parameters with the errors held fixed
-(:func:`refine_poses`) follows; it is step 1 of the first-order method as well.
+(X B_k)^-1 A_k. A Levenberg–Marquardt refinement on the 12 pose parameters with the errors
+held fixed (:func:`refine_poses`) follows; it is step 1 of the first-order method as well.
 """
 
 from __future__ import annotations

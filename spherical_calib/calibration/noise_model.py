@@ -24,8 +24,9 @@ likelihood-ratio test at 99% supports them; the coherent corner error always est
 estimate at 0 keeps the uncertainty the information there gives it, for the tests' and the
 predictions' nu), with V_k re-linearised at each solution, until the components settle (every
 change below 1% of its standard error and the corner noise below 0.1%), at most
-:data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with the reason. The solve of the round whose estimate settles
-is the reported one (its noise is within the tolerances of the settled noise).
+:data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with the reason. The
+solve of the round whose estimate settles is the reported one (its noise is within the
+tolerances of the settled noise).
 
 At the corner level every per-pose term acts in the span of D_k (the picture's pose
 directions), so each picture reduces exactly to its 6 pose coordinates plus a fixed
