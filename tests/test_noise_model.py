@@ -43,6 +43,22 @@ def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0):
                    np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
 
 
+def _predict_new_group(rng, rows, fit, theta_a):
+    """A new group of the one-way model (true variances theta_a and 1) predicted from the
+    fitted ones: chi2 / m of its residual y_new - mu_hat against S = theta_a 11^T + theta_e I
+    + Var(mu_hat) 11^T at the estimates, and S."""
+    g, m = rows.v.shape
+    one = np.ones((m, m))
+    ta, te = fit.theta
+    V = ta * one + te * np.eye(m)
+    Vi = np.linalg.inv(V)
+    info = g * np.sum(Vi)
+    mu = np.sum(Vi @ rows.v.T) / info  # GLS mean of the groups
+    r = 3.0 + rng.normal(0, math.sqrt(theta_a)) + rng.normal(0, 1.0, m) - mu
+    S = V + one / info
+    return r @ np.linalg.solve(S, r) / m, S
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_reml_is_the_anova_estimate_of_the_balanced_one_way_model(seed):
     rng = np.random.default_rng(seed)
@@ -235,14 +251,8 @@ def test_a_variance_held_at_zero_still_counts_in_a_predictions_dof():
     for i in range(reps):
         _, rows = _one_way(rng, g, m, 0.3, 1.0)
         fit = reml(rows, np.array([0.3, 1.0]))
-        ta, te = fit.theta
-        V = ta * one + te * np.eye(m)
-        Vi = np.linalg.inv(V)
-        info = g * np.sum(Vi)
-        mu = np.sum(Vi @ rows.v.T) / info
-        r = 3.0 + rng.normal(0, math.sqrt(0.3)) + rng.normal(0, 1.0, m) - mu
-        S = V + one / info
-        stat[i] = r @ np.linalg.solve(S, r) / m
+        ta = fit.theta[0]
+        stat[i], S = _predict_new_group(rng, rows, fit, 0.3)
         dS = np.stack([one, np.eye(m)])[:, None]
         nu_new[i] = prediction_dof(S[None], dS, fit.covariance)[0]
         boundary[i] = ta == 0.0
@@ -432,15 +442,7 @@ def test_predictions_under_estimated_variances_have_their_size():
     for i in range(reps):
         _, rows = _one_way(rng, g, m, 1.0, 1.0)
         fit = reml(rows, np.array([1.0, 1.0]))
-        ta, te = fit.theta
-        V = ta * one + te * np.eye(m)
-        Vi = np.linalg.inv(V)
-        info = g * np.sum(Vi)
-        mu = np.sum(Vi @ rows.v.T) / info  # GLS mean of the groups
-        y_new = 3.0 + rng.normal(0, 1.0) + rng.normal(0, 1.0, m)
-        S = V + one / info
-        r = y_new - mu
-        stat[i] = r @ np.linalg.solve(S, r) / m
+        stat[i], S = _predict_new_group(rng, rows, fit, 1.0)
         dof[i] = prediction_dof(S[None], np.stack([one, np.eye(m)])[:, None], fit.covariance)[0]
     assert np.median(dof) < 30  # the estimate's few dof matter here
     p = stats.f_sf(stat, m, dof)

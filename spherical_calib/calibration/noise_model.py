@@ -541,11 +541,12 @@ def settle(
                 f"too few to fit: the data do not follow the model; check the noise settings "
                 f"and the data"
             )
+        reported = False  # the last round's solve is the one to report
         if estimate_noise:
             for rnd in range(NOISE_ROUNDS):
                 result = run(state, rows, "none", start)
                 if not result.converged:  # no noise from a solve that did not converge
-                    change = 0.0
+                    reported = True
                     break
                 new = estimate(result, rows, state)
                 change = settled_change(state, new)
@@ -556,13 +557,13 @@ def settle(
                     # settled: this solve's noise is within the tolerances of the estimate at
                     # its solution, so it is the solve to report; a last one at the new
                     # estimate would move it by a small part of its own sigmas
-                    change = 0.0
+                    reported = True
                     break
             else:
                 converged = False
                 reason = (f"the noise model did not settle in {NOISE_ROUNDS} rounds "
                           f"(last change {change:.3g} of the tolerance)")  # fmt: skip
-        if not (estimate_noise and change == 0.0):  # the last round's solve is at ``state``
+        if not reported:
             result = run(state, rows, "none", start)
         start = result
         tests = test(result, state, rows)

@@ -38,8 +38,7 @@ import numpy as np
 
 from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.measurements import CornerData, Observations
-from spherical_calib.stats import f_as_chi2, f_sf
-from spherical_calib.validation.holdout import dof_range_text
+from spherical_calib.validation.holdout import chi2_reference, dof_range_text
 
 #: Data sets of at most this many rows are left out one row at a time.
 LEAVE_ONE_OUT_ROWS = 20
@@ -125,13 +124,12 @@ class Fold:
         return float(np.mean(self.chi2) / 6.0)
 
     def reference_dof(self) -> np.ndarray:
-        return (np.full(len(self.chi2), np.inf) if self.chi2_dof is None
-                else np.asarray(self.chi2_dof, float))  # fmt: skip
+        return chi2_reference(self.chi2, self.chi2_dof)[0]
 
     def chi2_equivalent(self) -> np.ndarray:
         """Each row's chi2 / 6 referred to F(6, nu), on the chi2(6) / 6 scale (mean 1 when
         honest; :func:`~spherical_calib.stats.f_as_chi2`)."""
-        return f_as_chi2(self.chi2 / 6.0, 6.0, self.reference_dof())
+        return chi2_reference(self.chi2, self.chi2_dof)[2]
 
     def figures(self) -> dict:
         """The fold's figures: "position_mean_m", "rotation_mean_rad", "mean_chi2_per_dof",
@@ -156,9 +154,7 @@ class Fold:
         return out
 
     def to_json_dict(self) -> dict:
-        nu = self.reference_dof()
-        p = f_sf(self.chi2 / 6.0, 6.0, nu)
-        eq = self.chi2_equivalent()
+        nu, p, eq = chi2_reference(self.chi2, self.chi2_dof)
         return {
             "repeat": self.repeat,
             "fold": self.index,

@@ -134,26 +134,18 @@ class ValidationResult:
     @property
     def p_value(self) -> np.ndarray | None:
         """Each row's P(F(6, nu) > chi2 / 6): uniform when the predictions are honest."""
-        if self.chi2 is None:
-            return None
-        return f_sf(self.chi2 / 6.0, 6.0, self._dof())
+        return None if self.chi2 is None else chi2_reference(self.chi2, self.chi2_dof)[1]
 
     @property
     def chi2_equivalent(self) -> np.ndarray | None:
         """Each row's chi2 / 6 referred to F(6, nu) and put on the chi2(6) / 6 scale
         (:func:`~spherical_calib.stats.f_as_chi2`): mean 1 when honest, whatever nu."""
-        if self.chi2 is None:
-            return None
-        return f_as_chi2(self.chi2 / 6.0, 6.0, self._dof())
+        return None if self.chi2 is None else chi2_reference(self.chi2, self.chi2_dof)[2]
 
     @property
     def mean_chi2_equivalent_per_dof(self) -> float:
         e = self.chi2_equivalent
         return float(np.mean(e)) if e is not None else math.nan
-
-    def _dof(self) -> np.ndarray:
-        return (np.full(len(self.chi2), np.inf) if self.chi2_dof is None
-                else np.asarray(self.chi2_dof, float))  # fmt: skip
 
     @property
     def n_poses(self) -> int:
@@ -216,7 +208,7 @@ class ValidationResult:
         if self.in_sample_rows:
             out["in_sample_rows"] = list(self.in_sample_rows)
         if self.chi2 is not None:
-            nu, p, eq = self._dof(), self.p_value, self.chi2_equivalent
+            nu, p, eq = chi2_reference(self.chi2, self.chi2_dof)
             out["rows"] = [
                 {"image": None if self.images is None else self.images[k],
                  "residual": a.r[k].tolist(),
@@ -285,7 +277,7 @@ class ValidationResult:
                 f"(1 when the predicted uncertainty is honest; median "
                 f"{np.median(self.chi2) / 6:.2f})"
             )
-            nu = self._dof()
+            nu = chi2_reference(self.chi2, self.chi2_dof)[0]
             if np.any(np.isfinite(nu)):
                 lines.append(
                     f"  referred to F(6, nu) (what the noise model estimated, nu = "
@@ -294,6 +286,15 @@ class ValidationResult:
                     f"{np.min(self.p_value):.3g}"
                 )
         return "\n".join(lines)
+
+
+def chi2_reference(chi2: np.ndarray, chi2_dof: np.ndarray | None):
+    """(nu, p, equivalent) of held-out rows' chi2 (6 dof) with their reference dof nu (None:
+    all inf, chi2(6)): p = P(F(6, nu) > chi2 / 6), and chi2 / 6 on the chi2(6) / 6 scale
+    (:func:`~spherical_calib.stats.f_as_chi2`)."""
+    x = np.asarray(chi2, float) / 6.0
+    nu = np.full(x.shape, np.inf) if chi2_dof is None else np.asarray(chi2_dof, float)
+    return nu, f_sf(x, 6.0, nu), f_as_chi2(x, 6.0, nu)
 
 
 def dof_range_text(nu: np.ndarray) -> str:
