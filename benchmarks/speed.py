@@ -1,7 +1,8 @@
 """Where the time goes, side by side with a baseline: render, detect, calibrate, demo, tests.
 
 Every figure is measured in this one run, alternating the two sides where they are timed
-against each other, because these machines are noisy:
+against each other, because these machines are noisy (the processes' figures are medians
+over the repeats, which one stalled run does not move):
 
 - **render**: the exact-coverage renderer against the former lattice renderer (kept as
   ``RenderOptions(method="lattice")``), s a 1280 x 1024 picture in the default scene;
@@ -13,7 +14,11 @@ against each other, because these machines are noisy:
 
 The baseline is a git revision (default ``895370e``, the code before the work of issues 13–18)
 checked out into a temporary folder and run with ``PYTHONPATH`` pointing at it (the same
-installed dependencies). Prints a table; asserts nothing.
+installed dependencies). Both trees are byte-compiled first and their processes run with
+bytecode caching on, as an installed package runs: where ``PYTHONDONTWRITEBYTECODE`` is set
+(some sandboxes set it), every process would otherwise compile every module it imports, which
+charges each side for its lines of source rather than its work. Prints a table; asserts
+nothing.
 
 Run: ``python benchmarks/speed.py [--baseline REV] [--repeats 2] [--suite]``.
 """
@@ -43,9 +48,23 @@ def _baseline_tree(rev: str, where: Path) -> Path:
     return where
 
 
+def _env(tree: Path) -> dict:
+    """The environment a side's processes run in: its sources first, bytecode cached."""
+    env = dict(os.environ, PYTHONPATH=str(tree), MPLBACKEND="Agg")
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def _compile(tree: Path) -> None:
+    """Byte-compile a side's packages (untimed), so neither side's timings include it."""
+    dirs = [str(tree / d) for d in ("spherical_calib", "factors") if (tree / d).is_dir()]
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *dirs], env=_env(tree),
+                   check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+
+
 def _run(tree: Path, argv: list[str], cwd: Path) -> float:
     """Seconds of ``spherical-calib argv`` run from ``tree``'s sources."""
-    env = dict(os.environ, PYTHONPATH=str(tree), MPLBACKEND="Agg")
+    env = _env(tree)
     code = f"import sys; from spherical_calib.cli.main import main; sys.exit(main({argv!r}))"
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, check=True,
@@ -103,6 +122,8 @@ def main(baseline: str = "895370e", repeats: int = 2, suite: bool = False) -> No
         tmp = Path(tmp)
         base = _baseline_tree(baseline, tmp / "baseline")
         here = ROOT
+        for tree in (base, here):
+            _compile(tree)
         ds = tmp / "ds"
         simulate_dataset(ds, grid=8, seed=0, progress=False)
         ours, plain = _detect(ds)
@@ -116,20 +137,20 @@ def main(baseline: str = "895370e", repeats: int = 2, suite: bool = False) -> No
                     t[side].append(_run(tree, ["calibrate", str(ds), "--level", level, "-o",
                                                str(out), "-q"], tmp))  # fmt: skip
             label = f"calibrate --level {level}, s (64 pictures)"
-            rows.append((label, baseline, float(np.mean(t["base"])), "this tree",
-                         float(np.mean(t["here"]))))  # fmt: skip
+            rows.append((label, baseline, float(np.median(t["base"])), "this tree",
+                         float(np.median(t["here"]))))  # fmt: skip
         t = {"base": [], "here": []}
         for _ in range(repeats):
             for side, tree in (("base", base), ("here", here)):
                 out = tmp / f"demo_{side}"
                 shutil.rmtree(out, ignore_errors=True)
                 t[side].append(_run(tree, ["demo", str(out), "-q"], tmp))
-        rows.append(("demo, s", baseline, float(np.mean(t["base"])), "this tree",
-                     float(np.mean(t["here"]))))  # fmt: skip
+        rows.append(("demo, s", baseline, float(np.median(t["base"])), "this tree",
+                     float(np.median(t["here"]))))  # fmt: skip
         if suite:
             t = {}
             for side, tree in (("base", base), ("here", here)):
-                env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(tree))
+                env = _env(tree)
                 t0 = time.perf_counter()
                 subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"],
                                cwd=tree, env=env, stdout=subprocess.DEVNULL,

@@ -21,8 +21,10 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.io.dataset import (
     CAMERA_FILE,
+    DETECTIONS_FILE,
     IMAGES_DIR,
     JOINTS_FILE,
+    OBSERVATIONS_FILE,
     TARGET_FILE,
     Dataset,
     read_dataset,
@@ -42,8 +44,6 @@ from spherical_calib.vision.parallel import parallel_map
 from spherical_calib.vision.render import RenderOptions, render_with_options, write_image
 from spherical_calib.vision.target import CharucoTarget
 
-OBSERVATIONS_FILE = "observations.csv"
-DETECTIONS_FILE = "detections.json"
 #: Fewest usable pictures for ``detect`` to succeed (a pose-level calibration needs several).
 MIN_PICTURES = 3
 

@@ -93,6 +93,25 @@ def test_first_order_on_a_dataset(detected):
     assert res.method == "first-order" and np.max(np.abs(z)) < 4.0
 
 
+def test_calibrating_a_detected_dataset_loads_no_opencv(detected, tmp_path):
+    """Its detections are read, not made: a fresh interpreter's ``calibrate`` leaves cv2
+    (and the parallel detector with its progress bars) unimported, the start-up the speed
+    figures count."""
+    import subprocess
+    import sys
+
+    root, _ = detected
+    code = (
+        "import sys; from spherical_calib.cli.main import main; "
+        f"code = main(['calibrate', {str(root)!r}, '-o', {str(tmp_path / 'r.json')!r}, '-q']); "
+        "print(code, sorted(m for m in ('cv2', 'tqdm', 'spherical_calib.pipeline') "
+        "if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split("\n")[-2]  # fmt: skip
+    assert out == "0 []", out
+
+
 def test_cli_simulate_then_calibrate_dataset(tmp_path, capsys):
     root = tmp_path / "sim"
     assert main(["simulate", str(root), "--grid", "4", "--seed", "2", "-q"]) == 0

@@ -183,7 +183,8 @@ def _state(rows: Rows, theta: np.ndarray) -> _State | None:
     W = np.linalg.inv(V)
     WH = W @ rows.H
     Lam = rows.extra_information
-    N = np.einsum("kma,kmb->ab", rows.H, WH) + Lam
+    n = rows.H.shape[-1]
+    N = rows.H.reshape(-1, n).T @ WH.reshape(-1, n) + Lam
     sign, logdet_n = np.linalg.slogdet(N)
     if sign <= 0:
         return None
@@ -203,12 +204,14 @@ def _score_information(rows: Rows, st: _State) -> tuple[np.ndarray, np.ndarray]:
     Z = st.W[None] @ C  # W_k C_ik
     tr_wc = np.einsum("ikaa->i", Z)
     X = C @ st.WH[None]  # C_ik W_k H_k
-    M = np.einsum("kma,ikmb->iab", st.WH, X)  # sum_k H^T W C_i W H
+    n = st.WH.shape[-1]
+    M = st.WH.reshape(-1, n).T @ X.reshape(len(C), -1, n)  # sum_k H^T W C_i W H
     tr_rc = tr_wc - np.einsum("ab,iba->i", st.Ni, M)
     q = np.einsum("km,ikmn,kn->i", st.Wv, C, st.Wv)
-    s1 = np.einsum("ikab,jkba->ij", Z, Z)
+    c = len(C)
+    s1 = Z.reshape(c, -1) @ np.swapaxes(Z, -1, -2).reshape(c, -1).T  # tr(Z_i Z_j)
     Y = st.W[None] @ X @ st.Ni
-    s2 = np.einsum("ikma,jkma->ij", X, Y)
+    s2 = X.reshape(c, -1) @ Y.reshape(c, -1).T
     NM = st.Ni[None] @ M
     s3 = np.einsum("iab,jba->ij", NM, NM)
     return 0.5 * (q - tr_rc), 0.5 * (s1 - 2.0 * s2 + s3)
@@ -366,9 +369,11 @@ def covariance_correction(rows: Rows, fit: Reml) -> np.ndarray:
     C = rows.C[active]
     W = fit.covariance[np.ix_(active, active)]
     X = C @ st.WH[None]  # C_i W H
-    P = np.einsum("kma,ikmb->iab", st.WH, X)
+    P = st.WH.reshape(-1, n).T @ X.reshape(len(C), -1, n)
     Q = np.einsum("ikma,jkmb->ijab", X, st.W[None] @ X)
-    inner = np.einsum("ij,ijab->ab", W, Q) - np.einsum("ij,iab,bc,jcd->ad", W, P, st.Ni, P)
+    inner = np.einsum("ij,ijab->ab", W, Q) - np.einsum(
+        "ij,iab,bc,jcd->ad", W, P, st.Ni, P, optimize=True
+    )
     return 2.0 * st.Ni @ inner @ st.Ni
 
 
@@ -391,7 +396,7 @@ def leave_one_out(rows: Rows, fit: Reml) -> np.ndarray:
     WCW = st.W[None] @ C @ st.W[None]  # (a, N, m, m)
     q = np.einsum("km,ikmn,kn->ki", st.v, WCW, st.v)
     tr = np.einsum("ikaa->ki", st.W[None] @ C)
-    tr -= np.einsum("ab,kma,ikmn,knb->ki", st.Ni, rows.H, WCW, rows.H)
+    tr -= np.einsum("ab,kma,ikmn,knb->ki", st.Ni, rows.H, WCW, rows.H, optimize=True)
     score = 0.5 * (q - tr)  # (N, a)
     _, info = _score_information(rows, st)
     step = score @ np.linalg.pinv(info[np.ix_(active, active)]).T
@@ -590,7 +595,7 @@ def project_rows(v: np.ndarray, H: np.ndarray, B: np.ndarray):
     vr = np.einsum("kmd,km->kd", Q, v)
     Hr = np.swapaxes(Q, -1, -2) @ H
     ssr = np.maximum(np.sum(v * v, axis=-1) - np.sum(vr * vr, axis=-1), 0.0)
-    HtH = np.einsum("kma,kmb->kab", H, H) - np.einsum("kda,kdb->kab", Hr, Hr)
+    HtH = np.swapaxes(H, -1, -2) @ H - np.swapaxes(Hr, -1, -2) @ Hr
     Htv = np.einsum("kma,km->ka", H, v) - np.einsum("kda,kd->ka", Hr, vr)
     return vr, Hr, R, ssr, HtH, Htv
 

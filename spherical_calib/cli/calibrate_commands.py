@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     inputs = [source]
     detect_first = False
     if is_dataset:
-        from spherical_calib.pipeline import DETECTIONS_FILE, OBSERVATIONS_FILE
+        from spherical_calib.io.dataset import DETECTIONS_FILE, OBSERVATIONS_FILE
 
         found = [source / OBSERVATIONS_FILE, source / DETECTIONS_FILE]
         detect_first = not all(p.exists() for p in found)

@@ -31,6 +31,9 @@ from spherical_calib.vision.target import CharucoTarget, load_target, save_targe
 JOINTS_FILE = "joints.csv"
 CAMERA_FILE = "camera.json"
 TARGET_FILE = "target.json"
+#: What ``detect`` writes into a DATASET (``calibrate`` reads them).
+OBSERVATIONS_FILE = "observations.csv"
+DETECTIONS_FILE = "detections.json"
 IMAGES_DIR = "images"
 JOINT_COLUMNS = ("image",) + FIVE_BAR_JOINTS
 
