@@ -320,5 +320,7 @@ def test_result_json_has_the_spec_keys(results):
 def test_first_order_plain_update_is_slow_but_reported(simulated):
     path, _ = simulated
     plain = solve(prepare(read_observations(path)), "first-order-plain", max_iterations=20)
-    assert not plain.converged and plain.iterations == 20
+    # each solve is capped at 20; the first, stopped short, is continued once at the noise
+    # its residuals give, and the second, stopped short too, is reported as it is
+    assert not plain.converged and plain.iterations == 2 * 20
     assert plain.method == "first-order"

@@ -145,3 +145,35 @@ def test_a_fold_that_does_not_converge_is_named(monkeypatch):
     monkeypatch.setattr(calibration, "calibrate_rows", flaky)
     with pytest.raises(ConvergenceError, match=r"the fold holding out row 3 \(fitted to 15 rows\)"):
         cross_validate_rows(obs, level="pose", workers=1, baseline=False)
+
+
+def test_a_fold_whose_calibration_does_not_converge_is_flagged(monkeypatch):
+    """A fold whose calibration returns converged: false (here its noise model is given one
+    round, so it cannot settle) still counts in the figures, and the table, the JSON and the
+    report say which folds and why; the others are not flagged."""
+    import spherical_calib.calibration as calibration
+    from spherical_calib.calibration import noise_model
+    from spherical_calib.report.crossval import build_folds, build_summary
+
+    rng = np.random.default_rng(2)
+    device = random_device(rng)
+    obs, _ = simulate_observations(device, workspace_grid(4, 40.0), 20e-6, 1e-4, rng)
+    real, rounds = calibration.calibrate_rows, noise_model.NOISE_ROUNDS
+
+    def one_round_for_row_3(observations, corners=None, **options):
+        held_3 = not np.any(np.all(np.isclose(observations.joints, obs.joints[2]), axis=1))
+        monkeypatch.setattr(noise_model, "NOISE_ROUNDS", 1 if held_3 else rounds)
+        return real(observations, corners, **options)
+
+    monkeypatch.setattr(calibration, "calibrate_rows", one_round_for_row_3)
+    cv = cross_validate_rows(obs, level="pose", workers=1, baseline=False)
+    bad = cv.unconverged()
+    assert [list(f.rows) for f in bad] == [[2]]
+    assert "did not settle in 1 rounds" in bad[0].convergence
+    assert "warning: 1 of 16 fold(s) did not converge" in cv.table()
+    data = cv.to_json_dict()
+    assert data["folds_not_converged"] == 1
+    assert [f["converged"] for f in data["folds"]].count(False) == 1
+    card = [c for c in build_summary(cv)["cards"] if c["k"] == "fits converged"]
+    assert card and card[0]["v"] == "15 of 16" and card[0]["cls"] == "warn"
+    assert sum(r[-1] != "yes" for r in build_folds(cv)["rows"]) == 1

@@ -453,3 +453,64 @@ def test_predictions_under_estimated_variances_have_their_size():
     eq = stats.f_as_chi2(stat, m, dof)
     assert abs(np.mean(eq) - 1.0) < 4 * math.sqrt(2 / m / reps), np.mean(eq)
     assert np.mean(stat) > 1.05
+
+
+class _Solve:
+    """A fake solve for :func:`noise_model.settle`: it records the noise it ran at."""
+
+    def __init__(self, theta, converged=True):
+        self.theta, self.converged, self.iterations = np.array(theta), converged, 1
+
+
+def _settle_with(estimate_of, first_converges=True, relax_from=None, monkeypatch=None):
+    """settle() on a one-component closed form: the solve at noise theta 'lands' at theta,
+    and the noise estimated there is estimate_of(theta) (sd 1, so the tolerance is 0.01)."""
+    from spherical_calib.calibration import noise_model as nm
+    from spherical_calib.calibration.variance import Reml
+
+    if relax_from is not None:
+        monkeypatch.setattr(nm, "RELAX_FROM_ROUND", relax_from)
+    calls = []
+
+    def fit(state, rows, kernel, start):
+        calls.append(float(state.theta[0]))
+        return _Solve(state.theta, first_converges or len(calls) > 1)
+
+    def estimate(result, rows, prev):
+        t = np.array([estimate_of(float(result.theta[0]))])
+        reml = Reml(t, np.array([True]), np.eye(1), 0.0, 1, True, np.full(1, np.nan))
+        return nm.NoiseState(t, reml, np.full((3, 6, 6), t[0]) + np.eye(6))
+
+    def test(result, state, rows):
+        z = np.zeros((3, 1))
+        return nm.RowTests(("pose",), z, z + 1.0, ("chi2(6)",), np.array([0.001]))
+
+    state0 = nm.NoiseState(np.array([0.0]), None, np.tile(np.eye(6), (3, 1, 1)))
+    return nm.settle(fit, estimate, test, state0, 3), calls
+
+
+def test_the_noise_loop_settles_a_two_cycle_at_its_fixed_point(monkeypatch):
+    """A noise whose solve moves it back as far as it moved (theta -> 10 - theta, the
+    2-cycle a nearly degenerate set gives) never settles by plain iteration; from round
+    RELAX_FROM_ROUND the solve runs halfway, which for this map is the fixed point 5 itself,
+    and that solve is the one reported."""
+    plain, _ = _settle_with(lambda t: 10.0 - t, relax_from=10**6, monkeypatch=monkeypatch)
+    assert not plain.converged and "did not settle" in plain.reason
+    relaxed, calls = _settle_with(lambda t: 10.0 - t, relax_from=2, monkeypatch=monkeypatch)
+    assert relaxed.converged, relaxed.reason
+    assert relaxed.state.theta[0] == pytest.approx(5.0, abs=0.01)
+    assert calls[-1] == pytest.approx(5.0, abs=0.01)  # the reported solve ran at it
+    # a contraction settles as before, without relaxing (3 solves: 0 -> 4 -> 4.8 -> 4.96 ...)
+    fast, calls = _settle_with(lambda t: 4.0 + 0.2 * t, monkeypatch=monkeypatch)
+    assert fast.converged and fast.state.theta[0] == pytest.approx(5.0, abs=0.01)
+    assert calls[:3] == pytest.approx([0.0, 4.0, 4.8])
+
+
+def test_a_solve_that_stops_short_at_the_start_goes_on_at_the_noise_it_gives():
+    """The first solve (at the start's noise, 0) hits its cap: its residuals still give the
+    noise (here 4 + 0.2 theta), and the loop goes on from there to the settled solve, which
+    converged; before, the stopped solve was reported with no noise estimated."""
+    out, calls = _settle_with(lambda t: 4.0 + 0.2 * t, first_converges=False)
+    assert out.converged and out.result.converged
+    assert out.history[0]["solve_converged"] is False and calls[1] == pytest.approx(4.0)
+    assert out.state.theta[0] == pytest.approx(5.0, abs=0.01)

@@ -163,3 +163,42 @@ def test_outlier_power_over_independent_devices(tmp_path):
     assert max(missed["reading"], missed["corners"]) <= 2, missed
     assert missed["both, robust"] <= 4, missed  # 80 faults
     assert false / clean < 0.01, (false, clean)
+
+
+def test_three_pictures_of_a_robot_find_its_per_pose_error_at_the_corner_level(tmp_path):
+    """Three rendered pictures of a simulated robot (2 mm / 0.2° reported-pose error) whose
+    motions leave T_cam_base and T_M_target nearly free along one direction (condition number
+    about 4e4). The corner level's first solve, at no per-pose error, cannot converge there;
+    its residuals still give the noise, and the loop goes on: it finds the per-pose error the
+    pose level finds from the same pictures, names no picture an outlier, and lands where the
+    pose level does, well within its sigmas. (Before, that first solve was reported: two of
+    the three pictures named outliers, the sigmas 50x too small.)"""
+    from spherical_calib.calibration import calibrate_rows
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.kinematics.lie import so3_log
+    from spherical_calib.workflow import robot_scene
+
+    scene = robot_scene(np.random.default_rng([0, 1]), 4)
+    root = tmp_path / "robot"
+    simulate_dataset(root, device=scene.device, q=scene.q_reported, q_true=scene.q_true,
+                     camera=scene.camera, target=scene.target, seed=1, progress=False)  # fmt: skip
+    mech = scene.device.model
+    detect_dataset(root, progress=False, joint_names=mech.joint_names)
+    obs = read_observations(root / "observations.csv", mech.joint_names)
+    fit = np.array([1, 2, 3])
+    obs3, corners3 = obs.subset(fit), read_corner_data(root, obs).subset(fit)
+    corner = calibrate_rows(obs3, corners3, mechanism=mech, level="corner")
+    pose = calibrate_rows(obs3, None, mechanism=mech, level="pose")
+    assert corner.outliers == () and pose.outliers == ()
+    c, p = corner.per_pose_error, pose.per_pose_error
+    assert c.platform_sigma_t > 0 and c.platform_sigma_r > 0
+    assert c.platform_sigma_t == pytest.approx(p.platform_sigma_t, rel=0.1)
+    assert c.platform_sigma_r == pytest.approx(p.platform_sigma_r, rel=0.1)
+    sd = np.sqrt(np.diag(corner.covariance))
+    assert np.max(sd[:3]) > 0.1  # T_cam_base's position: tenths of a metre along the weak direction
+    # the pose level's T_cam_base in the corner level's tangent ([dt; dr], body frame)
+    R, t = corner.T_cam_base[:3, :3], corner.T_cam_base[:3, 3]
+    d = np.concatenate([R.T @ (pose.T_cam_base[:3, 3] - t),
+                        so3_log(R.T @ pose.T_cam_base[:3, :3])])  # fmt: skip
+    m2 = float(d @ np.linalg.solve(corner.covariance[:6, :6], d))
+    assert m2 < 1.0, m2  # inside the corner level's own 1-sigma ellipsoid (6 dof)

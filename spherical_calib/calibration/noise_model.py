@@ -26,7 +26,11 @@ predictions' nu), with V_k re-linearised at each solution, until the components 
 change below 1% of its standard error and the corner noise below 0.1%), at most
 :data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with the reason. The
 solve of the round whose estimate settles is the reported one (its noise is within the
-tolerances of the settled noise).
+tolerances of the settled noise). A solve that stopped short (its iteration cap, at a noise
+too small for a nearly degenerate set) still gives the noise at where it stopped, and the
+loop goes on from there, once; from round :data:`RELAX_FROM_ROUND` a round that did not
+halve the last change is followed by a solve halfway between the two noises
+(:func:`halfway`), which breaks the two-cycles such sets give.
 
 At the corner level every per-pose term acts in the span of D_k (the picture's pose
 directions), so each picture reduces exactly to its 6 pose coordinates plus a fixed
@@ -86,6 +90,9 @@ from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.stats import f_quantile
 
 NOISE_ROUNDS = 12
+#: From this round on, a round that has not at least halved the last one's change is followed
+#: by a solve halfway between the noise it used and the noise its solution gave.
+RELAX_FROM_ROUND = 2
 #: A round has settled when each component moved less than this fraction of its sd.
 SETTLE_FRACTION = 0.01
 #: ... and the corner noise less than this relative change.
@@ -472,6 +479,26 @@ class Settled:
     seconds: float = 0.0
 
 
+def halfway(old: NoiseState, new: NoiseState) -> NoiseState:
+    """The noise midway between ``old`` (what a solve used) and ``new`` (what its solution
+    gave): the components' mean, each row's covariance the mean of the two (V_k is linear in
+    the components, so at one linearisation that is V_k at their mean), the rest from ``new``.
+
+    Where a small change of the noise moves the solution enough to move the noise back (a
+    nearly degenerate set: three pictures of a hand-eye scene, whose weak direction is
+    weighted by the per-pose error itself), the rounds cycle between two states; the fixed
+    point lies between them, and the solve at their midpoint lands near it."""
+    if isinstance(new.covariances, np.ndarray):
+        cov = 0.5 * (np.asarray(old.covariances) + new.covariances)
+    else:
+        cov = [0.5 * (a + b) for a, b in zip(old.covariances, new.covariances, strict=True)]
+    s2 = new.corner_sigma2
+    if s2 is not None and old.corner_sigma2 is not None:
+        s2 = 0.5 * (old.corner_sigma2 + s2)
+    return dataclasses.replace(new, theta=0.5 * (old.theta + new.theta), covariances=cov,
+                               corner_sigma2=s2)  # fmt: skip
+
+
 def settled_change(old: NoiseState, new: NoiseState) -> float:
     """How far the noise moved, in units of the settle tolerances (< 1: settled)."""
     if np.array_equal(old.theta, new.theta) and (
@@ -542,23 +569,46 @@ def settle(
                 f"and the data"
             )
         reported = False  # the last round's solve is the one to report
+        last_change = math.inf
+        stopped_short = False  # a solve that stops short is continued once (below)
         if estimate_noise:
             for rnd in range(NOISE_ROUNDS):
                 result = run(state, rows, "none", start)
-                if not result.converged:  # no noise from a solve that did not converge
-                    reported = True
+                if not result.converged:
+                    if stopped_short or rnd == NOISE_ROUNDS - 1:
+                        reported = True  # stopped short again, or in the last round: say so
+                        break
+                    stopped_short = True
+                try:
+                    new = estimate(result, rows, state)
+                except ValueError as exc:
+                    if result.converged:
+                        raise
+                    reported, converged = True, False
+                    reason = (f"the solve stopped short and the noise could not be estimated "
+                              f"where it stopped ({exc})")  # fmt: skip
                     break
-                new = estimate(result, rows, state)
                 change = settled_change(state, new)
                 history.append({"outer": outer, "round": rnd, "theta": new.theta.tolist(),
-                                "change": change})  # fmt: skip
-                state, start = new, result
-                if change < 1.0:
+                                "change": change,
+                                "solve_converged": bool(result.converged)})  # fmt: skip
+                # A solve that stopped short (its iteration cap) at a noise too small for the
+                # data, e.g. the start's zero per-pose error on a nearly degenerate set, where
+                # the stiff fit crawls along its weak direction, still gives the noise its
+                # residuals need: REML re-solves the linearised rows at each theta, so its
+                # estimate does not need the solve's stationarity; the next solve, at that
+                # noise and from where this one stopped, goes on (once: a second solve that
+                # stops short is reported as it is, its cap being the caller's).
+                if change < 1.0 and result.converged:
                     # settled: this solve's noise is within the tolerances of the estimate at
                     # its solution, so it is the solve to report; a last one at the new
                     # estimate would move it by a small part of its own sigmas
+                    state, start = new, result
                     reported = True
                     break
+                slow = rnd >= RELAX_FROM_ROUND and change > 0.5 * last_change
+                last_change = change
+                state, start = (halfway(state, new) if slow else new), result
             else:
                 converged = False
                 reason = (f"the noise model did not settle in {NOISE_ROUNDS} rounds "
@@ -674,6 +724,7 @@ def _corrected(result, correction: np.ndarray):
 
 __all__ = [
     "NOISE_ROUNDS",
+    "RELAX_FROM_ROUND",
     "PER_POSE_MODES",
     "CornerRows",
     "Linearisation",
@@ -684,6 +735,7 @@ __all__ = [
     "pose_rows",
     "pose_tests",
     "settle",
+    "halfway",
     "settled_change",
     "with_noise_info",
 ]

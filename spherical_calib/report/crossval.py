@@ -34,6 +34,11 @@ def build_summary(cv: CrossValidation) -> dict:
         _card("fits", str(len(cv.folds))),
         _card("rows", str(cv.n_rows)),
         _card(
+            "fits converged",
+            f"{len(cv.folds) - len(cv.unconverged())} of {len(cv.folds)}",
+            "warn" if cv.unconverged() else "",
+        ),
+        _card(
             "predictive χ²/6", _pm(chi, 1.0, ".3f"), "" if 0.7 <= chi["mean"] <= 1.5 else "warn"
         ),  # fmt: skip
     ]
@@ -64,10 +69,11 @@ def build_folds(cv: CrossValidation) -> dict:
             row.append(fmt(d.get("pointing_rms_arcmin"), ".3f"))
         row.append(fmt(d["mean_chi2_per_dof"], ".3f"))
         row.append(fmt(d["mean_chi2_equivalent_per_dof"], ".3f"))
+        row.append("yes" if f.converged else f"no: {f.convergence}")
         rows.append(row)
     columns = ["repeat", "fold", "held out", "position mean (mm)", "rotation mean (deg)"]
     columns += ["pointing RMS (arcmin)"] if cv.is_pointing else []
-    return {"columns": columns + ["χ²/6", "χ²/6 referred to F(6, ν)"], "rows": rows}
+    return {"columns": columns + ["χ²/6", "χ²/6 referred to F(6, ν)", "converged"], "rows": rows}
 
 
 def build_predicted(cv: CrossValidation) -> dict:

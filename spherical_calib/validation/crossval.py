@@ -101,6 +101,8 @@ class Fold:
         per_pose_error: The fold's estimated per-pose error, in words.
         chi2_dof: Each row's reference dof nu (chi2 / 6 as F(6, nu); inf: chi2(6)), from what
             the fold's noise model estimated (:func:`~.holdout.prediction_dof`) (n,).
+        converged: Whether the fold's calibration converged (its solve and its noise model).
+        convergence: Its solver's account, in words.
     """
 
     repeat: int
@@ -118,6 +120,8 @@ class Fold:
     baseline_pointing_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     per_pose_error: str = ""
     chi2_dof: np.ndarray | None = None
+    converged: bool = True
+    convergence: str = ""
 
     @property
     def mean_chi2_per_dof(self) -> float:
@@ -161,6 +165,8 @@ class Fold:
             "rows": [int(i) for i in self.rows],
             **self.figures(),
             "per_pose_error": self.per_pose_error,
+            "converged": self.converged,
+            "convergence": self.convergence,
             "held_out": [
                 {"row": int(r), "image": None if self.images is None else self.images[i],
                  "residual": self.residual[i].tolist(),
@@ -223,6 +229,10 @@ class CrossValidation:
     def rows_reference_dof(self) -> np.ndarray:
         return np.concatenate([f.reference_dof() for f in self.folds])
 
+    def unconverged(self) -> tuple[Fold, ...]:
+        """The folds whose calibration did not converge (their figures are still counted)."""
+        return tuple(f for f in self.folds if not f.converged)
+
     def to_json_dict(self) -> dict:
         out = {
             "folds": [f.to_json_dict() for f in self.folds],
@@ -237,6 +247,7 @@ class CrossValidation:
             "rows_mean_chi2_per_dof": float(np.mean(self.rows_chi2())),
             "mean_chi2_equivalent_per_dof": self.figure("mean_chi2_equivalent_per_dof"),
             "rows_mean_chi2_equivalent_per_dof": float(np.mean(self.rows_chi2_equivalent())),
+            "folds_not_converged": len(self.unconverged()),
             "source": self.source,
             "settings": self.settings,
             "conventions": {
@@ -293,6 +304,12 @@ class CrossValidation:
                          f"{dof_range_text(nu)}: what the noise model estimated; over all "
                          f"held-out rows {np.mean(eq):.3f}, median "
                          f"{np.median(eq):.3f})")  # fmt: skip
+        bad = self.unconverged()
+        if bad:
+            first = bad[0]
+            lines.append(f"warning: {len(bad)} of {len(self.folds)} fold(s) did not converge "
+                         f"(counted above), e.g. repeat {first.repeat + 1} fold "
+                         f"{first.index + 1}: {first.convergence}")  # fmt: skip
         return "\n".join(lines)
 
 
@@ -321,7 +338,8 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
         more = f" and {held.size - 3} more" if held.size > 3 else ""
         raise ConvergenceError(f"the fold holding out {held_rows}{more} (fitted to "
                                f"{fit.size} rows): {exc}") from exc  # fmt: skip
-    out = {"validation": v, "per_pose_error": res.info.get("noise", "")}
+    out = {"validation": v, "per_pose_error": res.info.get("noise", ""),
+           "converged": bool(res.converged), "convergence": res.convergence}  # fmt: skip
     if baseline and mech.n_params:
         _, vb = fit_and_predict(dict(options, fix=tuple(mech.parameter_names)))
         out["baseline"] = vb
@@ -413,7 +431,7 @@ def cross_validate_rows(
             np.zeros(0) if b is None else np.linalg.norm(b.residuals_after.r[:, :3], axis=1),
             np.zeros(0) if b is None else np.linalg.norm(b.residuals_after.r[:, 3:], axis=1),
             np.zeros(0) if b is None else b.pointing_after_rad,
-            res["per_pose_error"], v.chi2_dof,
+            res["per_pose_error"], v.chi2_dof, res["converged"], res["convergence"],
         ))  # fmt: skip
     settings = {k2: v for k2, v in options.items() if k2 != "mechanism"}
     settings["mechanism"] = mech.to_toml_dict()["mechanism"]
