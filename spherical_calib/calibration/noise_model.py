@@ -574,6 +574,13 @@ def settle(
         if estimate_noise:
             for rnd in range(NOISE_ROUNDS):
                 result = run(state, rows, "none", start)
+                # A solve that stopped short (its iteration cap) at a noise too small for the
+                # data, e.g. the start's zero per-pose error on a nearly degenerate set, where
+                # the stiff fit crawls along its weak direction, still gives the noise its
+                # residuals need: REML re-solves the linearised rows at each theta, so its
+                # estimate does not need the solve's stationarity; the next solve, at that
+                # noise and from where this one stopped, goes on (once: a second solve that
+                # stops short is reported as it is, its cap being the caller's).
                 if not result.converged:
                     if stopped_short or rnd == NOISE_ROUNDS - 1:
                         reported = True  # stopped short again, or in the last round: say so
@@ -592,13 +599,6 @@ def settle(
                 history.append({"outer": outer, "round": rnd, "theta": new.theta.tolist(),
                                 "change": change,
                                 "solve_converged": bool(result.converged)})  # fmt: skip
-                # A solve that stopped short (its iteration cap) at a noise too small for the
-                # data, e.g. the start's zero per-pose error on a nearly degenerate set, where
-                # the stiff fit crawls along its weak direction, still gives the noise its
-                # residuals need: REML re-solves the linearised rows at each theta, so its
-                # estimate does not need the solve's stationarity; the next solve, at that
-                # noise and from where this one stopped, goes on (once: a second solve that
-                # stops short is reported as it is, its cap being the caller's).
                 if change < 1.0 and result.converged:
                     # settled: this solve's noise is within the tolerances of the estimate at
                     # its solution, so it is the solve to report; a last one at the new

@@ -29,14 +29,15 @@ def _pm(d: dict | None, scale: float, spec: str) -> str:
 
 def build_summary(cv: CrossValidation) -> dict:
     chi = cv.figure("mean_chi2_per_dof")
+    n_bad = len(cv.unconverged())
     cards = [
         _card("scheme", "leave-one-out" if cv.leave_one_out else f"{cv.k}-fold"),
         _card("fits", str(len(cv.folds))),
         _card("rows", str(cv.n_rows)),
         _card(
             "fits converged",
-            f"{len(cv.folds) - len(cv.unconverged())} of {len(cv.folds)}",
-            "warn" if cv.unconverged() else "",
+            f"{len(cv.folds) - n_bad} of {len(cv.folds)}",
+            "warn" if n_bad else "",
         ),
         _card(
             "predictive χ²/6", _pm(chi, 1.0, ".3f"), "" if 0.7 <= chi["mean"] <= 1.5 else "warn"
