@@ -165,6 +165,60 @@ def test_outlier_power_over_independent_devices(tmp_path):
     assert false / clean < 0.01, (false, clean)
 
 
+def _opencv_pnp_ssr(corners, k: int, intrinsics: np.ndarray) -> float:
+    """Picture k's least sum of squared corner residuals over its pose: OpenCV's PnP (its
+    iterative solve, then its Levenberg–Marquardt refinement) at these intrinsics."""
+    import cv2
+
+    fx, fy, cx, cy, *dist = intrinsics
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    sel = corners.picture == k
+    P, u = corners.points_target[sel], corners.pixels[sel]
+    ok, rvec, tvec = cv2.solvePnP(P, u, K, np.array(dist), flags=cv2.SOLVEPNP_ITERATIVE)
+    rvec, tvec = cv2.solvePnPRefineLM(P, u, K, np.array(dist), rvec, tvec,
+                                      (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200,
+                                       1e-15))  # fmt: skip
+    proj = cv2.projectPoints(P, rvec, tvec, K, np.array(dist))[0].reshape(-1, 2)
+    return float(np.sum((proj - u) ** 2))
+
+
+def test_a_pictures_corner_noise_is_its_residual_at_its_own_best_pose(joint_noise):
+    """The corner variances and the corner test use each picture's residual at its own best
+    pose, at the calibration's intrinsics: OpenCV's PnP residual, wherever the rows are
+    linearised: at the calibration, and at a point 3 mm and 0.3° off (a robot's per-pose error)
+    with another camera (refined intrinsics). There, the residual orthogonal to the pose
+    directions (the first-order value, used before) is off by up to a third of the corner
+    variance; on a robot's sharp pictures that part moved with the solution and made the
+    noise loop cycle."""
+    from spherical_calib.calibration import calibrate_rows
+    from spherical_calib.calibration.corners import INTRINSIC_NAMES, corner_rows_linearisation
+    from spherical_calib.calibration.noise_model import CornerRows
+    from spherical_calib.calibration.variance import project_rows
+    from spherical_calib.kinematics.lie import so3_exp
+
+    _, obs, corners = joint_noise
+    problem = prepare(obs, check_identifiability=False)
+    res = calibrate_rows(obs, None, level="pose")
+    Y = res.T_M_target.copy()
+    Y[:3, :3] = so3_exp(np.radians([0.3, -0.2, 0.1])) @ Y[:3, :3]
+    Y[:3, 3] += [0.003, -0.002, 0.001]
+    # another camera, as a refinement gives: focal lengths, principal point and k1 moved
+    k = corners.intrinsics * np.r_[1.002, 0.998, np.ones(7)] + np.r_[0, 0, 1.5, -1.0, 0.01,
+                                                                       np.zeros(4)]  # fmt: skip
+    refined = dict(zip(INTRINSIC_NAMES, k.tolist(), strict=True))
+    off = dataclasses.replace(res, T_M_target=Y, info=dict(res.info, intrinsics=refined))
+    m = corners.corners_per_picture()
+    for result, intrinsics in ((res, corners.intrinsics), (off, k)):
+        lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics=True)
+        ssr = CornerRows.of(lin).ssr
+        oracle = np.array([_opencv_pnp_ssr(corners, j, intrinsics) for j in range(len(obs))])
+        np.testing.assert_allclose(ssr, oracle, rtol=1e-6)
+    projected = project_rows(lin.v, lin.H, lin.D)[3]
+    excess = (projected - ssr) / (2 * m - 6)  # px^2 per coordinate, against the noise's s^2
+    # the test has power: there, the first-order value is off by up to a third of the noise
+    assert np.max(np.abs(excess) / (ssr / (2 * m - 6))) > 0.1
+
+
 def test_three_pictures_of_a_robot_find_its_per_pose_error_at_the_corner_level(tmp_path):
     """Three rendered pictures of a simulated robot (2 mm / 0.2° reported-pose error) whose
     motions leave T_cam_base and T_M_target nearly free along one direction (condition number
@@ -202,3 +256,32 @@ def test_three_pictures_of_a_robot_find_its_per_pose_error_at_the_corner_level(t
                         so3_log(R.T @ pose.T_cam_base[:3, :3])])  # fmt: skip
     m2 = float(d @ np.linalg.solve(corner.covariance[:6, :6], d))
     assert m2 < 1.0, m2  # inside the corner level's own 1-sigma ellipsoid (6 dof)
+
+
+def test_three_sharp_pictures_of_a_robot_settle_their_noise(tmp_path):
+    """Three rendered pictures of another simulated robot (corner noise 0.005 px, per-pose
+    error 2 mm / 0.2°): each picture's corner variance comes from its own best pose, so it
+    does not move with the solution, and the noise loop settles within a few rounds where it
+    cycled for all twelve before (the first-order within-pose residual moved by 2.5% a round),
+    at the per-pose error the pose level finds."""
+    from spherical_calib.calibration import calibrate_rows
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.workflow import robot_scene
+
+    scene = robot_scene(np.random.default_rng([0, 0]), 4)
+    root = tmp_path / "robot"
+    simulate_dataset(root, device=scene.device, q=scene.q_reported, q_true=scene.q_true,
+                     camera=scene.camera, target=scene.target, seed=0, progress=False)  # fmt: skip
+    mech = scene.device.model
+    detect_dataset(root, progress=False, joint_names=mech.joint_names)
+    obs = read_observations(root / "observations.csv", mech.joint_names)
+    fit = np.array([1, 2, 3])
+    obs3, corners3 = obs.subset(fit), read_corner_data(root, obs).subset(fit)
+    corner = calibrate_rows(obs3, corners3, mechanism=mech, level="corner")
+    info = corner.info["noise_model"]
+    assert corner.converged and info["converged"], info["reason"]
+    assert len(info["rounds"]) <= noise_model.NOISE_ROUNDS // 2
+    pose = calibrate_rows(obs3, None, mechanism=mech, level="pose")
+    c, p = corner.per_pose_error, pose.per_pose_error
+    assert c.platform_sigma_r == pytest.approx(p.platform_sigma_r, rel=0.1)
+    assert c.platform_sigma_t == pytest.approx(p.platform_sigma_t, rel=0.1)

@@ -233,7 +233,15 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
         info[sl, sl] += np.diag(w)
         grad[sl] += w * d
         const += float(np.sum(w * d * d))
-    return Linearisation(v, H, D, J, None, (info, grad, const))
+    # Each picture's corners against its own best pose at these intrinsics (its PnP residual,
+    # nested in the calibration's), from the detections' own poses: the projection above is
+    # that residual to first order only, and at a point off by the per-pose error (mm, tenths
+    # of a degree) its second-order part is as large as a sharp picture's corner noise and
+    # moves with the solution, which then feeds back into the corner variances.
+    own_camera = dataclasses.replace(corners, intrinsics=k)
+    within = free_pose_fit(own_camera, problem.observations.T_cam_target)
+    return Linearisation(v, H, D, J, None, (info, grad, const),
+                         within.variance_px2 * within.dof)  # fmt: skip
 
 
 def pixel_covariances(lin: Linearisation, terms: Terms, theta: np.ndarray,

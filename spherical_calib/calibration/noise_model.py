@@ -34,9 +34,14 @@ halve the last change is followed by a solve halfway between the two noises
 
 At the corner level every per-pose term acts in the span of D_k (the picture's pose
 directions), so each picture reduces exactly to its 6 pose coordinates plus a fixed
-within-pose part (:func:`~.variance.project_rows`); that within-pose residual is the
-picture's own free-pose fit at the current intrinsics, which makes the fits nested also when
-the intrinsics are refined (no separate PnP enters).
+within-pose part (:func:`~.variance.project_rows`). The within-pose residual that gives the
+picture's corner noise and its corner test is the picture's own free-pose fit at the current
+intrinsics (Gauss–Newton from its detection pose, :func:`~.corners.free_pose_fit`; its PnP
+residual at those intrinsics), which makes the fits nested also when the intrinsics are
+refined, and does not depend on where the rows are linearised: the residual orthogonal to
+the pose directions at the solution is that minimum to first order only, and a robot's
+per-pose error (mm, tenths of a degree) leaves a second-order part as large as a sharp
+picture's corner noise, which moved with the solution and made the rounds cycle.
 
 **Outlier tests**, each at its stated size, on the linearised model at the solution
 (:func:`~.variance.row_statistics`), each row under the variance components estimated without
@@ -298,6 +303,10 @@ class Linearisation:
         J: Full parameter Jacobian of each row's platform (N, 6, P).
         M: The known measurement covariance (N, m, m) (pose level; None at the corner level).
         extra: (information (n, n), gradient (n,), constant) of the priors.
+        within_ssr: Corner level: each picture's residual sum of squares at its own best pose
+            (N,), px^2, which the corner noise and the corner test use; None: the residual
+            orthogonal to the pose directions at this point (:func:`~.variance.project_rows`),
+            its first-order value.
     """
 
     v: np.ndarray
@@ -306,6 +315,7 @@ class Linearisation:
     J: np.ndarray
     M: np.ndarray | None
     extra: tuple[np.ndarray, np.ndarray, float]
+    within_ssr: np.ndarray | None = None
 
 
 def pose_rows(lin: Linearisation, terms: Terms, rows: np.ndarray) -> Rows:
@@ -332,6 +342,8 @@ class CornerRows:
     @staticmethod
     def of(lin: Linearisation) -> CornerRows:
         vr, Hr, R, ssr, HtH, Htv = project_rows(lin.v, lin.H, lin.D)
+        if lin.within_ssr is not None:
+            ssr = lin.within_ssr
         return CornerRows(vr, Hr, R, lin.J, ssr, HtH, Htv)
 
     def rows(self, terms: Terms, sigma2: np.ndarray, rows: np.ndarray, extra) -> Rows:
