@@ -160,6 +160,23 @@ class CornerData:
         )
 
 
+#: What a picture's corner noise scales with in the corner noise prior's trend (see
+#: :func:`corner_noise_covariates`).
+CORNER_NOISE_COVARIATES: tuple[str, ...] = ("log_cos_tilt", "log_distance_m")
+
+
+def corner_noise_covariates(T_cam_target: np.ndarray) -> np.ndarray:
+    """(N, 2): each picture's log cos of the board's tilt (the angle between its normal, the
+    target's z axis, and the line of sight to its origin) and log of its distance (m), from
+    its pose T_C_T (N, 4, 4). A tilted or distant board's corners are detected less sharply
+    (foreshortened, smaller squares): the corner noise prior lets log s0^2 be linear in both."""
+    T = np.asarray(T_cam_target, dtype=float).reshape(-1, 4, 4)
+    t = T[:, :3, 3]
+    dist = np.linalg.norm(t, axis=1)
+    cos = np.abs(np.sum(T[:, :3, 2] * t, axis=1)) / dist
+    return np.column_stack([np.log(np.maximum(cos, 1e-6)), np.log(dist)])
+
+
 @dataclass(frozen=True)
 class MeasurementNoise:
     """The measurement noise a calibration used, as it applies to a new row (for predictions).
@@ -172,7 +189,11 @@ class MeasurementNoise:
             covariance is rescaled from its own residual variance to the moderated one) or
             ``"corners given"`` (one corner sigma_px for every picture).
         sigma_t_m, sigma_r_rad: For "given" and "estimated".
-        s0_px, prior_dof: For "corners" (prior_dof inf: one common variance).
+        s0_px, prior_dof: For "corners" (prior_dof inf: one common variance, or the
+            trend's alone).
+        trend, centre: For "corners": the prior's slopes of log s0^2 on a picture's
+            :func:`corner_noise_covariates`, and the covariates where the scale is s0_px
+            (both empty: one scale for every picture).
         sigma_px: For "corners given".
         covariance_factor: How much more a row's pose varies than its own covariance says
             (1 + the estimated excess): at the corner level the coherent corner error, at the
@@ -187,6 +208,19 @@ class MeasurementNoise:
     prior_dof: float = math.inf
     sigma_px: float = math.nan
     covariance_factor: float = 1.0
+    trend: tuple[float, ...] = ()
+    centre: tuple[float, ...] = ()
+
+    def prior_variance_px2(self, n: int, T_cam_target: np.ndarray | None = None) -> np.ndarray:
+        """The corner noise prior's scale s0_k^2 (n,) of n new pictures at their poses T_C_T
+        (needed where the prior has a trend)."""
+        if not self.trend:
+            return np.full(n, self.s0_px**2)
+        if T_cam_target is None:
+            raise ValueError("the corner noise prior scales with each picture's tilt and "
+                             "distance: it needs the rows' poses")  # fmt: skip
+        x = corner_noise_covariates(T_cam_target) - np.asarray(self.centre)
+        return self.s0_px**2 * np.exp(x @ np.asarray(self.trend))
 
     def pose_covariance(
         self,
@@ -194,6 +228,7 @@ class MeasurementNoise:
         row_covariance: np.ndarray | None = None,
         own_variance_px2: np.ndarray | None = None,
         dof: np.ndarray | None = None,
+        T_cam_target: np.ndarray | None = None,
     ) -> np.ndarray:
         """The measurement covariance (n, 6, 6) over [t; r] of n new pose rows.
 
@@ -202,9 +237,11 @@ class MeasurementNoise:
             row_covariance: The rows' own covariance (n, 6, 6), e.g. from PnP.
             own_variance_px2: Each picture's own corner residual variance behind it (n,).
             dof: Its degrees of freedom, 2 M - 6 (n,).
+            T_cam_target: The rows' poses (n, 4, 4), where the corner noise prior has a
+                trend (:meth:`prior_variance_px2`).
 
         Raises:
-            ValueError: the kind needs the rows' covariance and none is given.
+            ValueError: the kind needs the rows' covariance (or poses) and none is given.
         """
         if self.kind in ("given", "estimated"):
             out = np.zeros((n, 6, 6))
@@ -220,10 +257,11 @@ class MeasurementNoise:
         if self.kind == "corners given":
             target = np.full(n, self.sigma_px**2)
         elif not math.isfinite(self.prior_dof):
-            target = np.full(n, self.s0_px**2)
+            target = self.prior_variance_px2(n, T_cam_target)
         else:
             nu = np.asarray(dof, float)
-            target = (self.prior_dof * self.s0_px**2 + nu * s2) / (self.prior_dof + nu)
+            s0sq = self.prior_variance_px2(n, T_cam_target)
+            target = (self.prior_dof * s0sq + nu * s2) / (self.prior_dof + nu)
         return cov * (self.covariance_factor * target / s2)[:, None, None]
 
     def to_json_dict(self) -> dict:
@@ -236,6 +274,9 @@ class MeasurementNoise:
             out["prior_dof"] = self.prior_dof if math.isfinite(self.prior_dof) else "inf"
         if self.kind in ("rows", "corners", "corners given"):
             out["covariance_factor"] = self.covariance_factor
+        if self.trend:
+            out["trend"] = {"covariates": list(CORNER_NOISE_COVARIATES),
+                            "slopes": list(self.trend), "centre": list(self.centre)}  # fmt: skip
         return out
 
     @staticmethod
@@ -262,10 +303,27 @@ class MeasurementNoise:
                 raise ValueError(f"{key} must be positive")
             return v
 
+        trend, centre = (), ()
+        if "trend" in data:
+            t = data["trend"]
+            if list(t["covariates"]) != list(CORNER_NOISE_COVARIATES):
+                raise ValueError(f"trend covariates must be {list(CORNER_NOISE_COVARIATES)}")
+            trend = tuple(float(v) for v in t["slopes"])
+            centre = tuple(float(v) for v in t["centre"])
+            if not (len(trend) == len(centre) == len(CORNER_NOISE_COVARIATES)
+                    and all(map(math.isfinite, trend + centre))):  # fmt: skip
+                raise ValueError("trend: one finite slope and centre per covariate")
         return MeasurementNoise(kind, num("sigma_t_m", math.nan), num("sigma_r_rad", math.nan),
                                 num("s0_px", math.nan), num("prior_dof", math.inf),
-                                num("sigma_px", math.nan),
-                                num("covariance_factor", 1.0))  # fmt: skip
+                                num("sigma_px", math.nan), num("covariance_factor", 1.0),
+                                trend, centre)  # fmt: skip
 
 
-__all__ = ["FIVE_BAR_JOINTS", "CornerData", "MeasurementNoise", "Observations"]
+__all__ = [
+    "CORNER_NOISE_COVARIATES",
+    "FIVE_BAR_JOINTS",
+    "CornerData",
+    "MeasurementNoise",
+    "Observations",
+    "corner_noise_covariates",
+]

@@ -197,6 +197,78 @@ def test_corner_noise_prior_recovers_its_hyper_parameters_and_its_test_has_its_s
     assert 0 in moderated_variances(s2_bad, dof).rejected
 
 
+def _trend_pictures(rng, n: int, slopes=(-0.8, 0.5), s0: float = 0.01, nu0: float = 40.0):
+    """Pictures drawn from the trend model: log s0_k^2 linear in (log cos tilt, log distance),
+    1/sigma_k^2 ~ chi2(nu0) / (nu0 s0_k^2), s_k^2 ~ sigma_k^2 chi2(nu_k) / nu_k."""
+    X = np.column_stack([np.log(rng.uniform(0.5, 1.0, n)), np.log(rng.uniform(0.3, 1.0, n))])
+    dof = rng.integers(30, 90, n).astype(float)
+    s0sq = s0**2 * np.exp((X - X.mean(axis=0)) @ np.asarray(slopes))
+    sigma2 = nu0 * s0sq / rng.chisquare(nu0, n)
+    return X, dof, sigma2 * rng.chisquare(dof) / dof
+
+
+def test_corner_noise_prior_follows_its_trend_in_tilt_and_distance():
+    """Pictures whose noise scales with the board's tilt and distance (as a detector's does):
+    the prior recovers the slopes within 4 standard errors (least squares on log s_k^2, whose
+    scatter is trigamma(nu0 / 2) + trigamma(nu_k / 2)), s0 within 5% and nu0 within 1.5x,
+    and its test's p-values are uniform, also among the noisiest and the sharpest pictures;
+    the prior without the trend reads the trend as spread (a smaller nu0), and its test
+    rejects the noisiest pictures three times too often and the sharpest never."""
+    rng = np.random.default_rng(12)
+    n, slopes, nu0 = 2000, np.array([-0.8, 0.5]), 40.0
+    X, dof, s2 = _trend_pictures(rng, n, slopes, nu0=nu0)
+    prior = moderated_variances(s2, dof, covariates=X)
+    scatter = sp.polygamma(1, nu0 / 2) + np.mean(sp.polygamma(1, dof / 2))
+    Xc = X - X.mean(axis=0)
+    se = np.sqrt(scatter * np.diag(np.linalg.inv(Xc.T @ Xc)))
+    assert np.all(np.abs(prior.trend - slopes) < 4 * se), (prior.trend, se)
+    assert abs(prior.s0_px / 0.01 - 1) < 0.05
+    assert nu0 / 1.5 < prior.prior_dof < nu0 * 1.5
+    assert st.kstest(prior.p_value, "uniform").pvalue > 0.01
+    flat = moderated_variances(s2, dof)
+    assert flat.prior_dof < prior.prior_dof / 1.5
+    # the 5% test among the fifth of the pictures the trend makes noisiest, and the fifth it
+    # makes sharpest (400 each: a rate's standard error about 0.011)
+    g = (X - X.mean(axis=0)) @ slopes
+    ends = (g >= np.quantile(g, 0.8), g <= np.quantile(g, 0.2))
+    for sel in ends:
+        assert abs(np.mean(prior.p_value[sel] < 0.05) - 0.05) < 4 * math.sqrt(0.05 * 0.95 / 400)
+    assert np.mean(flat.p_value[ends[0]] < 0.05) > 0.1
+    assert np.mean(flat.p_value[ends[1]] < 0.05) < 0.01
+    # too few pictures to fit the trend: one scale for all
+    few = moderated_variances(s2[:9], dof[:9], covariates=X[:9])
+    assert few.trend.size == 0 and np.allclose(few.s0sq_px2, few.s0_px**2)
+    with pytest.raises(ValueError, match="covariates"):
+        moderated_variances(s2, dof, covariates=X[:-1])
+
+
+def test_a_new_pictures_corner_noise_follows_the_trend(tmp_path):
+    """A new picture's prior scale is s0^2 exp(slopes . (x - centre)) at its own tilt and
+    distance (here a head-on board at 0.5 m, and one tilted by 60° at 1 m), and the
+    measurement noise keeps the trend through result.json."""
+    from spherical_calib.measurements import MeasurementNoise, corner_noise_covariates
+
+    noise = MeasurementNoise("corners", s0_px=0.2, prior_dof=50.0, trend=(-0.8, 0.5),
+                             centre=(-0.1, -0.5))  # fmt: skip
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[0, :3, 3] = [0, 0, 0.5]
+    T[1, :3, :3] = [[1, 0, 0], [0, 0.5, -math.sqrt(0.75)], [0, math.sqrt(0.75), 0.5]]
+    T[1, :3, 3] = [0, 0, 1.0]
+    x = np.array([[0.0, math.log(0.5)], [math.log(0.5), 0.0]])
+    np.testing.assert_allclose(corner_noise_covariates(T), x, atol=1e-12)
+    expect = 0.04 * np.exp((x - [-0.1, -0.5]) @ [-0.8, 0.5])
+    np.testing.assert_allclose(noise.prior_variance_px2(2, T), expect, rtol=1e-12)
+    # a picture's PnP covariance rescaled from its own variance to the moderated one
+    cov = np.tile(np.eye(6), (2, 1, 1))
+    own, dof = np.array([0.01, 0.09]), np.array([60.0, 60.0])
+    out = noise.pose_covariance(2, cov, own, dof, T)
+    np.testing.assert_allclose(out[:, 0, 0], (50 * expect + 60 * own) / 110 / own, rtol=1e-12)
+    with pytest.raises(ValueError, match="poses"):
+        noise.pose_covariance(2, cov, own, dof)
+    back = MeasurementNoise.from_json_dict(noise.to_json_dict())
+    assert back == noise
+
+
 def test_distribution_functions_match_scipy():
     x = np.array([0.3, 1.0, 2.5, 7.7, 30.0, 200.0])
     np.testing.assert_allclose(stats.digamma(x), sp.digamma(x), atol=1e-11)

@@ -18,8 +18,10 @@ with the priors :data:`INTRINSICS_PRIOR` around the given camera.
   picture fitted with a free pose, at the current intrinsics: 2 M_k - 6 degrees of freedom)
   shrunk towards the other pictures' by an empirical-Bayes prior
   (:func:`~.variance.moderated_variances`; the detector's noise differs by about 2x between a
-  head-on and a tilted board). ``noise_model="pooled"`` uses one level for every picture;
-  a given ``sigma_px`` fixes it;
+  head-on and a tilted board, so the prior's scale follows each board's tilt and distance,
+  :func:`~spherical_calib.measurements.corner_noise_covariates`, where there are enough
+  pictures). ``noise_model="pooled"`` uses one level for every picture; a given ``sigma_px``
+  fixes it;
 - D_k Sigma_de,k D_k^T, the device's per-pose error, coherent over all corners of the picture:
   joint reading errors and an isotropic platform error (:mod:`spherical_calib.kinematics
   .per_pose`), their variances estimated by REML with the solve, each term kept only where the
@@ -88,7 +90,7 @@ from spherical_calib.kinematics.identifiability import (
     identifiability_of_jacobian,
 )
 from spherical_calib.kinematics.mechanism import Parameters
-from spherical_calib.measurements import CornerData, MeasurementNoise
+from spherical_calib.measurements import CornerData, MeasurementNoise, corner_noise_covariates
 from spherical_calib.stats import f_quantile
 
 #: Prior std of refined intrinsics, relative to fx, fy for the focal lengths, px for the
@@ -316,11 +318,15 @@ def solve_corner_level(
     terms = Terms.of(problem.mechanism, per_pose=per_pose_error == "estimate", platform=True,
                      measurement=False, coherent=True)  # fmt: skip
 
+    # what each picture's corner noise may scale with: its board's tilt and distance
+    covariates = corner_noise_covariates(problem.observations.T_cam_target)
+
     def corner_noise(cr: CornerRows) -> tuple[np.ndarray, CornerNoisePrior | None]:
         if sigma_px is not None:
             return np.full(n, float(sigma_px) ** 2), None
         prior = moderated_variances(np.maximum(cr.ssr / dof, 1e-30), dof,
-                                    pooled=noise_model == "pooled")  # fmt: skip
+                                    pooled=noise_model == "pooled",
+                                    covariates=covariates)  # fmt: skip
         return prior.posterior_var_px2, prior
 
     def fit(state: NoiseState, rows, kernel, first):
@@ -383,6 +389,8 @@ def solve_corner_level(
     else:
         p = state.corner_prior
         measurement = MeasurementNoise("corners", s0_px=p.s0_px, prior_dof=p.prior_dof,
+                                       trend=tuple(p.trend.tolist()),
+                                       centre=tuple(p.centre.tolist()),
                                        covariance_factor=factor)  # fmt: skip
         text = _describe_corners(p, noise_model)
     result = with_noise_info(settled.result, settled, terms,
@@ -403,11 +411,12 @@ def solve_corner_level(
 
 def _with_corner_test(t: RowTests, s2: np.ndarray, dof: np.ndarray, state: NoiseState,
                       sigma_px: float | None) -> RowTests:  # fmt: skip
-    """Add each picture's corner test: s_k^2 / s0^2 against F(2 M_k - 6, nu0) (module doc)."""
+    """Add each picture's corner test: s_k^2 / s0_k^2 against F(2 M_k - 6, nu0) (module
+    doc)."""
     if sigma_px is not None:
         s0sq, nu0 = float(sigma_px) ** 2, math.inf
     else:
-        s0sq, nu0 = state.corner_prior.s0_px**2, state.corner_prior.prior_dof
+        s0sq, nu0 = state.corner_prior.s0sq_px2, state.corner_prior.prior_dof
     stat = s2 / s0sq
     q = f_quantile(1 - TEST_SIZE, dof, nu0)
     nu0_text = "inf" if not math.isfinite(nu0) else f"{nu0:.3g}"
@@ -422,11 +431,18 @@ def _with_corner_test(t: RowTests, s2: np.ndarray, dof: np.ndarray, state: Noise
 
 def _describe_corners(prior: CornerNoisePrior, noise_model: str) -> str:
     s = np.sqrt(prior.posterior_var_px2)
+    trend = ""
+    if prior.trend.size:
+        # sigma0 ~ cos(tilt)^(b1 / 2) distance^(b2 / 2)
+        b = 0.5 * prior.trend
+        trend = (f", scaled as cos(tilt)^{b[0]:.2g} · distance^{b[1]:.2g} over the "
+                 f"pictures")  # fmt: skip
     if noise_model == "pooled" or not math.isfinite(prior.prior_dof):
-        return (f"corner noise {prior.s0_px:.4g} px for every picture (pooled over the "
-                f"pictures' within-pose residuals)")  # fmt: skip
+        every = "for every picture" if not trend else "at the mean tilt and distance" + trend
+        return (f"corner noise {prior.s0_px:.4g} px {every} (pooled over the pictures' "
+                f"within-pose residuals)")  # fmt: skip
     return (f"corner noise per picture from its within-pose residual, shrunk to the other "
-            f"pictures' (prior {prior.s0_px:.4g} px with {prior.prior_dof:.3g} dof): "
+            f"pictures' (prior {prior.s0_px:.4g} px with {prior.prior_dof:.3g} dof{trend}): "
             f"{np.min(s):.4g}–{np.max(s):.4g} px, median {np.median(s):.4g} px")  # fmt: skip
 
 

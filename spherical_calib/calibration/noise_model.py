@@ -401,7 +401,7 @@ class RowTests:
                          f"jointly ({tests})")  # fmt: skip
         for j, n in enumerate(self.names):
             if n == "corners":
-                parts.append(f"its corners against its own pose, s²/s0² ~ {self.dof[j]} at "
+                parts.append(f"its corners against its own pose, s_k²/s0_k² ~ {self.dof[j]} at "
                              f"{100 * (1 - self.level[j]):.4g}% (> {limit(j)})")  # fmt: skip
         return "a row is an outlier when one of its tests rejects: " + "; ".join(parts)
 

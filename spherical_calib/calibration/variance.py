@@ -53,14 +53,20 @@ row too).
 **Corner noise prior** (:func:`moderated_variances`). A picture's own free-pose residual gives
 its corner variance s_k^2 with nu_k = 2 M_k - 6 degrees of freedom. The pictures' true
 variances differ (a head-on board and a tilted one differ by 2x), so they are modelled as draws
-from a scaled inverse-chi-square prior, 1 / sigma_k^2 ~ chi2(nu0) / (nu0 s0^2), whose two
-hyper-parameters come from all the pictures (Smyth's moment estimates on log s_k^2). Each
-picture is then weighted by its posterior variance (nu0 s0^2 + nu_k s_k^2) / (nu0 + nu_k)
+from a scaled inverse-chi-square prior, 1 / sigma_k^2 ~ chi2(nu0) / (nu0 s0_k^2), whose
+hyper-parameters come from all the pictures (Smyth's moment estimates on log s_k^2). Its scale
+follows the pictures' geometry where there are :data:`TREND_MIN_PICTURES` or more: log s0_k^2
+is linear in the log cosine of the board's tilt and the log of its distance (the slopes by
+least squares on log s_k^2, Smyth's limma-trend; nu0 from the scatter about that line), so that
+a tilted board is expected to be noisier rather than judged an outlier for it (on rendered
+five-bars: nu0 rises from about 200 to 1000, and clean pictures the corner test named
+outliers, 6 and 4 in two sets of 30 devices against 1.5 expected, fall to 2 and 1). Each
+picture is then weighted by its posterior variance (nu0 s0_k^2 + nu_k s_k^2) / (nu0 + nu_k)
 (shrunk towards the others': not fitted to the picture alone) and tested against the prior:
-s_k^2 / s0^2 ~ F(nu_k, nu0) exactly under the model (nu0 = inf: all pictures share one
-variance, chi2(nu_k) / nu_k). The hyper-parameters are re-estimated without the pictures the
-test rejects until the set settles, so a picture with misdetected corners does not widen the
-prior that judges it.
+s_k^2 / s0_k^2 ~ F(nu_k, nu0) exactly under the model (nu0 = inf: the pictures share one
+variance, or the trend's, chi2(nu_k) / nu_k). The hyper-parameters are re-estimated without
+the pictures the test rejects until the set settles, so a picture with misdetected corners does
+not widen the prior that judges it.
 """
 
 from __future__ import annotations
@@ -609,6 +615,11 @@ def orthogonal_terms(ssr, HtH, Htv, sigma2) -> tuple[np.ndarray, np.ndarray, flo
 
 
 # ---- the corner noise prior -----------------------------------------------------------------
+#: Fewest pictures (not rejected) whose variances fit the prior's trend (two slopes, an
+#: intercept and the spread): below, the prior has one scale for every picture.
+TREND_MIN_PICTURES = 10
+
+
 @dataclass(frozen=True)
 class CornerNoisePrior:
     """Per-picture corner variances under the empirical-Bayes prior (module docstring).
@@ -616,10 +627,14 @@ class CornerNoisePrior:
     Attributes:
         s2: Each picture's own residual variance, px^2. Shape (N,).
         dof: Its degrees of freedom nu_k = 2 M_k - 6. Shape (N,).
-        s0_px: The prior's scale s0, px. prior_dof: nu0 (inf: one common variance).
+        s0_px: The prior's scale s0, px, at the pictures' mean covariates. prior_dof: nu0
+            (inf: the variances differ by the trend alone).
         posterior_var_px2: The moderated variance each picture is weighted with. Shape (N,).
-        p_value: P(F(nu_k, nu0) > s_k^2 / s0^2) of each picture's corner test. Shape (N,).
+        p_value: P(F(nu_k, nu0) > s_k^2 / s0_k^2) of each picture's corner test. Shape (N,).
         rejected: Pictures the test rejected at the prior's estimation (not used for it).
+        trend: The slopes of log s0_k^2 on the covariates (empty: no trend). Shape (p,).
+        centre: The covariates' mean, where the scale is s0_px. Shape (p,).
+        s0sq_px2: Each picture's prior scale s0_k^2 = s0^2 exp(trend . (x_k - centre)). (N,).
     """
 
     s2: np.ndarray
@@ -629,63 +644,83 @@ class CornerNoisePrior:
     posterior_var_px2: np.ndarray
     p_value: np.ndarray
     rejected: np.ndarray
+    trend: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    s0sq_px2: np.ndarray | None = None
 
     def to_json_dict(self) -> dict:
-        return {"s0_px": self.s0_px,
-                "prior_dof": self.prior_dof if math.isfinite(self.prior_dof) else "inf",
-                "sigma_px": np.sqrt(self.posterior_var_px2).tolist(),
-                "own_sigma_px": np.sqrt(self.s2).tolist(), "dof": self.dof.tolist(),
-                "p_value": self.p_value.tolist()}  # fmt: skip
-
-    def posterior(self, s2: np.ndarray, dof: np.ndarray) -> np.ndarray:
-        """The moderated variance of other pictures (e.g. held out) with own s2 and dof."""
-        s2, dof = np.asarray(s2, float), np.asarray(dof, float)
-        if not math.isfinite(self.prior_dof):
-            return np.full(s2.shape, self.s0_px**2)
-        return (self.prior_dof * self.s0_px**2 + dof * s2) / (self.prior_dof + dof)
+        out = {"s0_px": self.s0_px,
+               "prior_dof": self.prior_dof if math.isfinite(self.prior_dof) else "inf",
+               "sigma_px": np.sqrt(self.posterior_var_px2).tolist(),
+               "own_sigma_px": np.sqrt(self.s2).tolist(), "dof": self.dof.tolist(),
+               "p_value": self.p_value.tolist()}  # fmt: skip
+        if self.trend.size:
+            out["trend"] = self.trend.tolist()
+            out["centre"] = self.centre.tolist()
+            out["prior_sigma_px"] = np.sqrt(self.s0sq_px2).tolist()
+        return out
 
 
 def moderated_variances(s2, dof, probability: float = 0.999, pooled: bool = False,
-                        rounds: int = 10) -> CornerNoisePrior:  # fmt: skip
+                        rounds: int = 10, covariates=None) -> CornerNoisePrior:  # fmt: skip
     """The corner noise prior from the pictures' own variances (module docstring).
 
     Args:
         s2: Each picture's residual variance, px^2 (N,). dof: its degrees of freedom (N,).
         probability: The corner test's level; pictures it rejects do not shape the prior.
-        pooled: One variance for every picture (nu0 = inf).
+        pooled: One variance for every picture (nu0 = inf, no trend).
+        covariates: (N, p) what the pictures' noise may scale with (e.g. the board's tilt
+            and distance, :func:`spherical_calib.measurements.corner_noise_covariates`):
+            log s0_k^2 is then linear in them (fitted with the scale, by least squares on
+            log s_k^2), where at least :data:`TREND_MIN_PICTURES` pictures are kept.
     """
     s2 = np.asarray(s2, dtype=float)
     dof = np.asarray(dof, dtype=float)
     if not (np.all(s2 > 0) and np.all(dof > 0)):
         raise ValueError("every picture needs a positive residual variance and dof")
-    keep = np.ones(len(s2), bool)
+    n = len(s2)
+    X = np.zeros((n, 0)) if covariates is None or pooled else np.asarray(covariates, float)
+    if X.shape[0] != n or not np.all(np.isfinite(X)):
+        raise ValueError("covariates need one finite row per picture")
+    keep = np.ones(n, bool)
     s0sq, nu0 = float(np.sum(dof * s2) / np.sum(dof)), math.inf
-    p = np.ones(len(s2))
+    slope, centre = np.zeros(0), np.zeros(0)
+    p = np.ones(n)
     for _ in range(rounds):
         k = keep
+        slope, centre = np.zeros(0), np.zeros(0)
         if pooled or k.sum() < 3:
             s0sq, nu0 = float(np.sum(dof[k] * s2[k]) / np.sum(dof[k])), math.inf
         else:
             z = np.log(s2[k]) - digamma(dof[k] / 2) + np.log(dof[k] / 2)
-            excess = float(np.var(z, ddof=1) - np.mean(trigamma(dof[k] / 2)))
+            level, resid, used = float(np.mean(z)), z - np.mean(z), 1
+            if X.shape[1] and k.sum() >= TREND_MIN_PICTURES:
+                centre = np.mean(X[k], axis=0)
+                Xc = X[k] - centre
+                slope, _, rank, _ = np.linalg.lstsq(Xc, resid, rcond=None)
+                resid, used = resid - Xc @ slope, 1 + int(rank)
+            excess = float(np.sum(resid**2) / (k.sum() - used) - np.mean(trigamma(dof[k] / 2)))
             if excess > 1e-12:
                 nu0 = 2.0 * trigamma_inverse(excess)
-                s0sq = float(np.exp(np.mean(z) + digamma(nu0 / 2) - np.log(nu0 / 2)))
+                s0sq = float(np.exp(level + digamma(nu0 / 2) - np.log(nu0 / 2)))
             else:
                 nu0 = math.inf
-                s0sq = float(np.exp(np.mean(z)))
-        p = f_sf(s2 / s0sq, dof, nu0)
+                s0sq = float(np.exp(level))
+        each = s0sq * np.exp((X - centre) @ slope) if slope.size else np.full(n, s0sq)
+        p = f_sf(s2 / each, dof, nu0)
         new_keep = p >= 1.0 - probability
         if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
             break
         keep = new_keep
-    post = (np.full(len(s2), s0sq) if not math.isfinite(nu0)
-            else (nu0 * s0sq + dof * s2) / (nu0 + dof))  # fmt: skip
-    return CornerNoisePrior(s2, dof, math.sqrt(s0sq), nu0, post, p, np.flatnonzero(~keep))
+    post = (each.copy() if not math.isfinite(nu0)
+            else (nu0 * each + dof * s2) / (nu0 + dof))  # fmt: skip
+    return CornerNoisePrior(s2, dof, math.sqrt(s0sq), nu0, post, p, np.flatnonzero(~keep),
+                            slope, centre, each)  # fmt: skip
 
 
 __all__ = [
     "LRT_THRESHOLD",
+    "TREND_MIN_PICTURES",
     "CornerNoisePrior",
     "Reml",
     "Rows",

@@ -331,7 +331,7 @@ def measurement_covariance(model, obs: Observations, sigma_t=None, sigma_r=None,
         cov[:, [0, 1, 2], [0, 1, 2]] = (st**2)[:, None]
         cov[:, [3, 4, 5], [3, 4, 5]] = (sr**2)[:, None]
     own, dof = corner_variance if corner_variance is not None else (None, None)
-    return noise.pose_covariance(n, cov, own, dof)
+    return noise.pose_covariance(n, cov, own, dof, obs.T_cam_target)
 
 
 def predicted_covariance(
