@@ -190,6 +190,13 @@ def test_report_of_a_dataset_with_its_measurement_and_validation(detected, held_
     assert main(["report", str(out), "--validation", str(val), "-o", str(html), "-q"]) == 0
     text = html.read_text()
     assert "0007.png" in text and "In-sample" in text
+    # the corner noise prior follows the boards' tilt and distance (24 pictures), and the
+    # report plots each picture's noise against its tilt
+    cn = data["info"]["noise_model"]["corner_noise"]
+    assert len(cn["tilt_deg"]) == len(cn["prior_sigma_px"]) == 24
+    assert all(0 <= t < 90 for t in cn["tilt_deg"])
+    assert data["measurement_noise"]["trend"]["covariates"] == ["log_cos_tilt", "log_distance_m"]
+    assert 'alt="corner noise per picture against tilt"' in text
     assert main(["validate", "--model", str(out), str(held_out), "-o", str(val), "-q"]) == 0
     v = json.loads(val.read_text())
     assert v["label"] == "held-out" and len(v["rows"]) == 6

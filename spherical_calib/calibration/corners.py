@@ -200,12 +200,23 @@ def _intrinsics_prior(k0: np.ndarray) -> np.ndarray:
     return INTRINSICS_PRIOR * np.r_[abs(k0[0]), abs(k0[1]), np.ones(7)]
 
 
+def within_pose_ssr(problem: Problem, corners: CornerData, intrinsics: np.ndarray) -> np.ndarray:
+    """Each picture's corners against its own best pose at these intrinsics: its least sum of
+    squared pixel residuals over a free pose (its PnP residual there, nested in the
+    calibration's; :func:`free_pose_fit` from the detections' own poses), px^2 (N,)."""
+    own_camera = dataclasses.replace(corners, intrinsics=np.asarray(intrinsics, float))
+    within = free_pose_fit(own_camera, problem.observations.T_cam_target)
+    return within.variance_px2 * within.dof
+
+
 def corner_rows_linearisation(problem: Problem, corners: CornerData, result: CalibrationResult,
-                              refine_intrinsics: bool) -> Linearisation:  # fmt: skip
+                              refine_intrinsics: bool,
+                              within_ssr: np.ndarray | None = None) -> Linearisation:  # fmt: skip
     """The pictures linearised at ``result``: every picture's 2 M_k pixel residuals (padded
     to the largest picture), their Jacobians over the unknowns (free parameters, T_cam_base,
     T_M_target [dt; dr], and the intrinsics when refined) and their derivative by the
-    platform error de."""
+    platform error de; with each picture's :func:`within_pose_ssr` at the result's intrinsics
+    (``within_ssr`` when the caller has it for them)."""
     errors = result.errors.vector
     k = _intrinsics_of(result, corners)
     r, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
@@ -235,15 +246,13 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
         info[sl, sl] += np.diag(w)
         grad[sl] += w * d
         const += float(np.sum(w * d * d))
-    # Each picture's corners against its own best pose at these intrinsics (its PnP residual,
-    # nested in the calibration's), from the detections' own poses: the projection above is
-    # that residual to first order only, and at a point off by the per-pose error (mm, tenths
-    # of a degree) its second-order part is as large as a sharp picture's corner noise and
-    # moves with the solution, which then feeds back into the corner variances.
-    own_camera = dataclasses.replace(corners, intrinsics=k)
-    within = free_pose_fit(own_camera, problem.observations.T_cam_target)
-    return Linearisation(v, H, D, J, None, (info, grad, const),
-                         within.variance_px2 * within.dof)  # fmt: skip
+    # Each picture's corners against its own best pose: the projection above is that residual
+    # to first order only, and at a point off by the per-pose error (mm, tenths of a degree)
+    # its second-order part is as large as a sharp picture's corner noise and moves with the
+    # solution, which then feeds back into the corner variances.
+    if within_ssr is None:
+        within_ssr = within_pose_ssr(problem, corners, k)
+    return Linearisation(v, H, D, J, None, (info, grad, const), within_ssr)
 
 
 def pixel_covariances(lin: Linearisation, terms: Terms, theta: np.ndarray,
@@ -333,8 +342,17 @@ def solve_corner_level(
         return _fit(problem, corners, first or start, state, rows, kernel, max_iterations,
                     refine_intrinsics)  # fmt: skip
 
+    within: dict[bytes, np.ndarray] = {}  # each camera's within-pose residuals, once
+
+    def linearise(result) -> Linearisation:
+        k = _intrinsics_of(result, corners)
+        if k.tobytes() not in within:
+            within[k.tobytes()] = within_pose_ssr(problem, corners, k)
+        return corner_rows_linearisation(problem, corners, result, refine_intrinsics,
+                                         within[k.tobytes()])  # fmt: skip
+
     def estimate(result, rows, prev: NoiseState) -> NoiseState:
-        lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
+        lin = linearise(result)
         cr = CornerRows.of(lin)
         sigma2, prior = corner_noise(cr)
         model = cr.rows(terms, sigma2, rows, lin.extra)
@@ -343,7 +361,7 @@ def solve_corner_level(
                           sigma2, prior, covariance_correction(model, reml))  # fmt: skip
 
     def test(result, state: NoiseState, rows) -> RowTests:
-        lin = corner_rows_linearisation(problem, corners, result, refine_intrinsics)
+        lin = linearise(result)
         cr = CornerRows.of(lin)
 
         def tests_of(fitted, others):
@@ -362,7 +380,7 @@ def solve_corner_level(
         return _with_corner_test(t, cr.ssr / dof, dof, state, sigma_px)
 
     start = start if start is not None else CornerStart.of(problem)
-    lin0 = corner_rows_linearisation(problem, corners, start, refine_intrinsics)
+    lin0 = linearise(start)
     sigma2, prior = corner_noise(CornerRows.of(lin0))
     report = corner_identifiability(problem, corners, start, sigma2)
     if report.rank < len(report.names):
@@ -393,9 +411,13 @@ def solve_corner_level(
                                        centre=tuple(p.centre.tolist()),
                                        covariance_factor=factor)  # fmt: skip
         text = _describe_corners(p, noise_model)
-    result = with_noise_info(settled.result, settled, terms,
-                             {"corner_noise": None if state.corner_prior is None
-                              else state.corner_prior.to_json_dict()})  # fmt: skip
+    corner_noise = None
+    if state.corner_prior is not None:
+        # each picture's geometry beside its noise (the report plots one against the other)
+        corner_noise = dict(state.corner_prior.to_json_dict(),
+                            tilt_deg=np.degrees(np.arccos(np.exp(covariates[:, 0]))).tolist(),
+                            distance_m=np.exp(covariates[:, 1]).tolist())  # fmt: skip
+    result = with_noise_info(settled.result, settled, terms, {"corner_noise": corner_noise})
     if factor > 1:
         i = terms.kinds.index("coherent")
         p = state.fit.relative_precision[i] if state.fit is not None else math.nan

@@ -255,6 +255,34 @@ def histogram(values: np.ndarray, xlabel: str, bins: int | str = "auto") -> byte
     return _png(fig)
 
 
+def corner_noise_by_tilt(
+    tilt_deg: np.ndarray, own_px: np.ndarray, prior_px: np.ndarray, used_px: np.ndarray
+) -> bytes:
+    """Each picture's corner noise against its board's tilt.
+
+    Args:
+        tilt_deg: The angle between the board's normal and the line of sight, deg (n,).
+        own_px: Each picture's own within-pose sigma, px (n,).
+        prior_px: The prior's scale at its tilt and distance, px (n,).
+        used_px: The moderated sigma it is weighted with, px (n,).
+
+    Returns:
+        PNG bytes.
+    """
+    t = np.asarray(tilt_deg, dtype=float)
+    fig = _figure(6.0, 3.2)
+    ax = fig.add_subplot()
+    ax.scatter(t, own_px, s=14, color=BEFORE, label="its own (within-pose residual)")
+    ax.scatter(t, used_px, s=10, color=AFTER, label="weighted with (moderated)")
+    ax.scatter(t, prior_px, s=12, color="black", marker="x", linewidths=0.8,
+               label="prior's scale at its tilt and distance")  # fmt: skip
+    ax.set_xlabel("board tilt to the line of sight (deg)", fontsize=9)
+    ax.set_ylabel("corner noise σ (px)", fontsize=9)
+    ax.legend(fontsize=8, frameon=False, loc="best")
+    _style(ax)
+    return _png(fig)
+
+
 def predicted_vs_actual(
     predicted_mm: np.ndarray,
     actual_mm: np.ndarray,

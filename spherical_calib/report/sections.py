@@ -698,6 +698,7 @@ def build_measurement(ctx: Context) -> dict | Note:
             "reprojection RMS histogram",
         )
     return {
+        "noise_figure": _corner_noise_figure(ctx.result),
         "cards": [
             _card("corner RMS", fmt(m.get("corner_rms_px"), ".3g") + " px"),
             _card("pictures", str(m.get("n_images", "—"))),
@@ -710,6 +711,31 @@ def build_measurement(ctx: Context) -> dict | Note:
             for x in rejected
         ],
     }
+
+
+def _corner_noise_figure(result: Mapping) -> dict | None:
+    """Each picture's corner noise against its board's tilt (corner level), or None."""
+    cn = ((result.get("info") or {}).get("noise_model") or {}).get("corner_noise") or {}
+    tilt, own = to_array(cn.get("tilt_deg")), to_array(cn.get("own_sigma_px"))
+    used = to_array(cn.get("sigma_px"))
+    if not tilt.size or tilt.shape != own.shape or used.shape != own.shape:
+        return None
+    prior = to_array(cn.get("prior_sigma_px"))
+    if prior.shape != own.shape:
+        prior = np.full(own.shape, to_float(cn.get("s0_px")))
+    from spherical_calib.report import plots
+
+    nu0 = cn.get("prior_dof", "inf")
+    nu0 = "∞" if nu0 == "inf" else fmt(to_float(nu0), ".3g")
+    trend = "at its tilt and distance" if cn.get("trend") else "the same for every picture"
+    return _figure(
+        plots.corner_noise_by_tilt(tilt, own, prior, used),
+        f"Corner noise per picture against its board's tilt ({tilt.size} pictures): its own "
+        f"within-pose σ, the prior's scale ({trend}) and the moderated σ the picture is "
+        f"weighted with (prior dof {nu0}). A picture far above the "
+        f"prior's line is a candidate for the corner test.",
+        "corner noise per picture against tilt",
+    )
 
 
 # --------------------------------------------------------------------------- validation
