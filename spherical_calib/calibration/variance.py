@@ -684,9 +684,8 @@ def moderated_variances(s2, dof, probability: float = 0.999, pooled: bool = Fals
         raise ValueError("covariates need one finite row per picture")
     keep = np.ones(n, bool)
     s0sq, nu0 = float(np.sum(dof * s2) / np.sum(dof)), math.inf
-    slope, centre = np.zeros(0), np.zeros(0)
     p = np.ones(n)
-    for _ in range(rounds):
+    for _ in range(max(rounds, 1)):
         k = keep
         slope, centre = np.zeros(0), np.zeros(0)
         if pooled or k.sum() < 3:
