@@ -219,6 +219,23 @@ def test_a_pictures_corner_noise_is_its_residual_at_its_own_best_pose(joint_nois
     assert np.max(np.abs(excess) / (ssr / (2 * m - 6))) > 0.1
 
 
+def _three_robot_pictures(root, robot: int):
+    """Pictures 1-3 of four rendered pictures of simulated robot ``robot`` (2 mm / 0.2° of
+    reported-pose error): (mechanism, observations, corners)."""
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.workflow import robot_scene
+
+    scene = robot_scene(np.random.default_rng([0, robot]), 4)
+    simulate_dataset(root, device=scene.device, q=scene.q_reported, q_true=scene.q_true,
+                     camera=scene.camera, target=scene.target, seed=robot,
+                     progress=False)  # fmt: skip
+    mech = scene.device.model
+    detect_dataset(root, progress=False, joint_names=mech.joint_names)
+    obs = read_observations(root / "observations.csv", mech.joint_names)
+    fit = np.array([1, 2, 3])
+    return mech, obs.subset(fit), read_corner_data(root, obs).subset(fit)
+
+
 def test_three_pictures_of_a_robot_find_its_per_pose_error_at_the_corner_level(tmp_path):
     """Three rendered pictures of a simulated robot (2 mm / 0.2° reported-pose error) whose
     motions leave T_cam_base and T_M_target nearly free along one direction (condition number
@@ -228,19 +245,9 @@ def test_three_pictures_of_a_robot_find_its_per_pose_error_at_the_corner_level(t
     pose level does, well within its sigmas. (Before, that first solve was reported: two of
     the three pictures named outliers, the sigmas 50x too small.)"""
     from spherical_calib.calibration import calibrate_rows
-    from spherical_calib.io.observations import read_observations
     from spherical_calib.kinematics.lie import so3_log
-    from spherical_calib.workflow import robot_scene
 
-    scene = robot_scene(np.random.default_rng([0, 1]), 4)
-    root = tmp_path / "robot"
-    simulate_dataset(root, device=scene.device, q=scene.q_reported, q_true=scene.q_true,
-                     camera=scene.camera, target=scene.target, seed=1, progress=False)  # fmt: skip
-    mech = scene.device.model
-    detect_dataset(root, progress=False, joint_names=mech.joint_names)
-    obs = read_observations(root / "observations.csv", mech.joint_names)
-    fit = np.array([1, 2, 3])
-    obs3, corners3 = obs.subset(fit), read_corner_data(root, obs).subset(fit)
+    mech, obs3, corners3 = _three_robot_pictures(tmp_path / "robot", 1)
     corner = calibrate_rows(obs3, corners3, mechanism=mech, level="corner")
     pose = calibrate_rows(obs3, None, mechanism=mech, level="pose")
     assert corner.outliers == () and pose.outliers == ()
@@ -265,18 +272,8 @@ def test_three_sharp_pictures_of_a_robot_settle_their_noise(tmp_path):
     cycled for all twelve before (the first-order within-pose residual moved by 2.5% a round),
     at the per-pose error the pose level finds."""
     from spherical_calib.calibration import calibrate_rows
-    from spherical_calib.io.observations import read_observations
-    from spherical_calib.workflow import robot_scene
 
-    scene = robot_scene(np.random.default_rng([0, 0]), 4)
-    root = tmp_path / "robot"
-    simulate_dataset(root, device=scene.device, q=scene.q_reported, q_true=scene.q_true,
-                     camera=scene.camera, target=scene.target, seed=0, progress=False)  # fmt: skip
-    mech = scene.device.model
-    detect_dataset(root, progress=False, joint_names=mech.joint_names)
-    obs = read_observations(root / "observations.csv", mech.joint_names)
-    fit = np.array([1, 2, 3])
-    obs3, corners3 = obs.subset(fit), read_corner_data(root, obs).subset(fit)
+    mech, obs3, corners3 = _three_robot_pictures(tmp_path / "robot", 0)
     corner = calibrate_rows(obs3, corners3, mechanism=mech, level="corner")
     info = corner.info["noise_model"]
     assert corner.converged and info["converged"], info["reason"]
