@@ -42,6 +42,18 @@ UNKNOWN_NAMES: tuple[str, ...] = PARAMETER_NAMES + POSE_UNKNOWN_NAMES
 UNKNOWN_IS_LENGTH = np.concatenate([IS_LENGTH, POSE_IS_LENGTH])
 
 
+def scaled_rank(A: np.ndarray, scales: np.ndarray, rcond: float = UNOBSERVABLE_RCOND):
+    """The rank rule of the calibration and of the planner: the numerical rank of A's rows
+    (R, n) with their columns in the units ``scales`` (n,), singular values above ``rcond``
+    times the largest counting. Returns (rank, the singular values, Vt) of the scaled A."""
+    A = np.asarray(A, dtype=float) * np.asarray(scales, dtype=float)
+    if A.shape[0] == 0:
+        return 0, np.zeros(0), np.zeros((0, A.shape[-1]))
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
+    rank = int(np.count_nonzero(s > rcond * s[0])) if s[0] > 0 else 0
+    return rank, s, Vt
+
+
 def unknown_names(mechanism: Mechanism) -> tuple[str, ...]:
     """The P + 12 unknowns of a mechanism: its parameters, then the two pose tangents."""
     return tuple(mechanism.parameter_names) + POSE_UNKNOWN_NAMES
@@ -298,9 +310,8 @@ def identifiability_of_jacobian(
     if free is not None:
         free = np.asarray(free, dtype=bool)
         A, names, scales, is_length = A[:, free], names[free], scales[free], is_length[free]
-    _, s, Vt = np.linalg.svd(A * scales, full_matrices=False)
+    rank, s, Vt = scaled_rank(A, scales)
     tol = UNOBSERVABLE_RCOND * s[0] if s.size else 0.0
-    rank = int(np.sum(s > tol))
     cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
     weak = []
     for k in range(len(s) - 1, max(len(s) - 1 - max(n_weakest, len(s) - rank), -1), -1):

@@ -52,7 +52,7 @@ import numpy as np
 from factors.camera import intrinsics_vector
 from factors.corner_factor import corner_jacobian
 from factors.mechanism import FreeSubset
-from spherical_calib.kinematics.identifiability import UNOBSERVABLE_RCOND
+from spherical_calib.kinematics.identifiability import UNOBSERVABLE_RCOND, scaled_rank
 from spherical_calib.kinematics.lie import skew
 from spherical_calib.kinematics.observation import axis_sigma
 from spherical_calib.planning.scene import PlanningScene
@@ -113,11 +113,10 @@ def _rank_and_participation(
 ) -> tuple[int, np.ndarray]:
     """Numerical rank of A (.., n) with scaled columns, and each unknown's projection on the
     null space (n,)."""
-    A = np.asarray(A, dtype=float).reshape(-1, n) * np.asarray(scales, dtype=float)
+    A = np.asarray(A, dtype=float).reshape(-1, n)
     if A.shape[0] == 0:
         return 0, np.ones(n)
-    _, sv, Vt = np.linalg.svd(A, full_matrices=False)
-    rank = int(np.count_nonzero(sv > rcond * sv[0])) if sv[0] > 0 else 0
+    rank, _, Vt = scaled_rank(A, scales, rcond)
     # Projection of each unit vector on the null space, the complement of the row space.
     part = np.sqrt(np.maximum(1.0 - np.sum(Vt[:rank] ** 2, axis=0), 0.0))
     return rank, part
