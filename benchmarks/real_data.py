@@ -7,7 +7,9 @@
 - **a simulated robot** like it (workflow.robot_scene: 16 pictures, the reported flange poses
   2 mm and 0.2° off the true ones), each picture left out in turn, over ``--robots``
   independent robots and placements: what the real set would give with 16 photographs
-  (``--robot-pictures 8``: a small set, where the held-out chi2 needs its F(6, nu) reference).
+  (``--robot-pictures 8``: a small set, where the held-out chi2 needs its F(6, nu) reference;
+  ``--robots 12 --robot-pictures 4``: the real set's design, whose three-picture folds leave
+  each robot's own mean chi2/6 anywhere from 0.7 to 29).
 
 Each table is the mean ± sd over folds of the held-out position and rotation errors, the
 nominal model's beside them, and the predictive chi2/6 (1 when the uncertainty the calibration
@@ -72,6 +74,11 @@ def simulated_robots(n_robots: int, n_pictures: int = 16, seed: int = 0, workers
           f"honest), median {np.median(allrows):.3f}")  # fmt: skip
     print(f"  referred to F(6, nu), chi2(6) equivalent: over all held-out pictures "
           f"{np.mean(alleq):.3f}, median {np.median(alleq):.3f}")  # fmt: skip
+    inside = int(np.sum((np.array(chi) >= 0.7) & (np.array(chi) <= 1.5)))
+    print(
+        f"  each robot's own mean chi2/6 (what one real set of {n_pictures} pictures would "
+        f"show): {np.min(chi):.3g} to {np.max(chi):.3g}, {inside} of {n_robots} in 0.7–1.5"
+    )
     return {
         "position_m": np.array(pos),
         "rotation_rad": np.array(rot),
