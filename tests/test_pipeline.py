@@ -195,6 +195,14 @@ def test_report_of_a_dataset_with_its_measurement_and_validation(detected, held_
     cn = data["info"]["noise_model"]["corner_noise"]
     assert len(cn["tilt_deg"]) == len(cn["prior_sigma_px"]) == 24
     assert all(0 <= t < 90 for t in cn["tilt_deg"])
+    # each picture's tilt and distance are its board's, from the rendered truth
+    truth = {p["image"]: np.array(p["T_cam_target"]) for p in
+             json.loads((root / "truth.json").read_text())["pictures"]}  # fmt: skip
+    T = np.array([truth[r["image"]] for r in data["fitted_rows"]])
+    los = T[:, :3, 3] / np.linalg.norm(T[:, :3, 3], axis=1)[:, None]
+    tilt = np.degrees(np.arccos(np.abs(np.sum(T[:, :3, 2] * los, axis=1))))
+    np.testing.assert_allclose(cn["tilt_deg"], tilt, atol=0.2)
+    np.testing.assert_allclose(cn["distance_m"], np.linalg.norm(T[:, :3, 3], axis=1), atol=1e-3)
     assert data["measurement_noise"]["trend"]["covariates"] == ["log_cos_tilt", "log_distance_m"]
     assert 'alt="corner noise per picture against tilt"' in text
     assert main(["validate", "--model", str(out), str(held_out), "-o", str(val), "-q"]) == 0

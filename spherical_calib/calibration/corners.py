@@ -200,12 +200,13 @@ def _intrinsics_prior(k0: np.ndarray) -> np.ndarray:
     return INTRINSICS_PRIOR * np.r_[abs(k0[0]), abs(k0[1]), np.ones(7)]
 
 
-def within_pose_ssr(problem: Problem, corners: CornerData, intrinsics: np.ndarray) -> np.ndarray:
+def within_pose_ssr(corners: CornerData, intrinsics: np.ndarray, T_start: np.ndarray) -> np.ndarray:
     """Each picture's corners against its own best pose at these intrinsics: its least sum of
     squared pixel residuals over a free pose (its PnP residual there, nested in the
-    calibration's; :func:`free_pose_fit` from the detections' own poses), px^2 (N,)."""
+    calibration's; :func:`free_pose_fit` from ``T_start``, the detections' own poses), px^2
+    (N,)."""
     own_camera = dataclasses.replace(corners, intrinsics=np.asarray(intrinsics, float))
-    within = free_pose_fit(own_camera, problem.observations.T_cam_target)
+    within = free_pose_fit(own_camera, T_start)
     return within.variance_px2 * within.dof
 
 
@@ -251,7 +252,7 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
     # its second-order part is as large as a sharp picture's corner noise and moves with the
     # solution, which then feeds back into the corner variances.
     if within_ssr is None:
-        within_ssr = within_pose_ssr(problem, corners, k)
+        within_ssr = within_pose_ssr(corners, k, problem.observations.T_cam_target)
     return Linearisation(v, H, D, J, None, (info, grad, const), within_ssr)
 
 
@@ -347,7 +348,7 @@ def solve_corner_level(
     def linearise(result) -> Linearisation:
         k = _intrinsics_of(result, corners)
         if k.tobytes() not in within:
-            within[k.tobytes()] = within_pose_ssr(problem, corners, k)
+            within[k.tobytes()] = within_pose_ssr(corners, k, problem.observations.T_cam_target)
         return corner_rows_linearisation(problem, corners, result, refine_intrinsics,
                                          within[k.tobytes()])  # fmt: skip
 

@@ -304,9 +304,9 @@ class Linearisation:
         M: The known measurement covariance (N, m, m) (pose level; None at the corner level).
         extra: (information (n, n), gradient (n,), constant) of the priors.
         within_ssr: Corner level: each picture's residual sum of squares at its own best pose
-            (N,), px^2, which the corner noise and the corner test use; None: the residual
-            orthogonal to the pose directions at this point (:func:`~.variance.project_rows`),
-            its first-order value.
+            (N,), px^2, which the corner noise and the corner test use (not the residual
+            orthogonal to the pose directions at this point, its first-order value); None at
+            the pose level.
     """
 
     v: np.ndarray
@@ -341,10 +341,8 @@ class CornerRows:
 
     @staticmethod
     def of(lin: Linearisation) -> CornerRows:
-        vr, Hr, R, ssr, HtH, Htv = project_rows(lin.v, lin.H, lin.D)
-        if lin.within_ssr is not None:
-            ssr = lin.within_ssr
-        return CornerRows(vr, Hr, R, lin.J, ssr, HtH, Htv)
+        vr, Hr, R, _, HtH, Htv = project_rows(lin.v, lin.H, lin.D)
+        return CornerRows(vr, Hr, R, lin.J, lin.within_ssr, HtH, Htv)
 
     def rows(self, terms: Terms, sigma2: np.ndarray, rows: np.ndarray, extra) -> Rows:
         info, grad, const = orthogonal_terms(self.ssr[rows], self.HtH[rows], self.Htv[rows],
