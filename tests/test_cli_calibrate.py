@@ -86,6 +86,28 @@ def test_bad_input_exits_2_with_one_line(case, good_csv, tmp_path, capsys):
     assert not out.exists() and not list(tmp_path.glob("*.part"))
 
 
+@pytest.mark.parametrize("past, ok", [(0.5, True), (2.0, False)])
+def test_a_reading_a_hair_past_a_joint_limit_is_accepted(past, ok, tmp_path, capsys):
+    # A pose planned at the limit comes back from the encoder a hair beyond it: calibrate takes
+    # a reading past a limit by up to READING_SLACK of the joint's span (the pose measured
+    # there, so the row fits), and refuses one past by more.
+    from spherical_calib.kinematics.geometry import Geometry
+    from spherical_calib.kinematics.mechanism import READING_SLACK
+
+    lim = Geometry.nominal().q_limits
+    q = workspace_grid(6)
+    q[0, 0] = lim[0, 1] + past * READING_SLACK * (lim[0, 1] - lim[0, 0])
+    path, out = tmp_path / "observations.csv", tmp_path / "result.json"
+    rng = np.random.default_rng(6)
+    oracle.simulate_observations_csv(path, q, rng.normal(0, 1, 14) * 1e-3, default_T_cam_base(),
+                                     default_T_M_target(), 20e-6, 1e-4, rng)  # fmt: skip
+    assert main(["calibrate", str(path), "-o", str(out), "-q"]) == (0 if ok else 2)
+    err = capsys.readouterr().err
+    assert ("outside the limits" in err) is not ok, err
+    if ok:
+        assert json.loads(out.read_text())["outliers"] == []
+
+
 def test_missing_file_via_the_installed_entry_point(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "spherical_calib.cli.main", "calibrate", str(tmp_path / "no.csv"),

@@ -308,6 +308,10 @@ def test_protocol_conformance():
     np.testing.assert_allclose(grid.min(axis=0), chain.joint_limits[:, 0])
     q = np.array([[0.0, 0.0, 0.0], [0.0, 0.5, 0.0], [np.nan, 0.0, 0.0], [3.0, 0.0, 0.0]])
     np.testing.assert_array_equal(chain.within_limits(q), [True, False, False, False])
+    # a reading may pass a limit by a fraction of the joint's span (0.7 m here), no more
+    hair = np.array([[0.0, 0.4 + 0.5e-3 * 0.7, 0.0], [0.0, 0.4 + 2e-3 * 0.7, 0.0]])
+    np.testing.assert_array_equal(chain.within_limits(hair), [False, False])
+    np.testing.assert_array_equal(chain.within_limits(hair, 1e-3), [True, False])
     with pytest.raises(ValueError, match="params"):
         chain.pose_and_jacobian(np.zeros(8), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="joints"):

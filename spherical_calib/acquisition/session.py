@@ -66,7 +66,7 @@ from spherical_calib.io.dataset import (
 )
 from spherical_calib.io.joints import read_joint_columns
 from spherical_calib.io.result_json import dumps_json
-from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
+from spherical_calib.kinematics.mechanism import READING_SLACK, FiveBar, Mechanism
 from spherical_calib.outputs import (
     check_output_dir,
     check_outputs,
@@ -603,7 +603,7 @@ class _Session:
 
     def _reading_notes(self, command: np.ndarray, reading: np.ndarray) -> list[str]:
         notes = []
-        if not bool(self.mech.within_limits(reading[None])[0]):
+        if not bool(self.mech.within_limits(reading[None], READING_SLACK)[0]):
             notes.append("the reading is outside the joint limits (calibrate will refuse it)")
         tol_angle, tol_length = self.options.reading_tolerance
         if self.mech.kind == "known-poses":

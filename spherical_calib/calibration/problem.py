@@ -47,7 +47,7 @@ from spherical_calib.kinematics.identifiability import (
     whitening_from_covariance,
 )
 from spherical_calib.kinematics.identifiable import identifiable_parameters
-from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
+from spherical_calib.kinematics.mechanism import READING_SLACK, FiveBar, Mechanism
 from spherical_calib.kinematics.observation import pose_residual, predict
 from spherical_calib.measurements import Observations
 
@@ -255,12 +255,13 @@ def checked_platform_poses(
         )
     if len(obs) < min_rows:
         raise InputError(f"{len(obs)} observation(s); at least {min_rows} are needed", src)
-    outside = np.flatnonzero(~mech.within_limits(obs.joints))
+    outside = np.flatnonzero(~mech.within_limits(obs.joints, READING_SLACK))
     if outside.size:
         r = int(outside[0])
         limits = mech.joint_limits
         where = (
-            f"outside the limits {_limits_text(mech)}"
+            f"outside the limits {_limits_text(mech)} (by more than {100 * READING_SLACK:.2g}% "
+            f"of the span)"
             if limits is not None
             else "not a valid platform pose (finite position, unit quaternion)"
         )

@@ -168,8 +168,9 @@ class Geometry:
             out[k] = getattr(self, field_name)[joint] - getattr(nominal, field_name)[joint]
         return ErrorParameters(out)
 
-    def within_limits(self, q: np.ndarray, tolerance: float = 1e-12) -> np.ndarray:
-        """Boolean mask (...,) of joint values q (..., 2) inside the limits (rad)."""
+    def within_limits(self, q: np.ndarray, tolerance=1e-12) -> np.ndarray:
+        """Boolean mask (...,) of joint values q (..., 2) inside the limits widened by
+        ``tolerance`` (rad; one, or one per joint)."""
         q = np.asarray(q, dtype=float)
         lo, hi = self.q_limits[:, 0] - tolerance, self.q_limits[:, 1] + tolerance
         return np.all((q >= lo) & (q <= hi), axis=-1)

@@ -40,6 +40,10 @@ from spherical_calib.kinematics.lie import make_pose, quat_to_matrix
 
 #: Tolerance on |q| - 1 for the quaternions of known platform poses (as for observations.csv).
 QUATERNION_TOLERANCE = 1e-6
+#: How far past a joint limit a *reading* may lie, as a fraction of the joint's span: a pose
+#: planned at the limit comes back from the encoder a hair beyond it (its noise, a stop's
+#: overshoot). Calibrate and acquire judge readings with it; planning keeps the limits exact.
+READING_SLACK = 1e-3
 
 
 @runtime_checkable
@@ -105,8 +109,10 @@ class Mechanism(Protocol):
         """
         ...
 
-    def within_limits(self, joints: np.ndarray) -> np.ndarray:
-        """Boolean mask (N,) of the joint rows (N, J) that are valid and inside the limits."""
+    def within_limits(self, joints: np.ndarray, slack: float = 0.0) -> np.ndarray:
+        """Boolean mask (N,) of the joint rows (N, J) that are valid and inside the limits,
+        widened on each side by ``slack`` times each joint's span (:data:`READING_SLACK` for
+        readings)."""
         ...
 
     def workspace_grid(self, n: int) -> np.ndarray:
@@ -167,9 +173,11 @@ class FiveBar:
 
         return pose_and_sensitivity(np.asarray(joints, float), params, self.geometry)
 
-    def within_limits(self, joints) -> np.ndarray:
+    def within_limits(self, joints, slack: float = 0.0) -> np.ndarray:
         q = np.asarray(joints, dtype=float)
-        return np.all(np.isfinite(q), axis=-1) & self.geometry.within_limits(q)
+        lim = self.joint_limits
+        tolerance = np.maximum(1e-12, slack * (lim[:, 1] - lim[:, 0]))
+        return np.all(np.isfinite(q), axis=-1) & self.geometry.within_limits(q, tolerance)
 
     def workspace_grid(self, n: int) -> np.ndarray:
         return _grid(self.joint_limits, n)
@@ -230,7 +238,7 @@ class KnownPoses:
         T = make_pose(quat_to_matrix(quat), b[:, :3])
         return T, np.zeros((len(b), 6, 0))
 
-    def within_limits(self, joints) -> np.ndarray:
+    def within_limits(self, joints, slack: float = 0.0) -> np.ndarray:
         b = np.asarray(joints, dtype=float)
         finite = np.all(np.isfinite(b), axis=-1)
         with np.errstate(invalid="ignore"):

@@ -320,12 +320,14 @@ class SerialChain:
         J[:, :3, :, 3] = xi.transpose(0, 2, 1)
         return T[:, -1], J.reshape(N, 6, 4 * n)
 
-    def within_limits(self, joints) -> np.ndarray:
-        """Boolean mask (N,) of the rows (N, n) that are finite and inside the limits."""
+    def within_limits(self, joints, slack: float = 0.0) -> np.ndarray:
+        """Boolean mask (N,) of the rows (N, n) that are finite and inside the limits, widened
+        by ``slack`` times each joint's span."""
         q = np.asarray(joints, dtype=float)
         lim = self.joint_limits
+        pad = slack * (lim[:, 1] - lim[:, 0])
         with np.errstate(invalid="ignore"):
-            inside = (q >= lim[:, 0]) & (q <= lim[:, 1])
+            inside = (q >= lim[:, 0] - pad) & (q <= lim[:, 1] + pad)
         return np.all(np.isfinite(q) & inside, axis=-1)
 
     def workspace_grid(self, n: int) -> np.ndarray:
