@@ -177,6 +177,17 @@ def corner_noise_covariates(T_cam_target: np.ndarray) -> np.ndarray:
     return np.column_stack([np.log(np.maximum(cos, 1e-6)), np.log(dist)])
 
 
+def trend_scale(s0sq: float, slopes, centre, covariates: np.ndarray) -> np.ndarray:
+    """The corner noise prior's scale at each picture, s0_k^2 = s0^2 exp(slopes . (x_k -
+    centre)), x_k its covariates (N, p) (:func:`corner_noise_covariates`); s0^2 for every
+    picture without a trend (no slopes). Shape (N,)."""
+    slopes = np.asarray(slopes, dtype=float)
+    x = np.asarray(covariates, dtype=float)
+    if not slopes.size:
+        return np.full(len(x), float(s0sq))
+    return float(s0sq) * np.exp((x - np.asarray(centre, dtype=float)) @ slopes)
+
+
 @dataclass(frozen=True)
 class MeasurementNoise:
     """The measurement noise a calibration used, as it applies to a new row (for predictions).
@@ -219,8 +230,8 @@ class MeasurementNoise:
         if T_cam_target is None:
             raise ValueError("the corner noise prior scales with each picture's tilt and "
                              "distance: it needs the rows' poses")  # fmt: skip
-        x = corner_noise_covariates(T_cam_target) - np.asarray(self.centre)
-        return self.s0_px**2 * np.exp(x @ np.asarray(self.trend))
+        return trend_scale(self.s0_px**2, self.trend, self.centre,
+                           corner_noise_covariates(T_cam_target))  # fmt: skip
 
     def pose_covariance(
         self,
@@ -326,4 +337,5 @@ __all__ = [
     "MeasurementNoise",
     "Observations",
     "corner_noise_covariates",
+    "trend_scale",
 ]

@@ -249,6 +249,14 @@ def f_as_chi2(x, d1, d2) -> np.ndarray:
     return out
 
 
+def dof_range_text(nu) -> str:
+    """Degrees of freedom as text: "a–b" over their range (3 significant digits; "inf" for
+    infinite ones), one number where all agree."""
+    nu = np.asarray(nu, dtype=float)
+    a, b = ("inf" if not math.isfinite(v) else f"{v:.3g}" for v in (np.min(nu), np.max(nu)))
+    return a if a == b else f"{a}–{b}"
+
+
 def _normal_upper_quantile(log_p) -> np.ndarray:
     """z with log P(Z > z) = log_p (the standard library's inverse normal; beyond its range,
     the tail's leading asymptotic term)."""
@@ -340,6 +348,7 @@ __all__ = [
     "chi2_quantile",
     "chi2_sf",
     "digamma",
+    "dof_range_text",
     "f_as_chi2",
     "f_quantile",
     "f_sf",

@@ -191,7 +191,9 @@ def free_pose_fit(corners: CornerData, T_start: np.ndarray, iterations: int = 20
     return FreePoses(T, s2[:, None, None] * np.linalg.inv(GtG), s2, dof)
 
 
-def _intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
+def intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
+    """The camera of ``result`` (its refined intrinsics, in :data:`INTRINSIC_NAMES` order),
+    else the corners' own."""
     k = result.info.get("intrinsics")
     return np.array([k[n] for n in INTRINSIC_NAMES]) if k else corners.intrinsics
 
@@ -219,7 +221,7 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
     platform error de; with each picture's :func:`within_pose_ssr` at the result's intrinsics
     (``within_ssr`` when the caller has it for them)."""
     errors = result.errors.vector
-    k = _intrinsics_of(result, corners)
+    k = intrinsics_of(result, corners)
     r, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
         problem.mechanism, errors, result.T_cam_base, result.T_M_target, k, problem.q,
         corners.picture, corners.points_target, corners.pixels,
@@ -346,7 +348,7 @@ def solve_corner_level(
     within: dict[bytes, np.ndarray] = {}  # each camera's within-pose residuals, once
 
     def linearise(result) -> Linearisation:
-        k = _intrinsics_of(result, corners)
+        k = intrinsics_of(result, corners)
         if k.tobytes() not in within:
             within[k.tobytes()] = within_pose_ssr(corners, k, problem.observations.T_cam_target)
         return corner_rows_linearisation(problem, corners, result, refine_intrinsics,
@@ -497,7 +499,7 @@ def _fit(
     values = initial_values(problem, start.errors.vector, (start.T_cam_base, start.T_M_target))
     k0 = batch.intrinsics
     if refine_intrinsics:
-        values.insert(keys.INTRINSICS, _intrinsics_of(start, corners))
+        values.insert(keys.INTRINSICS, intrinsics_of(start, corners))
         graph.add(gtsam.PriorFactorVector(keys.INTRINSICS, k0, gtsam.noiseModel.Diagonal.Sigmas(
             _intrinsics_prior(k0))))  # fmt: skip
     lm = run_lm(graph, values, max_iterations)

@@ -76,6 +76,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from spherical_calib.measurements import trend_scale
 from spherical_calib.stats import (
     chi2_quantile,
     digamma,
@@ -705,7 +706,7 @@ def moderated_variances(s2, dof, probability: float = 0.999, pooled: bool = Fals
             else:
                 nu0 = math.inf
                 s0sq = float(np.exp(level))
-        each = s0sq * np.exp((X - centre) @ slope) if slope.size else np.full(n, s0sq)
+        each = trend_scale(s0sq, slope, centre, X)
         p = f_sf(s2 / each, dof, nu0)
         new_keep = p >= 1.0 - probability
         if new_keep.sum() < 3 or np.array_equal(new_keep, keep):

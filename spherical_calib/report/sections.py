@@ -29,6 +29,7 @@ from spherical_calib.report.view import (
     to_array,
     to_float,
 )
+from spherical_calib.stats import dof_range_text
 
 #: Strongest correlation pairs outlined in the heat map and listed below it.
 N_STRONGEST = 10
@@ -796,9 +797,8 @@ def _referred(v: dict, per_row: list) -> str:
     eq = to_float(v.get("mean_chi2_equivalent_per_dof"))
     if not np.any(np.isfinite(nu)) or not math.isfinite(eq):
         return ""
-    return (f"; referred to F(6, ν) (ν {fmt(float(np.min(nu)), '.3g')}–"
-            f"{fmt(float(np.max(nu)), '.3g')}, what the noise model estimated), "
-            f"{fmt(eq, '.3g')}")  # fmt: skip
+    return (f"; referred to F(6, ν) (ν {dof_range_text(nu)}, what the noise model "
+            f"estimated), {fmt(eq, '.3g')}")  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the list

@@ -38,7 +38,8 @@ import numpy as np
 
 from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.measurements import CornerData, Observations
-from spherical_calib.validation.holdout import chi2_reference, dof_range_text
+from spherical_calib.stats import dof_range_text
+from spherical_calib.validation.holdout import chi2_reference
 
 #: Data sets of at most this many rows are left out one row at a time.
 LEAVE_ONE_OUT_ROWS = 20
@@ -350,11 +351,10 @@ def _free_pose_rows(res, obs: Observations, corners: CornerData):
     """Held-out pictures' poses fitted to their corners at the fold's camera, with their
     covariance and own residual variance (:func:`~spherical_calib.calibration.corners
     .free_pose_fit`)."""
-    from spherical_calib.calibration.corners import INTRINSIC_NAMES, free_pose_fit
+    from spherical_calib.calibration.corners import free_pose_fit, intrinsics_of
 
-    k = res.info.get("intrinsics")
-    intrinsics = np.array([k[n] for n in INTRINSIC_NAMES]) if k else corners.intrinsics
-    fit = free_pose_fit(replace(corners, intrinsics=intrinsics), obs.T_cam_target)
+    fit = free_pose_fit(replace(corners, intrinsics=intrinsics_of(res, corners)),
+                        obs.T_cam_target)  # fmt: skip
     held = replace(obs, T_cam_target=fit.T_cam_target, covariance=fit.covariance)
     return held, (fit.variance_px2, fit.dof)
 

@@ -72,7 +72,7 @@ from spherical_calib.kinematics.observation import (
 )
 from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.measurements import MeasurementNoise, Observations
-from spherical_calib.stats import f_as_chi2, f_sf
+from spherical_calib.stats import dof_range_text, f_as_chi2, f_sf
 
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
@@ -295,12 +295,6 @@ def chi2_reference(chi2: np.ndarray, chi2_dof: np.ndarray | None):
     x = np.asarray(chi2, float) / 6.0
     nu = np.full(x.shape, np.inf) if chi2_dof is None else np.asarray(chi2_dof, float)
     return nu, f_sf(x, 6.0, nu), f_as_chi2(x, 6.0, nu)
-
-
-def dof_range_text(nu: np.ndarray) -> str:
-    lo, hi = float(np.min(nu)), float(np.max(nu))
-    a, b = ("inf" if not math.isfinite(v) else f"{v:.3g}" for v in (lo, hi))
-    return a if a == b else f"{a}–{b}"
 
 
 def _measurement(model) -> MeasurementNoise:
