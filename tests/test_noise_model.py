@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -42,6 +43,29 @@ def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0):
     return y, Rows(y, np.ones((n_groups, m, 1)), np.zeros((n_groups, m, m)), C, ("a", "e"),
                    np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
 
+
+
+def test_a_component_the_unknowns_absorb_carries_no_information():
+    # y_kj = mu_k + a_k + e_kj with each group's mean an unknown: the group effect a is
+    # absorbed by them (P C_a P = 0), so REML holds it at 0 with no information, which rounding
+    # can leave below 0; e keeps the closed-form REML variance 2 theta_e^2 / (g (m - 1)), and
+    # nothing of a's rounding reaches it.
+    rng = np.random.default_rng(8)
+    g, m = 30, 4
+    y = rng.normal(0, 1, (g, 1)) + rng.normal(0, 1, (g, m))
+    H = np.zeros((g, m, g))
+    H[np.arange(g), :, np.arange(g)] = 1.0
+    C = np.stack([np.broadcast_to(np.ones((m, m)), (g, m, m)),
+                  np.broadcast_to(np.eye(m), (g, m, m))])  # fmt: skip
+    rows = Rows(y, H, np.zeros((g, m, m)), C, ("a", "e"), np.array([False, True]),
+                np.zeros((g, g)), np.zeros(g))  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit = reml(rows, np.array([0.0, 1.0]))
+    te = np.sum((y - y.mean(axis=1, keepdims=True)) ** 2) / (g * (m - 1))
+    assert fit.theta[0] == 0.0 and fit.theta[1] == pytest.approx(te, rel=1e-8)
+    assert np.all(np.isfinite(fit.covariance)) and np.all(fit.covariance[0] == 0.0)
+    assert fit.covariance[1, 1] == pytest.approx(2.0 * te**2 / (g * (m - 1)), rel=1e-6)
 
 def _predict_new_group(rng, rows, fit, theta_a):
     """A new group of the one-way model (true variances theta_a and 1) predicted from the

@@ -92,6 +92,9 @@ SELECTION_THRESHOLD = LRT_THRESHOLD
 #: Fisher scoring stops when every step is below this fraction of the component's sd.
 STEP_TOLERANCE = 1e-6
 MAX_ITERATIONS = 200
+#: A component keeping less than this fraction of its information once the unknowns are fitted
+#: has none (:func:`_score_information`): rounding is all that is left of it.
+ABSORBED = 1e-9
 
 
 @dataclass(frozen=True)
@@ -221,7 +224,16 @@ def _score_information(rows: Rows, st: _State) -> tuple[np.ndarray, np.ndarray]:
     s2 = X.reshape(c, -1) @ Y.reshape(c, -1).T
     NM = st.Ni[None] @ M
     s3 = np.einsum("iab,jba->ij", NM, NM)
-    return 0.5 * (q - tr_rc), 0.5 * (s1 - 2.0 * s2 + s3)
+    score, info = 0.5 * (q - tr_rc), 0.5 * (s1 - 2.0 * s2 + s3)
+    # A component the unknowns absorb (C_i in what they fit, P C_i P = 0) has no information
+    # and no score: what the subtractions leave of them is rounding, of either sign, and would
+    # wake it and spoil the others' covariance. Judged against tr((W C_i)^2), its information
+    # before the unknowns take their share (scale-free).
+    absorbed = np.diag(info) <= ABSORBED * 0.5 * np.diag(s1)
+    score[absorbed] = 0.0
+    info[absorbed, :] = 0.0
+    info[:, absorbed] = 0.0
+    return score, info
 
 
 def _fit_from(theta: np.ndarray, active: np.ndarray, allowed: np.ndarray, info: np.ndarray,
@@ -230,10 +242,11 @@ def _fit_from(theta: np.ndarray, active: np.ndarray, allowed: np.ndarray, info: 
     component, those REML holds at 0 included: at the boundary the estimate is still an
     estimate (from these data the variance could as well be the information's sd), so what
     uses Cov(theta) (the tests' and predictions' nu) counts its uncertainty too. Components
-    not ``allowed`` (held out, or dropped by :func:`select`) have none."""
+    not ``allowed`` (held out, or dropped by :func:`select`) have none, nor has one without
+    information (:data:`ABSORBED`): the data say nothing of it."""
     c = len(theta)
     cov = np.zeros((c, c))
-    a = np.flatnonzero(allowed | active)
+    a = np.flatnonzero((allowed | active) & (np.diag(info) > 0))
     if a.size:
         # inverted at unit diagonal: the components' units (rad^2, m^2, relative) spread the
         # information over many decades, where a plain pseudo-inverse's cut is not
