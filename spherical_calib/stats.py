@@ -16,6 +16,7 @@ dependency).
 
 from __future__ import annotations
 
+import functools
 import math
 from statistics import NormalDist
 
@@ -129,22 +130,29 @@ def betainc(a, b, x) -> np.ndarray:
     with np.errstate(divide="ignore"):
         front = np.exp(lbeta + aa * np.log(xx) + bb * np.log1p(-xx)) / aa
     tiny = 1e-300
-    c = np.ones_like(xx)
     d = 1.0 - (aa + bb) * xx / (aa + 1.0)
     d = 1.0 / np.where(np.abs(d) < tiny, tiny, d)
-    h = d.copy()
+    h = d.ravel().copy()
+    # each element stops at its own convergence (its last factor within 1e-15 of 1): checked
+    # together, one element's factor wobbling about 1e-15 would keep every one iterating
+    i = np.arange(h.size)
+    A, B, X, c, d, hi = aa.ravel(), bb.ravel(), xx.ravel(), np.ones(h.size), d.ravel(), h.copy()
     for m in range(1, 400):
         for num in (
-            m * (bb - m) * xx / ((aa + 2 * m - 1) * (aa + 2 * m)),
-            -(aa + m) * (aa + bb + m) * xx / ((aa + 2 * m) * (aa + 2 * m + 1)),
+            m * (B - m) * X / ((A + 2 * m - 1) * (A + 2 * m)),
+            -(A + m) * (A + B + m) * X / ((A + 2 * m) * (A + 2 * m + 1)),
         ):
             d = 1.0 + num * d
             d = 1.0 / np.where(np.abs(d) < tiny, tiny, d)
             c = 1.0 + num / c
             c = np.where(np.abs(c) < tiny, tiny, c)
-            h = h * d * c
-        if np.all(np.abs(d * c - 1.0) < 1e-15):
+            hi = hi * d * c
+        h[i] = hi
+        going = np.abs(d * c - 1.0) >= 1e-15
+        if not np.any(going):
             break
+        i, A, B, X, c, d, hi = (v[going] for v in (i, A, B, X, c, d, hi))
+    h = h.reshape(xx.shape)
     value = np.where(xx <= 0.0, 0.0, front * h)
     return np.clip(np.where(flip, 1.0 - value, value), 0.0, 1.0)
 
@@ -281,9 +289,34 @@ def _t_expansion(z, nu):
 
 
 def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
-    """:func:`f_quantile` at a target log P(F > x) (array or scalar)."""
+    """:func:`f_quantile` at a target log P(F > x) (array or scalar), computed once for each
+    distinct (target, d1, d2): the tests ask for one chi2 quantile per row, mostly the same
+    one, and a lone triple is remembered (:func:`_one_quantile`)."""
     d1, d2 = np.broadcast_arrays(np.atleast_1d(np.asarray(d1, float)), np.asarray(d2, float))
     log_target = np.broadcast_to(np.asarray(log_target, float), d1.shape)
+    triples = np.stack([log_target.ravel(), d1.ravel(), d2.ravel()], axis=1)
+    if not np.all(np.isfinite(triples[:, :2])):
+        return _quantiles(log_target, d1, d2)
+    unique, inverse = np.unique(triples, axis=0, return_inverse=True)
+    if len(unique) == 1:
+        return np.full(d1.shape, _one_quantile(*map(float, unique[0])))
+    if len(unique) < len(triples):
+        return _quantiles(*unique.T)[inverse.ravel()].reshape(d1.shape)
+    return _quantiles(log_target, d1, d2)
+
+
+@functools.lru_cache(maxsize=256)
+def _one_quantile(log_target: float, d1: float, d2: float) -> float:
+    return float(_quantiles(np.array([log_target]), np.array([d1]), np.array([d2]))[0])
+
+
+#: From this d2 up Newton starts from the large-d2 expansions (below), and from Paulson's
+#: approximation under it.
+LARGE_D2_START = 30.0
+
+
+def _quantiles(log_target, d1, d2) -> np.ndarray:
+    """:func:`_f_quantile_log` on arrays of one shape (Newton's method, below)."""
     x = np.ones(d1.shape)
     chi = ~(d2 <= F_AS_CHI2_DOF)
     if np.any(chi):
@@ -292,7 +325,22 @@ def _f_quantile_log(log_target, d1, d2) -> np.ndarray:
         z = _normal_upper_quantile(log_target[chi])
         h = 2.0 / (9.0 * d1[chi])
         x[chi] = np.maximum(1.0 - h + z * np.sqrt(h), 0.1) ** 3
-    large = (d2 > 30.0) & (d2 <= F_AS_CHI2_DOF)
+    small = d2 <= LARGE_D2_START
+    if np.any(small):
+        # Paulson's cube-root normal approximation of F (Abramowitz & Stegun 26.6.15): with
+        # b_i = 2 / (9 d_i) and u = x^(1/3), z = ((1 - b2) u - (1 - b1)) / sqrt(b2 u^2 + b1),
+        # a quadratic in u whose larger root is within a few per cent of the quantile down to
+        # d2 of a few; where it has none (d2 too small for the tail) x stays 1
+        z = _normal_upper_quantile(log_target[small])
+        b1, b2 = 2.0 / (9.0 * d1[small]), 2.0 / (9.0 * d2[small])
+        qa = (1.0 - b2) ** 2 - z * z * b2
+        qb = (1.0 - b2) * (1.0 - b1)
+        disc = qb * qb - qa * ((1.0 - b1) ** 2 - z * z * b1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = (qb + np.sqrt(disc)) / qa
+        ok = (qa > 0) & (disc >= 0) & (u > 0) & np.isfinite(u)
+        x[small] = np.where(ok, np.where(ok, u, 1.0) ** 3, 1.0)
+    large = (d2 > LARGE_D2_START) & (d2 <= F_AS_CHI2_DOF)
     if np.any(large):
         # Start from the leading term of the large-d2 expansion of the incomplete beta
         # function (DiDonato & Morris's, for a = d2 / 2 large against b = d1 / 2):

@@ -323,6 +323,15 @@ def test_distribution_functions_match_scipy():
                                        rtol=1e-8)  # fmt: skip
         k = np.array([1, 2, 5, 6, 13, 80, 1001])
         np.testing.assert_allclose(stats.chi2_quantile(k, p), st.chi2.ppf(p, k), rtol=1e-9)
+        # repeated (d1, d2), as the tests ask them row by row: each distinct one computed once
+        k = np.array([6, 1, 6, 6, 1, 80, 6])
+        np.testing.assert_allclose(stats.chi2_quantile(k, p), st.chi2.ppf(p, k), rtol=1e-9)
+        np.testing.assert_allclose(stats.chi2_quantile(np.full(64, 6), p),
+                                   np.full(64, st.chi2.ppf(p, 6)), rtol=1e-9)  # fmt: skip
+        d1, d2 = np.array([1, 1, 6, 6, 1, 6]), np.array([30.0, 30.0, np.inf, np.inf, 500.0, 30.0])
+        np.testing.assert_allclose(stats.f_quantile(p, d1, d2),
+                                   st.f.ppf(p, d1, np.where(np.isinf(d2), 1e15, d2)),
+                                   rtol=1e-8)  # fmt: skip
     # a statistic referred to F(d1, d2), put on the chi2(d1) / d1 scale
     x = np.array([0.05, 0.8, 2.0, 9.0, 60.0, 3.0])
     d2 = np.array([2.5, 6.0, 30.0, 400.0, 4.0, np.inf])
