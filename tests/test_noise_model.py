@@ -44,7 +44,6 @@ def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0):
                    np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
 
 
-
 def test_a_component_the_unknowns_absorb_carries_no_information():
     # y_kj = mu_k + a_k + e_kj with each group's mean an unknown: the group effect a is
     # absorbed by them (P C_a P = 0), so REML holds it at 0 with no information, which rounding
@@ -66,6 +65,7 @@ def test_a_component_the_unknowns_absorb_carries_no_information():
     assert fit.theta[0] == 0.0 and fit.theta[1] == pytest.approx(te, rel=1e-8)
     assert np.all(np.isfinite(fit.covariance)) and np.all(fit.covariance[0] == 0.0)
     assert fit.covariance[1, 1] == pytest.approx(2.0 * te**2 / (g * (m - 1)), rel=1e-6)
+
 
 def _predict_new_group(rng, rows, fit, theta_a):
     """A new group of the one-way model (true variances theta_a and 1) predicted from the
