@@ -303,6 +303,30 @@ def test_robust_solve_names_the_outliers(truth_errors, oracle_truth):
         assert s[m]["mean_nse"] <= 2.0
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_a_gross_outlier_is_named_though_it_inflates_the_per_pose_error(method, simulated,
+                                                                         tmp_path):  # fmt: skip
+    # One row's position off by 5 mm (250 sigma), no robust kernel: the Gaussian fit spreads it
+    # into a platform translation error of about 0.4 mm for every row, and the row, judged
+    # under the variances estimated without it, must still stand out. (Its fitted residual's
+    # covariance under those smaller variances once came out indefinite: a negative statistic,
+    # the outlier unseen.)
+    path, _ = simulated
+    for k in (3, 15, 48):
+        lines = path.read_text().splitlines()
+        row = lines[k + 1].split(",")
+        row[2] = repr(float(row[2]) + 5e-3)
+        lines[k + 1] = ",".join(row)
+        bad = tmp_path / "observations.csv"
+        bad.write_text("\n".join(lines) + "\n")
+        res = calibrate(bad, method)
+        assert "platform translation" in res.info["noise"]
+        assert list(res.outliers) == [k]
+        tests = res.info["row_tests"]
+        assert np.min(tests["statistic"]) >= 0.0
+        assert tests["statistic"][k][0] > 5 * tests["threshold"][k][0]
+
+
 # --- result.json and the plain first-order update ---------------------------------------------
 
 

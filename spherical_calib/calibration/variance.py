@@ -45,10 +45,12 @@ Gaussian model T_k ~ chi2(d) exactly under the null, with the variances known. W
 estimated, the row is judged under the variances estimated without it (:func:`leave_one_out`,
 the externally studentised statistic: otherwise a bad row inflates the noise that judges it
 and its test loses power, while against chi2(d) the deletion estimate's own scatter makes the
-test too liberal), and T_k / d is referred to F(d, nu_k), nu_k Satterthwaite's degrees of
-freedom of the estimated scale (:func:`row_statistics`; on a one-way model with 12 groups
-the 1% test rejects 1.1%, against 2.4% with chi2 and 0.3% with the variances fitted to the
-row too).
+test too liberal); Q_vv,k is then the covariance of the fitted residual when every row's noise
+is that of the deletion estimate while the fit weighted it at theta (a sandwich, positive
+semi-definite: :func:`_fitted_residual_covariance`), and T_k / d is referred to F(d, nu_k),
+nu_k Satterthwaite's degrees of freedom of the estimated scale (:func:`row_statistics`; on a
+one-way model with 12 groups the 1% test rejects 1.1%, against 2.4% with chi2 and 0.3% with
+the variances fitted to the row too).
 
 **Corner noise prior** (:func:`moderated_variances`). A picture's own free-pose residual gives
 its corner variance s_k^2 with nu_k = 2 M_k - 6 degrees of freedom. The pictures' true
@@ -425,6 +427,33 @@ def leave_one_out(rows: Rows, fit: Reml) -> np.ndarray:
     return out
 
 
+def _fitted_residual_covariance(rows: Rows, st: _State, delta: np.ndarray, V: np.ndarray,
+                                hnh: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Each fitted row's residual covariance (N, m, m) when the rows' true covariances are
+    those at its own variance components, theta + delta_k (delta (N, c): its deletion
+    estimate's change), while the fit weighted them at theta.
+
+    The residuals are v = (I - H N^-1 H^T W) y (the priors' rows too), so under
+    Cov(y_j) = V_j(theta + delta_k) row k's is the sandwich
+
+        V_k - h_k W_k V_k - V_k W_k h_k + G_k S_k G_k^T,   h_k = H_k N^-1 H_k^T, G_k = H_k N^-1,
+        S_k = sum_j H_j^T W_j V_j W_j H_j + Lambda = N + sum_i delta_ki P_i,
+        P_i = sum_j H_j^T W_j C_ij W_j H_j,
+
+    with V_k = V_k(theta + delta_k). It is V_k - h_k when delta_k = 0, and positive
+    semi-definite whatever delta_k >= -theta: V_k - h_k with a row's smaller deletion variance
+    and the fit's larger leverage is not (a gross outlier inflates the per-pose error that
+    the fit weighted every row by, and its statistic came out negative, the outlier unseen)."""
+    n = st.WH.shape[-1]
+    X = rows.C @ st.WH[None]  # C_ij W_j H_j (c, N, m, n)
+    P = st.WH.reshape(-1, n).T @ X.reshape(len(rows.C), -1, n)  # (c, n, n)
+    N = np.linalg.inv(st.Ni)
+    S = N[None] + np.einsum("ki,iab->kab", delta, P)  # (N, n, n)
+    G = rows.H @ st.Ni  # (N, m, n)
+    hWV = hnh @ st.W @ V
+    return V - hWV - np.swapaxes(hWV, -1, -2) + G @ S @ np.swapaxes(G, -1, -2)
+
+
 @dataclass(frozen=True)
 class RowStatistics:
     """What :func:`row_statistics` gives, one entry per alternative.
@@ -503,7 +532,11 @@ def row_statistics(rows: Rows, theta: np.ndarray, alternatives: list[np.ndarray]
         Wv = np.einsum("kab,kb->ka", W, grp.v)
         if V is None:
             V = grp.V0 + np.einsum("i,ikab->kab", theta, grp.C)
-        Q = V + sign * hnh
+            Q = V + sign * hnh
+        elif sign < 0:
+            Q = _fitted_residual_covariance(rows, st, theta_rows - theta, V, hnh)
+        else:
+            Q = V + hnh
         n = len(grp.v)
         if scaled:
             # The degrees of freedom are the design's, at theta (not at a row's own deletion
