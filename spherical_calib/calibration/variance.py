@@ -447,11 +447,10 @@ def _fitted_residual_covariance(rows: Rows, st: _State, delta: np.ndarray, V: np
     n = st.WH.shape[-1]
     X = rows.C @ st.WH[None]  # C_ij W_j H_j (c, N, m, n)
     P = st.WH.reshape(-1, n).T @ X.reshape(len(rows.C), -1, n)  # (c, n, n)
-    N = np.linalg.inv(st.Ni)
-    S = N[None] + np.einsum("ki,iab->kab", delta, P)  # (N, n, n)
-    G = rows.H @ st.Ni  # (N, m, n)
+    dS = np.einsum("ki,iab->kab", delta, P)  # S_k - N (N, n, n)
+    G = rows.H @ st.Ni  # (N, m, n); G_k N G_k^T = h_k
     hWV = hnh @ st.W @ V
-    return V - hWV - np.swapaxes(hWV, -1, -2) + G @ S @ np.swapaxes(G, -1, -2)
+    return V - hWV - np.swapaxes(hWV, -1, -2) + hnh + G @ dS @ np.swapaxes(G, -1, -2)
 
 
 @dataclass(frozen=True)
