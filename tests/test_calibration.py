@@ -312,19 +312,21 @@ def test_a_gross_outlier_is_named_though_it_inflates_the_per_pose_error(method, 
     # covariance under those smaller variances once came out indefinite: a negative statistic,
     # the outlier unseen.)
     path, _ = simulated
-    for k in (3, 15, 48):
+    for ks in ((3,), (15,), (48,), (3, 48)):  # one at a time, then two that both inflate it
         lines = path.read_text().splitlines()
-        row = lines[k + 1].split(",")
-        row[2] = repr(float(row[2]) + 5e-3)
-        lines[k + 1] = ",".join(row)
+        for k in ks:
+            row = lines[k + 1].split(",")
+            row[2] = repr(float(row[2]) + 5e-3)
+            lines[k + 1] = ",".join(row)
         bad = tmp_path / "observations.csv"
         bad.write_text("\n".join(lines) + "\n")
         res = calibrate(bad, method)
         assert "platform translation" in res.info["noise"]
-        assert list(res.outliers) == [k]
+        assert sorted(res.outliers) == list(ks)
         tests = res.info["row_tests"]
         assert np.min(tests["statistic"]) >= 0.0
-        assert tests["statistic"][k][0] > 5 * tests["threshold"][k][0]
+        for k in ks:
+            assert tests["statistic"][k][0] > 5 * tests["threshold"][k][0]
 
 
 # --- result.json and the plain first-order update ---------------------------------------------
