@@ -21,6 +21,13 @@ from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.identifiability import POSE_UNKNOWN_NAMES
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.kinematics.rig import (
+    covariance_to_user,
+    pose_keys,
+    pose_tangent_names,
+    rig_of,
+    user_poses,
+)
 from spherical_calib.measurements import MeasurementNoise
 from spherical_calib.stats import chi2_quantile
 
@@ -149,6 +156,48 @@ class CalibrationResult:
         return self.mechanism.n_params
 
     @property
+    def rig(self) -> str:
+        """``"fixed"`` or ``"platform"`` (SPEC §9.1)."""
+        return rig_of(self.mechanism)
+
+    @property
+    def user_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """The two estimated poses as the rig names them (SPEC §9.1): (T_cam_base,
+        T_M_target) for the fixed camera, (T_M_cam, T_base_target) for the camera on the
+        platform. (``T_cam_base`` and ``T_M_target`` are the chain's X and Y, see
+        :mod:`~spherical_calib.kinematics.rig`.)"""
+        return user_poses(self.mechanism, self.T_cam_base, self.T_M_target)
+
+    @property
+    def T_M_cam(self) -> np.ndarray:
+        """The camera in the platform frame T_M_C (4, 4); camera-on-platform results only."""
+        self._require_rig("platform", "T_M_cam")
+        return self.user_poses[0]
+
+    @property
+    def T_base_target(self) -> np.ndarray:
+        """The fixed target in the base frame T_0_T (4, 4); camera-on-platform results only."""
+        self._require_rig("platform", "T_base_target")
+        return self.user_poses[1]
+
+    def _require_rig(self, rig: str, what: str) -> None:
+        if self.rig != rig:
+            raise AttributeError(f"{what} is a pose of the {rig} rig; this result's camera is "
+                                 f"{self.rig}")  # fmt: skip
+
+    @property
+    def user_unknown_names(self) -> tuple[str, ...]:
+        """The unknowns as result.json names them: the parameters, then the rig's pose
+        tangents (``T_M_cam.tx`` ... for the camera on the platform)."""
+        return self.names + pose_tangent_names(self.mechanism)
+
+    @property
+    def user_covariance(self) -> np.ndarray:
+        """:attr:`covariance` over :attr:`user_unknown_names` (the chain's camera-side tangent
+        mapped to that of T_M_cam for the camera on the platform). Shape (P+12, P+12)."""
+        return covariance_to_user(self.mechanism, self.covariance, self.T_cam_base)
+
+    @property
     def geometry(self) -> Geometry | None:
         """The five-bar's nominal geometry (None for other mechanisms)."""
         return getattr(self.mechanism, "geometry", None)
@@ -198,21 +247,24 @@ class CalibrationResult:
                 entry["prior_sigma"] = self.priors[name]
             params[name] = entry
         keep = np.concatenate([self.estimated, np.ones(12, bool)])
+        key_a, key_b = pose_keys(self.mechanism)
+        A, B = self.user_poses
         out = {
             "method": self.method,
             "converged": bool(self.converged),
             "convergence": self.convergence,
             "iterations": int(self.iterations),
             "mechanism": self.mechanism.to_toml_dict()["mechanism"],
+            "rig": {"camera": rig_of(self.mechanism)},
             "error_parameters": params,
             "covariance": {
-                "order": [u for u, k in zip(self.unknown_names, keep, strict=True) if k],
+                "order": [u for u, k in zip(self.user_unknown_names, keep, strict=True) if k],
                 "convention": "parameters in rad/m; poses: body-frame tangent [dt; dr], "
                 "R = R_hat Exp(dr), t = t_hat + R_hat dt",
-                "matrix": self.covariance[np.ix_(keep, keep)].tolist(),
+                "matrix": self.user_covariance[np.ix_(keep, keep)].tolist(),
             },
-            "T_cam_base": {"matrix": self.T_cam_base.tolist()},
-            "T_M_target": {"matrix": self.T_M_target.tolist()},
+            key_a: {"matrix": A.tolist()},
+            key_b: {"matrix": B.tolist()},
             "residuals": {
                 "convention": "r = [t_pred - t_meas; Log(R_pred R_meas^T)] in the camera frame",
                 "before": self.residuals_before.summary(inliers),

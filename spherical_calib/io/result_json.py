@@ -6,14 +6,16 @@ Every command that reads a calibration result (``report``, ``validate``, ``compe
 not a complete, consistent result:
 
 - the keys of SPEC §2.3 (``method``, ``converged``, ``iterations``, ``error_parameters``,
-  ``covariance``, ``T_cam_base``, ``T_M_target``, ``residuals``, ``outliers``), of their types;
+  ``covariance``, ``residuals``, ``outliers``), of their types, and the rig's two poses
+  (SPEC §9.1: ``T_cam_base`` and ``T_M_target`` for the fixed camera, the default; ``T_M_cam``
+  and ``T_base_target`` with ``"rig": {"camera": "platform"}``);
 - finite numbers only (``NaN`` / ``Infinity`` literals are refused anywhere in the file);
 - the mechanism: the ``"mechanism"`` entry (SPEC §5: the mechanism TOML's content as JSON,
   either ``{"mechanism": {"type": ...}}`` or the bare ``{"type": ...}`` table), or, without
   it, the five-bar of SPEC §1 on ``nominal_geometry`` (the built-in one when absent);
 - ``error_parameters``: exactly the mechanism's ``parameter_names``, each with a finite
   ``value`` and a finite ``sigma >= 0``; held ones (``"fixed": true``) with ``"sigma": 0.0``;
-- ``T_cam_base`` and ``T_M_target``: 4x4 SE(3) matrices, rotation orthonormal to
+- the two poses: 4x4 SE(3) matrices, rotation orthonormal to
   :data:`ROTATION_TOLERANCE` with determinant +1, last row ``0 0 0 1``;
 - ``covariance``: ``order`` lists distinct names, every estimated parameter and the twelve
   pose tangent names (:data:`POSE_TANGENT_NAMES`), held parameters optionally (SPEC §5.3
@@ -40,6 +42,16 @@ from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_from_dict
 from spherical_calib.kinematics.observation import POSE_TANGENT
 from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.kinematics.rig import (
+    chain_poses,
+    covariance_to_user,
+    parse_rig_table,
+    pose_keys,
+    pose_tangent_names,
+    rig_of,
+    user_poses,
+    with_rig,
+)
 from spherical_calib.measurements import MeasurementNoise
 from spherical_calib.outputs import atomic_open
 from spherical_calib.vision.jsonfile import read_json
@@ -55,8 +67,6 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "iterations",
     "error_parameters",
     "covariance",
-    "T_cam_base",
-    "T_M_target",
     "residuals",
     "outliers",
 )
@@ -123,10 +133,13 @@ class CalibratedModel:
             order; rad and m. Shape (P,).
         sigma: Their standard deviations (0 for held ones), rad and m. Shape (P,).
         fixed: Names of the held parameters.
-        T_cam_base: Estimated T_C_0, m. Shape (4, 4). T_M_target: estimated T_M_T, (4, 4).
+        T_cam_base, T_M_target: The observation chain's camera-side and target-side poses
+            X and Y (T_C_T = X · P(q) · Y, :mod:`~spherical_calib.kinematics.rig`): T_C_0 and
+            T_M_T for the fixed camera; T_C_M (T_M_cam's inverse) and T_0_T for the camera on
+            the platform. m. Shape (4, 4) each.
         covariance: Joint covariance over :attr:`covariance_names` (the P parameters in
-            mechanism order, then :data:`POSE_TANGENT_NAMES`), whatever the file's layout;
-            zero rows and columns for held parameters. Shape (P + 12, P + 12).
+            mechanism order, then the tangents of X and Y), whatever the file's layout; zero
+            rows and columns for held parameters. Shape (P + 12, P + 12).
         data: The whole parsed JSON.
         source: The file, for messages.
         per_pose_error: The device's per-pose error the calibration estimated (none for a
@@ -155,7 +168,28 @@ class CalibratedModel:
 
     @property
     def covariance_names(self) -> tuple[str, ...]:
+        """The parameters, then the chain's pose tangents (X as ``T_cam_base.*``, Y as
+        ``T_M_target.*``, whatever the rig)."""
         return self.parameter_names + POSE_TANGENT_NAMES
+
+    @property
+    def rig(self) -> str:
+        return rig_of(self.mechanism)
+
+    @property
+    def user_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """The two poses as the rig names them (result.json's keys, SPEC §9.1)."""
+        return user_poses(self.mechanism, self.T_cam_base, self.T_M_target)
+
+    def fixed_camera(self, what: str = "this command") -> None:
+        """InputError unless the result is of the fixed-camera rig (for a command that
+        cannot use a camera-on-platform result)."""
+        if self.rig != "fixed":
+            raise InputError(
+                f"{what} cannot use a camera-on-platform result (rig {self.rig!r}); it needs "
+                "a fixed-camera one",
+                self.source,
+            )
 
     def five_bar(self, what: str = "this command") -> FiveBar:
         """The mechanism as a :class:`FiveBar`, or InputError when the result is of another."""
@@ -347,7 +381,18 @@ def validate_covariance(
             )
 
 
-def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], source: str):
+def result_rig(data: Mapping, source: str) -> str:
+    """The rig of a result (``"rig": {"camera": ...}``, SPEC §9.1; ``"fixed"`` without it)."""
+    if "rig" not in data:
+        return "fixed"
+    try:
+        return parse_rig_table(data["rig"], source)
+    except ValueError as exc:
+        raise InputError(str(exc).replace("[rig]", "rig"), source) from None
+
+
+def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], source: str,
+                pose_names: tuple[str, ...] = POSE_TANGENT_NAMES):  # fmt: skip
     cov = _mapping(data, "covariance", source)
     for key in ("order", "matrix"):
         if key not in cov:
@@ -360,7 +405,7 @@ def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], s
         if n in seen:
             raise InputError(f"covariance.order lists {n} twice", source)
         seen.add(n)
-    known = set(names) | set(POSE_TANGENT_NAMES)
+    known = set(names) | set(pose_names)
     unknown = [n for n in order if n not in known]
     if unknown:
         raise InputError(
@@ -368,7 +413,7 @@ def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], s
             f"tangent name",
             source,
         )
-    needed = [n for n in names if n not in fixed] + list(POSE_TANGENT_NAMES)
+    needed = [n for n in names if n not in fixed] + list(pose_names)
     missing = [n for n in needed if n not in seen]
     if missing:
         raise InputError(f"covariance.order lacks {', '.join(missing)}", source)
@@ -379,7 +424,7 @@ def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], s
             raise InputError(
                 f"covariance.matrix: {n} is held (fixed) but has variance {C[k, k]:.3g}", source
             )
-    canonical = names + POSE_TANGENT_NAMES
+    canonical = names + tuple(pose_names)
     pos = [canonical.index(n) for n in order]
     full = np.zeros((len(canonical), len(canonical)))
     full[np.ix_(pos, pos)] = C
@@ -413,12 +458,19 @@ def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
         isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in outliers
     ):
         raise InputError(f"outliers must be a list of row indices, got {_show(outliers)}", source)
-    mechanism = result_mechanism(data, source)
+    mechanism = with_rig(result_mechanism(data, source), result_rig(data, source))
     names = tuple(mechanism.parameter_names)
     values, sigma, fixed = _parameters(data, names, mechanism, source)
-    X = validate_pose(data["T_cam_base"], "T_cam_base", source)
-    Y = validate_pose(data["T_M_target"], "T_M_target", source)
-    covariance = _covariance(data, names, fixed, source)
+    key_a, key_b = pose_keys(mechanism)
+    lacking = [k for k in (key_a, key_b) if k not in data]
+    if lacking:
+        raise InputError(f"not a calibration result of the {rig_of(mechanism)} rig: lacks "
+                         f"{', '.join(lacking)} (SPEC §9.1)", source)  # fmt: skip
+    A = validate_pose(data[key_a], key_a, source)
+    B = validate_pose(data[key_b], key_b, source)
+    X, Y = chain_poses(mechanism, A, B)
+    user = _covariance(data, names, fixed, source, pose_tangent_names(mechanism))
+    covariance = covariance_to_user(mechanism, user, A)  # the user's tangents back to the chain's
     per_pose, measurement, fitted = _noise_and_rows(data, mechanism, source)
     return CalibratedModel(
         mechanism=mechanism,

@@ -52,6 +52,9 @@ class Mechanism(Protocol):
 
     Attributes (read-only):
         kind: ``"five-bar"``, ``"serial"`` or ``"known-poses"`` (the TOML ``type``).
+        rig: ``"fixed"`` (a fixed camera sees the platform's target, SPEC §1.3) or
+            ``"platform"`` (the camera rides the platform: then ``pose_and_jacobian`` gives
+            T_M_0, see :mod:`~spherical_calib.kinematics.rig`).
         name: Human-readable name for reports.
         parameter_names: The P parameter names, in vector order (SPEC §1.2 / §5.1).
         parameter_is_length: True where a parameter is a length (m), else an angle (rad).
@@ -71,6 +74,9 @@ class Mechanism(Protocol):
 
     @property
     def kind(self) -> str: ...
+
+    @property
+    def rig(self) -> str: ...
 
     @property
     def name(self) -> str: ...
@@ -145,6 +151,7 @@ class FiveBar:
     geometry: Geometry = field(default_factory=Geometry.nominal)
 
     kind = "five-bar"
+    rig = "fixed"
     name = "spherical five-bar"
     parameter_names = PARAMETER_NAMES
     joint_names = ("q1", "q5")
@@ -214,6 +221,7 @@ class KnownPoses:
     name: str = "known platform poses"
 
     kind = "known-poses"
+    rig = "fixed"
     parameter_names = ()
     joint_names = KNOWN_POSE_COLUMNS
     joint_limits = None
@@ -265,17 +273,55 @@ class KnownPoses:
 MECHANISM_TYPES = ("five-bar", "serial", "known-poses")
 
 
+#: The keys a ``[mechanism]`` table of each type may have (anything else is a typo: an error).
+_TABLE_KEYS = {
+    "five-bar": {"type", "geometry"},
+    "known-poses": {"type", "name"},
+    "serial": {"type", "name", "joint"},
+}
+#: The top-level tables of a mechanism file.
+FILE_TABLES = ("mechanism", "rig")
+
+
 def mechanism_from_dict(data: Mapping, source: str = "<mechanism>") -> Mechanism:
-    """Parse ``{"mechanism": {"type": ..., ...}}`` (a mechanism TOML's content, or the
-    ``"mechanism"`` entry of result.json).
+    """Parse ``{"mechanism": {"type": ..., ...}[, "rig": {"camera": ...}]}`` (a mechanism
+    TOML's content, or the ``"mechanism"`` entry of result.json). With ``[rig] camera =
+    "platform"`` the device is returned as its camera sees it
+    (:class:`~spherical_calib.kinematics.rig.CameraOnPlatform`, SPEC §9.1).
 
     Raises:
-        InputError: no ``[mechanism]`` table, an unknown type, or a malformed description.
+        InputError: no ``[mechanism]`` table, an unknown table or key (a misspelt ``[rigg]``),
+            an unknown type or rig, or a malformed description.
     """
+    from spherical_calib.kinematics.rig import parse_rig_table, with_rig
+
     table = data.get("mechanism") if isinstance(data, Mapping) else None
     if not isinstance(table, Mapping):
         raise InputError("no [mechanism] table", source)
+    unknown = sorted(set(data) - set(FILE_TABLES))
+    if unknown:
+        raise InputError(
+            f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; a mechanism file has "
+            f"{' and '.join(f'[{t}]' for t in FILE_TABLES)}",
+            source,
+        )
+    try:
+        rig = parse_rig_table(data["rig"], source) if "rig" in data else "fixed"
+    except ValueError as exc:
+        raise InputError(str(exc), source) from None
+    return with_rig(_device_from_table(table, source), rig)
+
+
+def _device_from_table(table: Mapping, source: str) -> Mechanism:
     kind = table.get("type")
+    if kind in _TABLE_KEYS:
+        unknown = sorted(set(table) - _TABLE_KEYS[kind])
+        if unknown:
+            raise InputError(
+                f"unknown key(s) {', '.join(unknown)} in the [mechanism] table of a {kind} "
+                f"mechanism; known: {', '.join(sorted(_TABLE_KEYS[kind]))}",
+                source,
+            )
     try:
         if kind == "five-bar":
             return FiveBar.from_table(table, source)

@@ -93,3 +93,33 @@ def scene_facing(
     y_cam = np.cross(z_cam, x_cam)
     T_base_cam = make_pose(np.stack([x_cam, y_cam, z_cam], axis=1), c + distance * z)
     return pose_inverse(T_base_cam), T_M_target
+
+
+# ---- the camera on the platform (SPEC §9.1) ---------------------------------------------------
+def default_T_M_cam(standoff_m: float = 0.015) -> np.ndarray:
+    """T_M_C of the default camera-on-platform scene: the camera ``standoff_m`` out along the
+    platform axis z_M, looking along it (z_C = z_M, a small fixed rotation off exact
+    alignment). (4, 4)."""
+    R_M_C = so3_exp(np.array([0.012, -0.009, 0.02]))
+    return make_pose(R_M_C, np.array([0.0006, -0.0004, standoff_m]))
+
+
+def default_T_base_target(
+    T_base_M_home: np.ndarray,
+    T_M_cam: np.ndarray,
+    board_size_m: tuple[float, float],
+    distance_m: float = 0.4,
+) -> np.ndarray:
+    """T_0_T of the default camera-on-platform scene: the board fixed in the world, centred on
+    the camera's optical axis at home (q = 0) ``distance_m`` in front of the camera, facing it
+    (z_T = z_C: OpenCV's board frame points into the board), turned by a small fixed rotation.
+
+    Args:
+        T_base_M_home: T_0_M at home (4, 4). T_M_cam: T_M_C (4, 4).
+        board_size_m: Board width (x) and height (y), m. distance_m: camera to board, m.
+    """
+    T_base_cam = T_base_M_home @ T_M_cam
+    R = T_base_cam[:3, :3] @ so3_exp(np.array([-0.03, 0.025, 0.015]))
+    centre = T_base_cam[:3, 3] + distance_m * T_base_cam[:3, 2]
+    corner = centre - R @ np.array([board_size_m[0] / 2, board_size_m[1] / 2, 0.0])
+    return make_pose(R, corner)

@@ -184,6 +184,7 @@ class SerialChain:
     name: str = DEFAULT_NAME
 
     kind = "serial"
+    rig = "fixed"
     is_pointing = False
 
     def __post_init__(self) -> None:
