@@ -1,7 +1,9 @@
 """Pointing compensation: joint commands that point the real, calibrated platform axis.
 
-The platform axis is the z axis of {M} (D-H frame 2) in the base frame {0}:
-``u(q) = T_0_M(q)[:3, 2]``. Given wanted directions in {0}, :func:`compensate` finds (q1, q5)
+The pointed axis is a direction fixed in {M} (D-H frame 2), ``axis_M``: the platform axis
+z_M by default, or, with the camera on the platform (SPEC §9.1), the camera's optical axis
+z_C = R_M_C e_z of the calibrated T_M_cam. In the base frame {0} it is
+``u(q) = R_0_M(q) axis_M``. Given wanted directions in {0}, :func:`compensate` finds (q1, q5)
 with ``u(q) = wanted`` on the *calibrated* forward model (the actual D-H table, nominal +
 estimated errors, loop closure included):
 
@@ -13,8 +15,8 @@ estimated errors, loop closure included):
 
 The Jacobian is analytic: theta_1 = q1 + theta_1^0 + dtheta1 and theta_5 = q5 + theta_5^0 +
 dtheta5, so the dtheta1 and dtheta5 columns of the sensitivity J (SPEC §1.4) are exactly the
-platform's small rotations per unit q1 and q5, dphi_j (in {0}); a rotation dphi turns the axis
-by ``du = dphi x u``. Everything is batched; only the unconverged directions iterate.
+platform's small rotations per unit q1 and q5, dphi_j (in {0}); a rotation dphi turns any axis
+fixed in {M} by ``du = dphi x u``. Everything is batched; only the unconverged directions iterate.
 
 :func:`pointing_study` measures what compensation buys on a simulated device whose true
 geometry is known.
@@ -47,13 +49,21 @@ SINGULAR_VALUE_MIN = 1e-6
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
 
-def pointing_direction_and_jacobian(q, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """The platform axis u(q) and its analytic derivative with respect to (q1, q5).
+#: The platform axis z_M, the pointed axis without a camera on the platform.
+Z_AXIS = np.array([0.0, 0.0, 1.0])
+
+
+def pointing_direction_and_jacobian(
+    q, geometry: Geometry, axis_M: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pointed axis u(q) and its analytic derivative with respect to (q1, q5).
 
     Args:
         q: Actuated joints (q1, q5), rad. Shape (..., 2).
         geometry: The actual D-H table to evaluate (e.g. a calibrated geometry; no further
             errors are added).
+        axis_M: The pointed axis in {M} (default z_M; the camera's optical axis R_M_C e_z
+            with the camera on the platform). Shape (3,).
 
     Returns:
         (u (..., 3), u_D_q (..., 3, 2)): the unit axis z of {M} in {0} and, column j, the
@@ -65,10 +75,18 @@ def pointing_direction_and_jacobian(q, geometry: Geometry) -> tuple[np.ndarray, 
             :func:`~spherical_calib.kinematics.closure.solve_loop`).
     """
     T_base_M, J = pose_and_sensitivity(q, None, geometry)
-    u = pointing_direction(T_base_M)
+    u = axis_direction(T_base_M, axis_M)
     dphi = np.swapaxes(J[..., 3:, Q_COLUMNS], -1, -2)  # (..., 2, 3): rows dphi_1, dphi_5
     u_D_q = np.swapaxes(cross(dphi, u[..., None, :]), -1, -2)
     return u, u_D_q
+
+
+def axis_direction(T_base_M: np.ndarray, axis_M: np.ndarray | None = None) -> np.ndarray:
+    """The unit axis ``axis_M`` of {M} (default z_M) in {0}: R_0_M axis_M. Shape (..., 3)."""
+    if axis_M is None:
+        return pointing_direction(T_base_M)
+    a = np.asarray(axis_M, float)
+    return T_base_M[..., :3, :3] @ (a / np.linalg.norm(a))
 
 
 @dataclass(frozen=True)
@@ -114,12 +132,13 @@ def compensate(
     tolerance: float = TOLERANCE_RAD,
     max_iterations: int = MAX_ITERATIONS,
     check_limits: bool = True,
+    axis_M: np.ndarray | None = None,
 ) -> CompensationResult:
-    """Joint commands (q1, q5) that point the calibrated platform axis along ``directions``.
+    """Joint commands (q1, q5) that point the calibrated axis along ``directions``.
 
     Args:
-        directions: Wanted platform axes (z of {M}) in the base frame {0}; normalised here.
-            Shape (..., 3).
+        directions: Wanted directions of the pointed axis in the base frame {0}; normalised
+            here. Shape (..., 3).
         model_geometry: The calibrated geometry: the actual D-H table, nominal + estimated
             errors (``CalibratedModel.calibrated_geometry``).
         nominal_geometry: The nominal geometry for the closed-form start (default: the built-in
@@ -127,6 +146,9 @@ def compensate(
         tolerance: Convergence threshold on the pointing angle, rad.
         max_iterations: Gauss–Newton iteration cap.
         check_limits: Raise ``out_of_limits`` for commands outside ``model_geometry``'s limits.
+        axis_M: The pointed axis in {M} (default z_M; the calibrated camera axis
+            R_M_C e_z with the camera on the platform). The closed-form start points z_M
+            along the direction, close enough for an axis a few degrees off it.
 
     Returns:
         A :class:`CompensationResult`.
@@ -157,7 +179,7 @@ def compensate(
     active = np.arange(n)
     for it in range(max_iterations + 1):
         try:
-            u_a, A = pointing_direction_and_jacobian(q[active], model_geometry)
+            u_a, A = pointing_direction_and_jacobian(q[active], model_geometry, axis_M)
         except KinematicsError as exc:
             _raise_mapped(exc, active, f"compensation, iteration {it}")
         u[active] = u_a
@@ -315,6 +337,9 @@ def pointing_study(
     model_geometry: Geometry,
     true_geometry: Geometry,
     nominal_geometry: Geometry | None = None,
+    *,
+    model_axis_M: np.ndarray | None = None,
+    true_axis_M: np.ndarray | None = None,
 ) -> PointingStudy:
     """True pointing errors before (nominal IK) and after compensation with a calibrated model.
 
@@ -324,15 +349,18 @@ def pointing_study(
         true_geometry: The device's true actual D-H table (nominal + true errors), which the
             errors are measured on.
         nominal_geometry: Nominal geometry (default: the built-in device).
+        model_axis_M, true_axis_M: The pointed axis in {M} as calibrated and as it truly is
+            (default z_M for both; with the camera on the platform, the calibrated and the
+            true camera axis: "before" then assumes the nominal mount, z_C = z_M).
 
     Returns:
         A :class:`PointingStudy`.
     """
     d = np.asarray(directions, dtype=float).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    comp = compensate(d, model_geometry, nominal_geometry)
-    u_before = pointing_direction(platform_pose(comp.q_nominal, None, true_geometry))
-    u_after = pointing_direction(platform_pose(comp.q, None, true_geometry))
+    comp = compensate(d, model_geometry, nominal_geometry, axis_M=model_axis_M)
+    u_before = axis_direction(platform_pose(comp.q_nominal, None, true_geometry), true_axis_M)
+    u_after = axis_direction(platform_pose(comp.q, None, true_geometry), true_axis_M)
     return PointingStudy(
         directions=d,
         before_rad=angle_between(u_before, d),

@@ -15,6 +15,7 @@ from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geom
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.observation import predict
+from spherical_calib.kinematics.rig import pose_keys, user_poses
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.measurements import Observations
 
@@ -25,7 +26,9 @@ class Device:
 
     Attributes:
         errors: True errors (the five-bar's ErrorParameters, or any mechanism's Parameters).
-        T_cam_base: True T_C_0 (4, 4). T_M_target: true T_M_T (4, 4).
+        T_cam_base: True T_C_0 (4, 4). T_M_target: true T_M_T (4, 4). With the camera on the
+            platform (``mechanism`` a CameraOnPlatform) they are the chain's T_C_M and T_0_T
+            (:mod:`~spherical_calib.kinematics.rig`; :attr:`user_poses` names them).
         geometry: The five-bar's nominal geometry (when ``mechanism`` is None).
         mechanism: Another mechanism (SPEC §5) whose parameters ``errors`` are.
     """
@@ -40,6 +43,13 @@ class Device:
     def model(self) -> Mechanism:
         """The nominal mechanism (the five-bar of ``geometry`` unless another is given)."""
         return FiveBar(self.geometry) if self.mechanism is None else self.mechanism
+
+    @property
+    def user_poses(self) -> tuple[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+        """((name, name), (pose, pose)): the two placement poses as the rig names them
+        (``T_cam_base``, ``T_M_target`` or, camera on the platform, ``T_M_cam``,
+        ``T_base_target``; SPEC §9.1). ``T_cam_base`` and ``T_M_target`` are the chain's."""
+        return pose_keys(self.model), user_poses(self.model, self.T_cam_base, self.T_M_target)
 
     def T_cam_target(self, q: np.ndarray) -> np.ndarray:
         """Noise-free T_C_T at joints q (N, J) -> (N, 4, 4)."""

@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from spherical_calib.exceptions import InputError, KinematicsError
 from spherical_calib.io.result_json import dumps_json, write_json
-from spherical_calib.kinematics.geometry import PARAMETER_NAMES
+from spherical_calib.kinematics.geometry import PARAMETER_NAMES, Geometry
+from spherical_calib.kinematics.rig import rig_of
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 from spherical_calib.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.simulation import Device, random_errors
@@ -90,6 +92,116 @@ def mechanism_device(
     )  # fmt: skip
     X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, mechanism=mechanism), target
+
+
+# ---- the camera on the platform (SPEC §9.1) ---------------------------------------------------
+def platform_camera() -> Camera:
+    """The camera a pointing device carries: 1280 x 1024 px, f = 1000 px (a 65 x 54 deg view,
+    so that the fixed board stays in view over a useful joint range), a mild barrel
+    distortion."""
+    return Camera(
+        image_size=(1280, 1024),
+        K=np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 511.5], [0.0, 0.0, 1.0]]),
+        dist=np.array([-0.08, 0.1, 1e-4, -1e-4, 0.0]),
+    )
+
+
+def platform_target() -> CharucoTarget:
+    """The fixed board the platform's camera sees: 8 x 6 squares of 20 mm, 15 mm markers."""
+    return CharucoTarget.from_dict(default_target().as_dict()
+                                   | {"square_length": 0.02, "marker_length": 0.015})  # fmt: skip
+
+
+#: Distance of the fixed board from the platform's camera at home, m.
+PLATFORM_BOARD_DISTANCE_M = 0.4
+
+
+def platform_device(
+    mechanism=None,
+    seed: int = 0,
+    length_m: float = 3e-4,
+    angle_deg: float = 0.3,
+    target: CharucoTarget | None = None,
+    T_M_cam: np.ndarray | None = None,
+    distance_m: float = PLATFORM_BOARD_DISTANCE_M,
+) -> Device:
+    """A device with seeded random errors whose camera rides its platform (SPEC §9.1): the
+    camera looks out along the platform axis (:func:`~spherical_calib.kinematics.scene.
+    default_T_M_cam` unless ``T_M_cam`` is given) at a board fixed ``distance_m`` ahead of it
+    at home (:func:`~spherical_calib.kinematics.scene.default_T_base_target`).
+
+    Args:
+        mechanism: The device (default the five-bar); its rig is set to ``platform``.
+        seed, length_m, angle_deg: Its random errors (std of lengths, m, and angles, deg).
+        target: The board (default :func:`platform_target`), for its size.
+    """
+    from spherical_calib.kinematics.mechanism import FiveBar, Parameters
+    from spherical_calib.kinematics.rig import chain_poses, with_rig
+    from spherical_calib.kinematics.scene import default_T_base_target, default_T_M_cam
+    from spherical_calib.simulation import random_parameters
+
+    mech = with_rig(mechanism if mechanism is not None else FiveBar(), "platform")
+    rng = np.random.default_rng(seed)
+    if mech.kind == "five-bar":
+        errors = Parameters(mech.parameter_names, random_errors(rng, length_m, angle_deg).vector)
+    else:
+        errors = random_parameters(mech.device, rng, length_m, angle_deg)
+    target = target or platform_target()
+    T_M_cam = default_T_M_cam() if T_M_cam is None else np.asarray(T_M_cam, float)
+    home = np.zeros((1, len(mech.joint_names)))
+    T_base_M_home = mech.device.pose_and_jacobian(np.zeros(mech.n_params), home)[0][0]
+    T_base_target = default_T_base_target(T_base_M_home, T_M_cam, target.size, distance_m)
+    X, Y = chain_poses(mech, T_M_cam, T_base_target)
+    geometry = getattr(mech, "geometry", None) or Geometry.nominal()
+    return Device(errors=errors, T_cam_base=X, T_M_target=Y, geometry=geometry, mechanism=mech)
+
+
+#: Smallest free border, px, that :func:`visible_range_deg` leaves around the whole board.
+VISIBLE_MARGIN_PX = 20.0
+
+
+def visible_range_deg(
+    device: Device,
+    camera: Camera,
+    target: CharucoTarget,
+    grid: int,
+    max_deg: float,
+    margin_px: float = VISIBLE_MARGIN_PX,
+) -> float:
+    """The largest half range (deg, at most ``max_deg``) of a ``grid``-per-joint grid around
+    home over which the whole board stays inside the image, ``margin_px`` from the border, at
+    every pose (the camera on the platform sees the fixed board only near home).
+
+    Raises:
+        InputError: the board is not fully in view even at home.
+    """
+    from spherical_calib.kinematics.scene import joint_grid
+
+    mech = device.model
+
+    def inside(half_deg: float) -> bool:
+        q = joint_grid(mech, grid, half_deg, half_deg * 1e-3)
+        try:
+            T = device.T_cam_target(q)
+        except KinematicsError:
+            return False
+        outline = np.asarray(target.outline(), float)
+        p = np.einsum("nij,kj->nki", T[:, :3, :3], outline) + T[:, None, :3, 3]
+        if np.any(p[..., 2] <= 0):
+            return False
+        uv = camera.pixel_from_camera_point(p.reshape(-1, 3))
+        w, h = camera.image_size
+        return bool(np.all((uv >= margin_px) & (uv <= np.array([w, h]) - 1 - margin_px)))
+
+    if not inside(0.0):
+        raise InputError("the board is not fully in view of the platform's camera at home")
+    if inside(max_deg):
+        return float(max_deg)
+    lo, hi = 0.0, float(max_deg)
+    while hi - lo > 0.05:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if inside(mid) else (lo, mid)
+    return lo
 
 
 def robot_target() -> CharucoTarget:
@@ -188,13 +300,15 @@ def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Came
     """The content of ``truth.json``."""
     mech = device.model
     names = mech.joint_names
+    (key_a, key_b), (A, B) = device.user_poses
     out = {
         "error_parameters": dict(zip(mech.parameter_names, device.errors.vector.tolist(),
                                      strict=True)),  # fmt: skip
         "units": "rad and m",
         "mechanism": mech.to_toml_dict()["mechanism"],
-        "T_cam_base": {"matrix": device.T_cam_base.tolist()},
-        "T_M_target": {"matrix": device.T_M_target.tolist()},
+        "rig": {"camera": rig_of(mech)},
+        key_a: {"matrix": A.tolist()},
+        key_b: {"matrix": B.tolist()},
         "camera": camera.as_dict(),
         "target": target.as_dict(),
         "render": render,

@@ -6,6 +6,8 @@ import argparse
 import sys
 import time
 
+from spherical_calib.cli.common import add_rig_option, mechanism_from_args
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -25,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mechanism", metavar="FILE",
                    help="simulate this mechanism (SPEC §5; a serial chain: N per joint over "
                    "+-range-deg around zero, within the joint limits)")  # fmt: skip
+    add_rig_option(p)
     p.set_defaults(func=run_simulate)
 
     p = sub.add_parser(
@@ -40,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", type=int, default=8, metavar="N", help="N x N poses (default 8)")
     p.add_argument("--holdout", type=int, default=16, help="held-out poses (default 16)")
     p.add_argument("--workers", type=int, default=2)
+    add_rig_option(p)
     p.set_defaults(func=run_demo)
 
 
@@ -49,18 +53,23 @@ def _progress(args) -> bool:
 
 def run_simulate(args: argparse.Namespace) -> int:
     from spherical_calib.exceptions import InputError
+    from spherical_calib.kinematics.rig import rig_of
     from spherical_calib.workflow import check_simulate_outputs, default_device, simulate_dataset
 
     if args.grid < 2:
         raise InputError("--grid must be at least 2")
     check_simulate_outputs(args.outdir)
-    q = target = None
-    if args.mechanism:
-        from spherical_calib.kinematics.mechanism import load_mechanism
+    q = target = camera = None
+    mechanism = mechanism_from_args(args)
+    rig_note = ""
+    if rig_of(mechanism) == "platform":
+        device, camera, target, q, half = platform_simulation(mechanism, args)
+        rig_note = (f" (camera on the platform: the board stays in view over +-{half:.1f} "
+                    f"deg)")  # fmt: skip
+    elif args.mechanism:
         from spherical_calib.kinematics.scene import joint_grid
         from spherical_calib.workflow import mechanism_device
 
-        mechanism = load_mechanism(args.mechanism)
         if mechanism.joint_limits is None:
             raise InputError(f"a {mechanism.kind} mechanism has no joints to simulate; simulate "
                              f"a five-bar or a serial chain")  # fmt: skip
@@ -72,14 +81,39 @@ def run_simulate(args: argparse.Namespace) -> int:
     sim = simulate_dataset(
         args.outdir, device=device, q=q, grid=args.grid, range_deg=args.range_deg,
         seed=args.seed, progress=_progress(args), workers=args.workers, target=target,
+        camera=camera,
     )  # fmt: skip
     if not args.quiet:
         print(f"wrote {len(sim.images)} pictures, joints.csv, camera.json, target.json and "
-              f"truth.json to {sim.root}")  # fmt: skip
+              f"truth.json to {sim.root}{rig_note}")  # fmt: skip
         mech = f" --mechanism {args.mechanism}" if args.mechanism else ""
+        if args.camera_on:
+            mech += f" --camera-on {args.camera_on}"
         print(f"next: spherical-calib detect {sim.root}{mech} && spherical-calib calibrate "
               f"{sim.root}{mech}")  # fmt: skip
     return 0
+
+
+def platform_simulation(mechanism, args: argparse.Namespace):
+    """(device, camera, target, joints, half range deg) of a simulated camera on the platform:
+    the joint grid spans the range where the fixed board stays in view (at most
+    ``--range-deg``)."""
+    from spherical_calib.exceptions import InputError
+    from spherical_calib.kinematics.scene import joint_grid
+    from spherical_calib.workflow import (
+        platform_camera,
+        platform_device,
+        platform_target,
+        visible_range_deg,
+    )
+
+    if mechanism.joint_limits is None:
+        raise InputError(f"a {mechanism.kind} mechanism has no joints to simulate; simulate a "
+                         f"five-bar or a serial chain")  # fmt: skip
+    camera, target = platform_camera(), platform_target()
+    device = platform_device(mechanism, args.seed, args.error_mm * 1e-3, args.error_deg, target)
+    half = visible_range_deg(device, camera, target, args.grid, args.range_deg)
+    return device, camera, target, joint_grid(device.model, args.grid, half, half * 1e-3), half
 
 
 def run_demo(args: argparse.Namespace) -> int:
