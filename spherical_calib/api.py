@@ -20,6 +20,7 @@ from spherical_calib.calibration import (
 )
 from spherical_calib.calibration import calibrate as calibrate_observations
 from spherical_calib.calibration.problem import as_mechanism
+from spherical_calib.calibration.result import require_usable
 from spherical_calib.io.detections import read_corner_data
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.geometry import Geometry
@@ -43,7 +44,10 @@ def calibrate(
     mech = as_mechanism(mechanism if mechanism is not None else geometry)
     if not isinstance(observations, Observations):
         observations = read_observations(observations, mech.joint_names)
-    return calibrate_observations(observations, method, mechanism=mech, **options)
+    return require_usable(
+        calibrate_observations(observations, method, mechanism=mech, **options),
+        observations.source,
+    )
 
 
 def calibrate_dataset(
@@ -77,11 +81,12 @@ def calibrate_dataset(
     root = Path(dataset)
     obs = read_observations(root / "observations.csv", mech.joint_names)
     corners = None if pose_only else read_corner_data(root, obs)
-    return calibrate_rows(
+    result = calibrate_rows(
         obs, corners, method, level=level, mechanism=mech, sigma_px=sigma_px,
         refine_intrinsics=refine_intrinsics, robust=robust, prior_sigma=prior_sigma, fix=fix,
         max_iterations=max_iterations, noise_model=noise_model, per_pose_error=per_pose_error,
     )  # fmt: skip
+    return require_usable(result, str(root))
 
 
 def compare(

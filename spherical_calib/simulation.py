@@ -15,7 +15,7 @@ from spherical_calib.kinematics.geometry import IS_LENGTH, ErrorParameters, Geom
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.observation import predict
-from spherical_calib.kinematics.rig import pose_keys, user_poses
+from spherical_calib.kinematics.rig import pointed_axis_M, pose_keys, user_poses
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.measurements import Observations
 
@@ -50,6 +50,12 @@ class Device:
         (``T_cam_base``, ``T_M_target`` or, camera on the platform, ``T_M_cam``,
         ``T_base_target``; SPEC §9.1). ``T_cam_base`` and ``T_M_target`` are the chain's."""
         return pose_keys(self.model), user_poses(self.model, self.T_cam_base, self.T_M_target)
+
+    @property
+    def pointed_axis_M(self) -> np.ndarray | None:
+        """The axis the device points, in {M}: None for the platform axis z_M (a fixed
+        camera), the camera's optical axis R_M_C e_z with the camera on the platform."""
+        return pointed_axis_M(self.model, self.T_cam_base)
 
     def T_cam_target(self, q: np.ndarray) -> np.ndarray:
         """Noise-free T_C_T at joints q (N, J) -> (N, 4, 4)."""

@@ -472,6 +472,7 @@ def run_demo(
     progress: bool = True,
     workers: int = 2,
     log=print,
+    camera_on: str = "fixed",
 ) -> DemoResult:
     """The whole job on a simulated device: simulate, detect, calibrate (both methods),
     validate on held-out poses, write result.json and the HTML report.
@@ -482,6 +483,10 @@ def run_demo(
         grid: grid x grid calibration poses over +-range_deg. n_holdout: random held-out poses.
         progress: Progress bars. workers: processes for rendering and detection.
         log: Where stage messages go (``print`` by default; a no-op to silence).
+        camera_on: ``"fixed"`` (the camera sees the board on the platform) or ``"platform"``
+            (SPEC §9.1: the camera rides the platform and sees a fixed board; the grid then
+            spans the joint range where the board stays in view, at most ``range_deg``, and
+            compensation points the camera's optical axis).
     """
     import time
 
@@ -492,18 +497,28 @@ def run_demo(
 
     out = check_demo_outputs(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    device = default_device(seed)
+    camera = target = None
+    if camera_on == "platform":
+        camera, target = platform_camera(), platform_target()
+        device = platform_device(seed=seed, target=target)
+        range_deg = visible_range_deg(device, camera, target, grid, range_deg)
+    else:
+        device = default_device(seed)
     rng = np.random.default_rng([seed, 2])
     lim = np.radians(range_deg)
     q_hold = rng.uniform(-lim, lim, (n_holdout, 2))
     t = {}
     t0 = time.perf_counter()
+    where = (f" (camera on the platform, the board in view over +-{range_deg:.1f} deg)"
+             if camera_on == "platform" else "")  # fmt: skip
     log(f"[1/5] simulating a device with random errors: {grid * grid} calibration and "
-        f"{n_holdout} held-out pictures")  # fmt: skip
-    simulate_dataset(out / "dataset", device=device, grid=grid, range_deg=range_deg, seed=seed,
-                     progress=progress, workers=workers)  # fmt: skip
+        f"{n_holdout} held-out pictures{where}")  # fmt: skip
+    simulate_dataset(out / "dataset", device=device, q=workspace_grid(grid, range_deg),
+                     seed=seed, progress=progress, workers=workers, camera=camera,
+                     target=target)  # fmt: skip
     simulate_dataset(out / "holdout", device=device, q=q_hold, seed=seed + 1000,
-                     progress=progress, workers=workers)  # fmt: skip
+                     progress=progress, workers=workers, camera=camera,
+                     target=target)  # fmt: skip
     t["simulate"] = time.perf_counter() - t0
     log("[2/5] detecting the ChArUco board and solving PnP")
     t0 = time.perf_counter()
@@ -512,8 +527,9 @@ def run_demo(
     t["detect"] = time.perf_counter() - t0
     log("[3/5] calibrating: factor graph (corner level) and first-order method (pose level)")
     t0 = time.perf_counter()
-    fg = calibrate_dataset(out / "dataset", "factor-graph", level="corner")
-    fo = calibrate_dataset(out / "dataset", "first-order", level="pose")
+    mech = device.model
+    fg = calibrate_dataset(out / "dataset", "factor-graph", level="corner", mechanism=mech)
+    fo = calibrate_dataset(out / "dataset", "first-order", level="pose", mechanism=mech)
     t["calibrate"] = time.perf_counter() - t0
     log(f"[4/5] validating on {held.n_ok} held-out poses; compensating 50 held-out directions")
     t0 = time.perf_counter()
@@ -522,8 +538,9 @@ def run_demo(
     # Compensation: drive the TRUE device with joint commands from the calibrated model.
     wanted = workspace_directions(rng, 50, range_deg)
     comp = pointing_study(
-        wanted, fg.calibrated_geometry, device.geometry.with_errors(device.errors)
-    )
+        wanted, fg.calibrated_geometry, device.geometry.with_errors(device.errors),
+        model_axis_M=fg.pointed_axis_M, true_axis_M=device.pointed_axis_M,
+    )  # fmt: skip
     t["validate"] = time.perf_counter() - t0
     log("[5/5] writing result.json and report.html")
     t0 = time.perf_counter()
@@ -534,10 +551,11 @@ def run_demo(
     data["validation_first_order"] = val_fo.to_json_dict()
     data["measurement"] = measurement
     data["compensation"] = comp.summary()
+    (key_a, key_b), (A, B) = device.user_poses
     data["truth"] = {
         "error_parameters": dict(zip(PARAMETER_NAMES, device.errors.vector.tolist(), strict=True)),
-        "T_cam_base": {"matrix": device.T_cam_base.tolist()},
-        "T_M_target": {"matrix": device.T_M_target.tolist()},
+        key_a: {"matrix": A.tolist()},
+        key_b: {"matrix": B.tolist()},
     }
     from spherical_calib.report.html import build_report
 

@@ -279,6 +279,47 @@ def checked_platform_poses(
         raise InputError(f"the loop cannot close at these joint values ({exc})", src, row) from None
 
 
+#: How much better the other rig's closed-form fit must be, in both position and rotation RMS,
+#: for :func:`check_rig` to refuse the data (a device's own errors leave the right rig's nominal
+#: fit a few times the noise; the wrong rig misses by centimetres and degrees).
+WRONG_RIG_FACTOR = 5.0
+
+
+def _start_rms(obs: Observations, T_base_M: np.ndarray, X, Y) -> np.ndarray:
+    r = pose_residual(obs.T_cam_target, predict(X, T_base_M, Y))
+    return np.sqrt([np.mean(np.sum(r[:, :3] ** 2, -1)), np.mean(np.sum(r[:, 3:] ** 2, -1))])
+
+
+def check_rig(obs: Observations, mech: Mechanism, T_base_M: np.ndarray, X, Y) -> None:
+    """Refuse data that the other rig (SPEC §9.1) explains far better: pictures of a camera on
+    the platform calibrated as a fixed camera (or the reverse) would otherwise fit a wrong
+    model, its solve wander where the device cannot be assembled, and every row be named an
+    outlier. Both rigs' closed-form starts at the nominal model are compared
+    (:data:`WRONG_RIG_FACTOR`).
+
+    Raises:
+        InputError: naming the rig the data fit, with the residuals of both.
+    """
+    from spherical_calib.kinematics.rig import RIGS, rig_of, with_rig
+
+    rig = rig_of(mech)
+    other = next(r for r in RIGS if r != rig)
+    alt = with_rig(mech, other)
+    T_alt = alt.pose_and_jacobian(np.zeros(alt.n_params), obs.joints)[0]
+    here = _start_rms(obs, T_base_M, X, Y)
+    X2, Y2 = robot_world_hand_eye(obs.T_cam_target, T_alt)
+    there = _start_rms(obs, T_alt, X2, Y2)
+    if np.all(here > WRONG_RIG_FACTOR * there):
+        camera = {"fixed": "a fixed camera", "platform": "the camera on the platform"}
+        raise InputError(
+            f"the poses do not fit {camera[rig]} (nominal fit {1e3 * here[0]:.3g} mm, "
+            f"{math.degrees(here[1]):.3g} deg RMS) but fit {camera[other]} "
+            f"({1e3 * there[0]:.3g} mm, {math.degrees(there[1]):.3g} deg): give --camera-on "
+            f'{other} (or [rig] camera = "{other}" in the mechanism file)',
+            obs.source,
+        )
+
+
 def _joints_text(mech: Mechanism, q: np.ndarray) -> str:
     vals = [
         f"{math.degrees(v):.4g} deg" if a else f"{v:.6g}"
@@ -408,6 +449,7 @@ def prepare(
         ps[names.index(parse_parameter_names([name], "--prior-sigma", names)[0])] = float(s)
 
     X, Y = robot_world_hand_eye(obs.T_cam_target, T_base_M0)
+    check_rig(obs, mech, T_base_M0, X, Y)
     X, Y, _ = refine_poses(obs.T_cam_target, T_base_M0, X, Y, whiten)
     free, reasons = _parameter_set(
         mech, obs, X, Y, whiten, free_user, fv, ps, check_identifiability

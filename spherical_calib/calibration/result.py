@@ -23,6 +23,7 @@ from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.kinematics.rig import (
     covariance_to_user,
+    pointed_axis_M,
     pose_keys,
     pose_tangent_names,
     rig_of,
@@ -169,6 +170,12 @@ class CalibrationResult:
         return user_poses(self.mechanism, self.T_cam_base, self.T_M_target)
 
     @property
+    def pointed_axis_M(self) -> np.ndarray | None:
+        """The axis a pointing device points, in {M}: None for the platform axis z_M (a fixed
+        camera); the calibrated camera's optical axis with the camera on the platform."""
+        return pointed_axis_M(self.mechanism, self.T_cam_base)
+
+    @property
     def T_M_cam(self) -> np.ndarray:
         """The camera in the platform frame T_M_C (4, 4); camera-on-platform results only."""
         self._require_rig("platform", "T_M_cam")
@@ -307,6 +314,35 @@ class CalibrationResult:
             entry.update({n: float(rows[n][k]) for n in names})
             out.append(entry)
         return out
+
+
+def require_usable(result: CalibrationResult, source: str | None = None) -> CalibrationResult:
+    """The result, or ConvergenceError when it is not one: a non-finite estimate, covariance
+    or residual, or every row an outlier (a wrong model or wrong data, not a calibration).
+
+    Raises:
+        ConvergenceError: naming ``source`` and what failed.
+    """
+    from spherical_calib.exceptions import ConvergenceError
+
+    where = f"{source}: " if source else ""
+    n = len(result.residuals_after.r)
+    finite = (
+        np.all(np.isfinite(result.errors.vector))
+        and np.all(np.isfinite(result.covariance))
+        and np.all(np.isfinite(result.T_cam_base))
+        and np.all(np.isfinite(result.T_M_target))
+        and np.all(np.isfinite(result.residuals_after.r))
+    )
+    if not finite:
+        raise ConvergenceError(f"{where}the calibration failed: its estimate, covariance or "
+                               "residuals are not finite")  # fmt: skip
+    if n and len(result.outliers) >= n:
+        raise ConvergenceError(
+            f"{where}the calibration failed: all {n} rows are outliers of its fit (a wrong "
+            "model for these data: the mechanism, its geometry, or the rig (--camera-on)?)"
+        )
+    return result
 
 
 def with_tests(result: CalibrationResult, tests, rows_fitted) -> CalibrationResult:

@@ -128,7 +128,8 @@ def run_demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else print
     demo = run_demo(args.outdir, seed=args.seed, grid=args.grid, n_holdout=args.holdout,
-                    progress=_progress(args), workers=args.workers, log=log)  # fmt: skip
+                    progress=_progress(args), workers=args.workers, log=log,
+                    camera_on=args.camera_on or "fixed")  # fmt: skip
     if not args.quiet:
         print()
         print(demo_table(demo))

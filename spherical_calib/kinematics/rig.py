@@ -129,6 +129,15 @@ def covariance_to_user(mechanism, covariance: np.ndarray, X: np.ndarray) -> np.n
     return L @ covariance @ L.T
 
 
+def pointed_axis_M(mechanism, X: np.ndarray) -> np.ndarray | None:
+    """The axis a pointing device points, in {M}: None (the platform axis z_M) for the fixed
+    rig; with the camera on the platform, its optical axis z_C = R_M_C e_z, from the chain's
+    X = T_C_M. Shape (3,)."""
+    if rig_of(mechanism) != "platform":
+        return None
+    return np.asarray(X, float)[2, :3].copy()  # R_M_C e_z = (R_C_M)^T e_z: X's third row
+
+
 def parse_rig_table(table, source: str) -> str:
     """The rig of a mechanism file's ``[rig]`` table (``camera = "fixed" | "platform"``).
 
@@ -136,7 +145,7 @@ def parse_rig_table(table, source: str) -> str:
         ValueError: not a table, an unknown key, or an unknown rig (the caller names the file).
     """
     if not isinstance(table, Mapping):
-        raise ValueError("[rig] must be a table: [rig] camera = \"fixed\" | \"platform\"")
+        raise ValueError('[rig] must be a table: [rig] camera = "fixed" | "platform"')
     unknown = sorted(set(table) - {"camera"})
     if unknown:
         raise ValueError(f"unknown key(s) {', '.join(unknown)} in [rig]; known: camera")
@@ -250,6 +259,7 @@ __all__ = [
     "inverse_tangent_map",
     "inverse_twist_map",
     "parse_rig_table",
+    "pointed_axis_M",
     "pose_keys",
     "pose_tangent_names",
     "rig_of",
