@@ -231,7 +231,9 @@ def compensate(
     )
 
 
-def pointing_sigma(q, model_geometry: Geometry, covariance: np.ndarray) -> np.ndarray:
+def pointing_sigma(
+    q, model_geometry: Geometry, covariance: np.ndarray, T_cam_M: np.ndarray | None = None
+) -> np.ndarray:
     """RMS pointing uncertainty of the calibrated axis at joints q, from the errors' covariance.
 
     With de = J dlambda the platform turns by dphi = J_rot dlambda (SPEC §1.4) and the axis by
@@ -244,12 +246,14 @@ def pointing_sigma(q, model_geometry: Geometry, covariance: np.ndarray) -> np.nd
         model_geometry: The calibrated geometry (J is evaluated there).
         covariance: Covariance of the 14 errors (rad, m), or the 26x26 joint one (its leading
             14x14 block is used). Shape (14, 14) or (26, 26).
+        T_cam_M: With the camera on the platform, the chain's X = T_C_M: the pointed axis is
+            the camera's and its mount's uncertainty counts (``covariance`` then 26x26).
 
     Returns:
         RMS pointing error, rad. Shape (...,).
     """
     T_base_M, J = pose_and_sensitivity(q, None, model_geometry)
-    return axis_sigma(T_base_M, J, covariance)
+    return axis_sigma(T_base_M, J, covariance, T_cam_M)
 
 
 def workspace_directions(

@@ -20,6 +20,7 @@ import numpy as np
 
 from spherical_calib.exceptions import InputError, KinematicsError
 from spherical_calib.io.csvtable import read_csv_table
+from spherical_calib.kinematics.rig import device_of, pointed_axis_M
 
 DIRECTION_COLUMNS = ("x", "y", "z")
 
@@ -118,7 +119,7 @@ def run_export(args: argparse.Namespace) -> int:
     from spherical_calib.kinematics.mechanism import FiveBar
 
     model = read_result(args.model)
-    five_bar = isinstance(model.mechanism, FiveBar)
+    five_bar = isinstance(device_of(model.mechanism), FiveBar)
     data = model.data
     what = (
         "Calibrated geometry of a spherical five-bar (for --geometry)"
@@ -135,9 +136,11 @@ def run_export(args: argparse.Namespace) -> int:
             f"iterations: {data.get('iterations', '?')})",
             "written by: spherical-calib export-geometry",
         ]
-    )
+        + (["rig: the camera rides the platform (give --camera-on platform with --geometry)"]
+           if five_bar and model.rig == "platform" else [])
+    )  # fmt: skip
     calibrated = model.mechanism.with_parameters(model.parameters)
-    table = calibrated.geometry.to_toml_dict() if five_bar else calibrated.to_toml_dict()
+    table = device_of(calibrated).geometry.to_toml_dict() if five_bar else calibrated.to_toml_dict()
     write_text_atomic(out, toml_text(table, comment), "the geometry")
     if not args.quiet:
         print(f"wrote {out}")
@@ -190,21 +193,23 @@ def run_compensate(args: argparse.Namespace) -> int:
     check_outputs([(args.output, "the joint commands")], inputs)
     model = read_result(args.model)
     model.five_bar("compensate")
+    axis_M = pointed_axis_M(model.mechanism, model.T_cam_base)
+    T_cam_M = None if axis_M is None else model.T_cam_base
     if args.direction is not None:
         directions, source = parse_direction(args.direction)[None], None
     else:
         directions, source = read_directions(args.directions), str(args.directions)
     try:
-        result = compensate(
-            directions, model.calibrated_geometry, model.geometry, check_limits=not args.no_limits
-        )
+        result = compensate(directions, model.calibrated_geometry, model.geometry,
+                            check_limits=not args.no_limits, axis_M=axis_M)  # fmt: skip
     except KinematicsError as exc:
         raise _kinematics_input_error(exc, source) from None
     sigma = None
     if model.covariance is not None:
-        sigma = pointing_sigma(result.q, model.calibrated_geometry, model.covariance)
+        sigma = pointing_sigma(result.q, model.calibrated_geometry, model.covariance, T_cam_M)
     table = {
         "frame": "base {0}",
+        "axis": "platform axis z_M" if axis_M is None else "the camera's optical axis",
         "directions": result.directions.tolist(),
         "q_rad": result.q.tolist(),
         "q_deg": np.degrees(result.q).tolist(),

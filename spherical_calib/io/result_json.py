@@ -45,6 +45,7 @@ from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.kinematics.rig import (
     chain_poses,
     covariance_to_user,
+    device_of,
     parse_rig_table,
     pose_keys,
     pose_tangent_names,
@@ -193,13 +194,13 @@ class CalibratedModel:
 
     def five_bar(self, what: str = "this command") -> FiveBar:
         """The mechanism as a :class:`FiveBar`, or InputError when the result is of another."""
-        if not isinstance(self.mechanism, FiveBar):
+        if not isinstance(device_of(self.mechanism), FiveBar):
             raise InputError(
                 f"{what} needs a five-bar result; this one is of a {self.mechanism.kind} "
                 f"mechanism ({self.mechanism.name})",
                 self.source,
             )
-        return self.mechanism
+        return device_of(self.mechanism)
 
     @property
     def errors(self) -> ErrorParameters:

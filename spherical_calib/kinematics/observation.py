@@ -89,26 +89,43 @@ def residual_jacobians(
     return D_err, D_cb, D_mt
 
 
-def axis_sigma(T_base_M: np.ndarray, J_platform: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """RMS angle error of the platform axis z_M from the parameters' covariance (first order).
+def axis_sigma(
+    T_base_M: np.ndarray,
+    J_platform: np.ndarray,
+    covariance: np.ndarray,
+    T_cam_M: np.ndarray | None = None,
+) -> np.ndarray:
+    """RMS angle error of the pointed axis from the unknowns' covariance (first order).
 
-    With de = J dlambda the platform turns by dphi = J_rot dlambda (SPEC §1.4) and its axis u
-    by ``dphi x u``: only dphi's part across u moves it, so the axis error covariance is
-    ``P J_rot C J_rot^T P`` with ``P = I - u u^T`` and the RMS angle is the square root of its
-    trace.
+    With de = J dlambda the platform turns by dphi = J_rot dlambda (SPEC §1.4) and an axis u
+    fixed in {M} by ``dphi x u``: only dphi's part across u moves it, so the axis error
+    covariance is ``P G C G^T P`` with ``P = I - u u^T``, G = J_rot, and the RMS angle is the
+    square root of its trace. The axis is the platform axis z_M, or, given ``T_cam_M`` (the
+    chain's X = T_C_M of a camera on the platform, SPEC §9.1), the camera's optical axis
+    R_0_M R_M_C e_z: a body-frame turn dr of X turns it by ``-R_0_M dr`` as well, so G gains
+    the columns of X's tangent [dt; dr] = [0, -R_0_M] and C must be the joint covariance.
 
     Args:
-        T_base_M: Platform poses (..., 4, 4). J_platform: their parameter Jacobians (..., 6, P).
+        T_base_M: Platform poses T_0_M (..., 4, 4). J_platform: their parameter Jacobians
+            (..., 6, P).
         covariance: Covariance of the P parameters (rad, m), or a larger joint one whose
-            leading P x P block is theirs.
+            leading P x P block is theirs (with ``T_cam_M``: the (P + 12)^2 one, X's tangent
+            next).
+        T_cam_M: X = T_C_M for the camera's optical axis, None for z_M. Shape (4, 4).
 
     Returns:
         RMS angle, rad. Shape (...,).
     """
     P_ = J_platform.shape[-1]
-    C = np.asarray(covariance, dtype=float)[:P_, :P_]
-    u = T_base_M[..., :3, 2]
-    J_rot = J_platform[..., 3:, :]
+    R = T_base_M[..., :3, :3]
+    G = J_platform[..., 3:, :]
+    if T_cam_M is None:
+        u = T_base_M[..., :3, 2]
+        C = np.asarray(covariance, dtype=float)[:P_, :P_]
+    else:
+        u = R @ np.asarray(T_cam_M, float)[2, :3]
+        C = np.asarray(covariance, dtype=float)[: P_ + 6, : P_ + 6]
+        G = np.concatenate([G, np.zeros(G.shape[:-1] + (3,)), -R], axis=-1)
     proj = np.eye(3) - u[..., :, None] * u[..., None, :]
-    cov_u = proj @ J_rot @ C @ np.swapaxes(J_rot, -1, -2) @ proj
+    cov_u = proj @ G @ C @ np.swapaxes(G, -1, -2) @ proj
     return np.sqrt(np.maximum(np.trace(cov_u, axis1=-2, axis2=-1), 0.0))

@@ -138,6 +138,16 @@ def pointed_axis_M(mechanism, X: np.ndarray) -> np.ndarray | None:
     return np.asarray(X, float)[2, :3].copy()  # R_M_C e_z = (R_C_M)^T e_z: X's third row
 
 
+def pointed_direction(mechanism, X: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """The pointed axis in {0} (..., 3) from the chain's X and the mechanism's pose P(q)
+    (..., 4, 4): z of T_0_M = P for the fixed rig; with the camera on the platform, the
+    camera's optical axis z of T_0_C = P⁻¹ X⁻¹ (P = T_M_0, X = T_C_M)."""
+    if rig_of(mechanism) != "platform":
+        return P[..., :3, 2]
+    T_base_cam = pose_inverse(P) @ pose_inverse(np.asarray(X, float))
+    return T_base_cam[..., :3, 2]
+
+
 def parse_rig_table(table, source: str) -> str:
     """The rig of a mechanism file's ``[rig]`` table (``camera = "fixed" | "platform"``).
 
@@ -260,6 +270,7 @@ __all__ = [
     "inverse_twist_map",
     "parse_rig_table",
     "pointed_axis_M",
+    "pointed_direction",
     "pose_keys",
     "pose_tangent_names",
     "rig_of",

@@ -62,7 +62,6 @@ from spherical_calib.calibration.result import Residuals
 from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.identifiability import whitening
-from spherical_calib.kinematics.ik import pointing_direction
 from spherical_calib.kinematics.lie import pose_inverse
 from spherical_calib.kinematics.observation import (
     angle_between,
@@ -71,6 +70,7 @@ from spherical_calib.kinematics.observation import (
     residual_jacobians,
 )
 from spherical_calib.kinematics.per_pose import PerPoseError
+from spherical_calib.kinematics.rig import pointed_direction
 from spherical_calib.measurements import MeasurementNoise, Observations
 from spherical_calib.stats import dof_range_text, f_as_chi2, f_sf
 
@@ -557,9 +557,9 @@ def validate(
                              src) from None  # fmt: skip
 
     if mech.is_pointing:
-        u_measured = pointing_direction(pose_inverse(X) @ A @ pose_inverse(Y))
-        before = angle_between(pointing_direction(T_nominal), u_measured)
-        after = angle_between(pointing_direction(T_model), u_measured)
+        u_measured = pointed_direction(mech, X, pose_inverse(X) @ A @ pose_inverse(Y))
+        before = angle_between(pointed_direction(mech, X, T_nominal), u_measured)
+        after = angle_between(pointed_direction(mech, X, T_model), u_measured)
     else:
         before = after = np.zeros(0)
     return ValidationResult(
