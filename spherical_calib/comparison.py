@@ -112,6 +112,7 @@ from spherical_calib.io.result_json import POSE_TANGENT_NAMES, CalibratedModel, 
 from spherical_calib.kinematics.ik import pointing_direction
 from spherical_calib.kinematics.lie import pose_inverse, so3_log
 from spherical_calib.kinematics.observation import angle_between, axis_sigma
+from spherical_calib.kinematics.rig import covariance_to_user, device_of, pose_keys, rig_of
 from spherical_calib.stats import chi2_sf
 
 #: Confidence of the verdicts: "changed" when the p-value is below 1 - CONFIDENCE.
@@ -124,7 +125,8 @@ GRID_POINTS = 225
 BAND_SIGMAS = 2.0
 #: Orders of a series.
 ORDERS = ("given", "time")
-BLOCKS = ("device", "T_cam_base", "T_M_target", "all")
+BLOCKS = ("device", "T_cam_base", "T_M_target", "all")  # fixed camera; SPEC §9.1 names the
+#: camera-on-platform rig's poses "T_M_cam" and "T_base_target"
 RAD_TO_ARCMIN = 180.0 / math.pi * 60.0
 
 
@@ -150,7 +152,8 @@ class BlockTest:
     """The chi-square test of one block of differences.
 
     Attributes:
-        name: ``"device"``, ``"T_cam_base"``, ``"T_M_target"`` or ``"all"``.
+        name: ``"device"``, the two poses' names (``"T_cam_base"``, ``"T_M_target"``, or
+            ``"T_M_cam"``, ``"T_base_target"``) or ``"all"``.
         n: Number of differences in the block.
         chi2: ``d^T S^+ d``. dof: the numerical rank of S (see the module docstring).
         p_value: ``P(chi2_dof > chi2)``; 1 for an empty block.
@@ -241,7 +244,8 @@ class PoseChange:
     """The difference of one pose (T_cam_base or T_M_target).
 
     Attributes:
-        name: ``"T_cam_base"`` or ``"T_M_target"``.
+        name: ``"T_cam_base"`` or ``"T_M_target"`` (with the camera on the platform
+            ``"T_M_cam"`` or ``"T_base_target"``, SPEC §9.1).
         difference: ``[t; Log R]`` of ``T_A^-1 T_B`` (A's body frame), m and rad. Shape (6,).
         sigma: Standard deviations of its components. Shape (6,).
         test: The block's chi-square test.
@@ -371,7 +375,7 @@ def workspace_difference(
     Raises:
         InputError: a model that cannot be assembled on its own joint grid.
     """
-    mech = a.mechanism
+    mech = device_of(a.mechanism)  # the device itself, whatever the rig
     if mech.n_params == 0 or mech.joint_limits is None:
         return None
     n_joints = len(mech.joint_names)
@@ -562,12 +566,18 @@ class Comparison:
         return self.top.verdict
 
     @property
+    def _moved_words(self) -> tuple[str, str]:
+        if self.poses and self.poses[0].name == "T_M_cam":
+            return "the camera moved on the platform", "the target moved"
+        return "the camera moved", "the target moved on the platform"
+
+    @property
     def camera_moved(self) -> bool:
-        return self.tests["T_cam_base"].changed
+        return self.poses[0].test.changed
 
     @property
     def target_moved(self) -> bool:
-        return self.tests["T_M_target"].changed
+        return self.poses[1].test.changed
 
     @property
     def single_change(self) -> ParameterDifference | None:
@@ -589,8 +599,8 @@ class Comparison:
         moved = [
             w
             for w, f in (
-                ("the camera moved", self.camera_moved),
-                ("the target moved on the platform", self.target_moved),
+                (self._moved_words[0], self.camera_moved),
+                (self._moved_words[1], self.target_moved),
             )
             if f
         ]
@@ -609,7 +619,7 @@ class Comparison:
         if moved:
             text += "; " + " and ".join(moved)
         elif not self.tests["device"].changed:
-            text += ", and so are T_cam_base and T_M_target"
+            text += f", and so are {self.poses[0].name} and {self.poses[1].name}"
         return text[0].upper() + text[1:] + "."
 
     def to_json_dict(self) -> dict:
@@ -737,6 +747,12 @@ def _first_difference(x, y, where: str = "") -> str | None:
 def check_same_device(a: CalibratedModel, b: CalibratedModel) -> None:
     """InputError (naming B's file and the difference) unless A and B are of one mechanism."""
     ma, mb = a.mechanism, b.mechanism
+    if rig_of(ma) != rig_of(mb):
+        raise InputError(
+            f"not the same rig: {a.source} has the camera {rig_of(ma)}, this one "
+            f"{rig_of(mb)} (SPEC §9.1)",
+            b.source,
+        )
     if ma.kind != mb.kind:
         raise InputError(
             f"not the same mechanism: {a.source} is a {ma.kind} ({ma.name}), this "
@@ -819,19 +835,25 @@ def compare(
         if n in a.fixed or n in b.fixed
     }
     idx = np.r_[np.asarray(free, dtype=int), P + np.arange(12)]
-    S = (a.covariance + b.covariance)[np.ix_(idx, idx)]
+    # The poses as the rig names them (T_M_cam, T_base_target with the camera on the
+    # platform): the tests are the same in the chain's tangents, the differences read better.
+    C_a = covariance_to_user(a.mechanism, a.covariance, a.T_cam_base)
+    C_b = covariance_to_user(b.mechanism, b.covariance, b.T_cam_base)
+    S = (C_a + C_b)[np.ix_(idx, idx)]
+    (A_a, B_a), (A_b, B_b) = a.user_poses, b.user_poses
     d = np.concatenate(
         [
             b.parameters[free] - a.parameters[free],
-            pose_difference(a.T_cam_base, b.T_cam_base),
-            pose_difference(a.T_M_target, b.T_M_target),
+            pose_difference(A_a, A_b),
+            pose_difference(B_a, B_b),
         ]
     )
     k = len(free)
+    key_a, key_b = pose_keys(a.mechanism)
     blocks = {
         "device": np.arange(k),
-        "T_cam_base": k + np.arange(6),
-        "T_M_target": k + 6 + np.arange(6),
+        key_a: k + np.arange(6),
+        key_b: k + 6 + np.arange(6),
         "all": np.arange(k + 12),
     }
     tests = {n: block_test(n, d[i], S[np.ix_(i, i)]) for n, i in blocks.items()}
@@ -866,8 +888,8 @@ def compare(
         params.sort(key=lambda p: -abs(p.z))
     sig = np.sqrt(np.diag(S))
     poses = (
-        PoseChange("T_cam_base", d[k : k + 6], sig[k : k + 6], tests["T_cam_base"]),
-        PoseChange("T_M_target", d[k + 6 :], sig[k + 6 :], tests["T_M_target"]),
+        PoseChange(key_a, d[k : k + 6], sig[k : k + 6], tests[key_a]),
+        PoseChange(key_b, d[k + 6 :], sig[k + 6 :], tests[key_b]),
     )
     S_pp = a.covariance[:P, :P] + b.covariance[:P, :P]
     workspace = workspace_difference(a, b, S_pp, grid_points)

@@ -84,10 +84,8 @@ def build_summary(c: Comparison, series: Series | None) -> dict:
 def build_tests(c: Comparison, series: Series | None) -> dict:
     names = {
         "device": "device parameters (marginal)",
-        "T_cam_base": "T_cam_base",
-        "T_M_target": "T_M_target",
         "all": "all differences jointly",
-    }
+    } | {p.name: p.name for p in c.poses}
     rows = [
         [
             names[t.name],
@@ -183,8 +181,8 @@ def build_workspace(c: Comparison, series: Series | None) -> dict | Note:
     ws = c.workspace
     if ws is None:
         return Note(
-            "This device has no parameters: its difference is that of T_cam_base and "
-            "T_M_target (above)."
+            f"This device has no parameters: its difference is that of {c.poses[0].name} and "
+            f"{c.poses[1].name} (above)."
         )
     from spherical_calib.report import compare_plots, plots
 
