@@ -669,11 +669,11 @@ class Comparison:
             f"{self.a.label} -> {self.b.label}  ({self.mechanism_name})",
             self.interpretation,
             "",
-            f"{'test':<12}{'n':>4}{'dof':>5}{'chi2':>13}{'p-value':>11}  verdict",
+            f"{'test':<14}{'n':>4}{'dof':>5}{'chi2':>13}{'p-value':>11}  verdict",
         ]
         for t in self.tests.values():
             lines.append(
-                f"{t.name:<12}{t.n:>4}{t.dof:>5}{t.chi2:>13.6g}{t.p_value:>11.3g}"
+                f"{t.name:<14}{t.n:>4}{t.dof:>5}{t.chi2:>13.6g}{t.p_value:>11.3g}"
                 f"  {t.verdict if t.n else '—'}"
             )
         if self.parameters:
