@@ -18,7 +18,12 @@ from spherical_calib.exceptions import InputError, KinematicsError
 from spherical_calib.io.result_json import dumps_json, write_json
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES, Geometry
 from spherical_calib.kinematics.rig import rig_of
-from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
+from spherical_calib.kinematics.scene import (
+    PLATFORM_BOARD_DISTANCE_M,
+    default_T_cam_base,
+    default_T_M_target,
+    workspace_grid,
+)
 from spherical_calib.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.simulation import Device, random_errors
 from spherical_calib.vision.camera import Camera, default_camera
@@ -110,10 +115,6 @@ def platform_target() -> CharucoTarget:
     """The fixed board the platform's camera sees: 8 x 6 squares of 20 mm, 15 mm markers."""
     return CharucoTarget.from_dict(default_target().as_dict()
                                    | {"square_length": 0.02, "marker_length": 0.015})  # fmt: skip
-
-
-#: Distance of the fixed board from the platform's camera at home, m.
-PLATFORM_BOARD_DISTANCE_M = 0.4
 
 
 def platform_device(

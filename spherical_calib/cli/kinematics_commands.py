@@ -89,7 +89,7 @@ def placement(args: argparse.Namespace, mechanism):
         return (model.T_cam_base, model.T_M_target, model.parameters, model.mechanism,
                 f"the calibration result {args.model}", None)  # fmt: skip
     if args.scene:
-        X, Y = read_pose_file(args.scene)
+        X, Y = read_pose_file(args.scene, mechanism)
         return X, Y, None, mechanism, f"the scene {args.scene}", None
     if args.dataset:
         from spherical_calib.calibration import prepare

@@ -8,6 +8,7 @@ import math
 import sys
 from dataclasses import replace
 
+from spherical_calib.cli.common import add_rig_option
 from spherical_calib.exceptions import InputError
 
 
@@ -29,11 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     m = g.add_mutually_exclusive_group()
     m.add_argument("--mechanism", metavar="FILE", help="mechanism TOML (SPEC §5)")
     m.add_argument("--geometry", metavar="FILE", help="nominal five-bar geometry TOML")
+    add_rig_option(g)
     s = g.add_mutually_exclusive_group()
     s.add_argument(
         "--scene",
         metavar="JSON",
-        help="expected placement: {T_cam_base, T_M_target} (default: built-in, five-bar only)",
+        help="expected placement: {T_cam_base, T_M_target} (camera on the platform: "
+        "{T_M_cam, T_base_target}; default: built-in, five-bar only)",
     )
     s.add_argument(
         "--model",
@@ -144,8 +147,7 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spherical_calib.kinematics.geometry import load_geometry
-    from spherical_calib.kinematics.mechanism import FiveBar, load_mechanism
+    from spherical_calib.cli.common import mechanism_from_args
     from spherical_calib.planning import (
         DEFAULT_SIGMA_PX,
         Constraints,
@@ -164,10 +166,8 @@ def run(args: argparse.Namespace) -> int:
     camera = load_camera(args.camera)
     target = load_target(args.target)
     mechanism = None
-    if args.mechanism:
-        mechanism = load_mechanism(args.mechanism)
-    elif args.geometry:
-        mechanism = FiveBar(load_geometry(args.geometry))
+    if args.mechanism or args.geometry or args.camera_on:
+        mechanism = mechanism_from_args(args)
     if mechanism is not None and mechanism.joint_limits is None:
         raise InputError(
             "a mechanism without joint limits (known poses) cannot be planned", args.mechanism

@@ -43,6 +43,7 @@ from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, mechanism_f
 from spherical_calib.kinematics.observation import POSE_TANGENT
 from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.kinematics.rig import (
+    ALL_POSE_KEYS,
     chain_poses,
     covariance_to_user,
     device_of,
@@ -525,21 +526,28 @@ def read_result(path: str | os.PathLike) -> CalibratedModel:
     return validate_result(read_json_file(path, finite=True), path)
 
 
-def read_pose_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """T_cam_base and T_M_target (4, 4) each from a scene.json or a result.json (SPEC §6).
+def read_pose_file(path: str | os.PathLike, mechanism=None) -> tuple[np.ndarray, np.ndarray]:
+    """The chain's poses X, Y (4, 4) each from a scene.json or a result.json (SPEC §6): its
+    ``T_cam_base`` and ``T_M_target``, or for a mechanism whose camera rides the platform
+    (SPEC §9.1) its ``T_M_cam`` and ``T_base_target`` (returned as X = T_M_cam⁻¹, Y).
 
     Raises:
-        InputError: a missing key or a matrix that is not SE(3), naming the file.
+        InputError: a missing key or a matrix that is not SE(3), naming the file; a file of
+            the other rig says so.
     """
     path = str(path)
     data = read_json_file(path, finite=True)
-    for key in ("T_cam_base", "T_M_target"):
+    keys = pose_keys(mechanism)
+    for key in keys:
         if key not in data:
-            raise InputError(f'lacks {key} (expected {{"{key}": {{"matrix": [[4x4]]}}}})', path)
-    return (
-        validate_pose(data["T_cam_base"], "T_cam_base", path),
-        validate_pose(data["T_M_target"], "T_M_target", path),
-    )
+            other = [k for k in ALL_POSE_KEYS if k in data and k not in keys]
+            hint = (f"; it has {', '.join(other)}: the other rig's poses (--camera-on)"
+                    if other else "")  # fmt: skip
+            raise InputError(
+                f'lacks {key} (expected {{"{key}": {{"matrix": [[4x4]]}}}}){hint}', path
+            )
+    A, B = (validate_pose(data[k], k, path) for k in keys)
+    return chain_poses(mechanism, A, B)
 
 
 __all__ = [

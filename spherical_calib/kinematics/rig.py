@@ -51,6 +51,9 @@ POSE_KEYS: dict[str, tuple[str, str]] = {
     "platform": ("T_M_cam", "T_base_target"),
 }
 
+#: Every pose name a result or a scene may hold, in display order.
+ALL_POSE_KEYS: tuple[str, ...] = POSE_KEYS["fixed"] + POSE_KEYS["platform"]
+
 
 def rig_of(mechanism) -> str:
     """``"fixed"`` or ``"platform"``: the rig a mechanism is observed in."""
@@ -146,6 +149,15 @@ def pointed_direction(mechanism, X: np.ndarray, P: np.ndarray) -> np.ndarray:
         return P[..., :3, 2]
     T_base_cam = pose_inverse(P) @ pose_inverse(np.asarray(X, float))
     return T_base_cam[..., :3, 2]
+
+
+def device_pose(mechanism, P: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T_0_M (..., 4, 4) and its Jacobian (..., 6, P) in the base frame (SPEC §1.4) from the
+    chain's pose P(q) and Jacobian: themselves for the fixed rig, their inverse (P = T_M_0)
+    with the camera on the platform (the map of :func:`inverse_twist_map` is an involution)."""
+    if rig_of(mechanism) != "platform":
+        return P, J
+    return pose_inverse(P), inverse_twist_map(P) @ J
 
 
 def parse_rig_table(table, source: str) -> str:
@@ -260,12 +272,14 @@ def inverse_twist_map(T: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
+    "ALL_POSE_KEYS",
     "POSE_KEYS",
     "RIGS",
     "CameraOnPlatform",
     "chain_poses",
     "covariance_to_user",
     "device_of",
+    "device_pose",
     "inverse_tangent_map",
     "inverse_twist_map",
     "parse_rig_table",

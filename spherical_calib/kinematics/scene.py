@@ -96,6 +96,10 @@ def scene_facing(
 
 
 # ---- the camera on the platform (SPEC §9.1) ---------------------------------------------------
+#: Distance of the fixed board from the platform's camera at home in the default scene, m.
+PLATFORM_BOARD_DISTANCE_M = 0.4
+
+
 def default_T_M_cam(standoff_m: float = 0.015) -> np.ndarray:
     """T_M_C of the default camera-on-platform scene: the camera ``standoff_m`` out along the
     platform axis z_M, looking along it (z_C = z_M, a small fixed rotation off exact
@@ -108,7 +112,7 @@ def default_T_base_target(
     T_base_M_home: np.ndarray,
     T_M_cam: np.ndarray,
     board_size_m: tuple[float, float],
-    distance_m: float = 0.4,
+    distance_m: float = PLATFORM_BOARD_DISTANCE_M,
 ) -> np.ndarray:
     """T_0_T of the default camera-on-platform scene: the board fixed in the world, centred on
     the camera's optical axis at home (q = 0) ``distance_m`` in front of the camera, facing it

@@ -55,6 +55,7 @@ from factors.mechanism import FreeSubset
 from spherical_calib.kinematics.identifiability import UNOBSERVABLE_RCOND, scaled_rank
 from spherical_calib.kinematics.lie import skew
 from spherical_calib.kinematics.observation import axis_sigma
+from spherical_calib.kinematics.rig import device_pose, pointed_direction, rig_of
 from spherical_calib.planning.scene import PlanningScene
 
 #: Vague prior information in scaled units (unknowns in mm / mrad): sigma 1000 mm or mrad.
@@ -205,22 +206,33 @@ def grid_weights(scene: PlanningScene, n_grid: int = 15) -> tuple[np.ndarray, np
     return W_point, W_pose
 
 
+def _device_pose(scene: PlanningScene, joints: np.ndarray):
+    """(T_0_M (G, 4, 4), J (G, 6, P_free) in {0}, the pointed axis u (G, 3) in {0})."""
+    P, J = free_model(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
+    T, J0 = device_pose(scene.mechanism, P, J)
+    return T, J0, pointed_direction(scene.mechanism, scene.T_cam_base, P)
+
+
 def pointing_rows(scene: PlanningScene, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """S = d z_M / d params = -[z_M]x J_rot (G, 3, P_free) and J (G, 6, P_free) at joints."""
-    T, J = free_model(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
-    z = T[:, :3, 2]
-    return -skew(z) @ J[:, 3:, :], J
+    """S = d u / d params = -[u]x J_rot (G, 3, P_free) and J (G, 6, P_free) at joints: u is
+    the pointed axis in {0} (z_M, or with the camera on the platform its optical axis), J the
+    device's Jacobian in {0}."""
+    _, J, u = _device_pose(scene, joints)
+    return -skew(u) @ J[:, 3:, :], J
 
 
 def pointing_sigma(scene: PlanningScene, joints: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """Predicted std of the angle between the calibrated and the true z_M, rad. Shape (G,).
+    """Predicted std of the angle between the calibrated and the true pointed axis (z_M, or
+    the camera's optical axis with the camera on the platform, whose mount's uncertainty then
+    counts), rad. Shape (G,).
 
     Args:
         joints: Where to evaluate (G, J). covariance: covariance of the unknowns (n, n), SI
-            (its leading free-parameter block is used).
+            (its leading free-parameter block is used, and the camera pose's next to it).
     """
-    T, J = free_model(scene).pose_and_jacobian(np.asarray(scene.params)[scene.free], joints)
-    return axis_sigma(T, J, covariance)
+    T, J, _ = _device_pose(scene, joints)
+    X = scene.T_cam_base if rig_of(scene.mechanism) == "platform" else None
+    return axis_sigma(T, J, covariance, X)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,14 @@ from spherical_calib.io.result_json import read_pose_file
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT
-from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
+from spherical_calib.kinematics.rig import chain_poses, device_of, rig_of
+from spherical_calib.kinematics.scene import (
+    PLATFORM_BOARD_DISTANCE_M,
+    default_T_base_target,
+    default_T_cam_base,
+    default_T_M_cam,
+    default_T_M_target,
+)
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.target import CharucoTarget
 
@@ -201,11 +208,13 @@ def default_scene(
     target: CharucoTarget,
     mechanism: Mechanism | None = None,
     sigma_px: float = DEFAULT_SIGMA_PX,
-    distance_m: float = 0.25,
+    distance_m: float | None = None,
 ) -> PlanningScene:
     """The package's default placement of the five-bar (:mod:`spherical_calib.kinematics.
-    scene`): the camera ``distance_m`` from O on the home axis, the board centred on the
-    platform axis.
+    scene`): the camera ``distance_m`` (default 0.25 m) from O on the home axis, the board
+    centred on the platform axis; with the camera on the platform (SPEC §9.1) the camera looks
+    out along the platform axis at a board fixed ``distance_m`` (default
+    :data:`PLATFORM_BOARD_DISTANCE_M`) ahead of it at home.
 
     Raises:
         InputError: another mechanism (it has no built-in placement: give a scene.json).
@@ -216,7 +225,17 @@ def default_scene(
             f"a {mechanism.kind} mechanism has no built-in placement: give where the camera and "
             "the board are with --scene scene.json (or a first calibration with --model)"
         )
-    return scene_at(camera, target, mechanism, default_T_cam_base(distance_m),
+    if rig_of(mechanism) == "platform":
+        T_M_cam = default_T_M_cam()
+        home = device_of(mechanism).pose_and_jacobian(np.zeros(mechanism.n_params),
+                                                      np.zeros((1, 2)))[0][0]  # fmt: skip
+        distance = PLATFORM_BOARD_DISTANCE_M if distance_m is None else distance_m
+        T_base_target = default_T_base_target(home, T_M_cam, target.size, distance)
+        X, Y = chain_poses(mechanism, T_M_cam, T_base_target)
+        return scene_at(camera, target, mechanism, X, Y, sigma_px,
+                        "default scene (camera on the platform)")  # fmt: skip
+    distance = 0.25 if distance_m is None else distance_m
+    return scene_at(camera, target, mechanism, default_T_cam_base(distance),
                     default_T_M_target(target.size), sigma_px, "default scene")  # fmt: skip
 
 
@@ -233,8 +252,8 @@ def load_scene(
         InputError: a missing or malformed file or pose.
     """
     path = str(path)
-    X, Y = read_pose_file(path)  # validated SE(3) poses
     mechanism = mechanism or FiveBar(Geometry.nominal())
+    X, Y = read_pose_file(path, mechanism)  # validated SE(3) poses, the chain's
     return scene_at(camera, target, mechanism, X, Y, sigma_px, path)
 
 

@@ -72,14 +72,17 @@ def _css() -> str:
 def _subtitle(result: Mapping, mechanism: view.MechanismView) -> str:
     state = "converged" if result.get("converged") else "did not converge"
     how = f"estimated by the {view.method(result)} method ({state})"
+    a, b = view.pose_names_of(result)
+    if a == "T_M_cam":
+        how += ", the camera on the platform"
     if not mechanism.has_parameters:
-        return f"Hand-eye calibration of {mechanism.name}: T_cam_base and T_M_target {how}."
+        return f"Hand-eye calibration of {mechanism.name}: {a} and {b} {how}."
     params = view.parameters(result)
     held = sum(p.fixed for p in params)
     held_text = f" ({held} held)" if held else ""
     return (
         f"Calibration of the {mechanism.name}: {len(params)} kinematic error "
-        f"parameters{held_text}, T_cam_base and T_M_target, {how}."
+        f"parameters{held_text}, {a} and {b}, {how}."
     )
 
 

@@ -26,6 +26,7 @@ from spherical_calib.report.view import (
     dfmt,
     fmt,
     mechanism_view,
+    pose_names_of,
     to_array,
     to_float,
 )
@@ -253,7 +254,8 @@ def _rotation_vector(R: np.ndarray) -> np.ndarray:
 
 
 def build_poses(ctx: Context) -> dict | Note:
-    """T_cam_base and T_M_target: translation (mm), rotation vector (deg), their σ."""
+    """The two estimated poses (T_cam_base and T_M_target, or with the camera on the platform
+    T_M_cam and T_base_target): translation (mm), rotation vector (deg), their σ."""
     r = ctx.result
     cov = _covariance(r)
     sig = {}
@@ -262,7 +264,7 @@ def build_poses(ctx: Context) -> dict | Note:
         sig = dict(zip(names, np.sqrt(np.clip(np.diag(C), 0.0, None)).tolist(), strict=True))
     truth = r.get("truth") or {}
     poses = []
-    for key in ("T_cam_base", "T_M_target"):
+    for key in pose_names_of(r):
         if key not in r:
             continue
         T = np.array([[to_float(v) for v in row] for row in r[key]["matrix"]], dtype=float)
@@ -289,7 +291,7 @@ def build_poses(ctx: Context) -> dict | Note:
             )
         poses.append(entry)
     if not poses:
-        return Note("The result has no T_cam_base / T_M_target.")
+        return Note("The result has no {} / {}.".format(*pose_names_of(r)))
     return {"poses": poses, "has_sigma": bool(sig)}
 
 
@@ -330,7 +332,9 @@ def build_correlation(ctx: Context) -> dict | Note:
     png = plots.correlation_heatmap(R, names, pairs, separators)
     n_par = sum(g == "parameters" for g in groups)
     what = (f"the {n_par} estimated error parameters, then " if n_par else "") + (
-        "the tangents of T_cam_base and T_M_target: t = translation, r = rotation, body frame"
+        "the tangents of {} and {}: t = translation, r = rotation, body frame".format(
+            *pose_names_of(ctx.result)
+        )
     )
     caption = (
         f"Correlation coefficients of the {len(names)} estimated unknowns ({what}), from "

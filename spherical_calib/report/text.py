@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
+from spherical_calib.kinematics.rig import ALL_POSE_KEYS
 from spherical_calib.report import view
 
 
@@ -78,8 +79,8 @@ def parameter_table(
 
 
 def _pose_lines(data: Mapping) -> list[str]:
-    lines = [f"{'pose':<12} {'translation (mm)':>30}   {'rotation vector (deg)':>30}"]
-    for key in ("T_cam_base", "T_M_target"):
+    lines = [f"{'pose':<14} {'translation (mm)':>30}   {'rotation vector (deg)':>30}"]
+    for key in ALL_POSE_KEYS:
         if key not in data:
             continue
         from spherical_calib.kinematics.lie import so3_log
@@ -87,7 +88,7 @@ def _pose_lines(data: Mapping) -> list[str]:
         T = np.asarray(data[key]["matrix"], dtype=float)
         t = " ".join(f"{v:+9.3f}" for v in T[:3, 3] * 1e3)
         w = " ".join(f"{v:+9.4f}" for v in np.degrees(so3_log(T[:3, :3])))
-        lines.append(f"{key:<12} {t:>30}   {w:>30}")
+        lines.append(f"{key:<14} {t:>30}   {w:>30}")
     return lines
 
 

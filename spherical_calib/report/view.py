@@ -23,10 +23,17 @@ import numpy as np
 
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
 from spherical_calib.kinematics.mechanism import KNOWN_POSE_COLUMNS, FiveBar
+from spherical_calib.kinematics.rig import ALL_POSE_KEYS, POSE_KEYS
 
 _FIVE_BAR_IS_LENGTH = dict(zip(PARAMETER_NAMES, (bool(v) for v in IS_LENGTH), strict=True))
 #: Prefixes of the pose tangent names in covariance.order.
-POSE_PREFIXES = ("T_cam_base.", "T_M_target.")
+POSE_PREFIXES = tuple(f"{k}." for k in ALL_POSE_KEYS)
+
+
+def pose_names_of(result) -> tuple[str, str]:
+    """The two estimated poses' names of a result.json dict, by its rig (SPEC §9.1)."""
+    rig = (result.get("rig") or {}).get("camera", "fixed")
+    return POSE_KEYS.get(rig, POSE_KEYS["fixed"])
 
 
 # --------------------------------------------------------------------------- numbers
