@@ -43,6 +43,7 @@ import numpy as np
 from spherical_calib.exceptions import DeviceError, InputError
 from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
+from spherical_calib.kinematics.rig import chain_poses, device_of, rig_of
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.simulation import Device as Truth
 from spherical_calib.simulation import random_errors, random_parameters
@@ -130,7 +131,9 @@ class SimulatedDevice:
         """The true device and scene (as ``spherical-calib simulate`` keeps it)."""
         if isinstance(self.mechanism, FiveBar):
             return Truth(self.errors, T_cam_base, T_M_target, geometry=self.mechanism.geometry)
-        return Truth(self.errors, T_cam_base, T_M_target, mechanism=self.mechanism)
+        geometry = getattr(self.mechanism, "geometry", None) or Geometry.nominal()
+        return Truth(self.errors, T_cam_base, T_M_target, geometry=geometry,
+                     mechanism=self.mechanism)  # fmt: skip
 
 
 def simulated(
@@ -166,7 +169,7 @@ def simulated(
     seed = int(seed)
     rng = np.random.default_rng(seed)
     length, angle = float(error_mm) * 1e-3, float(error_deg)
-    if isinstance(mechanism, FiveBar):
+    if isinstance(device_of(mechanism), FiveBar):
         errors: ErrorParameters | Parameters = random_errors(rng, length, angle)
     else:
         errors = random_parameters(mechanism, rng, length, angle)
@@ -195,9 +198,20 @@ def simulated_scene(
     target: CharucoTarget,
     plan: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The true placement (T_cam_base, T_M_target) when none is given: the planner's default
-    scene for a five-bar; for another mechanism a camera facing the board over the plan
-    (:func:`~spherical_calib.kinematics.scene.scene_facing`)."""
+    """The true placement (the chain's X, Y: T_cam_base, T_M_target) when none is given: the
+    planner's default scene for a five-bar; for another mechanism a camera facing the board
+    over the plan (:func:`~spherical_calib.kinematics.scene.scene_facing`). With the camera on
+    the platform (SPEC §9.1): the camera looking out along the platform axis at a board fixed
+    ahead of it at home (:func:`~spherical_calib.kinematics.scene.default_T_base_target`)."""
+    if rig_of(mechanism) == "platform":
+        from spherical_calib.kinematics.scene import default_T_base_target, default_T_M_cam
+
+        home = np.zeros((1, len(mechanism.joint_names)))
+        T_home = device_of(mechanism).pose_and_jacobian(np.zeros(mechanism.n_params), home)[0]
+        T_M_cam = default_T_M_cam()
+        return chain_poses(
+            mechanism, T_M_cam, default_T_base_target(T_home[0], T_M_cam, target.size)
+        )
     if isinstance(mechanism, FiveBar):
         return default_T_cam_base(), default_T_M_target(target.size)
     from spherical_calib.kinematics.scene import scene_facing

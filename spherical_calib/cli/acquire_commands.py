@@ -13,6 +13,7 @@ import json
 import math
 import sys
 
+from spherical_calib.cli.common import add_rig_option
 from spherical_calib.exceptions import InputError
 
 
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="mechanism TOML (SPEC §5; default the built-in five-bar)",
     )
+    add_rig_option(p)
 
     cam = p.add_argument_group("camera (one of)")
     cam.add_argument(
@@ -263,7 +265,7 @@ def run_acquire(args: argparse.Namespace) -> int:
         read_plan,
     )
     from spherical_calib.acquisition.session import check_acquire_outputs
-    from spherical_calib.kinematics.mechanism import FiveBar, load_mechanism
+    from spherical_calib.cli.common import mechanism_from_args
     from spherical_calib.vision.camera import load_camera
     from spherical_calib.vision.capture import PictureCheckOptions
     from spherical_calib.vision.detect import DetectionOptions
@@ -275,7 +277,7 @@ def run_acquire(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not value > 0:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got {value}")
-    mechanism = load_mechanism(args.mechanism) if args.mechanism else FiveBar()
+    mechanism = mechanism_from_args(args)
     camera = load_camera(args.camera)
     target = load_target(args.target)
     plan = read_plan(args.plan, mechanism)
@@ -342,9 +344,10 @@ def run_acquire(args: argparse.Namespace) -> int:
     elif not quiet:
         print(result.summary())
         mech = f" --mechanism {args.mechanism}" if args.mechanism else ""
+        rig = f" --camera-on {args.camera_on}" if args.camera_on else ""
         print(
             f"next: spherical-calib detect {args.output}{mech} && "
-            f"spherical-calib calibrate {args.output}{mech}"
+            f"spherical-calib calibrate {args.output}{mech}{rig}"
         )
     return 0
 
@@ -408,7 +411,7 @@ def _simulation(args, mechanism, camera, target, plan):
     if args.scene:
         from spherical_calib.io.result_json import read_pose_file
 
-        X, Y = read_pose_file(args.scene)
+        X, Y = read_pose_file(args.scene, mechanism)
     else:
         X, Y = simulated_scene(mechanism, camera, target, plan)
     source = SimulatedCamera(device, device.truth(X, Y), camera, target)

@@ -87,10 +87,9 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(f"wrote {len(sim.images)} pictures, joints.csv, camera.json, target.json and "
               f"truth.json to {sim.root}{rig_note}")  # fmt: skip
         mech = f" --mechanism {args.mechanism}" if args.mechanism else ""
-        if args.camera_on:
-            mech += f" --camera-on {args.camera_on}"
+        rig = f" --camera-on {args.camera_on}" if args.camera_on else ""
         print(f"next: spherical-calib detect {sim.root}{mech} && spherical-calib calibrate "
-              f"{sim.root}{mech}")  # fmt: skip
+              f"{sim.root}{mech}{rig}")  # fmt: skip
     return 0
 
 
