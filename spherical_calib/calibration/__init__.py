@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 
 from spherical_calib.calibration.first_order import solve_first_order
 from spherical_calib.calibration.graph import solve_factor_graph
-from spherical_calib.calibration.problem import Problem, prepare
+from spherical_calib.calibration.problem import Problem, as_mechanism, prepare
 from spherical_calib.calibration.result import CalibrationResult, Residuals
 from spherical_calib.calibration.solve import solve
 from spherical_calib.exceptions import InputError
@@ -74,7 +74,8 @@ def calibrate(
             "calibration.calibrate takes Observations; for a file use spherical_calib.api.calibrate"
         )
     problem = prepare(
-        observations, mechanism if mechanism is not None else geometry, sigma_t, sigma_r,
+        observations, as_mechanism(mechanism if mechanism is not None else geometry), sigma_t,
+        sigma_r,
         fix=fix, prior_sigma=prior_sigma, check_identifiability=check_identifiability,
     )  # fmt: skip
     return solve(problem, method, robust_kernel=robust, max_iterations=max_iterations,

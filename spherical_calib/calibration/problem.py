@@ -70,7 +70,11 @@ FIX_REASON = "held fixed by the user (--fix)"
 
 
 def as_mechanism(mechanism: Mechanism | Geometry | None) -> Mechanism:
-    """A mechanism from a mechanism, a five-bar geometry, or None (the built-in five-bar)."""
+    """A mechanism from a mechanism, a five-bar geometry, or None (the built-in five-bar).
+
+    Only the entry points resolve what a caller gave (the file-taking API, the array API's
+    ``calibrate``, the command line's :func:`~spherical_calib.cli.common.mechanism_from_args`):
+    every layer below takes the one :class:`Mechanism`, its rig included."""
     if mechanism is None:
         return FiveBar(Geometry.nominal())
     if isinstance(mechanism, Geometry):
@@ -233,7 +237,7 @@ def parse_parameter_names(
 
 def checked_platform_poses(
     obs: Observations,
-    mechanism: Mechanism | Geometry | None,
+    mechanism: Mechanism,
     errors=None,
     min_rows: int | None = None,
 ) -> np.ndarray:
@@ -244,7 +248,7 @@ def checked_platform_poses(
             joints outside its limits, or joints where it cannot be assembled (naming the file
             and the 1-based row).
     """
-    mech = as_mechanism(mechanism)
+    mech = mechanism
     min_rows = fewest_rows(mech) if min_rows is None else min_rows
     src = obs.source
     if tuple(obs.joint_names) != tuple(mech.joint_names):
@@ -399,7 +403,7 @@ def _parameter_set(mech, obs, X, Y, whiten, free_user, fixed_values, prior_sigma
 
 def prepare(
     obs: Observations,
-    mechanism: Mechanism | Geometry | None = None,
+    mechanism: Mechanism | None = None,
     sigma_t: float | None = None,
     sigma_r: float | None = None,
     fix: Sequence[str] = (),
@@ -407,14 +411,13 @@ def prepare(
     prior_sigma: Mapping[str, float] | None = None,
     use_covariance: bool = True,
     check_identifiability: bool = True,
-    geometry: Geometry | None = None,
 ) -> Problem:
     """Validate observations and options and compute the start values.
 
     Args:
         obs: The observations (joint columns of ``mechanism``).
-        mechanism: The device (default: the five-bar; a :class:`Geometry` means the five-bar
-            with that geometry).
+        mechanism: The device in its rig, as resolved at the caller's boundary
+            (:func:`as_mechanism`; default: the built-in five-bar, camera fixed).
         sigma_t, sigma_r: Noise std (m, rad) where the rows give none; with neither given
             anywhere the noise is estimated from the data (see the module docstring).
         fix: Names of parameters held at ``fixed_values`` (default 0).
@@ -422,14 +425,13 @@ def prepare(
         prior_sigma: Gaussian priors (mean 0), name -> std (m or rad).
         use_covariance: Use the rows' full covariances where present.
         check_identifiability: Refuse data that cannot determine the unknowns.
-        geometry: Five-bar geometry (kept for callers of the five-bar-only API).
 
     Raises:
         InputError: too few rows, wrong joint columns, joints outside the limits or where the
             loop cannot close (naming the row), unknown parameter names, or unknowns the data
             cannot determine.
     """
-    mech = as_mechanism(mechanism if mechanism is not None else geometry)
+    mech = mechanism if mechanism is not None else FiveBar()
     names = tuple(mech.parameter_names)
     P = mech.n_params
     src = obs.source

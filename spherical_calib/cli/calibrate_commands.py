@@ -192,7 +192,6 @@ def _check_options(args: argparse.Namespace, is_dataset: bool) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.api import calibrate
-    from spherical_calib.calibration.problem import as_mechanism
     from spherical_calib.io.observations import read_observations
     from spherical_calib.io.result_json import dumps_json
     from spherical_calib.outputs import StagedOutputs, check_outputs
@@ -214,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             inputs += found
     check_outputs(outputs, inputs)
-    mechanism = as_mechanism(mechanism_from_args(args))
+    mechanism = mechanism_from_args(args)  # the mechanism and its rig, resolved once here
     joints = mechanism.joint_names
     fix = [n for n in args.fix.split(",") if n.strip()]
     priors = parse_prior_sigma(args.prior_sigma, mechanism.parameter_names)

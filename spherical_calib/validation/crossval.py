@@ -387,9 +387,9 @@ def cross_validate_rows(
     """
     from joblib import Parallel, delayed
 
-    from spherical_calib.calibration.problem import as_mechanism
+    from spherical_calib.kinematics.mechanism import FiveBar
 
-    mech = as_mechanism(options.get("mechanism"))
+    mech = options.get("mechanism") or FiveBar()  # resolved by the caller (cross_validate)
     options = dict(options, mechanism=mech)
     n = len(observations)
     if folds is not None and folds < 2:

@@ -57,7 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spherical_calib.calibration.handeye import refine_poses, robot_world_hand_eye
-from spherical_calib.calibration.problem import as_mechanism, checked_platform_poses
+from spherical_calib.calibration.problem import checked_platform_poses
 from spherical_calib.calibration.result import Residuals
 from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.io.observations import read_observations
@@ -508,8 +508,7 @@ def validate(
             the loop cannot close (naming the row), rows the model was fitted to (without
             ``in_sample``), or a nominal re-fit that does not converge.
     """
-    mech = getattr(model, "mechanism", None)
-    mech = as_mechanism(mech if mech is not None else getattr(model, "geometry", None))
+    mech = model.mechanism  # resolved where the model was made or read, its rig included
     obs = observations
     if not isinstance(obs, Observations):
         obs = read_observations(obs, mech.joint_names)

@@ -27,6 +27,7 @@ from joblib import Parallel, delayed
 from spherical_calib.calibration.problem import prepare
 from spherical_calib.calibration.solve import solve
 from spherical_calib.kinematics.identifiability import identifiability
+from spherical_calib.kinematics.mechanism import FiveBar
 from spherical_calib.measurements import Observations
 from spherical_calib.simulation import Device, add_outliers, add_pose_noise
 
@@ -98,7 +99,7 @@ def _one_draw(q, T_true, sigma_t, sigma_r, seed, methods, robust, n_outliers, ge
         np.sort(rng.choice(len(q), n_outliers, replace=False)) if n_outliers else np.zeros(0, int)
     )
     T = add_outliers(T, rows, rng)
-    problem = prepare(Observations.from_arrays(q, T, sigma_t, sigma_r), geometry)
+    problem = prepare(Observations.from_arrays(q, T, sigma_t, sigma_r), FiveBar(geometry))
     out = {}
     for m in methods:
         t0 = time.perf_counter()
