@@ -132,4 +132,5 @@ def simulate_observations(
         np.sort(rng.choice(len(q), n_outliers, replace=False)) if n_outliers else np.zeros(0, int)
     )
     T = add_outliers(T, rows, rng)
-    return Observations.from_arrays(q, T, sigma_t, sigma_r), rows
+    return Observations.from_arrays(q, T, sigma_t, sigma_r,
+                                    joint_names=device.model.joint_names), rows  # fmt: skip
