@@ -34,6 +34,13 @@ from spherical_calib.io.observations import Observations, format_observations
 from spherical_calib.io.result_json import dumps_json
 from spherical_calib.outputs import StagedOutputs
 from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.capture import (
+    PictureCheck,
+    PictureChecker,
+    PictureCheckOptions,
+    judge_noise,
+    noise_reference_px,
+)
 from spherical_calib.vision.detect import (
     Detection,
     DetectionOptions,
@@ -59,6 +66,8 @@ class DetectDatasetResult:
         observations_path: Where ``observations.csv`` was written (None if not written).
         detections_path: Where ``detections.json`` was written (None if not written).
         elapsed_s: Wall-clock time of the detection, s.
+        checks: The live check of each picture (``check`` given), else None.
+        keep_rejected: Whether the pictures the check rejected were kept as observations.
     """
 
     dataset: Dataset
@@ -67,27 +76,34 @@ class DetectDatasetResult:
     observations_path: Path | None
     detections_path: Path | None
     elapsed_s: float
+    checks: tuple[PictureCheck, ...] | None = None
+    keep_rejected: bool = False
+
+    def usable(self) -> list[bool]:
+        """Per picture: whether it is an observation row (see :func:`usable_pictures`)."""
+        return usable_pictures(self.detections, self.checks, self.keep_rejected)
 
     @property
     def rejected(self) -> list[tuple[str, str]]:
-        """(image, reason) of every picture without a usable pose."""
-        return [(d.image, d.reason or "") for d in self.detections if not d.ok]
+        """(image, reason) of every picture that is not an observation row (the check's
+        reason prefixed with "check: ")."""
+        return _rejections(self.detections, self.checks, self.usable())
 
     @property
     def n_ok(self) -> int:
-        """Number of usable pictures."""
-        return sum(d.ok for d in self.detections)
+        """Number of usable pictures (observation rows)."""
+        return sum(self.usable())
 
     def corner_variance(self) -> tuple[np.ndarray, np.ndarray]:
         """(each usable picture's own PnP residual variance per coordinate, px^2, its dof
         2 M - 6), in the rows of :attr:`observations`."""
-        ok = [d for d in self.detections if d.ok]
+        ok = [d for d, use in zip(self.detections, self.usable(), strict=True) if use]
         s2 = np.array([d.rms_px**2 * 2 * len(d.corner_ids) / d.dof for d in ok])
         return s2, np.array([d.dof for d in ok], float)
 
     def summary(self) -> str:
         """A readable summary: counts, residual statistics, and the rejected pictures."""
-        ok = [d for d in self.detections if d.ok]
+        ok = [d for d, use in zip(self.detections, self.usable(), strict=True) if use]
         n = len(self.detections)
         lines = [
             f"{len(ok)} of {n} pictures usable ({n / max(self.elapsed_s, 1e-9):.1f} pictures/s)"
@@ -126,6 +142,12 @@ def _detect_one(detector: Detector, task: tuple[str, str]) -> Detection:
     return detector.detect(path, name)
 
 
+def _measure_one(checker: PictureChecker, task: tuple[str, str]) -> PictureCheck:
+    """The live check of one picture but its noise test (judged against the whole set's)."""
+    path, name = task
+    return checker.measure(path, name)
+
+
 def detect_dataset(
     dataset: str | os.PathLike | Dataset,
     workers: int = 2,
@@ -137,6 +159,8 @@ def detect_dataset(
     backend: str = "thread",
     joint_names: Sequence[str] | None = None,
     camera: Camera | None = None,
+    check: PictureCheckOptions | None = None,
+    keep_rejected: bool = False,
 ) -> DetectDatasetResult:
     """Detect the board in every picture of a DATASET and write its observations.
 
@@ -159,6 +183,14 @@ def detect_dataset(
         backend: ``"thread"`` or ``"process"`` workers (see :mod:`.parallel`).
         joint_names: The mechanism's joint columns of joints.csv (default the five-bar's).
         camera: Use this camera instead of camera.json (e.g. a calibration's refined one).
+        check: Run acquisition's live check on each picture (SPEC §9.2) with these thresholds
+            (its detection settings are ``options``); its noise test is against the median of
+            the pictures that pass the others (:mod:`spherical_calib.vision.capture`). Each
+            picture in detections.json then has ``"check": {"ok", "reason", ...}``, and a
+            picture the check rejects is not an observation row (it is in detections.json,
+            with its pose and corners).
+        keep_rejected: With ``check``, keep the pictures it rejects as observation rows too
+            (their verdict is still recorded).
 
     Returns:
         A :class:`DetectDatasetResult`.
@@ -176,25 +208,30 @@ def detect_dataset(
     options = options or DetectionOptions()
     start = time.perf_counter()
     tasks = [(str(ds.image_path(i)), name) for i, name in enumerate(ds.images)]
-    detections = parallel_map(
-        _detect_one,
-        tasks,
-        setup=Detector,
-        setup_args=(ds.target, ds.camera, options),
-        workers=workers,
-        backend=backend,
-        progress=progress,
-        desc="detect",
-    )
+    checks = None
+    if check is None:
+        detections = parallel_map(_detect_one, tasks, setup=Detector,
+                                  setup_args=(ds.target, ds.camera, options), workers=workers,
+                                  backend=backend, progress=progress, desc="detect")  # fmt: skip
+    else:
+        check = replace(check, detection=options)
+        measured = parallel_map(_measure_one, tasks, setup=PictureChecker,
+                                setup_args=(ds.target, ds.camera, check), workers=workers,
+                                backend=backend, progress=progress, desc="detect")  # fmt: skip
+        reference = check.noise_sigma_px or noise_reference_px(measured)
+        checks = tuple(judge_noise(c, reference, check) for c in measured)
+        detections = [c.detection for c in checks]
     elapsed = time.perf_counter() - start
-    ok = [i for i, d in enumerate(detections) if d.ok]
+    use = usable_pictures(detections, checks, keep_rejected)
+    ok = [i for i, u in enumerate(use) if u]
     if min_pictures is None:
         min_pictures = min(MIN_PICTURES, len(detections))
     if len(ok) < min_pictures:
-        reasons = format_rejections([(d.image, d.reason or "") for d in detections if not d.ok])
+        reasons = format_rejections(_rejections(detections, checks, use))
         raise InputError(
-            f"only {len(ok)} of {len(detections)} pictures gave a usable pose "
-            f"(minimum {min_pictures}); rejected: {reasons}",
+            f"only {len(ok)} of {len(detections)} pictures gave a usable pose"
+            + (" that passes the check" if checks is not None and not keep_rejected else "")
+            + f" (minimum {min_pictures}); rejected: {reasons}",
             str(ds.joints_path),
         )
     covariance = np.stack([detections[i].covariance for i in ok])
@@ -219,9 +256,14 @@ def detect_dataset(
                 "camera": ds.camera.as_dict(),
                 "target": ds.target.as_dict(),
                 "options": _options_json(options),
+                **(
+                    {}
+                    if check is None
+                    else {"check_options": _check_options_json(check, keep_rejected)}
+                ),
                 "n_pictures": len(detections),
                 "n_ok": len(ok),
-                "pictures": [d.as_json() for d in detections],
+                "pictures": _pictures_json(detections, checks),
             }
         )
         with StagedOutputs() as out:  # both files or neither
@@ -234,7 +276,48 @@ def detect_dataset(
         observations_path=obs_path,
         detections_path=det_path,
         elapsed_s=elapsed,
+        checks=checks,
+        keep_rejected=keep_rejected,
     )
+
+
+def usable_pictures(
+    detections: Sequence[Detection],
+    checks: Sequence[PictureCheck] | None,
+    keep_rejected: bool = False,
+) -> list[bool]:
+    """Per picture: whether it is an observation row: it has a pose, and (when checked) the
+    check passed or its rejections are kept."""
+    if checks is None or keep_rejected:
+        return [d.ok for d in detections]
+    return [d.ok and c.ok for d, c in zip(detections, checks, strict=True)]
+
+
+def _rejections(
+    detections: Sequence[Detection], checks: Sequence[PictureCheck] | None, use: Sequence[bool]
+) -> list[tuple[str, str]]:
+    out = []
+    for k, (d, u) in enumerate(zip(detections, use, strict=True)):
+        if not d.ok:
+            out.append((d.image, d.reason or ""))
+        elif not u and checks is not None:
+            out.append((d.image, f"check: {checks[k].reason}"))
+    return out
+
+
+def _pictures_json(
+    detections: Sequence[Detection], checks: Sequence[PictureCheck] | None
+) -> list[dict[str, Any]]:
+    """detections.json's pictures: each detection, and its check when there is one."""
+    if checks is None:
+        return [d.as_json() for d in detections]
+    return [{**d.as_json(), "check": c.as_json()} for d, c in zip(detections, checks, strict=True)]
+
+
+def _check_options_json(check: PictureCheckOptions, keep_rejected: bool) -> dict[str, Any]:
+    out = {k: v for k, v in asdict(check).items() if k != "detection"}
+    out["keep_rejected"] = bool(keep_rejected)
+    return out
 
 
 def _options_json(options: DetectionOptions) -> dict[str, Any]:

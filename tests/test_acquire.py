@@ -354,19 +354,45 @@ def test_edge_blur_reads_the_renderers_blur(blur):
         assert abs(edge_blur_px(image, mask) / blur - 1) < 0.2
 
 
-def test_live_check_names_blur_clipping_and_a_board_leaving_the_image():
+def test_live_check_names_blur_and_clipping_and_keeps_a_partial_view():
     checker = PictureChecker(COARSE, CAMERA, PictureCheckOptions(max_blur_px=2.0))
     good = checker.check(coarse(TILTED, seed=0, blur_sigma_px=0.7)[1])
     assert good.ok and good.n_corners == COARSE.n_corners and good.margin_px > 20
-    assert good.blur_px < 1.0 and good.clipped_fraction == 0.0
+    assert good.blur_px < 1.0 and good.clipped_fraction == 0.0 and good.outline_sigmas < 1.5
     blurred = checker.check(coarse(TILTED, seed=0, blur_sigma_px=2.5)[1])
     assert not blurred.ok and blurred.reason.startswith("not sharp: edge blur")
+    # White paper at 300 grey levels: a third of the pixels around the corners clipped, which
+    # moves them by < 0.002 px (against the truth: see the clipping test below); kept.
     clipped = checker.check(coarse(TILTED, white_level=300.0)[1])
-    assert not clipped.ok and clipped.reason.startswith("clipped exposure")
-    # Moved right until the board's edge crosses the border while its corners are still seen.
-    cut = checker.check(coarse(TILTED, shift=(0.0165, 0.0))[1])
-    assert cut.n_corners >= checker.min_corners and cut.margin_px < 0
-    assert not cut.ok and cut.reason.startswith("the board is not inside the image")
+    assert clipped.ok and 0.2 < clipped.clipped_fraction < 0.5
+    # Nearly everything clipped: the edges squeezed to a pixel; rejected.
+    burnt = checker.check(coarse(TILTED, white_level=1000.0, black_level=-400.0)[1])
+    assert not burnt.ok and burnt.reason.startswith("clipped exposure")
+    # Moved right until the board's edge crosses the border while its corners are still seen:
+    # a partial view with its points is kept, unless the whole target is asked to be inside.
+    T, image = coarse(TILTED, shift=(0.0165, 0.0))
+    cut = checker.check(image)
+    assert cut.ok and cut.n_corners == COARSE.n_corners and cut.margin_px < 0
+    inside = PictureChecker(COARSE, CAMERA, PictureCheckOptions(margin_px=5.0)).check(image)
+    assert not inside.ok and inside.reason.startswith("the target is not inside the image")
+
+
+def test_clipping_the_check_accepts_does_not_move_the_corners():
+    """The clipping test's premise (capture's module docstring), against the renderer's truth
+    (the known corners projected): white paper at 300 grey levels clips a third of the pixels
+    around the corners and moves them by < 0.002 px RMS (noise-free pictures, uneven light
+    20%); 1000 / -400 (the edges squeezed to a pixel) by > 5x more."""
+
+    def rms_error(**render):
+        T, image = coarse(TILTED, noise_std=0.0, **render)
+        d = PictureChecker(COARSE, CAMERA).measure(image).detection
+        p = COARSE.chessboard_corners[d.corner_ids] @ T[:3, :3].T + T[:3, 3]
+        return float(np.sqrt(np.mean((d.corners_px - CAMERA.pixel_from_camera_point(p)) ** 2)))
+
+    plain, clipped = rms_error(), rms_error(white_level=300.0)
+    burnt = rms_error(white_level=1000.0, black_level=-400.0)
+    assert abs(clipped - plain) < 0.002
+    assert burnt > 5 * clipped
 
 
 def test_video_source_discards_the_buffered_frames(tmp_path):

@@ -12,7 +12,8 @@ DATASET does not hold yet:
       where ``calibrate`` would refuse it) is reported, and kept;
    c. **capture** a picture to ``images/.NNNN.tmp.png`` (NNNN = k);
    d. **check** it at once (:class:`~spherical_calib.vision.capture.PictureChecker`: enough
-      corners, the board inside the image, sharp, not clipped; its size that of camera.json).
+      points spread out for a pose, corner noise like the camera's, sharp, not clipped around
+      the points; its size that of camera.json).
       A picture that fails is deleted and taken again, the reason logged;
    e. **keep** it: the picture is flushed to disk and renamed ``images/NNNN.png``, then
       ``joints.csv`` is rewritten atomically with the new row (a temporary file moved over
@@ -462,6 +463,8 @@ class _Session:
                 rec.status, rec.image, rec.reading = KEPT, image, qk
                 old = previous.get(row, {})
                 rec.check = old.get("check")
+                if rec.check and rec.check.get("sigma_px") is not None:
+                    self.checker.remember(float(rec.check["sigma_px"]))  # the camera's noise
                 rec.notes = list(old.get("notes", []))
         if dropped:
             log.warning("%s: dropped %d row(s) whose picture is missing (%s); taking them again",

@@ -154,21 +154,38 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="fewest ChArUco corners (default half the board's)",
+        help="fewest points (default the detection's, 6)",
+    )
+    chk.add_argument(
+        "--max-outline-sigmas",
+        type=float,
+        default=3.0,
+        metavar="K",
+        help="largest standard deviation of the target's outline as the pose predicts it, in "
+        "corner-noise sigmas: too few points, or too close together, for a pose (default 3)",
     )
     chk.add_argument(
         "--margin-px",
         type=float,
-        default=5.0,
+        default=None,
         metavar="PX",
-        help="board edge to image border, at least (default 5)",
+        help="require the target's edge this far inside the image (default: no such test, a "
+        "partial view with enough points is kept)",
     )
     chk.add_argument(
-        "--max-sigma-px",
+        "--noise-sigma-px",
         type=float,
-        default=0.5,
+        default=None,
         metavar="PX",
-        help="largest corner noise from the PnP residual (default 0.5)",
+        help="the camera's corner noise (PnP residual) to judge each picture's against "
+        "(default: the median of the pictures kept so far, from the third on)",
+    )
+    chk.add_argument(
+        "--max-noise-ratio",
+        type=float,
+        default=2.0,
+        metavar="R",
+        help="largest corner noise relative to the camera's (default 2)",
     )
     chk.add_argument(
         "--max-blur-px",
@@ -180,9 +197,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     chk.add_argument(
         "--max-clipped",
         type=float,
-        default=0.01,
+        default=0.5,
         metavar="FRACTION",
-        help="largest fraction of the board's pixels at 0 or 255 (default 0.01)",
+        help="largest fraction of the pixels around the points at 0 or 255 (default 0.5)",
     )
     chk.add_argument(
         "--max-rms-px",
@@ -284,8 +301,10 @@ def run_acquire(args: argparse.Namespace) -> int:
     try:
         check = PictureCheckOptions(
             min_corners=args.min_corners,
+            max_outline_sigmas=args.max_outline_sigmas,
             margin_px=args.margin_px,
-            max_sigma_px=args.max_sigma_px,
+            noise_sigma_px=args.noise_sigma_px,
+            max_noise_ratio=args.max_noise_ratio,
             max_blur_px=args.max_blur_px,
             max_clipped_fraction=args.max_clipped,
             detection=DetectionOptions(max_rms_px=args.max_rms_px),

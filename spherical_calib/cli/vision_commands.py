@@ -3,7 +3,8 @@
 spherical-calib board TARGET.json -o board.png|board.pdf [--dpi N] [--margin-mm M]
 spherical-calib camera IMAGES_DIR --target TARGET.json -o camera.json [--fix-k3] [--json]
 spherical-calib detect DATASET [--workers N] [--max-rms-px PX] [--min-corners N]
-                       [--corner-sigma-px PX] [--min-pictures N] [--json]
+                       [--corner-sigma-px PX] [--min-pictures N] [--check [--keep-rejected]]
+                       [--json]
 """
 
 from __future__ import annotations
@@ -88,6 +89,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="fewest usable pictures (default 3, or every picture of a smaller data set, e.g. "
         "one held out for validation)",
     )
+    group = detect.add_argument_group("the live check (SPEC 9.2)")
+    group.add_argument(
+        "--check",
+        action="store_true",
+        help="run acquisition's live check on each picture and record its verdict in "
+        "detections.json; a picture it rejects is not an observation (see --keep-rejected)",
+    )
+    group.add_argument(
+        "--keep-rejected",
+        action="store_true",
+        help="with --check: keep the pictures the check rejects as observations too",
+    )
     detect.add_argument("--mechanism", metavar="FILE",
                         help="mechanism TOML whose joint columns joints.csv has (SPEC §5; "
                         "default the five-bar's q1,q5)")  # fmt: skip
@@ -171,6 +184,13 @@ def run_detect(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    if args.keep_rejected and not args.check:
+        raise InputError("--keep-rejected applies with --check only")
+    check = None
+    if args.check:
+        from spherical_calib.vision.capture import PictureCheckOptions
+
+        check = PictureCheckOptions(detection=options)
     joint_names = ("q1", "q5")
     if args.mechanism:
         from spherical_calib.kinematics.mechanism import load_mechanism
@@ -188,6 +208,8 @@ def run_detect(args: argparse.Namespace) -> int:
         progress=not _quiet(args),
         options=options,
         min_pictures=args.min_pictures,
+        check=check,
+        keep_rejected=args.keep_rejected,
     )
     if args.json:
         print(
@@ -198,6 +220,16 @@ def run_detect(args: argparse.Namespace) -> int:
                     "observations": str(result.observations_path),
                     "detections": str(result.detections_path),
                     "rejected": [{"image": i, "reason": r} for i, r in result.rejected],
+                    **(
+                        {}
+                        if result.checks is None
+                        else {
+                            "checks": [
+                                {"image": d.image, **c.as_json()}
+                                for d, c in zip(result.detections, result.checks, strict=True)
+                            ]
+                        }
+                    ),
                 },
                 indent=2,
             )
