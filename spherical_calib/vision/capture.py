@@ -51,12 +51,14 @@ the target's ``outline``, so the check holds for any target.
    around the points (:func:`point_windows_mask`: where their sub-pixel positions are
    measured) at 0 or 255. A pixel-wise map of the grey levels, clipping included, keeps a
    point-symmetric corner point-symmetric, so clipping does not move a corner until the
-   clipped plateaus squeeze its edges to a pixel: rendered with 30% uneven light and no noise,
-   the corners' error against the truth is 0.0035-0.007 px RMS up to 47% clipped around them
-   (0.0035 px unclipped), 0.017 px at 51% (white squares at 600 grey levels), 0.016-0.037 px
-   at 90-98%. The clipped share of the whole board (the former test, limit 1%) is no measure
-   of it: the real photograph 0 has 24-30% of its board clipped (28-36% around its corners; JPEG
-   copy and PNG original) and calibrates as well as the others.
+   clipped plateaus squeeze its edges to a pixel: rendered sharp (0.7 px blur) with 30% uneven
+   light and no noise, the corners' error against the truth is 0.0035-0.007 px RMS up to 47%
+   clipped around them (0.0035 px unclipped), 0.017 px at 51% (white squares at 600 grey
+   levels), 0.016-0.037 px at 95-98%; a blur of 1.5 px widens the edges, and 90% clipped
+   still gives 0.004 px (the limit is the sharp picture's). The clipped share of the whole
+   board (the former test, limit 1%) is no measure of it: the real photograph 0 has 24-30% of
+   its board clipped (28-36% around its corners; JPEG copy and PNG original) and calibrates as
+   well as the others.
 
 The outcome is a :class:`PictureCheck` (the verdict, its reason and every figure), in
 acquisition.json for ``acquire`` and in detections.json for ``detect --check`` (SPEC §9.2).
