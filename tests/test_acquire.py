@@ -242,6 +242,11 @@ def test_a_failing_device_exits_2_keeps_what_was_taken_and_resume_completes(kit,
     np.testing.assert_allclose(q[2:], PLAN[2:] + 2 * OFFSET, rtol=0, atol=1e-15)
     assert "2 taken now, 2 kept from before" in stdout
     assert int((tmp_path / "moves").read_text()) == 2  # no kept pose was driven to again
+    # The kept pictures count in the camera's noise: row 4 is judged against rows 1-3's.
+    checks = [p["check"] for p in json.loads((out / "acquisition.json").read_text())["poses"]]
+    assert checks[2]["noise_reference_px"] is None
+    sigmas = [c["sigma_px"] for c in checks[:3]]
+    assert checks[3]["noise_reference_px"] == pytest.approx(float(np.median(sigmas)), abs=1e-6)
 
 
 def test_a_hanging_command_is_killed_with_its_children(kit, tmp_path, capsys):
