@@ -24,7 +24,8 @@ detector) and with the real photographs themselves:
    predicts it, in corner-noise units (``outline_sigmas``: geometry only, the noise cancels);
    beside it the share of the whole board's pose information the subset gives (the trace of
    the pose covariance, translation scaled by the distance, whole board over subset) and the
-   worst rotation sigma relative to the whole board's.
+   worst rotation sigma relative to the whole board's. Then each photograph with its board
+   cut by the image border (blacked out beyond a column or a row), as a partial view is.
 4. **Noise** is judged against the camera's own: the scatter of a picture's noise estimate
    (sigma^2 = SSR / (2M - 6)) when its corners have exactly the camera's noise, by Monte Carlo
    (PnP of ``--mc`` draws of Gaussian corners at a real photograph's pose) against the
@@ -174,6 +175,32 @@ def points_table(detections: dict) -> None:
     print()
 
 
+def border_table(photos: dict) -> None:
+    """The board cut by the image border: each photograph blacked out beyond a column (or a
+    row) chosen to leave about 20, 17, 12 or 8 of its corners, from either side."""
+    checker = PictureChecker(TARGET, CAMERA)
+    print("3b. The board cut by the image border: corners left, outline sigmas, verdict")
+    for name, gray in photos.items():
+        uv = checker.measure(gray, name).detection.corners_px
+        for axis, side in ((0, 0), (0, 1), (1, 0), (1, 1)):
+            values, cells = np.sort(uv[:, axis]), []
+            for keep in (20, 17, 12, 8):
+                k = keep if side == 0 else 24 - keep
+                cut = int((values[k - 1] + values[k]) / 2)
+                cutaway = gray.copy()
+                region = np.s_[cut:] if side == 0 else np.s_[:cut]
+                if axis == 0:
+                    cutaway[:, region] = 0
+                else:
+                    cutaway[region, :] = 0
+                r = checker.measure(cutaway, name)
+                sig = f"{r.outline_sigmas:4.1f}" if r.detection.ok else "   -"
+                cells.append(f"{r.n_corners:2d} {sig} {'kept' if r.ok else 'rejected':<8}")
+            where = ("right", "left", "bottom", "top")[2 * axis + side]
+            print(f"  {name:>3} cut at the {where:<6}  " + " | ".join(cells))
+    print()
+
+
 def _detection_of(d, ids):
     """The detection with only the corners ``ids`` (its pose kept; unit corner noise)."""
     C = pose_covariance(CAMERA, d.T_cam_target, TARGET.chessboard_corners[ids], 1.0)
@@ -222,13 +249,22 @@ def main(draws: int = 8, mc: int = 2000, seed: int = 0) -> None:
     clipping_table(detector)
     blur_table(detector, draws, seed)
     detections = {n: detector.detect(DATA / "images" / f"{n}.jpg", n) for n in NAMES}
+    photos = {n: load_picture(DATA / "images" / f"{n}.jpg", CAMERA) for n in NAMES}
     points_table(detections)
+    border_table(photos)
     noise_table(detections, mc, seed)
-    checker = PictureChecker(TARGET, CAMERA)
-    print("The check on the real photographs (in order, each judged against those kept before)")
-    for n in NAMES:
-        r = checker.check(load_picture(DATA / "images" / f"{n}.jpg", CAMERA), n)
-        print(f"  {n:>3}: {'kept' if r.ok else 'rejected'}  {r.as_json()}")
+    originals = DATA.parents[2].parent / "shared" / "data" / "real_charuco" / "images"
+    sets = [("JPEG copies", photos)]
+    if originals.is_dir():  # the PNG originals, beside the repository
+        sets.append(("PNG originals", {n: load_picture(originals / f"{n}.png", CAMERA)
+                                       for n in NAMES}))  # fmt: skip
+    for label, pictures in sets:
+        checker = PictureChecker(TARGET, CAMERA)
+        print(f"The check on the real photographs, {label} (in order, each judged against "
+              "those kept before)")  # fmt: skip
+        for n, gray in pictures.items():
+            r = checker.check(gray, n)
+            print(f"  {n:>3}: {'kept' if r.ok else 'rejected'}  {r.as_json()}")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,9 @@ the target's ``outline``, so the check holds for any target.
    quarter 3.8-7.0. What passes keeps at least 0.24 of the whole board's pose information
    (trace of the covariance, translation over distance), what fails at most 0.09. A partial
    view is judged like any other: the target's edge may leave the image (``margin_px``, off
-   by default, restores the former whole-target-inside test).
+   by default, restores the former whole-target-inside test). The photographs cut by the
+   image border keep 1.2-2.8 with 12-17 corners left (one with 12, at 3.0, fails), and fail
+   at 3.3-9.3 with 6-9 left.
 2. **Noise, against the camera's own.** The corner noise ``sigma_px`` (the PnP residual's,
    SPEC's sigma^2 = SSR / (2M - 6)) includes what the lens model leaves, so its scale is the
    camera's (0.57-0.74 px on the real photographs, whose distortion was not published). It is
