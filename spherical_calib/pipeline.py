@@ -3,8 +3,10 @@
 :func:`detect_dataset` is ``spherical-calib detect``: it reads ``joints.csv``, detects the board
 in every picture on several cores, and writes ``observations.csv`` (SPEC §2.1, with the image
 and the full pose covariance) and ``detections.json`` (every picture's corners, residual RMS
-and status). :func:`write_dataset` renders pictures at given poses and writes a DATASET
-(SPEC §2.2); ``spherical-calib simulate`` builds on it.
+and status; with ``check``, acquisition's live check of each picture, its thresholds under
+``check_options``, and only the pictures that pass it as observations, SPEC §9.2).
+:func:`write_dataset` renders pictures at given poses and writes a DATASET (SPEC §2.2);
+``spherical-calib simulate`` builds on it.
 """
 
 from __future__ import annotations
