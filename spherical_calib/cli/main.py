@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "kinematics_commands",
     "plan_commands",
     "acquire_commands",
+    "import_commands",
     "compare_commands",
     "crossval_commands",
 )
