@@ -9,8 +9,10 @@ frames' stamps up to the offset).
    previous frame (:mod:`spherical_calib.vision.frames`); only two small reduced frames are
    held at a time. The first frame's size must be camera.json's.
 2. **Still periods** of the joints (:func:`~spherical_calib.recordings.still.find_still_periods`).
-3. **Time offset**: ``--time-offset``, or the estimate from the motions of both streams
-   (:func:`~spherical_calib.recordings.timing.estimate_offset`), logged.
+3. **Time offset**: the estimate from the motions of both streams
+   (:func:`~spherical_calib.recordings.timing.estimate_offset`), logged; ``--time-offset``
+   overrides it (with a warning when the two differ by more than a frame period and four
+   standard errors).
 4. **Choose** a frame for each still period: among the frames whose corrected time lies inside
    the period, at least one frame period from its ends (a frame is exposed over up to one
    period, and the offset is known to well within one), and that differ from neither
@@ -323,10 +325,12 @@ def import_recording(
             f"{options.still_s:g} s ({len(periods)} shorter pauses)",
             joints.source,
         )
+    estimate = estimate_offset(motion_intervals(periods), motion)
     if options.time_offset_s is not None:
         offset = OffsetEstimate(float(options.time_offset_s), math.nan, True)
+        _check_given_offset(offset.offset_s, estimate, motion.frame_period_s)
     else:
-        offset = estimate_offset(motion_intervals(periods), motion)
+        offset = estimate
         _log_offset(offset)
     _choose(records, motion, offset.offset_s)
     chosen = {r.frame: r for r in records if r.frame is not None}
@@ -423,6 +427,20 @@ def _log_offset(offset: OffsetEstimate) -> None:
             o,
             s,
             len(offset.motions),
+        )
+
+
+def _check_given_offset(given: float, estimate: OffsetEstimate, frame_period: float) -> None:
+    """Warn when the pictures' motions say another offset than ``--time-offset``."""
+    if estimate.note or not math.isfinite(estimate.sigma_s):
+        return
+    if abs(given - estimate.offset_s) > max(frame_period, 4.0 * estimate.sigma_s):
+        log.warning(
+            "--time-offset %+.1f ms, but the motions seen in both streams say %+.1f ms "
+            "(+-%.1f ms): pictures may be paired with the wrong readings",
+            1e3 * given,
+            1e3 * estimate.offset_s,
+            1e3 * estimate.sigma_s,
         )
 
 

@@ -82,6 +82,8 @@ class SimulatedRecording:
         w = 0.5 * (1.0 - np.cos(np.pi * s))
         nxt = self.stops[np.minimum(k[moving] + 1, len(self.stops) - 1)]
         q[moving] = q[moving] + w[:, None] * (nxt - q[moving])
+        if self.truth.model.kind == "known-poses":  # a path between the poses: unit quaternions
+            q[:, 3:] /= np.linalg.norm(q[:, 3:], axis=1, keepdims=True)
         return q
 
     def still_at(self, t0: float, t1: float) -> int | None:
@@ -168,6 +170,8 @@ def simulate_recording(
     )
     sigma = np.broadcast_to(np.asarray(encoder_sigma, float), (stops.shape[1],))
     readings = rec.joints_at(jt) + rng.normal(size=(len(jt), stops.shape[1])) * sigma
+    if truth.model.kind == "known-poses":
+        readings[:, 3:] /= np.linalg.norm(readings[:, 3:], axis=1, keepdims=True)
     phase = rng.uniform(0.0, 1.0 / camera_hz)
     ft = np.arange(phase, duration - exposure_s, 1.0 / camera_hz)
     object.__setattr__(rec, "readings", readings)
@@ -189,6 +193,7 @@ def write_bag(
     joints_topic: str = "/joint_states",
     joint_names: tuple[str, ...] | None = None,
     frames: Iterator[np.ndarray] | None = None,
+    pose_type: str | None = None,
 ) -> Path:
     """Write a recording as a ROS bag with ``rosbags``.
 
@@ -199,6 +204,8 @@ def write_bag(
             (CompressedImage).
         joint_names: The names in the JointState messages (default the mechanism's).
         frames: The pictures (default ``recording.frames()``).
+        pose_type: For a known-poses device, ``"PoseStamped"`` or ``"TransformStamped"``: the
+            readings (bx..bqz) are written as those messages on ``joints_topic``.
     """
     from rosbags.typesys import Stores, get_typestore
 
@@ -258,9 +265,32 @@ def write_bag(
     frames = recording.frames() if frames is None else frames
     with writer:
         ci = writer.add_connection(image_topic, image_type, typestore=ts)
-        cj = writer.add_connection(joints_topic, JointState.__msgtype__, typestore=ts)
+        PoseType = T[f"geometry_msgs/msg/{pose_type}"] if pose_type else JointState
+        cj = writer.add_connection(joints_topic, PoseType.__msgtype__, typestore=ts)
 
         def joint_state(j: int) -> None:
+            if pose_type is not None:
+                p = js[j]
+                if pose_type == "PoseStamped":
+                    body = T["geometry_msgs/msg/Pose"](
+                        position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                        orientation=T["geometry_msgs/msg/Quaternion"](
+                            x=p[4], y=p[5], z=p[6], w=p[3]
+                        ),
+                    )
+                    msg = PoseType(header=header(int(jt[j]), "base", j), pose=body)
+                else:
+                    body = T["geometry_msgs/msg/Transform"](
+                        translation=T["geometry_msgs/msg/Vector3"](x=p[0], y=p[1], z=p[2]),
+                        rotation=T["geometry_msgs/msg/Quaternion"](x=p[4], y=p[5], z=p[6], w=p[3]),
+                    )
+                    msg = PoseType(
+                        header=header(int(jt[j]), "base", j),
+                        child_frame_id="platform",
+                        transform=body,
+                    )
+                writer.write(cj, int(jt[j]), serialize(msg, PoseType.__msgtype__))
+                return
             msg = JointState(
                 header=header(int(jt[j]), "base", j),
                 name=names,
@@ -282,22 +312,25 @@ def write_bag(
 
 
 def write_video_and_log(
-    video: str | os.PathLike, log: str | os.PathLike, recording: SimulatedRecording
+    video: str | os.PathLike,
+    log: str | os.PathLike,
+    recording: SimulatedRecording,
+    frames: Iterator[np.ndarray] | None = None,
 ) -> None:
     """Write a recording as a lossless video (frame times from its frame rate: the camera's
     clock starting at its first frame) and ``LOG.csv`` (``t,<joint names>``, on the video's
-    clock, i.e. offset as the camera's stamps are)."""
+    clock, i.e. offset as the camera's stamps are); ``frames`` as for :func:`write_bag`."""
     from spherical_calib.vision.frames import write_video
 
     ft = recording.camera_stamps
     rate = 1.0 / float(np.median(np.diff(ft)))
     w, h = recording.camera.image_size
-    write_video(video, recording.frames(), rate, (w, h))
+    write_video(video, recording.frames() if frames is None else frames, rate, (w, h))
     names = recording.truth.model.joint_names
     lines = ["t," + ",".join(names)]
     t = recording.joint_times - ft[0]
     lines += [
-        f"{tk!r}," + ",".join(repr(float(v)) for v in q)
+        f"{float(tk)!r}," + ",".join(repr(float(v)) for v in q)
         for tk, q in zip(t, recording.readings, strict=True)
     ]
     Path(log).write_text("\n".join(lines) + "\n", encoding="utf-8")
