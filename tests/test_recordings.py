@@ -389,6 +389,68 @@ def _pose_row(T: np.ndarray) -> np.ndarray:
     return np.concatenate([T[:3, 3], matrix_to_quat(T[:3, :3])])
 
 
+SERIAL = """
+[mechanism]
+type = "serial"
+name = "two axes and a slide"
+[[mechanism.joint]]
+type = "revolute"
+theta_deg = 0.0
+d_m = 0.0
+a_m = 0.0
+alpha_deg = -90.0
+limits_deg = [-90.0, 90.0]
+[[mechanism.joint]]
+type = "revolute"
+theta_deg = 0.0
+d_m = 0.05
+a_m = 0.0
+alpha_deg = 90.0
+limits_deg = [-90.0, 90.0]
+[[mechanism.joint]]
+type = "prismatic"
+theta_deg = 0.0
+d_m = 0.0
+a_m = 0.0
+alpha_deg = 0.0
+limits_m = [0.0, 0.02]
+"""
+
+
+def test_a_serial_chain_with_a_slide(kit, tmp_path):
+    """A serial chain of two revolute joints and a prismatic one (SPEC §5.1): its joints
+    q1..q3 from the JointState by name, the slide judged by --still-tol-m; one picture per
+    stop, the angles within 0.001 deg and the slide within 5 standard errors of the truth."""
+    from spherical_calib.kinematics.mechanism import load_mechanism
+
+    (tmp_path / "m.toml").write_text(SERIAL)
+    mech = load_mechanism(tmp_path / "m.toml")
+    plan = np.array([[0.0, 0.0, 0.005], [np.radians(8), np.radians(-6), 0.012],
+                     [np.radians(-7), np.radians(5), 0.008]])  # fmt: skip
+    device = simulated(mech, seed=4)
+    X, Y = simulated_scene(mech, CAMERA, TARGET, plan)
+    rec = simulate_recording(device.truth(X, Y), CAMERA, TARGET, plan, still_s=1.0, move_s=0.5,
+                             clock_offset_s=OFFSET_S, seed=4,
+                             encoder_sigma=device.encoder_sigma)  # fmt: skip
+    bag = tmp_path / "bag"
+    write_bag(bag, rec, storage="mcap")
+    out = tmp_path / "ds"
+    code, _, err = run_cli(import_argv(kit["dir"], bag, out, "-q", "--mechanism",
+                                       tmp_path / "m.toml"))  # fmt: skip
+    assert code == 0, err
+    images, q = read_joints(out / "joints.csv", mech.joint_names)
+    log = json.loads((out / "recording.json").read_text())
+    taken = [p for p in log["periods"] if p["status"] == "taken"]
+    assert len(taken) == 3
+    for p, row in zip(taken, q, strict=True):
+        t = rec.frame_times[p["frame"]]
+        k = rec.still_at(t - 0.01, t + 0.01)
+        assert k is not None
+        assert np.max(np.degrees(np.abs(row[:2] - rec.stops[k, :2]))) < 1e-3
+        se = device.encoder_sigma[2] / np.sqrt(p["n_readings"])
+        assert abs(row[2] - rec.stops[k, 2]) < 5 * se
+
+
 # ---- import-video ------------------------------------------------------------------------------
 def test_import_video_with_a_joint_log(kit, tmp_path):
     """A lossless video (frame times from the video) and LOG.csv on the video's clock, the
