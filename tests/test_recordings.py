@@ -502,6 +502,18 @@ def test_sixteen_stops_then_calibrate_within_the_chi2_bound(tmp_path):
     d = est - device.errors.vector
     nees = float(d @ np.linalg.solve(C, d))
     lo, hi = stats.chi2.ppf([0.0005, 0.9995], 14)
+    images, q = read_joints(ds / "joints.csv")
+    taken = [p for p in log["periods"] if p["status"] == "taken"]
+    stops = [rec.still_at(rec.frame_times[p["frame"]] - 0.01, rec.frame_times[p["frame"]] + 0.01)
+             for p in taken]  # fmt: skip
+    o = log["time_offset"]
+    err = np.degrees(np.max(np.abs(q - rec.stops[stops])))
+    print(
+        f"\n16 stops: {len(images)} pictures, largest row error {err:.2e} deg, offset "
+        f"{1e3 * o['offset_s']:+.1f} +- {1e3 * o['sigma_s']:.1f} ms "
+        f"(true {-1e3 * OFFSET_S:+.1f}), NEES/14 {nees / 14:.3f} "
+        f"(bounds {lo / 14:.3f} to {hi / 14:.3f})"
+    )
     assert lo < nees < hi, nees / 14
 
 
