@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -334,6 +335,41 @@ def test_bad_input_exits_2_with_one_line_and_no_dataset(kit, tmp_path):
     (out / "x").write_text("")
     code, _, err = run_cli(import_argv(d, d / "ref", out))
     assert code == 2 and "not empty" in err and (out / "x").exists()
+
+
+def test_a_picture_that_fails_the_live_check_skips_its_period(kit, tmp_path, monkeypatch):
+    """The live check's verdict decides: a period whose picture it rejects is skipped with the
+    check's reason in the table and recording.json, the others are taken (the check's own
+    criteria are tested with acquire)."""
+    from spherical_calib.recordings import importer
+
+    real = importer.PictureChecker
+
+    class Picky(real):
+        def check(self, gray, name="<picture>"):
+            result = real.check(self, gray, name)
+            return replace(result, ok=False, reason="too dark") if "0003" in name else result
+
+    monkeypatch.setattr(importer, "PictureChecker", Picky)
+    out = tmp_path / "ds"
+    code, stdout, err = run_cli(import_argv(kit["dir"], kit["dir"] / "ref", out))
+    assert code == 0, err
+    log = json.loads((out / "recording.json").read_text())
+    assert [p["status"] for p in log["periods"]] == ["taken"] * 2 + ["skipped"] + ["taken"] * 3
+    assert log["periods"][2]["reason"] == "live check: too dark"
+    assert "skipped    live check: too dark" in stdout
+    assert read_dataset(out).images == tuple(f"images/{k:04d}.png" for k in (1, 2, 4, 5, 6))
+
+
+def test_zero_header_stamps_are_refused(kit, tmp_path):
+    """A JointState publisher that leaves the header empty: exit 2, naming the topic."""
+    from spherical_calib.recordings.simulated import EPOCH_NS
+
+    rec = replace(kit["rec"], joint_times=np.full(len(kit["rec"].joint_times), -EPOCH_NS / 1e9))
+    write_bag(tmp_path / "bag", rec, frames=iter(kit["frames"][:3]))
+    out = tmp_path / "ds"
+    code, _, err = run_cli(import_argv(kit["dir"], tmp_path / "bag", out))
+    assert_refused(code, err, out, JOINTS, "header stamp is 0")
 
 
 def test_without_rosbags_the_command_names_the_extra(kit, tmp_path, monkeypatch):

@@ -170,7 +170,7 @@ def import_bag(
                 3 if known else None,
                 f"{path}, topic {source_topic}",
             )
-            frames = _BagFrames(reader, image_conns, image_type, t0, f"{path}, topic {image_topic}")
+            frames = _BagFrames(reader, image_conns, image_type, t0, image_topic)
             source = {
                 "bag": str(path),
                 "image_topic": image_topic,
@@ -217,9 +217,18 @@ def _topic(reader, topic: str, types: tuple[str, ...], option: str):
     return info.connections, info.msgtype
 
 
-def _stamp_ns(msg) -> int:
+def _stamp_ns(msg, topic: str, k: int, where: str) -> int:
+    """The header stamp, ns; a zero stamp (a publisher that did not fill the header) is bad
+    input: the times must be the messages' (SPEC §10)."""
     s = msg.header.stamp
-    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+    ns = int(s.sec) * 1_000_000_000 + int(s.nanosec)
+    if ns == 0:
+        raise InputError(
+            f"topic {topic}, message {k + 1}: the header stamp is 0 (its publisher "
+            f"did not fill it in); the import needs the messages' own times",
+            where,
+        )
+    return ns
 
 
 def _read_joint_states(
@@ -253,7 +262,7 @@ def _read_joint_states(
                 f"{len(key)} names, or not finite",
                 where,
             )
-        stamps.append(_stamp_ns(msg))
+        stamps.append(_stamp_ns(msg, topic, k, where))
         rows.append(position[idx])
     return np.array(stamps, dtype=np.int64), np.array(rows, float).reshape(-1, len(names))
 
@@ -275,7 +284,7 @@ def _read_poses(reader, conns, kind: str, topic: str) -> tuple[np.ndarray, np.nd
                 str(reader.paths[0]),
             )
         row[3:] /= norm
-        stamps.append(_stamp_ns(msg))
+        stamps.append(_stamp_ns(msg, topic, k, str(reader.paths[0])))
         rows.append(row)
     return np.array(stamps, dtype=np.int64), np.array(rows, float).reshape(-1, 7)
 
@@ -283,8 +292,11 @@ def _read_poses(reader, conns, kind: str, topic: str) -> tuple[np.ndarray, np.nd
 class _BagFrames:
     """The image topic as a :class:`~spherical_calib.recordings.importer.FrameSource`."""
 
-    def __init__(self, reader, conns, msgtype: str, t0_ns: int, description: str) -> None:
+    def __init__(self, reader, conns, msgtype: str, t0_ns: int, topic: str) -> None:
         self.reader = reader
+        self.topic = topic
+        self.where = str(reader.paths[0])
+        description = f"{self.where}, topic {topic}"
         self.conns = conns
         self.msgtype = msgtype
         self.t0_ns = t0_ns
@@ -310,7 +322,8 @@ class _BagFrames:
     def scan(self) -> Iterator[tuple[float, np.ndarray]]:
         for k, (conn, raw) in self._messages():
             msg = self.reader.deserialize(raw, conn.msgtype)
-            yield (_stamp_ns(msg) - self.t0_ns) * 1e-9, self._decode(k, msg)
+            stamp = _stamp_ns(msg, self.topic, k, self.where)
+            yield (stamp - self.t0_ns) * 1e-9, self._decode(k, msg)
 
     def fetch(self, wanted: set[int]) -> Iterator[tuple[int, np.ndarray]]:
         last = max(wanted, default=-1)
