@@ -5,10 +5,11 @@ hand it a :class:`FrameSource` (the pictures, streamed twice) and a
 :class:`~spherical_calib.recordings.still.JointStream` (the readings, on one clock with the
 frames' stamps up to the offset).
 
-1. **Scan** every frame once, in order (a progress bar): its time, and its change from the
+1. **Still periods** of the joints (:func:`~spherical_calib.recordings.still.find_still_periods`);
+   none is bad input, found before a frame is read.
+2. **Scan** every frame once, in order (a progress bar): its time, and its change from the
    previous frame (:mod:`spherical_calib.vision.frames`); only two small reduced frames are
    held at a time. The first frame's size must be camera.json's.
-2. **Still periods** of the joints (:func:`~spherical_calib.recordings.still.find_still_periods`).
 3. **Time offset**: the estimate from the motions of both streams
    (:func:`~spherical_calib.recordings.timing.estimate_offset`), logged; ``--time-offset``
    overrides it (with a warning when the two differ by more than a frame period and four
@@ -311,7 +312,6 @@ def import_recording(
         raise InputError("fewer than two joint readings", joints.source)
     is_angle = tuple(bool(a) for a in np.asarray(mechanism.joint_is_angle))
     tol = column_tolerances(is_angle, options.still_tol_rad, options.still_tol_m, joints.quaternion)
-    motion = _scan(frames, camera, progress)
     periods = find_still_periods(joints, tol, options.still_s, options.window_s)
     records = [
         PeriodRecord(k + 1, p, SKIPPED if p.still else TOO_SHORT) for k, p in enumerate(periods)
@@ -325,6 +325,7 @@ def import_recording(
             f"{options.still_s:g} s ({len(periods)} shorter pauses)",
             joints.source,
         )
+    motion = _scan(frames, camera, progress)  # after the readings: no still period, no scan
     estimate = estimate_offset(motion_intervals(periods), motion)
     if options.time_offset_s is not None:
         offset = OffsetEstimate(float(options.time_offset_s), math.nan, True)

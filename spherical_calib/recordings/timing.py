@@ -20,7 +20,9 @@ image threshold narrows (c, d) by the same lag at both ends), so the *midpoints*
 o_m = (a + b) / 2 - (c + d) / 2 for motion m. The estimate is the median of the o_m, its
 standard error 1.25 sd / sqrt(M) (the median's, for normal scatter). A frame period T
 quantises c and d by T / 2 each, so one motion's o_m scatters by about T / sqrt(24) and M
-motions bring the estimate well within one frame period.
+motions bring the estimate well within one frame period. (Eight simulated 8-stop recordings
+at 10 Hz: errors within 15 ms, error / stated standard error of rms 1.3: the standard error
+is a guide, a little optimistic, not a calibrated sigma.)
 
 Matching: the camera's motions that overlap a joint motion widened by ``MAX_OFFSET_S`` on each
 side are that motion's (merged into one interval); a camera motion claimed by two joint
