@@ -488,6 +488,23 @@ def test_a_serial_chain_with_a_slide(kit, tmp_path):
 
 
 # ---- import-video ------------------------------------------------------------------------------
+def test_video_frames_come_with_the_videos_times(tmp_path):
+    """A 12.5 fps lossless video: frame k at k / 12.5 s, the pictures unchanged; with
+    ``wanted`` only those frames."""
+    from spherical_calib.vision.frames import VideoFrames, write_video
+
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 256, (24, 32), dtype=np.uint8) for _ in range(6)]
+    write_video(tmp_path / "v.mkv", frames, 12.5, (32, 24))
+    with VideoFrames(tmp_path / "v.mkv") as v:
+        got = list(v.frames())
+    assert [k for k, _, _ in got] == list(range(6))
+    assert np.allclose([t for _, t, _ in got], np.arange(6) / 12.5, atol=1e-6)
+    assert all(np.array_equal(g, f) for (_, _, g), f in zip(got, frames, strict=True))
+    with VideoFrames(tmp_path / "v.mkv") as v:
+        assert [k for k, _, _ in v.frames({1, 4})] == [1, 4]
+
+
 def test_import_video_with_a_joint_log(kit, tmp_path):
     """A lossless video (frame times from the video) and LOG.csv on the video's clock, the
     log 40 ms off: one picture per stop, rows within 0.001 deg, the offset found; a log

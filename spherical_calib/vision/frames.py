@@ -5,8 +5,9 @@
   row ``step``) into an 8-bit grayscale picture; :func:`gray_from_encoded` decodes a
   ``sensor_msgs/CompressedImage`` (PNG, JPEG, anything ``cv2.imdecode`` reads).
 - :class:`VideoFrames` reads a video file with OpenCV's ``VideoCapture``, each frame with its
-  time from the video (``CAP_PROP_POS_MSEC``, the frame's presentation time), one at a time:
-  a recording is streamed, never held in memory.
+  time from the video (``CAP_PROP_POS_MSEC``, the frame's presentation time; where the back
+  end gives none, the frame's index over the video's frame rate), one at a time: a recording
+  is streamed, never held in memory.
 - :func:`reduced` and :func:`image_change` measure how much the picture changed between two
   frames: the mean absolute difference of the frames' ``REDUCTION`` x ``REDUCTION`` block means,
   in grey levels. Block means cut the pixel noise by ``REDUCTION`` (a still frame's change is a
@@ -140,12 +141,18 @@ class VideoFrames:
         """(index, time s, 8-bit grayscale picture) of each frame in order; with ``wanted``
         only those frames are decoded (the others are only grabbed) and yielded."""
         k = 0
+        fps = self._cap.get(cv2.CAP_PROP_FPS)
+        by_rate = False  # a back end that gives no frame times: k / fps, the video's own rate
         while True:
             if wanted is not None and k > max(wanted, default=-1):
                 return
             if not self._cap.grab():
                 return
             t = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if k == 1 and t <= 0.0 and fps > 0:
+                by_rate = True
+            if by_rate:
+                t = k / fps
             if wanted is None or k in wanted:
                 ok, frame = self._cap.retrieve()
                 if not ok or frame is None:
