@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from spherical_calib.acquisition.simulated import simulated, simulated_scene
@@ -224,6 +226,34 @@ def test_raw_images_decode_to_the_luma_of_their_channels():
         gray_from_raw("mono8", 7, 5, 7, bytes(20))
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 6),
+    noise=st.floats(0.0, 0.4),
+    still_s=st.floats(0.2, 1.0),
+)
+def test_still_period_invariants(seed, n, noise, still_s):
+    """Any stream of stops, ramps and noise: the periods are in time order and disjoint, each
+    within one tolerance on every joint, each still one lasting --still-s, its mean inside its
+    readings' range."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(n):
+        parts.append(np.repeat(rng.uniform(-5, 5, (1, 2)), rng.integers(5, 150), axis=0))
+        parts.append(np.linspace(parts[-1][-1], rng.uniform(-5, 5, 2), rng.integers(2, 60)))
+    q = np.concatenate(parts) + rng.normal(size=(sum(map(len, parts)), 2)) * noise
+    t = np.cumsum(rng.uniform(0.005, 0.015, len(q)))
+    periods = find_still_periods(JointStream(t, q, ("q1", "q5")), np.ones(2), still_s)
+    for a, b in zip(periods[:-1], periods[1:], strict=True):
+        assert a.last < b.first
+    for p in periods:
+        z = q[p.first : p.last + 1]
+        assert np.all(np.ptp(z, axis=0) <= 1.0 + 1e-12) and p.n == len(z)
+        assert np.all((z.min(axis=0) - 1e-12 <= p.mean) & (p.mean <= z.max(axis=0) + 1e-12))
+        assert p.still == (p.duration_s >= still_s)
+
+
 # ---- import-bag --------------------------------------------------------------------------------
 def test_import_bag_takes_one_picture_per_stop_with_the_mean_reading(kit):
     """6 stops: 6 pictures, none exposed during a motion, each row within 0.001 deg of its
@@ -252,6 +282,14 @@ def test_the_same_recording_in_every_bag_format_gives_the_same_dataset(kit, stor
     code, _, err = run_cli(import_argv(d, bag, out, "-q"))
     assert code == 0, err
     assert dataset_contents(out) == dataset_contents(d / "ref_ds")
+
+
+def test_a_ros2_storage_file_stands_for_its_bag(kit, tmp_path):
+    """Given the sqlite3 file inside a ROS 2 bag folder, the import reads the folder."""
+    db3 = next((kit["dir"] / "ref").glob("*.db3"))
+    code, _, err = run_cli(import_argv(kit["dir"], db3, tmp_path / "ds", "-q"))
+    assert code == 0, err
+    assert dataset_contents(tmp_path / "ds") == dataset_contents(kit["dir"] / "ref_ds")
 
 
 def test_jpeg_images_and_other_joint_names(kit):

@@ -145,6 +145,12 @@ def import_bag(
         raise InputError(f"a {mechanism.kind} mechanism takes its joints from --joints-topic")
     if not path.exists():
         raise InputError("bag not found", str(path))
+    if (
+        path.is_file()
+        and path.suffix in (".db3", ".mcap")
+        and (path.parent / "metadata.yaml").is_file()
+    ):
+        path = path.parent  # a ROS 2 bag's storage file: the bag is its folder
     check_import_output(root)
     errors = _reader_errors()
     try:
