@@ -543,6 +543,26 @@ def test_video_frames_come_with_the_videos_times(tmp_path):
         assert [k for k, _, _ in v.frames({1, 4})] == [1, 4]
 
 
+def test_a_joint_log_of_poses_is_read_sorted_and_normalised(tmp_path):
+    """LOG.csv of a known-poses device: rows sorted by t, quaternions normalised (within 1e-3
+    of unit), a non-unit one and a repeated time refused with their row."""
+    from spherical_calib.exceptions import InputError
+    from spherical_calib.recordings.video import read_joints_log
+
+    head = "t,bx,by,bz,bqw,bqx,bqy,bqz\n"
+    log = tmp_path / "log.csv"
+    log.write_text(head + "0.2,1,2,3,1.0005,0,0,0\n0.1,4,5,6,0,0.6,0.8,0\n")
+    stream = read_joints_log(log, KnownPoses())
+    assert np.array_equal(stream.t, [0.1, 0.2]) and stream.quaternion == 3
+    assert np.allclose(stream.q, [[4, 5, 6, 0, 0.6, 0.8, 0], [1, 2, 3, 1, 0, 0, 0]])
+    log.write_text(head + "0.1,1,2,3,1,0,0,0\n0.2,1,2,3,0.9,0,0,0\n")
+    with pytest.raises(InputError, match="row 2.*unit quaternion"):
+        read_joints_log(log, KnownPoses())
+    log.write_text(head + "0.1,1,2,3,1,0,0,0\n0.1,1,2,3,1,0,0,0\n")
+    with pytest.raises(InputError, match="appears twice"):
+        read_joints_log(log, KnownPoses())
+
+
 def test_import_video_with_a_joint_log(kit, tmp_path):
     """A lossless video (frame times from the video) and LOG.csv on the video's clock, the
     log 40 ms off: one picture per stop, rows within 0.001 deg, the offset found; a log

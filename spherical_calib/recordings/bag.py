@@ -33,7 +33,7 @@ from spherical_calib.recordings.importer import (
     check_import_output,
     import_recording,
 )
-from spherical_calib.recordings.still import JointStream
+from spherical_calib.recordings.still import JointStream, quaternion_column
 
 #: What to install for this command.
 EXTRA_HINT = (
@@ -173,7 +173,7 @@ def import_bag(
                 (t_ns[order] - t0) * 1e-9,
                 q[order],
                 tuple(mechanism.joint_names),
-                3 if known else None,
+                quaternion_column(tuple(mechanism.joint_names)),
                 f"{path}, topic {source_topic}",
             )
             frames = _BagFrames(reader, image_conns, image_type, t0, image_topic)

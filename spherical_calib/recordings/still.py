@@ -107,6 +107,12 @@ class StillPeriod:
         return 0.5 * (self.start_s + self.end_s)
 
 
+def quaternion_column(names: tuple[str, ...]) -> int | None:
+    """Where a known-poses device's unit quaternion starts among its columns (``bqw``), or
+    None for joints."""
+    return names.index("bqw") if "bqw" in names else None
+
+
 def column_tolerances(
     joint_is_angle: np.ndarray, tol_rad: float, tol_m: float, quaternion: int | None = None
 ) -> np.ndarray:

@@ -24,7 +24,7 @@ from spherical_calib.recordings.importer import (
     check_import_output,
     import_recording,
 )
-from spherical_calib.recordings.still import JointStream
+from spherical_calib.recordings.still import JointStream, quaternion_column
 
 
 def read_joints_log(path: str | os.PathLike, mechanism: Mechanism) -> JointStream:
@@ -43,19 +43,20 @@ def read_joints_log(path: str | os.PathLike, mechanism: Mechanism) -> JointStrea
     bad = np.flatnonzero(~np.all(np.isfinite(values), axis=1))
     if bad.size:
         raise InputError("not a finite number", table.path, int(bad[0]) + 1)
-    known = mechanism.kind == "known-poses"
-    if known:
-        norm = np.linalg.norm(values[:, 4:8], axis=1)
+    c = quaternion_column(names)
+    if c is not None:
+        quat = slice(1 + c, 5 + c)  # after the t column
+        norm = np.linalg.norm(values[:, quat], axis=1)
         off = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
         if off.size:
             raise InputError("bqw..bqz is not a unit quaternion", table.path, int(off[0]) + 1)
-        values[:, 4:8] /= norm[:, None]
+        values[:, quat] /= norm[:, None]
     order = np.argsort(values[:, 0], kind="stable")
     t = values[order, 0]
     same = np.flatnonzero(np.diff(t) <= 0)
     if same.size:
         raise InputError(f"time {t[same[0]]!r} s appears twice", table.path)
-    return JointStream(t, values[order, 1:], names, 3 if known else None, str(table.path))
+    return JointStream(t, values[order, 1:], names, c, str(table.path))
 
 
 class _VideoSource:
