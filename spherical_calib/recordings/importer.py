@@ -43,7 +43,7 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -69,7 +69,7 @@ from spherical_calib.recordings.timing import (
     frame_motion,
 )
 from spherical_calib.vision.camera import Camera
-from spherical_calib.vision.capture import PictureChecker, PictureCheckOptions
+from spherical_calib.vision.capture import PictureChecker
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +88,8 @@ class ImportOptions:
         still_tol_m: The same for lengths and positions, m (``--still-tol-m``).
         time_offset_s: Added to the camera's times, s (``--time-offset``); None: estimated.
         window_s: Width of the steadiness window, s.
-        check: The live check's thresholds (as for ``acquire``).
+        check: The live check's options (a ``PictureCheckOptions``, as for ``acquire``); None:
+            its defaults.
     """
 
     still_s: float = 0.5
@@ -96,7 +97,7 @@ class ImportOptions:
     still_tol_m: float = 1e-5
     time_offset_s: float | None = None
     window_s: float = STEADY_WINDOW_S
-    check: PictureCheckOptions = field(default_factory=PictureCheckOptions)
+    check: Any = None
 
     def __post_init__(self) -> None:
         for name in ("still_s", "still_tol_rad", "still_tol_m", "window_s"):
@@ -478,7 +479,7 @@ def _fetch_and_check(frames, chosen, staging, camera, target, check_options, wid
     from spherical_calib.vision.frames import encode_picture
     from spherical_calib.vision.parallel import progress_enabled
 
-    checker = PictureChecker(target, camera, check_options)
+    checker = PictureChecker(target, camera, check_options)  # None: the check's defaults
     bar = tqdm(
         total=len(chosen),
         desc="check pictures",
