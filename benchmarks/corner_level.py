@@ -4,12 +4,17 @@ and held-out predictions, over independent devices (issue 13).
 Runs :func:`spherical_calib.validation.corner_study.corner_study` for each case (``clean``:
 the five-bar with exact readings; ``joint-noise``: its readings carry 0.003° of noise per
 joint, coherent per picture; ``lens``: a strongly distorting lens; ``robot``: a robot reporting
-its flange poses with 2 mm / 0.2° of per-pose error): ``--draws`` independent devices and
+its flange poses with 2 mm / 0.2° of per-pose error; ``platform`` and ``platform-pan-tilt``:
+the camera rides a five-bar or a pan-tilt head and sees a fixed board, issue 26):
+``--draws`` independent devices and
 placements (a new device, camera/board placement and so new sub-pixel corner positions per
 draw), 49 clean pictures each (the robot: 16) and 10 held out, rendered, detected and
 calibrated at the corner level. Prints each case's table. Targets: NEES in 0.9–1.1, the
 estimated per-pose error within its stated precision of the truth (z RMS about 1), <= 0.2
-false outliers per set, predictive chi2/6 of the held-out pictures in 0.8–1.25.
+false outliers per set, predictive chi2/6 of the held-out pictures in 0.8–1.25; with the
+camera on the platform also NSE <= 1.2 (efficiency against the corner-level bound), the mount
+within its stated sigmas (chi2/6 ~1), the pose level's NEES in 0.8–1.25, and compensation of
+the camera axis >= 100x better than the nominal model.
 
 Run: ``python benchmarks/corner_level.py [--draws 30] [--cases clean,joint-noise,lens,robot]
 [--seed 1] [--noise-grey 8]``. Asserts nothing.

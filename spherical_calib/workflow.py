@@ -101,13 +101,16 @@ def mechanism_device(
 
 # ---- the camera on the platform (SPEC §9.1) ---------------------------------------------------
 def platform_camera() -> Camera:
-    """The camera a pointing device carries: 1280 x 1024 px, f = 1000 px (a 65 x 54 deg view,
-    so that the fixed board stays in view over a useful joint range), a mild barrel
-    distortion."""
+    """The camera a pointing device carries: 1280 x 1024 px, f = 600 px (a 94 x 81 deg view,
+    so that the fixed board stays in view over +-24 deg of the five-bar's joints: a narrower
+    range leaves the device's errors so weakly determined that the estimate is no longer
+    Gaussian, NEES/14 1.5 at +-15 deg), a mild barrel distortion (k1 = -0.05: a stronger one
+    at this field, k2 = 0.1 at 47 deg off axis, bends the board's image within a corner's
+    refinement window and biases the corners, NEES/14 5)."""
     return Camera(
         image_size=(1280, 1024),
-        K=np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 511.5], [0.0, 0.0, 1.0]]),
-        dist=np.array([-0.08, 0.1, 1e-4, -1e-4, 0.0]),
+        K=np.array([[600.0, 0.0, 639.5], [0.0, 600.0, 511.5], [0.0, 0.0, 1.0]]),
+        dist=np.array([-0.05, 0.0, 0.0, 0.0, 0.0]),
     )
 
 

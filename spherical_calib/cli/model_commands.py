@@ -313,9 +313,10 @@ def run_validate(args: argparse.Namespace) -> int:
         given = load_mechanism(args.mechanism)
         if given.to_toml_dict() != model.mechanism.to_toml_dict():
             raise InputError(
-                f"--mechanism is a {given.kind} mechanism ({given.name}) but the result is of "
-                f"a {model.mechanism.kind} mechanism ({model.mechanism.name}); the result "
-                f"records its own, leave --mechanism out",
+                f"--mechanism is a {given.kind} mechanism ({given.name}, camera {given.rig}) "
+                f"but the result is of a {model.mechanism.kind} mechanism "
+                f"({model.mechanism.name}, camera {model.rig}); the result records its own, "
+                f"leave --mechanism out",
                 args.mechanism,
             )
     data_in = read_validation_input(model, source)

@@ -97,7 +97,7 @@ def scene_facing(
 
 # ---- the camera on the platform (SPEC §9.1) ---------------------------------------------------
 #: Distance of the fixed board from the platform's camera at home in the default scene, m.
-PLATFORM_BOARD_DISTANCE_M = 0.4
+PLATFORM_BOARD_DISTANCE_M = 0.45
 
 
 def default_T_M_cam(standoff_m: float = 0.015) -> np.ndarray:

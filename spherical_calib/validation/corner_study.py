@@ -15,7 +15,19 @@ Cases (:data:`CASES`):
   readings;
 - ``"lens"``: the five-bar seen through a strongly distorting lens (known in camera.json);
 - ``"robot"``: a robot reporting its flange poses (known poses) with a per-pose error of a few
-  mm and tenths of a degree (:func:`~spherical_calib.workflow.robot_scene`).
+  mm and tenths of a degree (:func:`~spherical_calib.workflow.robot_scene`);
+- ``"platform"``: the five-bar carrying the camera (SPEC §9.1), which sees a fixed board; each
+  draw a new camera mount (2 mm, 1° off the nominal) and board placement (its distance 0.4–0.5
+  m), the joint grid over the range where the board stays in view
+  (:func:`~spherical_calib.workflow.visible_range_deg`);
+- ``"platform-pan-tilt"``: the same with a serial two-axis pan-tilt head
+  (:data:`PAN_TILT_HEAD`).
+
+The camera-on-platform cases also score, per draw, the pose-level calibration of the same
+pictures' PnP poses (its NEES), the mount T_M_cam against the truth in its stated covariance
+(chi2 / 6), and, for the five-bar, what compensation buys: the true camera axis's RMS pointing
+error over 50 held-out directions with the nominal model (a camera assumed along z_M) against
+the calibrated one.
 
 Scores per draw:
 
@@ -35,14 +47,25 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from factors.camera import pixel_from_camera_point
 
-CASES = ("clean", "joint-noise", "lens", "robot")
+CASES = ("clean", "joint-noise", "lens", "robot", "platform", "platform-pan-tilt")
+#: A pan-tilt head (SPEC §5.1 serial chain) for the ``platform-pan-tilt`` case.
+PAN_TILT_HEAD = {
+    "type": "serial",
+    "name": "pan-tilt head",
+    "joint": [
+        {"type": "revolute", "theta_deg": 0.0, "d_m": 0.05, "a_m": 0.0, "alpha_deg": 90.0,
+         "limits_deg": [-60.0, 60.0]},
+        {"type": "revolute", "theta_deg": 90.0, "d_m": 0.0, "a_m": 0.03, "alpha_deg": 90.0,
+         "limits_deg": [-45.0, 45.0]},
+    ],
+}  # fmt: skip
 #: The joint-noise case's reading noise, per actuated joint (rad).
 JOINT_NOISE_RAD = math.radians(0.003)
 #: The lens case's distortion (k1, k2, p1, p2, k3).
@@ -65,6 +88,7 @@ class CornerStudy:
         truth: term -> its true sigma (rad or m).
         false_by_test: test name -> how many of the false outliers it rejected (a row can be
             rejected by several).
+        extras: name -> (D,) scores of the camera-on-platform cases (module docstring).
     """
 
     case: str
@@ -80,6 +104,7 @@ class CornerStudy:
     n_holdout: int
     truth: dict = field(default_factory=dict)
     false_by_test: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)
 
     def table(self) -> str:
         d = len(self.nees)
@@ -111,6 +136,10 @@ class CornerStudy:
                 text += (f"; truth {_show(term, self.truth[term])}: z mean {np.mean(zz):+.2f}, "
                          f"RMS {np.sqrt(np.mean(zz**2)):.2f}")  # fmt: skip
             lines.append(text)
+        for name, values in self.extras.items():
+            v = np.asarray(values, float)
+            lines.append(f"  {name}  {np.mean(v):.3f} (median {np.median(v):.3f}, range "
+                         f"{np.min(v):.3g}–{np.max(v):.3g})")  # fmt: skip
         lines.append("targets: NEES in 0.9–1.1, the per-pose error within its stated precision "
                      "(z RMS ~1), <= 0.2 false outliers per set, predictive chi2/6 in "
                      "0.8–1.25")  # fmt: skip
@@ -141,6 +170,8 @@ def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
     from spherical_calib.vision.camera import Camera
     from spherical_calib.workflow import default_camera, default_target, robot_scene
 
+    if case.startswith("platform"):
+        return _platform_scene(case, rng, grid, n_holdout)
     if case == "robot":
         scene = robot_scene(rng, n_robot + n_holdout)
         truth = {"platform translation": scene.sigma_t_m, "platform rotation": scene.sigma_r_rad}
@@ -158,6 +189,73 @@ def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
     elif case == "lens":
         camera = Camera(camera.image_size, camera.K, np.array(STRONG_LENS))
     return device, q, q_true, camera, default_target(), truth, grid * grid
+
+
+def _jitter(T: np.ndarray, rng: np.random.Generator, m: float, rad: float) -> np.ndarray:
+    from spherical_calib.kinematics.lie import make_pose, so3_exp
+
+    return make_pose(T[:3, :3] @ so3_exp(rng.normal(0.0, rad, 3)),
+                     T[:3, 3] + rng.normal(0.0, m, 3))  # fmt: skip
+
+
+def _platform_scene(case: str, rng: np.random.Generator, grid: int, n_holdout: int):
+    """The camera-on-platform draw: a new device, mount and board placement (module doc)."""
+    from spherical_calib.kinematics.mechanism import FiveBar, mechanism_from_dict
+    from spherical_calib.kinematics.rig import chain_poses
+    from spherical_calib.kinematics.scene import default_T_M_cam, joint_grid
+    from spherical_calib.workflow import (
+        platform_camera,
+        platform_device,
+        platform_target,
+        visible_range_deg,
+    )
+
+    mech = (FiveBar() if case == "platform"
+            else mechanism_from_dict({"mechanism": PAN_TILT_HEAD}, "PAN_TILT_HEAD"))  # fmt: skip
+    camera, target = platform_camera(), platform_target()
+    T_M_cam = _jitter(default_T_M_cam(), rng, 2e-3, math.radians(1.0))
+    device = platform_device(mech, int(rng.integers(2**31)), target=target, T_M_cam=T_M_cam,
+                             distance_m=float(rng.uniform(0.4, 0.5)))  # fmt: skip
+    A, B = device.user_poses[1]
+    X, Y = chain_poses(device.model, A, _jitter(B, rng, 3e-3, 0.03))
+    device = replace(device, T_cam_base=X, T_M_target=Y)
+    half = visible_range_deg(device, camera, target, grid, 40.0)
+    q_fit = joint_grid(device.model, grid, half, half * 1e-3)
+    lim = np.radians(half) * 0.95
+    q = np.concatenate([q_fit, rng.uniform(-lim, lim, (n_holdout, q_fit.shape[1]))])
+    return device, q, q, camera, target, {}, len(q_fit)
+
+
+def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
+    """The camera-on-platform extras of one draw (module docstring)."""
+    from spherical_calib.calibration.solve import solve
+    from spherical_calib.kinematics.lie import so3_log
+
+    out = {}
+    pose = solve(problem, "factor-graph")
+    sel = np.flatnonzero(pose.estimated)
+    e = pose.errors.vector[sel] - device.errors.vector[sel]
+    out["pose-level NEES/n"] = float(e @ np.linalg.solve(pose.covariance[np.ix_(sel, sel)], e)
+                                     / max(sel.size, 1))  # fmt: skip
+    if res.fixed:  # held parameters are absorbed by the mount: its truth is not comparable
+        return out
+    true_mount = device.user_poses[1][0]
+    est = res.T_M_cam
+    d = np.concatenate([est[:3, :3].T @ (true_mount[:3, 3] - est[:3, 3]),
+                        so3_log(est[:3, :3].T @ true_mount[:3, :3])])  # fmt: skip
+    C = res.user_covariance[res.n_params : res.n_params + 6, res.n_params : res.n_params + 6]
+    out["mount chi2/6"] = float(d @ np.linalg.solve(C, d) / 6)
+    if res.mechanism.kind == "five-bar":
+        from spherical_calib.compensation import pointing_study, workspace_directions
+
+        half = math.degrees(float(np.max(np.abs(problem.q))))
+        wanted = workspace_directions(rng, 50, half)
+        study = pointing_study(
+            wanted, res.calibrated_geometry, device.geometry.with_errors(device.errors.vector),
+            model_axis_M=res.pointed_axis_M, true_axis_M=device.pointed_axis_M,
+        )  # fmt: skip
+        out["compensation gain (RMS before/after)"] = float(study.summary()["ratio_rms"])
+    return out
 
 
 def corner_study(
@@ -201,6 +299,7 @@ def corner_study(
     found: dict[str, list] = {}
     truth: dict = {}
     by_test: dict[str, int] = {}
+    extras: dict[str, list] = {}
     n_fit = n_params = 0
     draws = range(n_draws)
     if progress:
@@ -244,6 +343,9 @@ def corner_study(
         v = validate(res, obs.subset(hold), corner_variance=(held.pnp_ssr_px2 / held.pnp_dof,
                                                              held.pnp_dof))  # fmt: skip
         pred.append(v.mean_chi2_per_dof)
+        if case.startswith("platform"):
+            for name, value in _platform_scores(res, problem, device, rng).items():
+                extras.setdefault(name, []).append(value)
         ppe = res.per_pose_error
         for term, s_hat in zip(ppe.names, ppe.sigmas, strict=True):
             key = term if term.startswith("platform") else f"{term} reading"
@@ -258,6 +360,7 @@ def corner_study(
         case, n_params, np.array(nees), np.array(nse), np.array(false), np.array(pred),
         {k: np.array(v) for k, v in z.items()}, {k: np.array(v) for k, v in found.items()},
         np.concatenate(det_sigma), n_fit, n_holdout, truth, by_test,
+        {k: np.array(v) for k, v in extras.items()},
     )  # fmt: skip
 
 

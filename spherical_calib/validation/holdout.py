@@ -63,6 +63,7 @@ from spherical_calib.exceptions import ConvergenceError, InputError
 from spherical_calib.io.observations import read_observations
 from spherical_calib.kinematics.identifiability import whitening
 from spherical_calib.kinematics.lie import pose_inverse
+from spherical_calib.kinematics.mechanism import FiveBar
 from spherical_calib.kinematics.observation import (
     angle_between,
     pose_residual,
@@ -508,7 +509,9 @@ def validate(
             the loop cannot close (naming the row), rows the model was fitted to (without
             ``in_sample``), or a nominal re-fit that does not converge.
     """
-    mech = model.mechanism  # resolved where the model was made or read, its rig included
+    # Resolved where the model was made or read, its rig included (a simulated Device of the
+    # five-bar leaves it None: its geometry's five-bar).
+    mech = model.mechanism if model.mechanism is not None else FiveBar(model.geometry)
     obs = observations
     if not isinstance(obs, Observations):
         obs = read_observations(obs, mech.joint_names)
