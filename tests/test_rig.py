@@ -362,3 +362,37 @@ def test_the_camera_axis_and_its_sigma(rng):
     np.testing.assert_allclose(axis_sigma(T0, J0, C, X), expected, rtol=1e-5)
     # Without the mount the camera's sigma is smaller: its covariance counts.
     assert np.all(axis_sigma(T0, J0, C) < expected)
+
+
+def test_the_commands_with_the_camera_on_the_platform(tmp_path, capsys):
+    """simulate --camera-on platform renders the fixed board from the moving camera; calibrate
+    DATASET --camera-on platform recovers the device within its sigmas (NEES of one device:
+    chi2(14) 99.9% is 2.51 per dof) and writes rig, T_M_cam and T_base_target; compensate
+    points the camera's optical axis; export-geometry says the rig; a plain calibrate of the
+    data names the rig to give (exit 2)."""
+    from spherical_calib.cli.main import main
+
+    data = tmp_path / "d"
+    assert main(["simulate", str(data), "--camera-on", "platform", "--grid", "5", "--seed",
+                 "4", "-q"]) == 0  # fmt: skip
+    truth = json.loads((data / "truth.json").read_text())
+    assert truth["rig"] == {"camera": "platform"} and "T_M_cam" in truth
+    out = tmp_path / "r.json"
+    assert main(["calibrate", str(data), "--camera-on", "platform", "-o", str(out), "-q"]) == 0
+    r = json.loads(out.read_text())
+    assert r["rig"] == {"camera": "platform"} and "T_base_target" in r
+    names = list(truth["error_parameters"])
+    e = np.array([r["error_parameters"][n]["value"] - truth["error_parameters"][n] for n in names])
+    order = r["covariance"]["order"]
+    idx = [order.index(n) for n in names]
+    C = np.array(r["covariance"]["matrix"])[np.ix_(idx, idx)]
+    assert e @ np.linalg.solve(C, e) / 14 < 2.51
+    assert main(["compensate", "--model", str(out), "--direction=-0.95,0.1,0.2", "--json"]) == 0
+    comp = json.loads(capsys.readouterr().out)
+    assert comp["axis"] == "the camera's optical axis"
+    assert main(["export-geometry", "--model", str(out), "-o", str(tmp_path / "g.toml")]) == 0
+    assert "camera rides the platform" in (tmp_path / "g.toml").read_text()
+    capsys.readouterr()
+    assert main(["calibrate", str(data), "-o", str(tmp_path / "wrong.json")]) == 2
+    assert "--camera-on platform" in capsys.readouterr().err
+    assert not (tmp_path / "wrong.json").exists()
