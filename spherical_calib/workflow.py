@@ -127,7 +127,7 @@ def platform_device(
     angle_deg: float = 0.3,
     target: CharucoTarget | None = None,
     T_M_cam: np.ndarray | None = None,
-    distance_m: float = PLATFORM_BOARD_DISTANCE_M,
+    distance_m: float | None = None,
 ) -> Device:
     """A device with seeded random errors whose camera rides its platform (SPEC §9.1): the
     camera looks out along the platform axis (:func:`~spherical_calib.kinematics.scene.
@@ -140,9 +140,11 @@ def platform_device(
         target: The board (default :func:`platform_target`), for its size.
     """
     from spherical_calib.kinematics.mechanism import FiveBar, Parameters
-    from spherical_calib.kinematics.rig import chain_poses, with_rig
-    from spherical_calib.kinematics.scene import default_T_base_target, default_T_M_cam
+    from spherical_calib.kinematics.rig import with_rig
+    from spherical_calib.kinematics.scene import default_platform_placement
     from spherical_calib.simulation import random_parameters
+
+    distance_m = PLATFORM_BOARD_DISTANCE_M if distance_m is None else distance_m
 
     mech = with_rig(mechanism if mechanism is not None else FiveBar(), "platform")
     rng = np.random.default_rng(seed)
@@ -151,11 +153,7 @@ def platform_device(
     else:
         errors = random_parameters(mech.device, rng, length_m, angle_deg)
     target = target or platform_target()
-    T_M_cam = default_T_M_cam() if T_M_cam is None else np.asarray(T_M_cam, float)
-    home = np.zeros((1, len(mech.joint_names)))
-    T_base_M_home = mech.device.pose_and_jacobian(np.zeros(mech.n_params), home)[0][0]
-    T_base_target = default_T_base_target(T_base_M_home, T_M_cam, target.size, distance_m)
-    X, Y = chain_poses(mech, T_M_cam, T_base_target)
+    X, Y = default_platform_placement(mech, target.size, T_M_cam, distance_m)
     geometry = getattr(mech, "geometry", None) or Geometry.nominal()
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, geometry=geometry, mechanism=mech)
 

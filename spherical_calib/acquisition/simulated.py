@@ -43,7 +43,7 @@ import numpy as np
 from spherical_calib.exceptions import DeviceError, InputError
 from spherical_calib.kinematics.geometry import ErrorParameters, Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
-from spherical_calib.kinematics.rig import chain_poses, device_of, rig_of
+from spherical_calib.kinematics.rig import device_of, rig_of
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.simulation import Device as Truth
 from spherical_calib.simulation import random_errors, random_parameters
@@ -204,14 +204,9 @@ def simulated_scene(
     the platform (SPEC §9.1): the camera looking out along the platform axis at a board fixed
     ahead of it at home (:func:`~spherical_calib.kinematics.scene.default_T_base_target`)."""
     if rig_of(mechanism) == "platform":
-        from spherical_calib.kinematics.scene import default_T_base_target, default_T_M_cam
+        from spherical_calib.kinematics.scene import default_platform_placement
 
-        home = np.zeros((1, len(mechanism.joint_names)))
-        T_home = device_of(mechanism).pose_and_jacobian(np.zeros(mechanism.n_params), home)[0]
-        T_M_cam = default_T_M_cam()
-        return chain_poses(
-            mechanism, T_M_cam, default_T_base_target(T_home[0], T_M_cam, target.size)
-        )
+        return default_platform_placement(mechanism, target.size)
     if isinstance(mechanism, FiveBar):
         return default_T_cam_base(), default_T_M_target(target.size)
     from spherical_calib.kinematics.scene import scene_facing

@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spherical_calib.kinematics.geometry import Geometry
-from spherical_calib.kinematics.identifiability import POSE_UNKNOWN_NAMES
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism, Parameters
 from spherical_calib.kinematics.per_pose import PerPoseError
 from spherical_calib.kinematics.rig import (
+    chain_tangent_names,
     covariance_to_user,
     pointed_axis_M,
     pose_keys,
@@ -150,7 +150,7 @@ class CalibrationResult:
     @property
     def unknown_names(self) -> tuple[str, ...]:
         """Names of the covariance's rows: the parameters, then the pose tangents."""
-        return self.names + POSE_UNKNOWN_NAMES
+        return self.names + chain_tangent_names(self.mechanism)
 
     @property
     def n_params(self) -> int:

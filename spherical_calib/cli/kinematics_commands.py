@@ -26,6 +26,7 @@ from spherical_calib.cli.common import add_mechanism_options, mechanism_from_arg
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics import identifiability
 from spherical_calib.kinematics.mechanism import FiveBar
+from spherical_calib.kinematics.rig import device_of, rig_of
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target, workspace_grid
 
 DEFAULT_GRID = 8
@@ -107,6 +108,14 @@ def placement(args: argparse.Namespace, mechanism):
         return (problem.T_cam_base0, problem.T_M_target0, None, mechanism,
                 f"the detections of {root} (closed-form hand-eye start, nominal model)",
                 obs)  # fmt: skip
+    if rig_of(mechanism) == "platform" and mechanism.kind == "five-bar":
+        from spherical_calib.kinematics.scene import default_platform_placement
+        from spherical_calib.workflow import platform_target
+
+        X, Y = default_platform_placement(mechanism, platform_target().size)
+        return (X, Y, None, mechanism, "the built-in camera-on-platform scene (the board "
+                "0.45 m ahead at home); give --dataset, --scene or --model for your own",
+                None)  # fmt: skip
     if not isinstance(mechanism, FiveBar):
         raise InputError(f"a {mechanism.kind} mechanism has no built-in scene: give its placement "
                          f"with --dataset, --scene or --model")  # fmt: skip
@@ -134,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         n = DEFAULT_GRID if args.grid is None else args.grid
         if n < 2:
             raise InputError(f"--grid must be at least 2, got {n}")
-        if isinstance(mechanism, FiveBar):
+        if isinstance(device_of(mechanism), FiveBar):
             half = DEFAULT_RANGE_DEG if args.range_deg is None else args.range_deg
             q, poses = workspace_grid(n, half), f"a {n} x {n} grid over +-{half:g} deg"
         else:

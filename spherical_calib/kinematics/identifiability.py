@@ -56,7 +56,9 @@ def scaled_rank(A: np.ndarray, scales: np.ndarray, rcond: float = UNOBSERVABLE_R
 
 def unknown_names(mechanism: Mechanism) -> tuple[str, ...]:
     """The P + 12 unknowns of a mechanism: its parameters, then the two pose tangents."""
-    return tuple(mechanism.parameter_names) + POSE_UNKNOWN_NAMES
+    from spherical_calib.kinematics.rig import chain_tangent_names
+
+    return tuple(mechanism.parameter_names) + chain_tangent_names(mechanism)
 
 
 def unknown_scales(mechanism: Mechanism | None = None) -> np.ndarray:
@@ -234,7 +236,7 @@ class IdentifiabilityReport:
             self.is_length if self.is_length is not None else np.zeros(len(self.names), bool)
         )
         for name, s, is_len in zip(self.names, self.crb_sigma, is_length, strict=True):
-            if name in POSE_UNKNOWN_NAMES:
+            if name.startswith("T_"):  # a pose tangent, T_cam_base.tx ...
                 continue
             val = f"{s * 1e6:10.2f} µm" if is_len else f"{np.degrees(s) * 1e3:10.3f} mdeg"
             lines.append(f"    {name:<8} {val}")

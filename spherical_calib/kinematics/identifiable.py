@@ -40,6 +40,7 @@ import numpy as np
 from spherical_calib.kinematics.identifiability import (
     POSE_UNKNOWN_NAMES,
     stacked_jacobian,
+    unknown_names,
     whitening,
 )
 
@@ -47,7 +48,8 @@ from spherical_calib.kinematics.identifiability import (
 DEFAULT_RTOL = 1e-6
 #: A term enters a reason if its coefficient is at least this fraction of the largest one.
 REASON_FRACTION = 0.1
-#: Names of the 12 pose tangent columns, after the parameters.
+#: Names of the 12 pose tangent columns of the fixed camera, after the parameters (the rig's:
+#: :func:`~spherical_calib.kinematics.identifiability.unknown_names`).
 POSE_NAMES: tuple[str, ...] = POSE_UNKNOWN_NAMES
 
 
@@ -231,7 +233,7 @@ def identifiable_for(
     D = stacked_jacobian(joints, T_cam_base, T_M_target, params, mechanism=mechanism)
     A = whitening(sigma_t, sigma_r, covariance, len(D)) @ D
     return identifiable_parameters(
-        A, tuple(mechanism.parameter_names) + POSE_NAMES, mechanism.n_params, rtol
+        A, unknown_names(mechanism), mechanism.n_params, rtol
     )
 
 

@@ -77,6 +77,20 @@ def with_rig(mechanism, rig: str):
     return CameraOnPlatform(device) if rig == "platform" else device
 
 
+#: The chain's poses X and Y by rig, as the calibration layer's covariance names them: for the
+#: camera on the platform X is T_C_M, named ``T_cam_M`` (result.json speaks of its inverse).
+CHAIN_POSE_NAMES: dict[str, tuple[str, str]] = {
+    "fixed": ("T_cam_base", "T_M_target"),
+    "platform": ("T_cam_M", "T_base_target"),
+}
+
+
+def chain_tangent_names(mechanism) -> tuple[str, ...]:
+    """The twelve tangent names of the chain's X and Y (the calibration layer's covariance)."""
+    a, b = CHAIN_POSE_NAMES[rig_of(mechanism)]
+    return tuple(f"{a}.{c}" for c in POSE_TANGENT) + tuple(f"{b}.{c}" for c in POSE_TANGENT)
+
+
 def pose_keys(mechanism) -> tuple[str, str]:
     """(camera-side, target-side) pose names of the mechanism's rig (SPEC §9.1)."""
     return POSE_KEYS[rig_of(mechanism)]
@@ -273,6 +287,8 @@ def inverse_twist_map(T: np.ndarray) -> np.ndarray:
 
 __all__ = [
     "ALL_POSE_KEYS",
+    "CHAIN_POSE_NAMES",
+    "chain_tangent_names",
     "POSE_KEYS",
     "RIGS",
     "CameraOnPlatform",

@@ -127,3 +127,23 @@ def default_T_base_target(
     centre = T_base_cam[:3, 3] + distance_m * T_base_cam[:3, 2]
     corner = centre - R @ np.array([board_size_m[0] / 2, board_size_m[1] / 2, 0.0])
     return make_pose(R, corner)
+
+
+def default_platform_placement(
+    mechanism,
+    board_size_m: tuple[float, float],
+    T_M_cam: np.ndarray | None = None,
+    distance_m: float = PLATFORM_BOARD_DISTANCE_M,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The chain's (X, Y) of the default camera-on-platform scene for any device: the camera
+    on its platform (:func:`default_T_M_cam` unless given) looking at a board fixed
+    ``distance_m`` ahead of it at home (q = 0), :func:`default_T_base_target`. Returns
+    (T_C_M, T_0_T), the chain's poses (:mod:`~spherical_calib.kinematics.rig`)."""
+    from spherical_calib.kinematics.rig import chain_poses, device_of, with_rig
+
+    device = device_of(mechanism)
+    T_M_cam = default_T_M_cam() if T_M_cam is None else np.asarray(T_M_cam, float)
+    home = np.zeros((1, len(device.joint_names)))
+    T_home = device.pose_and_jacobian(np.zeros(device.n_params), home)[0][0]
+    T_base_target = default_T_base_target(T_home, T_M_cam, board_size_m, distance_m)
+    return chain_poses(with_rig(device, "platform"), T_M_cam, T_base_target)

@@ -23,12 +23,11 @@ from spherical_calib.io.result_json import read_pose_file
 from spherical_calib.kinematics.geometry import Geometry
 from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT
-from spherical_calib.kinematics.rig import chain_poses, device_of, rig_of
+from spherical_calib.kinematics.rig import rig_of
 from spherical_calib.kinematics.scene import (
     PLATFORM_BOARD_DISTANCE_M,
-    default_T_base_target,
+    default_platform_placement,
     default_T_cam_base,
-    default_T_M_cam,
     default_T_M_target,
 )
 from spherical_calib.vision.camera import Camera
@@ -226,12 +225,8 @@ def default_scene(
             "the board are with --scene scene.json (or a first calibration with --model)"
         )
     if rig_of(mechanism) == "platform":
-        T_M_cam = default_T_M_cam()
-        home = device_of(mechanism).pose_and_jacobian(np.zeros(mechanism.n_params),
-                                                      np.zeros((1, 2)))[0][0]  # fmt: skip
         distance = PLATFORM_BOARD_DISTANCE_M if distance_m is None else distance_m
-        T_base_target = default_T_base_target(home, T_M_cam, target.size, distance)
-        X, Y = chain_poses(mechanism, T_M_cam, T_base_target)
+        X, Y = default_platform_placement(mechanism, target.size, distance_m=distance)
         return scene_at(camera, target, mechanism, X, Y, sigma_px,
                         "default scene (camera on the platform)")  # fmt: skip
     distance = 0.25 if distance_m is None else distance_m
