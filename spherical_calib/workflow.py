@@ -255,6 +255,7 @@ def simulate_dataset(
     progress: bool = True,
     workers: int = 2,
     q_true: np.ndarray | None = None,
+    joint_noise_deg: float = 0.0,
 ) -> SimulatedDataset:
     """Render a synthetic DATASET of a device and write its truth (see the module docstring).
 
@@ -269,6 +270,9 @@ def simulate_dataset(
         q_true: The joints the device really has at each picture, where they differ from the
             readings (a device's per-pose error: joint-reading noise, or for known poses the
             true flange poses); the pictures show these. Default ``q``.
+        joint_noise_deg: Without ``q_true``: the revolute joints' readings are off the
+            joints the pictures show by independent N(0, joint_noise_deg^2) errors, per
+            picture (a device's joint-reading noise; drawn from ``seed``).
         seed: Seeds the device (when drawn) and the picture noise.
         camera, target, render: Camera (default 1280x1024, f 2700 px), board (default
             :func:`default_target`) and :class:`~spherical_calib.vision.render.RenderOptions`.
@@ -288,6 +292,10 @@ def simulate_dataset(
     camera = camera or default_camera()
     target = target or default_target()
     render = render or RenderOptions()
+    if q_true is None and joint_noise_deg > 0:
+        angle = np.asarray(device.model.joint_is_angle, bool)
+        noise = np.random.default_rng([seed, 3]).normal(0.0, math.radians(joint_noise_deg), q.shape)
+        q_true = q + noise * angle
     q_true = q if q_true is None else np.asarray(q_true, float).reshape(q.shape)
     T = device.T_cam_target(q_true)
     rng = np.random.default_rng([seed, 1])
@@ -358,6 +366,7 @@ def run_demo(
     progress: bool = True,
     workers: int = 2,
     log=print,
+    joint_noise_deg: float = 0.0,
 ) -> DemoResult:
     """The whole job on a simulated device: simulate, detect, calibrate (both methods),
     validate on held-out poses, write result.json and the HTML report.
@@ -368,6 +377,8 @@ def run_demo(
         grid: grid x grid calibration poses over +-range_deg. n_holdout: random held-out poses.
         progress: Progress bars. workers: processes for rendering and detection.
         log: Where stage messages go (``print`` by default; a no-op to silence).
+        joint_noise_deg: The device's joint-reading noise per picture (0: none), in the
+            calibration and the held-out pictures alike.
     """
     import time
 
@@ -387,9 +398,11 @@ def run_demo(
     log(f"[1/5] simulating a device with random errors: {grid * grid} calibration and "
         f"{n_holdout} held-out pictures")  # fmt: skip
     simulate_dataset(out / "dataset", device=device, grid=grid, range_deg=range_deg, seed=seed,
-                     progress=progress, workers=workers)  # fmt: skip
+                     progress=progress, workers=workers,
+                     joint_noise_deg=joint_noise_deg)  # fmt: skip
     simulate_dataset(out / "holdout", device=device, q=q_hold, seed=seed + 1000,
-                     progress=progress, workers=workers)  # fmt: skip
+                     progress=progress, workers=workers,
+                     joint_noise_deg=joint_noise_deg)  # fmt: skip
     t["simulate"] = time.perf_counter() - t0
     log("[2/5] detecting the ChArUco board and solving PnP")
     t0 = time.perf_counter()

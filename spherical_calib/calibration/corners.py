@@ -359,7 +359,7 @@ def solve_corner_level(
         cr = CornerRows.of(lin)
         sigma2, prior = corner_noise(cr)
         model = cr.rows(terms, sigma2, rows, lin.extra)
-        reml = select(model, prev.theta, tested=terms.tested)
+        reml = select(model, prev.theta, tested=terms.tested, reported=terms.reported)
         return NoiseState(reml.theta, reml, pixel_covariances(lin, terms, reml.theta, sigma2, m),
                           sigma2, prior, covariance_correction(model, reml))  # fmt: skip
 

@@ -18,17 +18,17 @@
 
 **The solve** alternates Levenberg–Marquardt (or the first-order method) at fixed V_k and a
 REML estimate of the variance components at its solution (:mod:`.variance`: Fisher scoring;
-the device's per-pose error always estimated, 0 at the boundary: a known pose's 6-DoF error, a
-chain's joint readings; a chain's platform terms beyond its readings kept only when a
-likelihood-ratio test at 99% supports them; the coherent corner error always estimated; an
-estimate at 0 keeps the uncertainty the information there gives it, for the tests' and the
-predictions' nu), with V_k re-linearised at each solution, until the components settle (every
-change below 1% of its standard error and the corner noise below 0.1%), at most
-:data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with the reason. The
-solve of the round whose estimate settles is the reported one (its noise is within the
-tolerances of the settled noise). A solve that stopped short (its iteration cap, at a noise
-too small for a nearly degenerate set) still gives the noise at where it stopped, and the
-loop goes on from there, once; from round :data:`RELAX_FROM_ROUND` a round that did not
+every term of the device's per-pose error, a joint reading's or the platform's, kept only
+where its likelihood-ratio test supports it, the solve's per-pose terms one family at 1%
+(:func:`~.variance.select`); the coherent corner error always estimated; a term at 0, whether
+REML or its test holds it there, keeps the uncertainty the information at 0 gives it, for the
+tests' and the predictions' nu), with V_k re-linearised at each solution, until the
+components settle (every change below 1% of its standard error and the corner noise below
+0.1%), at most :data:`NOISE_ROUNDS` rounds; hitting the cap is ``converged: false`` with
+the reason. The solve of the round whose estimate settles is the reported one (its noise is
+within the tolerances of the settled noise). A solve that stopped short (its iteration cap,
+at a noise too small for a nearly degenerate set) still gives the noise at where it stopped,
+and the loop goes on from there, once; from round :data:`RELAX_FROM_ROUND` a round that did not
 halve the last change is followed by a solve halfway between the two noises
 (:func:`halfway`), which breaks the two-cycles such sets give.
 
@@ -82,9 +82,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spherical_calib.calibration.variance import (
+    TERM_TEST_SIZE,
     CornerNoisePrior,
     Reml,
     Rows,
+    boundary_p_value,
     leave_one_out,
     orthogonal_terms,
     project_rows,
@@ -109,6 +111,8 @@ TEST_SIZE = 1e-3
 PER_POSE_MODES = ("estimate", "none")
 
 PLATFORM_T, PLATFORM_R = "platform translation", "platform rotation"
+#: The kinds of the device's per-pose error terms (each tested, :class:`Terms`).
+PER_POSE_KINDS = ("joint", "platform t", "platform r")
 COHERENT = "coherent corner error"
 SCALE = "measurement covariance scale"
 MEASUREMENT_T, MEASUREMENT_R = "measurement translation", "measurement rotation"
@@ -126,10 +130,17 @@ class Terms:
             "coherent" or "scale" (c,).
         parameter_index: For a joint reading, the parameter it adds to; -1 otherwise (c,).
         required: Components that are always estimated (c,).
-        tested: Components kept only where a likelihood-ratio test supports them (a chain's
-            platform terms, beyond its joint readings); the others (a known pose's 6-DoF
-            error, the joint readings, the coherent corner error, which every detector has in
-            some measure) keep their REML estimate, 0 at the boundary (c,).
+        tested: Components kept only where a likelihood-ratio test supports them: a chain's
+            per-pose terms (its joint readings, the platform's two beyond them) (c,).
+        reported: Components whose test is reported but which keep their REML estimate (0
+            at the boundary) whatever it says: a known pose's 6-DoF error, the only model a
+            robot's reported flange pose has of its own error (its repeatability, what its
+            controller's model lacks), which is never absent; with a few pictures its test
+            has little power, and holding it at 0 there moves the fit (on the real hand-eye
+            set a left-out picture is then predicted to 3.9 mm instead of 2.5). Tested and
+            reported terms are one family at :data:`~.variance.TERM_TEST_SIZE`; the other
+            components (the measurement's terms, the coherent corner error, which every
+            detector has in some measure, the covariance scale) keep their REML estimate.
         joint_names: The mechanism's joint readings (none for known poses), tested for
             offsets whether or not their noise is a component.
         joint_index: The parameter each reading adds to.
@@ -142,6 +153,7 @@ class Terms:
     tested: np.ndarray
     joint_names: tuple[str, ...]
     joint_index: tuple[int, ...]
+    reported: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @staticmethod
     def of(mechanism, *, per_pose: bool, platform: bool, measurement: bool,
@@ -179,13 +191,15 @@ class Terms:
             kinds.append("scale")
             index.append(-1)
             req.append(False)
-        # The device's per-pose error is always estimated (0 at the boundary): a known pose's
-        # 6-DoF error, a chain's joint readings. Only a chain's 6-DoF residual beyond its
-        # readings is kept where a likelihood-ratio test supports it.
-        chain = "joint" in kinds
-        tested = np.array([chain and k in ("platform t", "platform r") for k in kinds], bool)
+        # Every term of the device's per-pose error is tested. A chain's is kept only where
+        # its test supports it: "q5 reading 12 arcsec" says the encoder has that noise, which
+        # clean data must not say more often than the test's size; a known pose's is kept
+        # and its test reported (see the attributes).
+        per_pose_kind = np.array([k in PER_POSE_KINDS for k in kinds], bool)
+        chain = bool(jidx)
+        tested, reported = per_pose_kind & chain, per_pose_kind & (not chain)
         return Terms(tuple(names), tuple(kinds), tuple(index), np.array(req, bool), tested,
-                     joint_names, jidx)  # fmt: skip
+                     joint_names, jidx, reported)  # fmt: skip
 
     @property
     def n(self) -> int:
@@ -233,17 +247,23 @@ class Terms:
         js = np.array([joint.get(f"{j} reading", (0.0, np.nan))[0] for j in self.joint_names])
         st = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform t"), 0.0)
         sr = next((s for k, s in zip(self.kinds, sig, strict=True) if k == "platform r"), 0.0)
-        precision, estimated = {}, []
-        for n, k, s, p in zip(self.names, self.kinds, sig, prec, strict=True):
-            if k.startswith("measurement") or k in ("coherent", "scale"):
+        lrt = fit.lrt if fit is not None and fit.lrt.size else np.full(self.n, np.nan)
+        pval = boundary_p_value(lrt)
+        precision, estimated, tests = {}, [], {}
+        for i, (n, k, s, p) in enumerate(zip(self.names, self.kinds, sig, prec, strict=True)):
+            if k not in PER_POSE_KINDS:
                 continue
             key = n[: -len(" reading")] if k == "joint" else n
+            if (self.tested[i] or self.reported[i]) and math.isfinite(lrt[i]):
+                tests[key] = (float(lrt[i]), float(pval[i]))
             if s > 0:
                 estimated.append(key)
                 if math.isfinite(p):
                     precision[key] = float(p)
+        size = fit.test_size if fit is not None else math.nan
         return PerPoseError(self.joint_names, js, float(st), float(sr), precision,
-                            tuple(estimated))  # fmt: skip
+                            tuple(estimated), tests, float(size),
+                            family_size=TERM_TEST_SIZE)  # fmt: skip
 
     def covariance_de(self, theta: np.ndarray, J: np.ndarray) -> np.ndarray:
         """Sigma_de (N, 6, 6) of the per-pose terms at poses with Jacobians J (N, 6, P)."""
@@ -676,13 +696,15 @@ def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None =
                 entry["relative_precision"] = float(p)
             if i < len(fit.lrt) and math.isfinite(fit.lrt[i]):
                 entry["likelihood_ratio"] = float(fit.lrt[i])
+                entry["p_value"] = float(fit.p_value[i])
+                entry["supported"] = bool(fit.p_value[i] < fit.test_size)
         comps.append(entry)
     info = {
         "components": comps,
         "rounds": settled.history,
         "converged": settled.converged,
         "reason": settled.reason,
-        "lrt_threshold": "99% point of 1/2 chi2(0) + 1/2 chi2(1)",
+        "lrt_threshold": ppe.test_rule(),
     }
     if fit is not None:
         # What a prediction's reference distribution needs (validate: F(6, nu) per new row).

@@ -185,7 +185,7 @@ def solve(
     def estimate(result, rows, prev: NoiseState) -> NoiseState:
         lin = pose_linearisation(problem, result, M)
         model = pose_rows(lin, terms, rows)
-        reml = select(model, prev.theta, tested=terms.tested)
+        reml = select(model, prev.theta, tested=terms.tested, reported=terms.reported)
         return NoiseState(reml.theta, reml, _covariances(lin, terms, reml.theta),
                           correction=covariance_correction(model, reml))  # fmt: skip
 

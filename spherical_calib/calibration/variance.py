@@ -28,11 +28,20 @@ its boundary is still an estimate, as uncertain as the information says: a new r
 predicted covariance that leaves it out is itself uncertain, and its nu says so); a sigma's
 relative precision is sd(theta_i) / (2 theta_i).
 
-**Which components the data support** (:func:`select`): each optional component is kept only
-when the likelihood-ratio statistic 2 (l_R(all) - l_R(without it)) exceeds
-:data:`LRT_THRESHOLD`, the 99% point of its null distribution, the 50:50 mixture of chi2(0)
-and chi2(1) (a variance tested at its boundary): on data without that error term it is kept
-in 1% of data sets.
+**Which components the data support** (:func:`select`): each tested component is kept only
+when its likelihood-ratio statistic 2 (l_R(all) - l_R(without it)) is significant against its
+null distribution, the 50:50 mixture of chi2(0) and chi2(1) (a variance tested at its
+boundary, Self & Liang 1987; :func:`boundary_p_value`). The k tested components of a fit are
+one family at :data:`TERM_TEST_SIZE` (1%), each at 1% / k (Bonferroni), so that on data with
+none of those error terms a fit keeps one in at most 1% of data sets (k = 1: the mixture's 99%
+point, :data:`LRT_THRESHOLD`). The weakest is dropped first and the others refitted. A
+component the test does not support is **held at 0, not removed**: the rows are weighted as if
+it were absent (so the estimate's covariance is the one without it), but, as for a variance
+REML holds at its boundary, its row of Cov(theta) is the information's at 0, which the tests'
+and the predictions' nu count. The data cannot tell a small variance from none; leaving it out
+of nu would predict a new row as if it were known to be absent (on the one-way model with an
+effect below the test's reach, a 5% prediction test rejects about twice its size then;
+``tests/test_per_pose_terms.py``).
 
 **Row tests** (:func:`row_statistics`). For an alternative in which row k has an extra error
 A_k nabla (A_k (m_k, d): a pose shift, a joint reading offset), the generalised likelihood ratio
@@ -81,15 +90,35 @@ import numpy as np
 from spherical_calib.measurements import trend_scale
 from spherical_calib.stats import (
     chi2_quantile,
+    chi2_sf,
     digamma,
     f_sf,
     trigamma,
     trigamma_inverse,
 )
 
-#: 99% point of 1/2 chi2(0) + 1/2 chi2(1): a component is kept above it.
-LRT_THRESHOLD = float(chi2_quantile(1, 0.98))
-#: The threshold :func:`select` applies (see its docstring).
+#: Size of the test of a fit's optional components, as a family (each of k at 1% / k).
+TERM_TEST_SIZE = 0.01
+
+
+def boundary_threshold(size: float) -> float:
+    """The (1 - size) point of 1/2 chi2(0) + 1/2 chi2(1), the null distribution of the
+    likelihood-ratio statistic of one variance tested at its boundary (0)."""
+    return float(chi2_quantile(1, 1.0 - 2.0 * size))
+
+
+def boundary_p_value(lr) -> np.ndarray:
+    """P(1/2 chi2(0) + 1/2 chi2(1) >= lr): 1/2 P(chi2(1) >= lr) for lr > 0, 1 at lr = 0 (NaN
+    stays NaN: not tested)."""
+    lr = np.asarray(lr, float)
+    with np.errstate(invalid="ignore"):
+        p = np.where(lr > 0, 0.5 * chi2_sf(np.maximum(lr, 0.0), 1), 1.0)
+    return np.where(np.isnan(lr), np.nan, p)
+
+
+#: 99% point of 1/2 chi2(0) + 1/2 chi2(1): one tested component alone is kept above it.
+LRT_THRESHOLD = boundary_threshold(TERM_TEST_SIZE)
+#: The threshold :func:`select` applies to a single tested component (see its docstring).
 SELECTION_THRESHOLD = LRT_THRESHOLD
 #: Fisher scoring stops when every step is below this fraction of the component's sd.
 STEP_TOLERANCE = 1e-6
@@ -149,8 +178,12 @@ class Reml:
             not estimated). Shape (c, c).
         loglik: The restricted log-likelihood at theta (up to a constant).
         iterations: Fisher scoring iterations. converged: the step tolerance was met.
-        lrt: Likelihood-ratio statistic for dropping each kept optional component (NaN for
-            required or dropped ones), filled by :func:`select`. Shape (c,).
+        lrt: Likelihood-ratio statistic of each tested component against the fit without it
+            (for a component the test dropped, against the fit it was dropped from; 0 for one
+            REML holds at 0; NaN for components not tested), filled by :func:`select`.
+            Shape (c,).
+        test_size: The size each tested component's test has (the family's size / k); NaN
+            when nothing was tested.
     """
 
     theta: np.ndarray
@@ -160,6 +193,13 @@ class Reml:
     iterations: int
     converged: bool
     lrt: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    test_size: float = math.nan
+
+    @property
+    def p_value(self) -> np.ndarray:
+        """Each tested component's p-value against 1/2 chi2(0) + 1/2 chi2(1) (NaN where not
+        tested): it is supported (kept) where p < ``test_size``. Shape (c,)."""
+        return boundary_p_value(self.lrt) if self.lrt.size else np.zeros(0)
 
     @property
     def sigma(self) -> np.ndarray:
@@ -328,19 +368,35 @@ def reml(
     return _fit_from(theta, act, allowed, info, st, iterations, converged)
 
 
-def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
-           tested: np.ndarray | None = None) -> Reml:  # fmt: skip
-    """REML with only the components the data support (module docstring): the ``tested``
-    components (default: every one that is not required) whose likelihood-ratio statistic
-    falls below ``threshold`` are dropped (the weakest first, refitting after each drop); the
-    others keep their REML estimate (0 at the boundary)."""
-    threshold = SELECTION_THRESHOLD if threshold is None else threshold
+def select(rows: Rows, theta0: np.ndarray, size: float = TERM_TEST_SIZE,
+           tested: np.ndarray | None = None,
+           reported: np.ndarray | None = None) -> Reml:  # fmt: skip
+    """REML with only the components the data support (module docstring).
+
+    The ``tested`` components (default: every one that is not required) and the ``reported``
+    ones (default none) are one family of tests at ``size``, each at size / k, k their number.
+    A tested component is kept only while its likelihood-ratio statistic against the fit
+    without it reaches the (1 - size / k) point of 1/2 chi2(0) + 1/2 chi2(1) (the weakest
+    dropped first, the others refitted after each drop); a dropped one is held at 0 with its
+    information's uncertainty in Cov(theta), as REML's own boundary estimates are. A reported
+    component keeps its REML estimate (0 at the boundary) whatever its test says, which is
+    only reported; so do the components in neither.
+
+    Returns:
+        The fit, with ``lrt`` (every tested and reported component's statistic; the reported
+        ones' against the final fit) and ``test_size``.
+    """
     tested = ~rows.required if tested is None else np.asarray(tested, bool) & ~rows.required
+    reported = (np.zeros(rows.n_components, bool) if reported is None
+                else np.asarray(reported, bool) & ~rows.required & ~tested)  # fmt: skip
+    k = int(np.sum(tested | reported))
+    level = size / k if k else math.nan
+    threshold = boundary_threshold(level) if k else math.inf
     fit = reml(rows, theta0)
     lrt = np.full(rows.n_components, np.nan)
     allowed = np.ones(rows.n_components, bool)  # estimated (active, or held at 0 by REML)
     while True:
-        candidates = [i for i in np.flatnonzero(fit.active) if tested[i]]
+        candidates = [i for i in np.flatnonzero(fit.active & allowed) if tested[i]]
         if not candidates:
             break
         trials = {}
@@ -354,16 +410,22 @@ def select(rows: Rows, theta0: np.ndarray, threshold: float | None = None,
         if lrt[weakest] >= threshold:
             break
         fit = trials[weakest]
-        allowed[weakest] = False
-        lrt[weakest] = np.nan
-    at_zero = tested & ~fit.active & allowed
-    if np.any(at_zero):
-        # a tested component REML puts at 0 has likelihood ratio 0: dropped like those the
-        # test rejects (it carries no uncertainty then)
-        fit = reml(rows, fit.theta, allowed & ~at_zero)
-    lrt[~fit.active | ~tested] = np.nan
+        allowed[weakest] = False  # its statistic stays the one it was dropped on
+    for i in np.flatnonzero(reported & fit.active):
+        keep = allowed.copy()
+        keep[i] = False
+        sub = reml(rows, np.where(keep, fit.theta, 0.0), keep)
+        lrt[i] = max(2.0 * (fit.loglik - sub.loglik), 0.0)
+    # a component REML holds at 0 has likelihood ratio 0
+    lrt[(tested | reported) & allowed & ~fit.active] = 0.0
+    if not np.all(allowed):
+        # the dropped components are held at 0, their uncertainty counted (docstring)
+        st = _state(rows, fit.theta)
+        _, info = _score_information(rows, st)
+        fit = _fit_from(fit.theta, fit.active, np.ones(rows.n_components, bool), info, st,
+                        fit.iterations, fit.converged)  # fmt: skip
     return Reml(fit.theta, fit.active, fit.covariance, fit.loglik, fit.iterations,
-                fit.converged, lrt)  # fmt: skip
+                fit.converged, lrt, level)  # fmt: skip
 
 
 def covariance_correction(rows: Rows, fit: Reml) -> np.ndarray:
@@ -765,6 +827,9 @@ def moderated_variances(s2, dof, probability: float = 0.999, pooled: bool = Fals
 
 __all__ = [
     "LRT_THRESHOLD",
+    "TERM_TEST_SIZE",
+    "boundary_p_value",
+    "boundary_threshold",
     "TREND_MIN_PICTURES",
     "CornerNoisePrior",
     "Reml",

@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--error-mm", type=float, default=0.3, help="std of the length errors, mm")
     p.add_argument("--error-deg", type=float, default=0.3, help="std of the angle errors, deg")
     p.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+    p.add_argument("--joint-noise-deg", type=float, default=0.0, metavar="SIGMA",
+                   help="the revolute joints' readings off the joints the pictures show by "
+                   "N(0, SIGMA^2) per picture, deg (default 0: exact readings)")  # fmt: skip
     p.add_argument("--mechanism", metavar="FILE",
                    help="simulate this mechanism (SPEC §5; a serial chain: N per joint over "
                    "+-range-deg around zero, within the joint limits)")  # fmt: skip
@@ -40,7 +43,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", type=int, default=8, metavar="N", help="N x N poses (default 8)")
     p.add_argument("--holdout", type=int, default=16, help="held-out poses (default 16)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--joint-noise-deg", type=float, default=0.0, metavar="SIGMA",
+                   help="the device's joint readings off by N(0, SIGMA^2) per picture, deg "
+                   "(default 0: exact readings; e.g. 0.003)")  # fmt: skip
     p.set_defaults(func=run_demo)
+
+
+def _check_joint_noise(sigma_deg: float) -> None:
+    import math
+
+    from spherical_calib.exceptions import InputError
+
+    if not (math.isfinite(sigma_deg) and 0.0 <= sigma_deg < 1.0):
+        raise InputError(f"--joint-noise-deg must be in [0, 1) deg, got {sigma_deg!r}")
 
 
 def _progress(args) -> bool:
@@ -53,6 +68,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     if args.grid < 2:
         raise InputError("--grid must be at least 2")
+    _check_joint_noise(args.joint_noise_deg)
     check_simulate_outputs(args.outdir)
     q = target = None
     if args.mechanism:
@@ -72,6 +88,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     sim = simulate_dataset(
         args.outdir, device=device, q=q, grid=args.grid, range_deg=args.range_deg,
         seed=args.seed, progress=_progress(args), workers=args.workers, target=target,
+        joint_noise_deg=args.joint_noise_deg,
     )  # fmt: skip
     if not args.quiet:
         print(f"wrote {len(sim.images)} pictures, joints.csv, camera.json, target.json and "
@@ -90,11 +107,13 @@ def run_demo(args: argparse.Namespace) -> int:
         raise InputError("--grid must be at least 2")
     if args.holdout < 1:
         raise InputError("--holdout must be at least 1")
+    _check_joint_noise(args.joint_noise_deg)
     check_demo_outputs(args.outdir)
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else print
     demo = run_demo(args.outdir, seed=args.seed, grid=args.grid, n_holdout=args.holdout,
-                    progress=_progress(args), workers=args.workers, log=log)  # fmt: skip
+                    progress=_progress(args), workers=args.workers, log=log,
+                    joint_noise_deg=args.joint_noise_deg)  # fmt: skip
     if not args.quiet:
         print()
         print(demo_table(demo))

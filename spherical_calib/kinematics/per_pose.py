@@ -19,8 +19,11 @@ So at a pose with parameter Jacobian J (6, P) the platform error de has covarian
     Sigma_de = sum_j sigma_j^2 J[:, idx_j] J[:, idx_j]^T + diag(sigma_t^2 I3, sigma_r^2 I3).
 
 The calibration estimates the sigmas from the data (variance components,
-:mod:`spherical_calib.calibration.variance`); the prediction of a new pose carries Sigma_de
-beside the estimate's own uncertainty and the measurement's noise.
+:mod:`spherical_calib.calibration.variance`) and tests each term: its likelihood-ratio
+statistic against the fit without it, referred to 1/2 chi2(0) + 1/2 chi2(1) (a variance at its
+boundary), the solve's terms one family at 1%. A term the test does not support is reported as
+such, with its statistic and p-value, and held at 0 (its sigma 0); the prediction of a new
+pose carries Sigma_de beside the estimate's own uncertainty and the measurement's noise.
 """
 
 from __future__ import annotations
@@ -45,7 +48,13 @@ class PerPoseError:
         platform_sigma_r: Std of the platform's rotation error per axis, rad.
         precision: Relative standard deviation of each estimated sigma (name -> value), from
             the variance components' information; absent for terms not estimated.
-        estimated: Names of the terms the data supported (the others are 0).
+        estimated: Names of the terms estimated above 0 (the others are 0): the supported
+            ones, and terms kept whatever their test says (a known pose's).
+        tests: Each tested term's (likelihood-ratio statistic, p-value) (name -> pair);
+            absent for terms not tested (not in the model).
+        test_size: The size of each term's test (``family_size`` / the number tested); NaN
+            when none was tested.
+        family_size: The size of the solve's terms' tests together (1%).
     """
 
     joint_names: tuple[str, ...] = ()
@@ -54,6 +63,9 @@ class PerPoseError:
     platform_sigma_r: float = 0.0
     precision: dict[str, float] = field(default_factory=dict)
     estimated: tuple[str, ...] = ()
+    tests: dict[str, tuple[float, float]] = field(default_factory=dict)
+    test_size: float = math.nan
+    family_size: float = math.nan
 
     def __post_init__(self) -> None:
         sigma = np.array(self.joint_sigma, dtype=float).reshape(len(self.joint_names))
@@ -96,29 +108,63 @@ class PerPoseError:
         out[..., [3, 4, 5], [3, 4, 5]] += self.platform_sigma_r**2
         return out
 
+    def supported(self, name: str) -> bool:
+        """Whether the data support term ``name``: its test rejects at :attr:`test_size` (a
+        term not tested: its sigma was estimated above 0)."""
+        if name in self.tests:
+            return bool(self.tests[name][1] < self.test_size)
+        return name in self.estimated
+
+    def test_rule(self) -> str:
+        """The terms' test in words, with its level."""
+        if not self.tests:
+            return "no per-pose term tested"
+        k = len(self.tests)
+        each = _pct(self.test_size)
+        if k > 1:
+            each += f" ({_pct(self.family_size)} over the {k} terms, Bonferroni)"
+        return (f"each per-pose term's likelihood-ratio statistic against the fit without it, "
+                f"referred to 1/2 chi2(0) + 1/2 chi2(1) (a variance tested at its boundary); "
+                f"supported when its p-value is below {each}; a term not supported is held at "
+                f"0, its uncertainty counted in the predictions")  # fmt: skip
+
+    def _verdict(self) -> str:
+        """'supported at 1%' / 'not supported at 1%' (the family's level)."""
+        return f"at {_pct(self.family_size if math.isfinite(self.family_size) else self.test_size)}"
+
     def describe(self, joint_is_angle: Sequence[bool] | None = None) -> str:
-        """In words, e.g. "per-pose error 2.7 mm ± 12%, 0.21° ± 15% (platform)"."""
-        parts = []
+        """In words, each term with its test, e.g. "per-pose error q1 reading 10.8 arcsec ±
+        12% (LR 48.2, p 3.1e-12); not supported at 1%: q5 reading (LR 1.21, p 0.14), ..."."""
+        supported, rejected = [], []
         angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
-        for name, s, is_angle in zip(self.joint_names, self.joint_sigma, angle, strict=True):
-            if s > 0:
-                parts.append(f"{name} reading {_fmt(s, is_angle)}{self._pm(name)}")
-        for name, s, is_angle in zip(
+        kinds = [(f"{n} reading", n, s, a) for n, s, a in
+                 zip(self.joint_names, self.joint_sigma, angle, strict=True)]  # fmt: skip
+        kinds += [(n, n, s, a) for n, s, a in zip(
             PLATFORM_COMPONENTS, (self.platform_sigma_t, self.platform_sigma_r), (False, True),
-            strict=True,
-        ):  # fmt: skip
+            strict=True)]  # fmt: skip
+        for label, name, s, is_angle in kinds:
+            test = self.tests.get(name)
+            stat = "" if test is None else f"LR {test[0]:.3g}, p {test[1]:.2g}"
             if s > 0:
-                parts.append(f"{name} {_fmt(s, is_angle)}{self._pm(name)}")
-        return "per-pose error " + (
-            "; ".join(parts) if parts else "none found (no term the data support)"
-        )
+                if test is not None and not self.supported(name):
+                    stat += f": not supported {self._verdict()}, kept"
+                stat = f" ({stat})" if stat else ""
+                supported.append(f"{label} {_fmt(s, is_angle)}{self._pm(name)}{stat}")
+            elif test is not None:
+                rejected.append(f"{label} ({stat})")
+        text = "per-pose error " + ("; ".join(supported) if supported else
+                                    "none found (no term the data support)")  # fmt: skip
+        if rejected:
+            text += f"; not supported {self._verdict()}: " + ", ".join(rejected)
+        return text
 
     def _pm(self, name: str) -> str:
         p = self.precision.get(name)
         return f" ± {100 * p:.0f}%" if p is not None and math.isfinite(p) else ""
 
     def to_json_dict(self, joint_is_angle: Sequence[bool] | None = None) -> dict:
-        """The result.json form (SI units, with each term's relative precision)."""
+        """The result.json form (SPEC §11; SI units, with each term's test and relative
+        precision; ``lr_statistic`` and ``p_value`` null for a term not tested)."""
         angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
         terms = []
         for name, s, is_angle in zip(self.joint_names, self.joint_sigma, angle, strict=True):
@@ -129,19 +175,27 @@ class PerPoseError:
         terms.append({"name": PLATFORM_COMPONENTS[1], "kind": "platform", "sigma":
                       float(self.platform_sigma_r), "unit": "rad"})  # fmt: skip
         for t in terms:
-            t["estimated"] = t["name"] in self.estimated
+            test = self.tests.get(t["name"])
+            t["supported"] = self.supported(t["name"])
+            t["lr_statistic"] = None if test is None else float(test[0])
+            t["p_value"] = None if test is None else float(test[1])
             if t["name"] in self.precision:
                 t["relative_precision"] = float(self.precision[t["name"]])
-        return {
+        out = {
             "description": self.describe(joint_is_angle),
             "model": "independent per pose: joint reading errors through the parameter each "
             "reading adds to, and an isotropic platform error de = [dp; dphi] (base frame)",
+            "test": self.test_rule(),
             "terms": terms,
         }
+        if self.tests:
+            out["test_size"] = {"each": self.test_size, "family": self.family_size}
+        return out
 
     @staticmethod
     def from_json_dict(data: Mapping, joint_names: Sequence[str]) -> PerPoseError:
-        """Read the result.json form (raises KeyError / ValueError / TypeError if malformed)."""
+        """Read the result.json form (raises KeyError / ValueError / TypeError if malformed;
+        a result written before the terms were tested has no tests)."""
         by_name = {t["name"]: t for t in data["terms"]}
         joints = np.array([float(by_name[n]["sigma"]) if n in by_name else 0.0
                            for n in joint_names])  # fmt: skip
@@ -152,8 +206,17 @@ class PerPoseError:
             raise ValueError("per-pose error sigmas must be finite and >= 0")
         precision = {n: float(t["relative_precision"]) for n, t in by_name.items()
                      if "relative_precision" in t}  # fmt: skip
-        estimated = tuple(n for n, t in by_name.items() if t.get("estimated"))
-        return PerPoseError(tuple(joint_names), joints, st, sr, precision, estimated)
+        estimated = tuple(n for n, t in by_name.items() if float(t["sigma"]) > 0)
+        tests = {n: (float(t["lr_statistic"]), float(t["p_value"])) for n, t in by_name.items()
+                 if t.get("lr_statistic") is not None and t.get("p_value") is not None}  # fmt: skip
+        size = data.get("test_size") or {}
+        return PerPoseError(tuple(joint_names), joints, st, sr, precision, estimated, tests,
+                            float(size.get("each", math.nan)),
+                            float(size.get("family", math.nan)))  # fmt: skip
+
+
+def _pct(size: float) -> str:
+    return f"{100 * size:.3g}%" if math.isfinite(size) else "?"
 
 
 def _fmt(value: float, is_angle: bool) -> str:
