@@ -653,7 +653,7 @@ class Comparison:
 
     def table(self) -> str:
         """A readable summary for the terminal."""
-        from spherical_calib.report.text import format_value
+        from spherical_calib.report.text import format_quantity
 
         lines = [
             f"{self.a.label} -> {self.b.label}  ({self.mechanism_name})",
@@ -668,11 +668,12 @@ class Comparison:
             )
         if self.parameters:
             w = max(10, *(len(p.name) + 1 for p in self.parameters))
-            lines += ["", f"{'parameter':<{w}}{'difference ± sigma':>32}{'z':>8}{'w':>8}"]
+            lines += ["", f"{'parameter':<{w}}{'difference ± sigma':>28}  {'z':>9}  {'w':>9}"]
             for p in self.parameters:
+                # columns two spaces apart whatever the numbers' size
                 lines.append(
-                    f"{p.name:<{w}}{format_value(p.difference, p.is_length, p.sigma):>32}"
-                    f"{p.z:>+8.2f}{p.w:>+8.2f}"
+                    f"{p.name:<{w}}{format_quantity(p.difference, p.is_length, p.sigma):>28}"
+                    f"  {p.z:>+9.2f}  {p.w:>+9.2f}"
                 )
         both = [n for n, r in self.not_compared.items() if r == "held in A and B"]
         if both:
@@ -682,12 +683,9 @@ class Comparison:
                 lines.append(f"{n}: not compared ({r})")
         lines.append("")
         for p in self.poses:
-            lines.append(
-                f"{p.name}: moved {p.translation_m * 1e6:.1f} µm "
-                f"(± {p.translation_sigma_m * 1e6:.1f}), turned "
-                f"{p.rotation_rad * RAD_TO_ARCMIN * 60:.1f} arcsec "
-                f"(± {p.rotation_sigma_rad * RAD_TO_ARCMIN * 60:.1f})"
-            )
+            moved = format_quantity(p.translation_m, True, p.translation_sigma_m, signed=False)
+            turned = format_quantity(p.rotation_rad, False, p.rotation_sigma_rad, signed=False)
+            lines.append(f"{p.name}: moved {moved}, turned {turned}")
         if self.workspace is not None:
             for q in self.workspace.quantities:
                 s = q.summary()
@@ -978,7 +976,7 @@ class Series:
         lines = [
             f"series of {len(self.results)} results (order: {self.order})",
             "",
-            f"{'from':<24}{'to':<24}{'chi2':>10}{'dof':>5}{'p-value':>11}  verdict  camera moved",
+            f"{'from':<24}{'to':<24}{'chi2':>12}{'dof':>5}{'p-value':>11}  verdict  camera moved",
         ]
         for c in self.consecutive:
             lines.append(

@@ -454,7 +454,7 @@ def run_demo(
 
 def demo_table(demo: DemoResult) -> str:
     """The demo's closing table: truth, both estimates, residuals, pointing before/after."""
-    from spherical_calib.report.text import parameter_table
+    from spherical_calib.report.text import parameter_table, per_pose_lines
 
     fg, fo = demo.factor_graph, demo.first_order
     lines = [
@@ -490,6 +490,7 @@ def demo_table(demo: DemoResult) -> str:
         f"{'held-out predictive chi2/6':<34}{'':>12}{demo.validation.mean_chi2_per_dof:12.3f}"
         f"   (1 when the uncertainty the result states for a new pose holds)",
         f"noise model: {fg.per_pose_error.describe()}",
+        *per_pose_lines(fg.per_pose_error.to_json_dict()),
         f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -186,3 +187,163 @@ def test_joint_noise_at_the_pose_level_is_found_small():
     assert np.all(s.joint_sigma > 0)
     assert np.all(s.found_within_precision(3.0)), (np.degrees(s.joint_sigma), s.joint_precision)
     assert abs(np.mean(s.holdout_equivalent) - 1.0) < 0.27, np.mean(s.holdout_equivalent)
+
+
+# ---- what the result, the summary and the report say ------------------------------------------
+@pytest.fixture(scope="module")
+def joint_noise_result():
+    """A pose-level five-bar whose readings carry 0.01° per joint, and a clean one."""
+    from spherical_calib.calibration import prepare
+    from spherical_calib.calibration.solve import solve
+    from spherical_calib.kinematics.scene import workspace_grid
+    from spherical_calib.measurements import Observations
+    from spherical_calib.simulation import add_pose_noise, random_device
+
+    out = []
+    for sigma_q in (math.radians(0.01), 0.0):
+        rng = np.random.default_rng([7, 29])
+        device = random_device(rng, scene_jitter=0.03)
+        q = workspace_grid(8, 40.0)
+        T = add_pose_noise(device.T_cam_target(q + rng.normal(0, sigma_q, q.shape)), 2e-5, 1e-4,
+                           rng)  # fmt: skip
+        problem = prepare(Observations.from_arrays(q, T, 2e-5, 1e-4), device.geometry)
+        out.append(solve(problem, "factor-graph"))
+    return out
+
+
+def test_result_json_states_each_term_with_its_test(joint_noise_result):
+    """SPEC §11: every term with name, kind, sigma, unit, supported, lr_statistic, p_value;
+    the p-value the mixture's of the statistic; supported exactly where p < 1% / 4; a term
+    not supported has sigma 0; the file reads back."""
+    from spherical_calib.kinematics.per_pose import PerPoseError
+
+    noisy, clean = joint_noise_result
+    for res, want in ((noisy, {"q1", "q5"}), (clean, set())):
+        data = res.to_json_dict()["per_pose_error"]
+        terms = data["terms"]
+        assert [t["name"] for t in terms] == ["q1", "q5", "platform translation",
+                                              "platform rotation"]  # fmt: skip
+        for t in terms:
+            assert {"name", "kind", "sigma", "unit", "supported", "lr_statistic",
+                    "p_value"} <= set(t)  # fmt: skip
+            assert t["p_value"] == pytest.approx(float(boundary_p_value(t["lr_statistic"])))
+            assert t["supported"] == (t["p_value"] < 0.0025)
+            if not t["supported"]:
+                assert t["sigma"] == 0.0
+        assert {t["name"] for t in terms if t["supported"]} == want
+        assert data["test_size"] == {"each": 0.0025, "family": 0.01}
+        back = PerPoseError.from_json_dict(data, ("q1", "q5"))
+        assert back.tests == res.per_pose_error.tests
+        assert back.to_json_dict()["terms"] == terms
+    noise = noisy.info["noise_model"]["components"]
+    assert all("p_value" in c and "supported" in c for c in noise if "reading" in c["name"])
+
+
+def test_the_summary_and_the_report_state_each_term_with_its_test(joint_noise_result):
+    from spherical_calib.report.html import build_report
+    from spherical_calib.report.text import result_summary
+
+    noisy, clean = joint_noise_result
+    text = result_summary(noisy)
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("q1 reading"))
+    lr, p = noisy.per_pose_error.tests["q1"]
+    assert f"{lr:.3g}" in line and f"{p:.2g}" in line and "supported at 1%" in line
+    assert "not supported" in next(ln for ln in text.splitlines()
+                                   if ln.strip().startswith("platform rotation"))  # fmt: skip
+    described = clean.per_pose_error.describe()
+    assert described.startswith("per-pose error none found")
+    assert "not supported at 1%: q1 reading (LR" in described
+    html = build_report(json.loads(json.dumps(noisy.to_json_dict())))
+    assert "Per-pose error terms" in html and "supported at 1%" in html
+    assert f"{lr:.3g}" in html
+
+
+def test_compare_columns_stay_apart_and_units_follow_the_size():
+    from types import SimpleNamespace
+
+    from spherical_calib.comparison import Comparison
+    from spherical_calib.report.text import format_quantity, unit_for
+
+    assert unit_for(5e-4, True) == (1e6, "µm") and unit_for(0.2, True)[1] == "mm"
+    assert unit_for(math.radians(179), False)[1] == "°"
+    assert unit_for(math.radians(0.5), False)[1] == "arcmin"
+    assert unit_for(math.radians(1e-3), False)[1] == "arcsec"
+    assert format_quantity(math.radians(179.0), False, math.radians(0.2)) == "+179 ± 0.2 °"
+    par = SimpleNamespace(name="da2", difference=6.5282e-4, is_length=True, sigma=1e-6,
+                          z=652.82, w=3281.02)  # fmt: skip
+    pose = SimpleNamespace(name="T_cam_base", translation_m=0.25, translation_sigma_m=1e-5,
+                           rotation_rad=math.radians(179.0), rotation_sigma_rad=1e-5)  # fmt: skip
+    c = SimpleNamespace(a=SimpleNamespace(label="A"), b=SimpleNamespace(label="B"),
+                        mechanism_name="five-bar", interpretation="", tests={},
+                        parameters=[par], not_compared={}, poses=[pose], workspace=None,
+                        tolerances=[])  # fmt: skip
+    lines = Comparison.table(c).splitlines()
+    row = next(ln for ln in lines if ln.startswith("da2"))
+    assert row.split()[-2:] == ["+652.82", "+3281.02"]
+    moved = next(ln for ln in lines if ln.startswith("T_cam_base"))
+    assert "250 ± 0.01 mm" in moved and "179 ± 0.00057 °" in moved and "arcsec" not in moved
+
+
+@pytest.mark.slow
+def test_the_demo_reports_no_term_for_its_clean_device_and_finds_joint_noise(tmp_path):
+    """The demo's own device (seed 0, 8 x 8 pictures) has exact readings: no term supported
+    (before, "q5 reading 0.655 arcsec ± 48%"). With ``--joint-noise-deg 0.003`` (6 x 6
+    pictures) both reading terms are supported, within 3 stated precisions of 0.003°, and the
+    demo's table says so."""
+    from spherical_calib.cli.main import main
+    from spherical_calib.workflow import demo_table, run_demo
+
+    clean = run_demo(tmp_path / "clean", n_holdout=4, progress=False, log=lambda *a: None)
+    ppe = clean.factor_graph.per_pose_error
+    assert ppe.estimated == () and len(ppe.tests) == 4, ppe.describe()
+    assert "none found" in demo_table(clean)
+    assert main(["demo", str(tmp_path / "noisy"), "--grid", "6", "--holdout", "4",
+                 "--joint-noise-deg", "0.003", "-q"]) == 0  # fmt: skip
+    data = json.loads((tmp_path / "noisy" / "result.json").read_text())
+    terms = {t["name"]: t for t in data["per_pose_error"]["terms"]}
+    for j in ("q1", "q5"):
+        t = terms[j]
+        assert t["supported"], t
+        assert abs(t["sigma"] - math.radians(0.003)) < 3 * t["relative_precision"] * t["sigma"]
+    assert "supported at 1%" in (tmp_path / "noisy" / "report.html").read_text()
+
+
+def test_simulate_draws_joint_noise_and_refuses_a_bad_one(tmp_path, capsys):
+    """``--joint-noise-deg``: the pictures show joints off the readings by about that much
+    (truth.json's true joints against joints.csv's); a negative one is bad input."""
+    from spherical_calib.cli.main import main
+
+    root = tmp_path / "sim"
+    assert main(["simulate", str(root), "--grid", "3", "--joint-noise-deg", "0.01", "-q"]) == 0
+    truth = json.loads((root / "truth.json").read_text())
+    d = np.array([np.subtract(p["joints_true"], [p["q1"], p["q5"]]) for p in truth["pictures"]])
+    assert d.shape == (9, 2) and 0.003 < np.degrees(np.std(d)) < 0.02, np.degrees(d)
+    assert main(["simulate", str(tmp_path / "bad"), "--joint-noise-deg", "-1"]) == 2
+    assert "--joint-noise-deg" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_the_report_shows_each_pictures_fit_beside_its_prediction():
+    """Item 3: per picture, the fit's corner RMS (sqrt(ssr / 2M)) and how well the others
+    predict it (its pose test / 6), with the explanation of which one measures the
+    calibration; a picture its test rejects is marked."""
+    from spherical_calib.report.sections import Context, build_fit_prediction
+
+    ssr, n = [8.0, 50.0, 18.0], [100, 100, 50]
+    result = {
+        "mechanism": {"kind": "known poses", "name": "robot"},
+        "outliers": [],
+        "per_pose_error": {"terms": [{"name": "platform translation", "sigma": 6e-4}]},
+        "info": {"level": "corner", "picture_ssr_px2": ssr, "picture_n_corners": n,
+                 "picture_sigma_px": [0.2, 0.5, 0.4], "rows": {"image": ["a", "b", "c"]},
+                 "row_tests": {"tests": [{"name": "pose"}, {"name": "corners"}],
+                               "statistic": [[3.0, 1.0], [30.0, 1.0], [6.6, 1.0]],
+                               "threshold": [[25.0, 9.0], [25.0, 9.0], [25.0, 9.0]]}},
+    }  # fmt: skip
+    d = build_fit_prediction(Context.of(result))
+    rms = [row[2] for row in d["rows"]]
+    assert rms == [f"{math.sqrt(s / (2 * m)):.3f}" for s, m in zip(ssr, n, strict=True)]
+    assert [row[4]["text"] for row in d["rows"]] == ["0.5", "5", "1.1"]
+    assert d["rows"][1][4]["cls"] == "bad" and d["rows"][0][4]["cls"] == ""
+    assert d["fit_rms"] == f"{math.sqrt(76 / 500):.3f}" and d["predictive"] == "2.2"
+    assert d["has_per_pose"]

@@ -520,6 +520,7 @@ def _fit(
         "sigma_px": float(np.sqrt(np.mean(sigma2))),
         "picture_sigma_px": np.sqrt(sigma2).tolist(),
         "picture_ssr_px2": ssr.tolist(),
+        "picture_n_corners": m.tolist(),
         "n_corners": int(m.sum()),
         "pixel_rms_after": float(np.sqrt(np.mean(r[np.isin(corners.picture, rows)] ** 2))),
         "time_solve_s": t_solve - t0,

@@ -149,7 +149,7 @@ class PerPoseError:
                 if test is not None and not self.supported(name):
                     stat += f": not supported {self._verdict()}, kept"
                 stat = f" ({stat})" if stat else ""
-                supported.append(f"{label} {_fmt(s, is_angle)}{self._pm(name)}{stat}")
+                supported.append(f"{label} {format_sigma(s, is_angle)}{self._pm(name)}{stat}")
             elif test is not None:
                 rejected.append(f"{label} ({stat})")
         text = "per-pose error " + ("; ".join(supported) if supported else
@@ -219,11 +219,15 @@ def _pct(size: float) -> str:
     return f"{100 * size:.3g}%" if math.isfinite(size) else "?"
 
 
-def _fmt(value: float, is_angle: bool) -> str:
+def format_sigma(value: float, is_angle: bool) -> str:
+    """A sigma in the unit its size reads best in: "0.0224°", "10.8 arcsec", "0.6 mm", "20 µm"
+    (rad or m in; "0" for none)."""
+    if value == 0:
+        return "0"
     if is_angle:
         deg = math.degrees(value)
         return f"{deg:.3g}°" if deg >= 0.01 else f"{deg * 3600:.3g} arcsec"
     return f"{value * 1e3:.3g} mm" if value >= 1e-4 else f"{value * 1e6:.3g} µm"
 
 
-__all__ = ["PLATFORM_COMPONENTS", "PerPoseError"]
+__all__ = ["PLATFORM_COMPONENTS", "PerPoseError", "format_sigma"]

@@ -161,16 +161,20 @@ def build_parameters(c: Comparison, series: Series | None) -> dict | Note:
 
 
 def build_poses(c: Comparison, series: Series | None) -> dict:
+    from spherical_calib.report.text import unit_for
+
     rows = []
     for p in c.poses:
         d, s = p.difference, p.sigma
+        # each pose's unit chosen by its size (a turn of 179° reads in degrees, not arcsec)
+        kt, ut = unit_for(max(np.max(np.abs(d[:3])), np.max(s[:3])), True)
+        kr, ur = unit_for(max(np.max(np.abs(d[3:])), np.max(s[3:])), False)
         rows.append(
             {
                 "name": p.name,
-                "d": [f"{v * 1e6:+.1f}" for v in d[:3]]
-                + [f"{v * RAD_TO_ARCSEC:+.1f}" for v in d[3:]],
-                "s": [f"{v * 1e6:.1f}" for v in s[:3]]
-                + [f"{v * RAD_TO_ARCSEC:.1f}" for v in s[3:]],
+                "d": [f"{v * kt:+.4g} {ut}" for v in d[:3]]
+                + [f"{v * kr:+.4g} {ur}" for v in d[3:]],
+                "s": [f"{v * kt:.3g} {ut}" for v in s[:3]] + [f"{v * kr:.3g} {ur}" for v in s[3:]],
                 "z": [_cell(f"{v:+.2f}", "bad" if abs(v) > Z_999 else "") for v in d / s],
                 "test": f"χ² = {p.test.chi2:.2f} on {p.test.dof} dof, p = {p.test.p_value:.3g}",
                 "verdict": _verdict_cell(p.test.changed, "moved", "consistent"),

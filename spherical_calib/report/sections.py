@@ -135,7 +135,33 @@ def build_summary(ctx: Context) -> dict:
         "converged": r.get("converged"),
         "noise": noise,
         "noise_source": noise_source,
+        "per_pose": _per_pose_terms(r.get("per_pose_error")),
     }
+
+
+def _per_pose_terms(ppe: dict | None) -> dict | None:
+    """Each tested per-pose term with its test (SPEC §11), or None without tested terms."""
+    from spherical_calib.kinematics.per_pose import format_sigma
+
+    terms = [t for t in (ppe or {}).get("terms") or [] if t.get("lr_statistic") is not None]
+    if not terms:
+        return None
+    family = ((ppe or {}).get("test_size") or {}).get("family")
+    level = f"{100 * to_float(family):.3g}%" if family is not None else "the stated level"
+    rows = []
+    for t in terms:
+        sigma = to_float(t.get("sigma"))
+        name = f"{t['name']} reading" if t.get("kind") == "joint reading" else t["name"]
+        if t.get("supported"):
+            verdict = {"text": f"supported at {level}", "cls": "ok"}
+        else:
+            verdict = {"text": f"not supported at {level}"
+                       + (" (kept)" if sigma > 0 else " (held at 0)"), "cls": ""}  # fmt: skip
+        prec = t.get("relative_precision")
+        rows.append([name, format_sigma(sigma, t.get("unit") == "rad")
+                     + (f" ± {100 * to_float(prec):.0f}%" if prec is not None else ""),
+                     fmt(t["lr_statistic"], ".3g"), fmt(t["p_value"], ".2g"), verdict])  # fmt: skip
+    return {"rows": rows, "rule": ppe.get("test") or ""}
 
 
 # --------------------------------------------------------------------------- parameters
@@ -439,6 +465,52 @@ def build_residuals(ctx: Context) -> dict | Note:
     return {
         "rows": [line("position (µm)", b_um, a_um), line("rotation (arcsec)", b_as, a_as)],
         "figure": _figure(png, caption, "residuals per pose"),
+    }
+
+
+# --------------------------------------------------------------------------- fit and prediction
+
+
+def build_fit_prediction(ctx: Context) -> dict | Note:
+    """Each picture's fit residual beside how well the others predict it (corner level)."""
+    r = ctx.result
+    info = r.get("info") or {}
+    ssr, n = info.get("picture_ssr_px2"), info.get("picture_n_corners")
+    tests = info.get("row_tests") or {}
+    names = [t.get("name") for t in tests.get("tests") or []]
+    if info.get("level") != "corner" or ssr is None or n is None or "pose" not in names:
+        return Note(
+            "Only a corner-level result records each picture's fit residual beside its "
+            "predictive test (info.picture_ssr_px2, picture_n_corners, row_tests)."
+        )
+    ssr, n = to_array(ssr), to_array(n)
+    j = names.index("pose")
+    stat = to_array([row[j] for row in tests["statistic"]])
+    limit = to_array([row[j] for row in tests["threshold"]])
+    if not (len(ssr) == len(n) == len(stat)):
+        raise ValueError(f"info.picture_ssr_px2 has {len(ssr)} pictures, picture_n_corners "
+                         f"{len(n)}, row_tests.statistic {len(stat)}")  # fmt: skip
+    fit_rms = np.sqrt(ssr / (2 * n))
+    sigma = to_array(info["picture_sigma_px"]) if "picture_sigma_px" in info else None
+    images = view.images(r)
+    out = set(view.outliers(r))
+    rows = []
+    for k in range(len(ssr)):
+        pred = stat[k] / 6.0
+        rows.append([
+            images[k] if images is not None and k < len(images) else f"row {k + 1}",
+            str(int(n[k])), fmt(fit_rms[k], ".3f"),
+            fmt(sigma[k], ".3f") if sigma is not None else "—",
+            {"text": fmt(pred, ".3g"), "cls": "bad" if stat[k] > limit[k] else ""},
+            fmt(limit[k] / 6.0, ".3g"), "outlier" if k in out else "",
+        ])  # fmt: skip
+    fitted = np.array([k not in out for k in range(len(ssr))])
+    terms = (r.get("per_pose_error") or {}).get("terms") or []
+    return {
+        "rows": rows,
+        "fit_rms": fmt(np.sqrt(np.sum(ssr[fitted]) / np.sum(2 * n[fitted])), ".3f"),
+        "predictive": fmt(float(np.mean(stat[fitted])) / 6.0, ".3g"),
+        "has_per_pose": any(to_float(t.get("sigma")) > 0 for t in terms),
     }
 
 
@@ -834,6 +906,7 @@ SECTIONS: tuple[Section, ...] = (
         "identifiability", "Identifiability", build_identifiability, lambda m: m.has_parameters
     ),
     Section("residuals", "Residuals per pose", build_residuals),
+    Section("fit_prediction", "Fit and prediction per picture", build_fit_prediction),
     Section("maps", "Residual maps over the joints", build_maps, lambda m: len(m.joint_names) == 2),
     Section("pointing", "Pointing accuracy", build_pointing, lambda m: m.is_pointing),
     Section("outliers", "Outliers", build_outliers),

@@ -16,6 +16,30 @@ from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
 from spherical_calib.report import view
 
 
+def unit_for(magnitude: float, is_length: bool) -> tuple[float, str]:
+    """(factor from SI, unit) that reads best at this size: µm below 1 mm, mm below 1 m, else
+    m; arcsec below 1', arcmin below 1°, else degrees."""
+    a = abs(float(magnitude)) if math.isfinite(magnitude) else 0.0
+    if is_length:
+        return (1e6, "µm") if a < 1e-3 else (1e3, "mm") if a < 1.0 else (1.0, "m")
+    deg = math.degrees(a)
+    if deg < 1.0 / 60.0:
+        return math.degrees(1.0) * 3600.0, "arcsec"
+    return (math.degrees(1.0) * 60.0, "arcmin") if deg < 1.0 else (math.degrees(1.0), "°")
+
+
+def format_quantity(value: float, is_length: bool, sigma: float | None = None,
+                    signed: bool = True) -> str:  # fmt: skip
+    """'+652.8 ± 3.1 µm', '+2.985 ± 0.02 °': SI in, the unit chosen by the larger of the
+    value and its sigma (:func:`unit_for`)."""
+    size = max(abs(value), abs(sigma) if sigma is not None and math.isfinite(sigma) else 0.0)
+    k, u = unit_for(size, is_length)
+    text = f"{value * k:+.4g}" if signed else f"{value * k:.4g}"
+    if sigma is not None:
+        text += f" ± {sigma * k:.2g}"
+    return f"{text} {u}"
+
+
 def format_value(value: float, is_length: bool, sigma: float | None = None) -> str:
     """'+123.4 ± 5.6 µm' for lengths (m in), '+12.345 ± 0.678 mdeg' for angles (rad in)."""
     if is_length:
@@ -91,6 +115,37 @@ def _pose_lines(data: Mapping) -> list[str]:
     return lines
 
 
+def per_pose_lines(per_pose: Mapping | None) -> list[str]:
+    """The per-pose error terms with their tests (result.json's ``per_pose_error``, SPEC §11):
+    a heading with the rule and one line a term: its sigma, LR statistic, p-value and verdict.
+    Empty without terms."""
+    from spherical_calib.kinematics.per_pose import format_sigma
+
+    terms = (per_pose or {}).get("terms") or []
+    if not terms:
+        return []
+    tested = [t for t in terms if t.get("lr_statistic") is not None]
+    family = ((per_pose or {}).get("test_size") or {}).get("family")
+    level = f"{100 * view.to_float(family):.3g}%" if family is not None else "?"
+    lines = [f"  per-pose error terms ({per_pose.get('test') or 'not tested'}):"]
+    if not tested:
+        lines[0] = "  per-pose error terms: none in the model (not tested)"
+        return lines
+    lines.append(f"    {'term':<24}{'sigma':>14}{'LR':>10}{'p-value':>10}  verdict")
+    for t in tested:
+        is_angle = t.get("unit") == "rad"
+        sigma = view.to_float(t.get("sigma"))
+        name = t["name"] if t.get("kind") != "joint reading" else f"{t['name']} reading"
+        if t.get("supported"):
+            verdict = f"supported at {level}"
+        else:
+            verdict = f"not supported at {level}" + (", kept" if sigma > 0 else ", held at 0")
+        lines.append(f"    {name:<24}{format_sigma(sigma, is_angle):>14}"
+                     f"{view.to_float(t['lr_statistic']):>10.3g}"
+                     f"{view.to_float(t['p_value']):>10.2g}  {verdict}")  # fmt: skip
+    return lines
+
+
 def result_summary(result, title: str | None = None, images: Sequence[str] | None = None) -> str:
     """The summary the calibrate command prints.
 
@@ -118,6 +173,7 @@ def result_summary(result, title: str | None = None, images: Sequence[str] | Non
         f"  device: {mech.name}",
         f"  noise: {noise or '?'}" + (f" ({source})" if source else "")
         + f"; robust kernel: {data.get('robust', '?')}",
+        *per_pose_lines(data.get("per_pose_error")),
         "",
     ]  # fmt: skip
     params = view.parameters(data)

@@ -58,7 +58,7 @@ class CornerStudy:
         nees, nse: (D,). false_outliers: (D,) clean pictures named outliers.
         predictive: (D,) mean chi2 / 6 of the held-out pictures.
         per_pose_z: term -> (D,) z of the estimate against the truth (NaN where not found).
-        per_pose_found: term -> (D,) whether the term was estimated (found in the data).
+        per_pose_found: term -> (D,) whether the term's test supports it (found in the data).
         detector_sigma_px: Every calibration picture's RMS corner error against the truth, px
             (all draws).
         n_pictures: Calibration pictures per draw. n_holdout: held-out pictures per draw.
@@ -102,14 +102,20 @@ class CornerStudy:
             f"  held-out predictive chi2/6  {np.mean(self.predictive):.3f} ± "
             f"{np.std(self.predictive, ddof=1) / math.sqrt(d) if d > 1 else math.nan:.3f}",
         ]
+        if self.per_pose_found:
+            some = np.any(np.stack(list(self.per_pose_found.values())), axis=0)
+            lines.append(f"  sets with a per-pose term supported (its test, 1% a set): "
+                         f"{int(np.sum(some))} of {d}")  # fmt: skip
         for term in self.per_pose_found:
             found = np.mean(self.per_pose_found[term])
             z = self.per_pose_z.get(term)
-            text = f"  per-pose {term}: found in {100 * found:.0f}% of draws"
+            text = f"  per-pose {term}: supported in {100 * found:.0f}% of draws"
             if term in self.truth and z is not None and np.any(np.isfinite(z)):
                 zz = z[np.isfinite(z)]
+                within = np.mean(np.isfinite(z) & (np.abs(np.nan_to_num(z)) <= 1.96))
                 text += (f"; truth {_show(term, self.truth[term])}: z mean {np.mean(zz):+.2f}, "
-                         f"RMS {np.sqrt(np.mean(zz**2)):.2f}")  # fmt: skip
+                         f"RMS {np.sqrt(np.mean(zz**2)):.2f}; estimated within 1.96 stated "
+                         f"precisions in {100 * within:.0f}%")  # fmt: skip
             lines.append(text)
         lines.append("targets: NEES in 0.9–1.1, the per-pose error within its stated precision "
                      "(z RMS ~1), <= 0.2 false outliers per set, predictive chi2/6 in "
@@ -247,7 +253,7 @@ def corner_study(
         ppe = res.per_pose_error
         for term, s_hat in zip(ppe.names, ppe.sigmas, strict=True):
             key = term if term.startswith("platform") else f"{term} reading"
-            found.setdefault(key, []).append(bool(s_hat > 0))
+            found.setdefault(key, []).append(ppe.supported(term))
             p = ppe.precision.get(term, math.nan)
             s_true = truth.get(key)
             if s_true is not None:
