@@ -465,24 +465,23 @@ def build_residuals(ctx: Context) -> dict | Note:
     return {
         "rows": [line("position (µm)", b_um, a_um), line("rotation (arcsec)", b_as, a_as)],
         "figure": _figure(png, caption, "residuals per pose"),
+        "fit_prediction": build_fit_prediction(ctx),
     }
 
 
 # --------------------------------------------------------------------------- fit and prediction
 
 
-def build_fit_prediction(ctx: Context) -> dict | Note:
-    """Each picture's fit residual beside how well the others predict it (corner level)."""
+def build_fit_prediction(ctx: Context) -> dict | None:
+    """Each picture's fit residual beside how well the others predict it (a corner-level
+    result's, shown in the residuals section); None for a result that does not record them."""
     r = ctx.result
     info = r.get("info") or {}
     ssr, n = info.get("picture_ssr_px2"), info.get("picture_n_corners")
     tests = info.get("row_tests") or {}
     names = [t.get("name") for t in tests.get("tests") or []]
     if info.get("level") != "corner" or ssr is None or n is None or "pose" not in names:
-        return Note(
-            "Only a corner-level result records each picture's fit residual beside its "
-            "predictive test (info.picture_ssr_px2, picture_n_corners, row_tests)."
-        )
+        return None
     ssr, n = to_array(ssr), to_array(n)
     j = names.index("pose")
     stat = to_array([row[j] for row in tests["statistic"]])
@@ -906,7 +905,6 @@ SECTIONS: tuple[Section, ...] = (
         "identifiability", "Identifiability", build_identifiability, lambda m: m.has_parameters
     ),
     Section("residuals", "Residuals per pose", build_residuals),
-    Section("fit_prediction", "Fit and prediction per picture", build_fit_prediction),
     Section("maps", "Residual maps over the joints", build_maps, lambda m: len(m.joint_names) == 2),
     Section("pointing", "Pointing accuracy", build_pointing, lambda m: m.is_pointing),
     Section("outliers", "Outliers", build_outliers),
