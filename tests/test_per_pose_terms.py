@@ -345,5 +345,6 @@ def test_the_report_shows_each_pictures_fit_beside_its_prediction():
     assert rms == [f"{math.sqrt(s / (2 * m)):.3f}" for s, m in zip(ssr, n, strict=True)]
     assert [row[4]["text"] for row in d["rows"]] == ["0.5", "5", "1.1"]
     assert d["rows"][1][4]["cls"] == "bad" and d["rows"][0][4]["cls"] == ""
+    assert [row[0] for row in d["rows"]] == ["a", "b", "c"]
     assert d["fit_rms"] == f"{math.sqrt(76 / 500):.3f}" and d["predictive"] == "2.2"
     assert d["has_per_pose"]

@@ -126,7 +126,8 @@ class PerPoseError:
         return (f"each per-pose term's likelihood-ratio statistic against the fit without it, "
                 f"referred to 1/2 chi2(0) + 1/2 chi2(1) (a variance tested at its boundary); "
                 f"supported when its p-value is below {each}; a term not supported is held at "
-                f"0, its uncertainty counted in the predictions")  # fmt: skip
+                f"0, its uncertainty counted in the predictions (a known pose's 6-DoF error is "
+                f"kept, its test reported)")  # fmt: skip
 
     def _verdict(self) -> str:
         """'supported at 1%' / 'not supported at 1%' (the family's level)."""

@@ -501,7 +501,7 @@ def build_fit_prediction(ctx: Context) -> dict | None:
             str(int(n[k])), fmt(fit_rms[k], ".3f"),
             fmt(sigma[k], ".3f") if sigma is not None else "—",
             {"text": fmt(pred, ".3g"), "cls": "bad" if stat[k] > limit[k] else ""},
-            fmt(limit[k] / 6.0, ".3g"), "outlier" if k in out else "",
+            "outlier" if k in out else "",
         ])  # fmt: skip
     fitted = np.array([k not in out for k in range(len(ssr))])
     terms = (r.get("per_pose_error") or {}).get("terms") or []
