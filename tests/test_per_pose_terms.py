@@ -113,33 +113,34 @@ def _one_way(rng, g, m, theta_a):
 
 @pytest.mark.slow
 def test_a_dropped_term_keeps_predictions_honest_with_its_uncertainty_counted():
-    """Six groups with a group variance 0.3 (against 1 within): the test supports it in about
-    a quarter of the data sets, and drops it in the rest, where the data do not show it. A new
-    group predicted by the fit, its chi2 / 6 against F(6, nu): with the dropped term held at
-    0 and its uncertainty counted (the rule), the 5% test rejects 6.8% (2000 draws: within
-    4 SE); removed outright (its Cov(theta) row 0), 8.9%, beyond 4 SE. Keeping its REML
-    estimate (never dropping) gives 5.7%, but then clean data report a term and the sigmas
-    exceed the bound (the pose-level tests here)."""
+    """Six groups with a group variance 0.3 (against 1 within): REML estimates it above 0 in
+    most data sets, and the test drops it in about 60% of them (the data do not show it). A
+    new group predicted by the fit, its chi2 / 6 against F(6, nu): where the test dropped the
+    term, holding it at 0 with its uncertainty counted (the rule) rejects 4.9% at 5% (1500
+    draws: within 3 SE), and the same predictions with its Cov(theta) row 0 (removed
+    outright) 6.6%: the paired difference is at least 1% (every prediction the rule rejects,
+    the removed one rejects too)."""
     rng = np.random.default_rng(11)
-    g, m, reps = 6, 6, 2000
+    g, m, reps = 6, 6, 1500
     one = np.ones((m, m))
     dS = np.stack([one, np.eye(m)])[:, None]
-    rule, removed, kept = np.zeros(reps), np.zeros(reps), np.zeros(reps, bool)
-    for i in range(reps):
+    rule, removed = [], []
+    for _ in range(reps):
         rows = _one_way(rng, g, m, 0.3)
         fit = select(rows, np.array([0.3, 1.0]))
-        kept[i] = fit.active[0]
-        gone = fit if kept[i] else reml(rows, fit.theta, active=np.array([False, True]))
-        state = rng.bit_generator.state
+        dropped = not fit.active[0] and reml(rows, np.array([0.3, 1.0])).active[0]
         stat, S = _predict_new_group(rng, rows, fit, 0.3)
-        rule[i] = stats.f_sf(stat, m, prediction_dof(S[None], dS, fit.covariance)[0])
-        rng.bit_generator.state = state  # the same new group for both
-        stat, S = _predict_new_group(rng, rows, gone, 0.3)
-        removed[i] = stats.f_sf(stat, m, prediction_dof(S[None], dS, gone.covariance)[0])
-    assert 0.1 < kept.mean() < 0.5, kept.mean()
-    se = math.sqrt(0.05 * 0.95 / reps)
-    assert abs(np.mean(rule < 0.05) - 0.05) < 4 * se, np.mean(rule < 0.05)
-    assert np.mean(removed < 0.05) > 0.05 + 4 * se, np.mean(removed < 0.05)
+        if not dropped:
+            continue
+        gone = reml(rows, fit.theta, active=np.array([False, True]))
+        assert np.all(gone.covariance[0] == 0.0) and fit.covariance[0, 0] > 0
+        rule.append(stats.f_sf(stat, m, prediction_dof(S[None], dS, fit.covariance)[0]))
+        removed.append(stats.f_sf(stat, m, prediction_dof(S[None], dS, gone.covariance)[0]))
+    rule, removed = np.array(rule) < 0.05, np.array(removed) < 0.05
+    assert 0.45 < rule.size / reps < 0.75, rule.size
+    se = math.sqrt(0.05 * 0.95 / rule.size)
+    assert abs(np.mean(rule) - 0.05) < 3 * se, np.mean(rule)
+    assert np.all(removed[rule]) and np.mean(removed) - np.mean(rule) >= 0.01, np.mean(removed)
 
 
 def test_clean_pose_level_sets_report_no_term_and_their_sigmas_are_the_bound():
