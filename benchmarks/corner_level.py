@@ -9,7 +9,9 @@ placements (a new device, camera/board placement and so new sub-pixel corner pos
 draw), 49 clean pictures each (the robot: 16) and 10 held out, rendered, detected and
 calibrated at the corner level. Prints each case's table. Targets: NEES in 0.9–1.1, the
 estimated per-pose error within its stated precision of the truth (z RMS about 1), <= 0.2
-false outliers per set, predictive chi2/6 of the held-out pictures in 0.8–1.25.
+false outliers per set, predictive chi2/6 of the held-out pictures in 0.8–1.25; clean: a
+per-pose term supported (its test, the solve's terms one family at 1%) in <= 5% of sets;
+joint-noise: each reading's term supported and within 1.96 stated precisions in >= 95%.
 
 Run: ``python benchmarks/corner_level.py [--draws 30] [--cases clean,joint-noise,lens,robot]
 [--seed 1] [--noise-grey 8]``. Asserts nothing.

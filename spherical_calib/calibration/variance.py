@@ -39,8 +39,9 @@ component the test does not support is **held at 0, not removed**: the rows are 
 it were absent (so the estimate's covariance is the one without it), but, as for a variance
 REML holds at its boundary, its row of Cov(theta) is the information's at 0, which the tests'
 and the predictions' nu count. The data cannot tell a small variance from none; leaving it out
-of nu would predict a new row as if it were known to be absent (on the one-way model with an
-effect below the test's reach, a 5% prediction test rejects about twice its size then;
+of nu would predict a new row as if it were known to be absent (on a one-way model of six
+groups whose effect the test drops in 61% of the data sets, a new group's 5% prediction test
+rejects 4.9% of those with the rule and 6.6% with the term removed;
 ``tests/test_per_pose_terms.py``).
 
 **Row tests** (:func:`row_statistics`). For an alternative in which row k has an extra error
