@@ -371,6 +371,7 @@ def simulate_dataset(
     progress: bool = True,
     workers: int = 2,
     q_true: np.ndarray | None = None,
+    joint_noise_deg: float = 0.0,
 ) -> SimulatedDataset:
     """Render a synthetic DATASET of a device and write its truth (see the module docstring).
 
@@ -385,6 +386,9 @@ def simulate_dataset(
         q_true: The joints the device really has at each picture, where they differ from the
             readings (a device's per-pose error: joint-reading noise, or for known poses the
             true flange poses); the pictures show these. Default ``q``.
+        joint_noise_deg: Without ``q_true``: the revolute joints' readings are off the
+            joints the pictures show by independent N(0, joint_noise_deg^2) errors, per
+            picture (a device's joint-reading noise; drawn from ``seed``).
         seed: Seeds the device (when drawn) and the picture noise.
         camera, target, render: Camera (default 1280x1024, f 2700 px), board (default
             :func:`default_target`) and :class:`~spherical_calib.vision.render.RenderOptions`.
@@ -404,6 +408,10 @@ def simulate_dataset(
     camera = camera or default_camera()
     target = target or default_target()
     render = render or RenderOptions()
+    if q_true is None and joint_noise_deg > 0:
+        angle = np.asarray(device.model.joint_is_angle, bool)
+        noise = np.random.default_rng([seed, 3]).normal(0.0, math.radians(joint_noise_deg), q.shape)
+        q_true = q + noise * angle
     q_true = q if q_true is None else np.asarray(q_true, float).reshape(q.shape)
     T = device.T_cam_target(q_true)
     rng = np.random.default_rng([seed, 1])
@@ -475,6 +483,7 @@ def run_demo(
     workers: int = 2,
     log=print,
     camera_on: str = "fixed",
+    joint_noise_deg: float = 0.0,
 ) -> DemoResult:
     """The whole job on a simulated device: simulate, detect, calibrate (both methods),
     validate on held-out poses, write result.json and the HTML report.
@@ -489,6 +498,8 @@ def run_demo(
             (SPEC §9.1: the camera rides the platform and sees a fixed board; the grid then
             spans the joint range where the board stays in view, at most ``range_deg``, and
             compensation points the camera's optical axis).
+        joint_noise_deg: The device's joint-reading noise per picture (0: none), in the
+            calibration and the held-out pictures alike.
     """
     import time
 
@@ -517,10 +528,10 @@ def run_demo(
         f"{n_holdout} held-out pictures{where}")  # fmt: skip
     simulate_dataset(out / "dataset", device=device, q=workspace_grid(grid, range_deg),
                      seed=seed, progress=progress, workers=workers, camera=camera,
-                     target=target)  # fmt: skip
+                     target=target, joint_noise_deg=joint_noise_deg)  # fmt: skip
     simulate_dataset(out / "holdout", device=device, q=q_hold, seed=seed + 1000,
                      progress=progress, workers=workers, camera=camera,
-                     target=target)  # fmt: skip
+                     target=target, joint_noise_deg=joint_noise_deg)  # fmt: skip
     t["simulate"] = time.perf_counter() - t0
     log("[2/5] detecting the ChArUco board and solving PnP")
     t0 = time.perf_counter()
@@ -575,7 +586,7 @@ def run_demo(
 
 def demo_table(demo: DemoResult) -> str:
     """The demo's closing table: truth, both estimates, residuals, pointing before/after."""
-    from spherical_calib.report.text import parameter_table
+    from spherical_calib.report.text import parameter_table, per_pose_lines
 
     fg, fo = demo.factor_graph, demo.first_order
     lines = [
@@ -611,6 +622,7 @@ def demo_table(demo: DemoResult) -> str:
         f"{'held-out predictive chi2/6':<34}{'':>12}{demo.validation.mean_chi2_per_dof:12.3f}"
         f"   (1 when the uncertainty the result states for a new pose holds)",
         f"noise model: {fg.per_pose_error.describe()}",
+        *per_pose_lines(fg.per_pose_error.to_json_dict()),
         f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]

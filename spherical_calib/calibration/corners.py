@@ -359,7 +359,7 @@ def solve_corner_level(
         cr = CornerRows.of(lin)
         sigma2, prior = corner_noise(cr)
         model = cr.rows(terms, sigma2, rows, lin.extra)
-        reml = select(model, prev.theta, tested=terms.tested)
+        reml = select(model, prev.theta, tested=terms.tested, reported=terms.reported)
         return NoiseState(reml.theta, reml, pixel_covariances(lin, terms, reml.theta, sigma2, m),
                           sigma2, prior, covariance_correction(model, reml))  # fmt: skip
 
@@ -520,6 +520,7 @@ def _fit(
         "sigma_px": float(np.sqrt(np.mean(sigma2))),
         "picture_sigma_px": np.sqrt(sigma2).tolist(),
         "picture_ssr_px2": ssr.tolist(),
+        "picture_n_corners": m.tolist(),
         "n_corners": int(m.sum()),
         "pixel_rms_after": float(np.sqrt(np.mean(r[np.isin(corners.picture, rows)] ** 2))),
         "time_solve_s": t_solve - t0,

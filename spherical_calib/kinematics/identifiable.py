@@ -232,9 +232,7 @@ def identifiable_for(
     """
     D = stacked_jacobian(joints, T_cam_base, T_M_target, params, mechanism=mechanism)
     A = whitening(sigma_t, sigma_r, covariance, len(D)) @ D
-    return identifiable_parameters(
-        A, unknown_names(mechanism), mechanism.n_params, rtol
-    )
+    return identifiable_parameters(A, unknown_names(mechanism), mechanism.n_params, rtol)
 
 
 __all__ = [
