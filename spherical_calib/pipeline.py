@@ -42,7 +42,7 @@ from spherical_calib.vision.detect import (
 )
 from spherical_calib.vision.parallel import parallel_map
 from spherical_calib.vision.render import RenderOptions, render_with_options, write_image
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Fewest usable pictures for ``detect`` to succeed (a pose-level calibration needs several).
 MIN_PICTURES = 3
@@ -266,13 +266,13 @@ class WrittenDataset:
 
 
 def _render_setup(
-    target: CharucoTarget, camera: Camera, options: RenderOptions
-) -> tuple[CharucoTarget, Camera, RenderOptions]:
+    target: PlanarTarget, camera: Camera, options: RenderOptions
+) -> tuple[PlanarTarget, Camera, RenderOptions]:
     return target, camera, options
 
 
 def _render_one(
-    setup: tuple[CharucoTarget, Camera, RenderOptions], task: tuple[np.ndarray, int, str]
+    setup: tuple[PlanarTarget, Camera, RenderOptions], task: tuple[np.ndarray, int, str]
 ) -> str:
     target, camera, options = setup
     T, seed, path = task
@@ -286,7 +286,7 @@ def write_dataset(
     q: np.ndarray,
     T_cam_target: np.ndarray,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     options: RenderOptions | None = None,
     rng: np.random.Generator | None = None,
     progress: bool = True,

@@ -20,7 +20,7 @@ from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_tar
 from spherical_calib.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.simulation import Device, random_errors
 from spherical_calib.vision.camera import Camera, default_camera
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget
 
 TRUTH_FILE = "truth.json"
 
@@ -50,14 +50,19 @@ class SimulatedDataset:
     images: tuple[str, ...]
 
 
-def default_device(seed: int = 0, length_m: float = 3e-4, angle_deg: float = 0.3) -> Device:
+def default_device(
+    seed: int = 0,
+    length_m: float = 3e-4,
+    angle_deg: float = 0.3,
+    target: PlanarTarget | None = None,
+) -> Device:
     """A device with seeded random errors (tenths of a mm and of a degree) in the default
-    scene, its board centred on the platform axis."""
-    target = default_target()
+    scene, its board (default :func:`default_target`) centred on the platform axis."""
+    target = target or default_target()
     return Device(
         errors=random_errors(np.random.default_rng(seed), length_m, angle_deg),
         T_cam_base=default_T_cam_base(),
-        T_M_target=default_T_M_target(target.size),
+        T_M_target=default_T_M_target(target.size) @ target.T_board_target,
     )
 
 
@@ -68,11 +73,12 @@ def mechanism_device(
     length_m: float = 3e-4,
     angle_deg: float = 0.3,
     camera: Camera | None = None,
-) -> tuple[Device, CharucoTarget]:
+    target: PlanarTarget | None = None,
+) -> tuple[Device, PlanarTarget]:
     """A device of any mechanism with seeded random errors, and a board, in a scene that sees
     the board at the poses ``q`` (:func:`~spherical_calib.kinematics.scene.scene_facing`).
 
-    The board is the default 8 x 6 one, its squares scaled so that it spans at least a third of
+    The board is ``target`` (default the 8 x 6 one), scaled so that it spans at least a third of
     the reach of its centre over the poses (a long arm needs a bigger board to be seen)."""
     from spherical_calib.kinematics.scene import scene_facing
     from spherical_calib.simulation import random_parameters
@@ -82,13 +88,12 @@ def mechanism_device(
     T_base_M = mechanism.pose_and_jacobian(np.zeros(mechanism.n_params), np.asarray(q))[0]
     p = T_base_M[:, :3, 3]
     reach = float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=-1)))
-    base = default_target().as_dict()
-    scale = max(1.0, reach / 3 / default_target().size[0])
-    target = CharucoTarget.from_dict(
-        base | {"square_length": base["square_length"] * scale,
-                "marker_length": base["marker_length"] * scale}
-    )  # fmt: skip
+    target = target or default_target()
+    scale = max(1.0, reach / 3 / target.size[0])
+    if scale > 1.0:
+        target = target.scaled(scale)
     X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    Y = Y @ target.T_board_target
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, mechanism=mechanism), target
 
 
@@ -126,7 +131,7 @@ class RobotScene:
     q_reported: np.ndarray
     q_true: np.ndarray
     camera: Camera
-    target: CharucoTarget
+    target: PlanarTarget
     sigma_t_m: float
     sigma_r_rad: float
 
@@ -184,7 +189,7 @@ def _pose_columns(T: np.ndarray) -> np.ndarray:
 
 
 def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Camera,
-               target: CharucoTarget, render: dict) -> dict:  # fmt: skip
+               target: PlanarTarget, render: dict) -> dict:  # fmt: skip
     """The content of ``truth.json``."""
     mech = device.model
     names = mech.joint_names
@@ -250,7 +255,7 @@ def simulate_dataset(
     range_deg: float = 40.0,
     seed: int = 0,
     camera: Camera | None = None,
-    target: CharucoTarget | None = None,
+    target: PlanarTarget | None = None,
     render=None,
     progress: bool = True,
     workers: int = 2,

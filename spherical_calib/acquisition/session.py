@@ -75,7 +75,7 @@ from spherical_calib.outputs import (
 )
 from spherical_calib.vision.camera import Camera, load_camera
 from spherical_calib.vision.capture import PictureCheck, PictureChecker, PictureCheckOptions
-from spherical_calib.vision.target import CharucoTarget, load_target
+from spherical_calib.vision.target import PlanarTarget, load_target
 
 log = logging.getLogger(__name__)
 
@@ -329,7 +329,7 @@ def acquire(
     root: str | os.PathLike,
     *,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     device: Device,
     source: CameraSource,
     mechanism: Mechanism | None = None,

@@ -48,7 +48,7 @@ from spherical_calib.simulation import Device as Truth
 from spherical_calib.simulation import random_errors, random_parameters
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.render import RenderOptions, render_with_options, write_image
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Default positioning error (1 sigma per joint): revolute rad, prismatic m.
 POSITIONING_ERROR = (math.radians(3.0 / 60.0), 20e-6)
@@ -192,18 +192,19 @@ def simulated(
 def simulated_scene(
     mechanism: Mechanism,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     plan: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The true placement (T_cam_base, T_M_target) when none is given: the planner's default
     scene for a five-bar; for another mechanism a camera facing the board over the plan
     (:func:`~spherical_calib.kinematics.scene.scene_facing`)."""
     if isinstance(mechanism, FiveBar):
-        return default_T_cam_base(), default_T_M_target(target.size)
+        return default_T_cam_base(), default_T_M_target(target.size) @ target.T_board_target
     from spherical_calib.kinematics.scene import scene_facing
 
     T_base_M = mechanism.pose_and_jacobian(np.zeros(mechanism.n_params), plan)[0]
-    return scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    return X, Y @ target.T_board_target
 
 
 class SimulatedCamera:
@@ -222,7 +223,7 @@ class SimulatedCamera:
         device: SimulatedDevice,
         truth: Truth,
         camera: Camera,
-        target: CharucoTarget,
+        target: PlanarTarget,
         render: RenderOptions | None = None,
     ) -> None:
         self.device = device

@@ -45,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="PX",
-        help="corner noise std per image axis, px (default 0.0185; with --model, the noise "
-        "the first calibration measured)",
+        help="corner noise std per image axis, px (default: the target type's measured noise, "
+        "0.0185 for ChArUco; with --model, the noise the first calibration measured)",
     )
     d = p.add_argument_group("plan")
     d.add_argument("--pictures", type=int, default=16, metavar="N", help="pictures (default 16)")
@@ -147,7 +147,6 @@ def run(args: argparse.Namespace) -> int:
     from spherical_calib.kinematics.geometry import load_geometry
     from spherical_calib.kinematics.mechanism import FiveBar, load_mechanism
     from spherical_calib.planning import (
-        DEFAULT_SIGMA_PX,
         Constraints,
         compare_setups,
         default_scene,
@@ -157,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
         scene_from_result,
     )
     from spherical_calib.planning.report import write_plan_csv, write_plan_report
+    from spherical_calib.planning.scene import default_sigma_px
     from spherical_calib.vision.camera import load_camera
     from spherical_calib.vision.target import load_target
 
@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             "a mechanism without joint limits (known poses) cannot be planned", args.mechanism
         )
-    sigma = DEFAULT_SIGMA_PX if args.sigma_px is None else args.sigma_px
+    sigma = default_sigma_px(target) if args.sigma_px is None else args.sigma_px
     if args.model:
         scene = scene_from_result(args.model, camera, target, mechanism, args.sigma_px)
     elif args.scene:

@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``board``, ``camera`` and ``detect`` subcommands."""
     board = subparsers.add_parser(
         "board",
-        help="write a printable ChArUco board at true scale",
+        help="write a printable target (any type) at true scale",
         description="Write the board of TARGET.json as a PNG (raster, resolution recorded) or a "
         "vector PDF whose page has the physical size and states the square size.",
     )
@@ -33,8 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     camera = subparsers.add_parser(
         "camera",
-        help="calibrate the camera intrinsics from ChArUco pictures",
-        description="OpenCV ChArUco calibration (radial-tangential model k1 k2 p1 p2 k3) of the "
+        help="calibrate the camera intrinsics from pictures of the target",
+        description="OpenCV calibration (radial-tangential model k1 k2 p1 p2 k3) of the "
         "pictures in IMAGES_DIR; reports the RMS, each picture's error and the sigmas.",
     )
     camera.add_argument("images", metavar="IMAGES_DIR", help="folder of pictures of the board")
@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     detect = subparsers.add_parser(
         "detect",
         help="detect the target in every picture of a DATASET",
-        description="Detect the ChArUco corners and the board pose (IPPE + LM, with the pose "
+        description="Detect the target's points and the board pose (IPPE + LM, with the pose "
         "covariance) in every picture of DATASET/joints.csv; write DATASET/observations.csv and "
         "DATASET/detections.json. Pictures without a usable pose are skipped with their reason.",
     )
@@ -73,7 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="reject pictures whose reprojection RMS is above this (default 2)",
     )
     group.add_argument(
-        "--min-corners", type=int, default=6, help="fewest ChArUco corners for a pose (default 6)"
+        "--min-corners", type=int, default=6, help="fewest target points for a pose (default 6)"
     )
     group.add_argument(
         "--corner-sigma-px",
@@ -120,7 +120,7 @@ def run_board(args: argparse.Namespace) -> int:
         )
         print(
             f"wrote {result.path}: {size}{w * 1e3:.2f} x {h * 1e3:.2f} mm, "
-            f"square {result.square_length_m * 1e3:.3f} mm"
+            f"{result.pitch_name} {result.pitch_m * 1e3:.3f} mm"
         )
     return 0
 

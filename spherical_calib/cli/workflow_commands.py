@@ -11,8 +11,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="render a synthetic device's pictures: a DATASET plus truth.json",
-        description="Draw a device with random errors (or seed it), render ChArUco pictures over "
-        "a grid of the workspace and write a DATASET (joints.csv, camera.json, target.json, "
+        description="Draw a device with random errors (or seed it), render pictures of the target "
+        "(the built-in ChArUco board, or --target) over a grid of the workspace and write a "
+        "DATASET (joints.csv, camera.json, target.json, "
         "images/) with truth.json.",
     )
     p.add_argument("outdir", metavar="OUTDIR")
@@ -22,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--error-mm", type=float, default=0.3, help="std of the length errors, mm")
     p.add_argument("--error-deg", type=float, default=0.3, help="std of the angle errors, deg")
     p.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+    p.add_argument("--target", metavar="JSON",
+                   help="target.json of the board to render (SPEC §9.2; default an 8 x 6 ChArUco "
+                   "board of 4 mm squares, the size the default scene is made for)")  # fmt: skip
     p.add_argument("--mechanism", metavar="FILE",
                    help="simulate this mechanism (SPEC §5; a serial chain: N per joint over "
                    "+-range-deg around zero, within the joint limits)")  # fmt: skip
@@ -55,6 +59,10 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise InputError("--grid must be at least 2")
     check_simulate_outputs(args.outdir)
     q = target = None
+    if args.target:
+        from spherical_calib.vision.target import load_target
+
+        target = load_target(args.target)
     if args.mechanism:
         from spherical_calib.kinematics.mechanism import load_mechanism
         from spherical_calib.kinematics.scene import joint_grid
@@ -66,9 +74,9 @@ def run_simulate(args: argparse.Namespace) -> int:
                              f"a five-bar or a serial chain")  # fmt: skip
         q = joint_grid(mechanism, args.grid, args.range_deg)
         device, target = mechanism_device(mechanism, q, args.seed, args.error_mm * 1e-3,
-                                          args.error_deg)  # fmt: skip
+                                          args.error_deg, target=target)  # fmt: skip
     else:
-        device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
+        device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg, target)
     sim = simulate_dataset(
         args.outdir, device=device, q=q, grid=args.grid, range_deg=args.range_deg,
         seed=args.seed, progress=_progress(args), workers=args.workers, target=target,

@@ -26,7 +26,7 @@ from spherical_calib.io.csvtable import read_csv_table
 from spherical_calib.measurements import FIVE_BAR_JOINTS
 from spherical_calib.outputs import atomic_open
 from spherical_calib.vision.camera import Camera, load_camera, save_camera
-from spherical_calib.vision.target import CharucoTarget, load_target, save_target
+from spherical_calib.vision.target import PlanarTarget, load_target, save_target
 
 JOINTS_FILE = "joints.csv"
 CAMERA_FILE = "camera.json"
@@ -56,7 +56,7 @@ class Dataset:
     images: tuple[str, ...]
     q: np.ndarray
     camera: Camera
-    target: CharucoTarget
+    target: PlanarTarget
     joint_names: tuple[str, ...] = FIVE_BAR_JOINTS
 
     def __len__(self) -> int:
@@ -142,7 +142,7 @@ def write_dataset_files(
     images: Sequence[str],
     q: np.ndarray,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     joint_names: Sequence[str] = FIVE_BAR_JOINTS,
 ) -> None:
     """Write camera.json, target.json and (last) joints.csv into an existing folder."""

@@ -16,7 +16,7 @@ from factors.camera import intrinsics_vector
 from spherical_calib.exceptions import InputError
 from spherical_calib.measurements import CornerData, Observations
 from spherical_calib.vision.camera import Camera
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import target_from_dict
 
 
 def read_corner_data(dataset: str | Path, observations: Observations) -> CornerData:
@@ -29,7 +29,7 @@ def read_corner_data(dataset: str | Path, observations: Observations) -> CornerD
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         camera = Camera.from_dict(data["camera"], str(path))
-        target = CharucoTarget.from_dict(data["target"], str(path))
+        target = target_from_dict(data["target"], str(path))
         by_image = {p["image"]: p for p in data["pictures"] if p["status"] == "ok"}
     except FileNotFoundError:
         raise InputError("not found; run 'spherical-calib detect' first", str(path)) from None
@@ -37,7 +37,6 @@ def read_corner_data(dataset: str | Path, observations: Observations) -> CornerD
         raise InputError(f"malformed detections ({type(exc).__name__}: {exc})", str(path)) from None
     if observations.image is None:
         raise InputError("observations have no image column to match the detections", str(path))
-    corners = target.chessboard_corners
     pic, pts, px, ssr = [], [], [], []
     for k, image in enumerate(observations.image):
         entry = by_image.get(image)
@@ -49,11 +48,15 @@ def read_corner_data(dataset: str | Path, observations: Observations) -> CornerD
             rms = entry.get("rms_px")
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed detection ({exc})", str(path), image=image) from None
-        if ids.size != len(pixels) or np.any(ids < 0) or np.any(ids >= len(corners)):
+        try:
+            if ids.size != len(pixels):
+                raise ValueError("as many ids as pixels")
+            points = target.points_of(ids)
+        except ValueError:
             raise InputError("corner ids and pixels do not match the board", str(path),
-                             image=image)  # fmt: skip
+                             image=image) from None  # fmt: skip
         pic.append(np.full(ids.size, k))
-        pts.append(corners[ids])
+        pts.append(points)
         px.append(pixels)
         ssr.append(float(rms) ** 2 * 2 * ids.size if rms is not None else math.nan)
     return CornerData(

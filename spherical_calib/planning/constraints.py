@@ -176,11 +176,12 @@ def visibility(scene: PlanningScene, joints: np.ndarray, c: Constraints) -> Visi
         fov = np.abs(p[..., :2] / np.maximum(Z, 1e-9)[..., None]).max(axis=-1)
         d = np.where(fov < 1.5, d, -np.inf)
         margin[in_limits] = d.min(axis=(0, 2))
-        # Obliqueness: board normal z_T (into the board) against the ray to its centre.
-        centre = np.array([scene.target.size[0] / 2, scene.target.size[1] / 2, 0.0])
+        # Obliqueness: the board's normal into the board (-front_z z_T) against the ray to its
+        # centre.
+        centre = scene.target.centre
         c_C = np.einsum("knab,b->kna", T[..., :3, :3], centre) + T[..., :3, 3]
         ray = c_C / np.linalg.norm(c_C, axis=-1, keepdims=True)
-        cos = np.einsum("kna,kna->kn", T[..., :3, 2], ray)
+        cos = -scene.target.front_z * np.einsum("kna,kna->kn", T[..., :3, 2], ray)
         obl_all = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
         obl[in_limits] = obl_all[0]
         if c.depth_of_field_m is None:
@@ -296,7 +297,7 @@ def board_pose_sigma(
     D_err, D_cb, D_mt = residual_jacobians(X, T_base_M, Y, J)
     A = np.concatenate([D_err, np.broadcast_to(D_cb, D_err.shape[:-1] + (6,)), D_mt], axis=-1)
     R_ct = (X @ T_base_M @ Y)[:, :3, :3]
-    centre = np.array([scene.target.size[0] / 2, scene.target.size[1] / 2, 0.0])
+    centre = scene.target.centre
     G = np.tile(np.eye(6), (len(q), 1, 1))
     G[:, :3, 3:] = -skew(R_ct @ centre)  # d p_c = d t + d phi x (R c)
     B = G @ A

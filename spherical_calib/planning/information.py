@@ -70,7 +70,7 @@ def free_model(scene: PlanningScene) -> FreeSubset:
 
 def board_points(scene: PlanningScene) -> np.ndarray:
     """The board's corners in {T}, m. Shape (M, 3)."""
-    return np.asarray(scene.target.chessboard_corners, dtype=float)
+    return np.asarray(scene.target.points, dtype=float)
 
 
 def corner_jacobians(scene: PlanningScene, joints: np.ndarray) -> np.ndarray:

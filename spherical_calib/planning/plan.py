@@ -684,7 +684,7 @@ def compare_setups(
     rows: list[SetupRow] = []
     d0 = float(np.linalg.norm(scene.T_cam_base[:3, 3]))
     f0 = float(scene.camera.K[0, 0])
-    s0 = scene.target.square_length
+    s0, pitch = scene.target.pitch, scene.target.pitch_name
     for kind, a, b in it:
         if kind == "grid":
             q = grid_over(scene, a, b)
@@ -700,7 +700,7 @@ def compare_setups(
         elif kind == "focal":
             s, label = scene.with_focal_length(a), f"focal length {f0 * a:.0f} px"
         else:
-            s, label = scene.with_square_length(a), f"board squares {s0 * a * 1e3:.1f} mm"
+            s, label = scene.with_square_length(a), f"board {pitch}s {s0 * a * 1e3:.1f} mm"
         group = f"set-up (plan of {n})"
         try:
             alt = plan_pictures(s, n, constraints=c0, require_calibratable=False, **kw)

@@ -25,7 +25,7 @@ from spherical_calib.kinematics.mechanism import FiveBar, Mechanism
 from spherical_calib.kinematics.observation import POSE_TANGENT
 from spherical_calib.kinematics.scene import default_T_cam_base, default_T_M_target
 from spherical_calib.vision.camera import Camera
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Names of the 12 pose tangents, after the mechanism parameters (result.json's order).
 POSE_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + tuple(
@@ -33,8 +33,16 @@ POSE_NAMES: tuple[str, ...] = tuple(f"T_cam_base.{c}" for c in POSE_TANGENT) + t
 )
 POSE_IS_LENGTH = np.array([True] * 3 + [False] * 3 + [True] * 3 + [False] * 3)
 
-#: Default corner noise per image axis, px (the renderer's measured corner noise, issue 10).
+#: Default corner noise per image axis, px (the renderer's measured ChArUco corner noise,
+#: issue 10), for a target type that states none (:func:`default_sigma_px`).
 DEFAULT_SIGMA_PX = 0.0185
+
+
+def default_sigma_px(target: PlanarTarget) -> float:
+    """The point noise to plan with when none is given: the target type's own measured figure
+    (``nominal_sigma_px``), else :data:`DEFAULT_SIGMA_PX`. px per image axis."""
+    sigma = target.nominal_sigma_px
+    return DEFAULT_SIGMA_PX if sigma is None else float(sigma)
 
 
 @dataclass(frozen=True)
@@ -43,7 +51,7 @@ class PlanningScene:
 
     Attributes:
         camera: Intrinsics and image size.
-        target: The ChArUco board.
+        target: The target (any type, :mod:`spherical_calib.vision.target`).
         mechanism: The device (protocol only).
         T_cam_base: Expected T_C_0 (camera from base), m. Shape (4, 4).
         T_M_target: Expected T_M_T (platform from board), m. Shape (4, 4).
@@ -58,7 +66,7 @@ class PlanningScene:
     """
 
     camera: Camera
-    target: CharucoTarget
+    target: PlanarTarget
     mechanism: Mechanism
     T_cam_base: np.ndarray
     T_M_target: np.ndarray
@@ -164,26 +172,18 @@ class PlanningScene:
         return replace(self, camera=cam, prior_information=None)
 
     def with_square_length(self, factor: float) -> PlanningScene:
-        """The board printed ``factor`` times larger (same squares), its centre kept in place."""
+        """The board printed ``factor`` times larger (same squares or dots), its centre kept in
+        place."""
         t = self.target
-        new = CharucoTarget(
-            t.squares_x,
-            t.squares_y,
-            t.square_length * factor,
-            t.marker_length * factor,
-            t.dictionary,
-            t.legacy_pattern,
-        )
+        new = t.scaled(factor)
         Y = np.array(self.T_M_target)
-        old_c = np.array([t.size[0] / 2, t.size[1] / 2, 0.0])
-        new_c = np.array([new.size[0] / 2, new.size[1] / 2, 0.0])
-        Y[:3, 3] += Y[:3, :3] @ (old_c - new_c)
+        Y[:3, 3] += Y[:3, :3] @ (t.centre - new.centre)
         return replace(self, target=new, T_M_target=Y, prior_information=None)
 
 
 def scene_at(
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     mechanism: Mechanism,
     T_cam_base: np.ndarray,
     T_M_target: np.ndarray,
@@ -198,7 +198,7 @@ def scene_at(
 
 def default_scene(
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     mechanism: Mechanism | None = None,
     sigma_px: float = DEFAULT_SIGMA_PX,
     distance_m: float = 0.25,
@@ -217,13 +217,14 @@ def default_scene(
             "the board are with --scene scene.json (or a first calibration with --model)"
         )
     return scene_at(camera, target, mechanism, default_T_cam_base(distance_m),
-                    default_T_M_target(target.size), sigma_px, "default scene")  # fmt: skip
+                    default_T_M_target(target.size) @ target.T_board_target, sigma_px,
+                    "default scene")  # fmt: skip
 
 
 def load_scene(
     path: str | os.PathLike,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     mechanism: Mechanism | None = None,
     sigma_px: float = DEFAULT_SIGMA_PX,
 ) -> PlanningScene:
@@ -241,7 +242,7 @@ def load_scene(
 def scene_from_result(
     path: str | os.PathLike,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     mechanism: Mechanism | None = None,
     sigma_px: float | None = None,
 ) -> PlanningScene:
@@ -284,7 +285,7 @@ def scene_from_result(
     if sigma_px is None:
         measured = (model.data.get("info") or {}).get("sigma_px")
         ok = isinstance(measured, (int, float)) and np.isfinite(measured) and measured > 0
-        sigma_px = float(measured) if ok else DEFAULT_SIGMA_PX
+        sigma_px = float(measured) if ok else default_sigma_px(target)
         sigma_source = "measured by the first calibration" if ok else "default"
     scene = PlanningScene(
         camera,

@@ -1,10 +1,13 @@
-"""OpenCV ChArUco boards, the board's exact texture, and printable boards at true scale.
+"""OpenCV ChArUco boards, the board's exact texture, and printable boards of any target.
 
 :func:`charuco_board` builds (and caches per process) the ``cv2.aruco.CharucoBoard`` of a
 :class:`~spherical_calib.vision.target.CharucoTarget`. :class:`BoardTexture` is the board's
 printed face as an exact function of the target-frame position (squares and marker cells as
 ideal black/white regions), used by the renderer and for printing. :func:`write_board` writes
-a PNG (with its resolution recorded) or a vector PDF whose page is the physical size.
+any target (:class:`~spherical_calib.vision.target.PlanarTarget`) as a PNG (with its resolution
+recorded; each pixel black where its centre is inside the target's ``black_outline``) or a
+vector PDF whose page is the physical size (the target's ``black_rectangles`` where it is made
+of rectangles, else its outline's cycles filled by the non-zero winding rule).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import cv2
 import numpy as np
 
 from spherical_calib.exceptions import InputError
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget
 
 METRES_PER_INCH = 0.0254
 POINTS_PER_INCH = 72.0
@@ -158,15 +161,15 @@ class BoardTexture:
         (dx, dy) is (-dy, dx)), forming closed cycles. Shape (E, 4)."""
         t = self.target
         s = t.square_length
-        edges = [_grid_outline(self.square_is_black, 0.0, 0.0, s)]
+        edges = [grid_outline(self.square_is_black, 0.0, 0.0, s)]
         cell = t.marker_length / self.marker_cells.shape[1]
         for k in range(len(self.marker_ids)):
             x0, y0 = self.marker_origin[k]
-            edges.append(_grid_outline(self.marker_cells[k], x0, y0, cell))
+            edges.append(grid_outline(self.marker_cells[k], x0, y0, cell))
         return np.concatenate(edges)
 
 
-def _grid_outline(black: np.ndarray, x0: float, y0: float, cell: float) -> np.ndarray:
+def grid_outline(black: np.ndarray, x0: float, y0: float, cell: float) -> np.ndarray:
     """Directed boundary edges [x0, y0, x1, y1] of the black cells of a grid (cell (r, c) is
     [x0 + c cell, x0 + (c + 1) cell] x [y0 + r cell, ...]), positive orientation, collinear
     runs merged. Shape (E, 4)."""
@@ -210,42 +213,90 @@ class BoardImageResult:
         page_size_m: Physical page size (width, height), m.
         pixels: Raster size (width, height) for a PNG, None for a PDF.
         dpi: Raster resolution, dots per inch (PNG); None for a PDF (vector).
-        square_length_m: The board's square side, m (for checking the print).
+        pitch_m: The target's pitch (a ChArUco board's square side), m (for checking the print).
+        pitch_name: What the pitch is ("square", "spacing", ...).
     """
 
     path: Path
     page_size_m: tuple[float, float]
     pixels: tuple[int, int] | None
     dpi: float | None
-    square_length_m: float
+    pitch_m: float
+    pitch_name: str = "square"
 
 
-def board_image(target: CharucoTarget, dpi: float = 600.0, margin: float = 0.005) -> np.ndarray:
-    """Raster the board at true scale: white margin around it, each pixel sampled at its centre.
+def board_image(target: PlanarTarget, dpi: float = 600.0, margin: float = 0.005) -> np.ndarray:
+    """Raster the target at true scale: white margin around it, each pixel black where its
+    centre is inside the target's black regions (:func:`inside_outline`).
 
     Args:
-        target: The board.
+        target: The target.
         dpi: Resolution, dots per inch.
-        margin: White margin around the board, m.
+        margin: White margin around the pattern, m.
 
     Returns:
-        uint8 grayscale image (0 black, 255 white). Shape (H, W) with W = round((board width +
-        2 margin) * dpi / 0.0254).
+        uint8 grayscale image (0 black, 255 white), seen from the front (the board frame {B}:
+        x right, y down). Shape (H, W) with W = round((pattern width + 2 margin) * dpi /
+        0.0254).
     """
     ppm = dpi / METRES_PER_INCH
     width_m, height_m = target.size
     w = int(round((width_m + 2 * margin) * ppm))
     h = int(round((height_m + 2 * margin) * ppm))
-    texture = BoardTexture.of(target)
-    x = (np.arange(w) + 0.5) / ppm - margin
-    y = (np.arange(h) + 0.5) / ppm - margin
-    X, Y = np.meshgrid(x, y)
-    refl = texture.reflectance(X, Y)
-    return np.where(np.isnan(refl) | (refl > 0.5), 255, 0).astype(np.uint8)
+    edges = board_frame_edges(target)
+    # Pixel (i, j)'s centre is at ((j + 1/2) / ppm - margin, (i + 1/2) / ppm - margin) in {B}.
+    px = (edges + margin) * ppm - 0.5
+    black = inside_outline(px, (h, w))
+    return np.where(black, 0, 255).astype(np.uint8)
+
+
+def board_frame_edges(target: PlanarTarget) -> np.ndarray:
+    """The target's ``black_outline`` in the board frame {B} (x right, y down seen from the
+    front, origin at the pattern's top-left outer corner), positive orientation in {B}: edges
+    reversed where {T} -> {B} flips the orientation. Shape (E, 4), m."""
+    edges = np.asarray(target.black_outline(), dtype=float).reshape(-1, 4)
+    T = target.T_board_target
+    A, b = T[:2, :2], T[:2, 3]
+    p0 = edges[:, :2] @ A.T + b
+    p1 = edges[:, 2:] @ A.T + b
+    if np.linalg.det(A) < 0:
+        p0, p1 = p1, p0
+    return np.concatenate([p0, p1], axis=1)
+
+
+def inside_outline(edges_px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Whether each pixel centre (i, j) (at x = j, y = i) has a positive winding number of the
+    directed edges (positive orientation in x-right, y-down coordinates, as
+    :meth:`PlanarTarget.black_outline`): the signed count of the edges crossing the
+    horizontal ray to its left. Shape ``shape`` bool.
+
+    Args:
+        edges_px: [x0, y0, x1, y1] per edge, in pixel coordinates. Shape (E, 4).
+        shape: (rows, columns).
+    """
+    rows, cols = shape
+    x0, y0, x1, y1 = np.asarray(edges_px, dtype=float).T
+    up = y1 < y0  # in positive orientation (y down) the region's left edge runs up: +1
+    ya, yb = np.minimum(y0, y1), np.maximum(y0, y1)
+    # Rows whose centre y = i lies in [ya, yb) (half-open: a vertex is counted once).
+    first = np.clip(np.ceil(ya), 0, rows).astype(np.intp)
+    stop = np.clip(np.ceil(yb), 0, rows).astype(np.intp)
+    count = np.maximum(stop - first, 0)
+    from spherical_calib.vision.raster import ragged_range
+
+    owner, k = ragged_range(count)
+    i = first[owner] + k
+    t = (i - y0[owner]) / (y1[owner] - y0[owner])
+    x = x0[owner] + t * (x1[owner] - x0[owner])
+    # The crossing counts for every centre j > x: from column floor(x) + 1 on.
+    j = np.clip(np.floor(x).astype(np.intp) + 1, 0, cols)
+    buffer = np.zeros((rows, cols + 1), dtype=np.int64)
+    np.add.at(buffer, (i, j), np.where(up[owner], 1, -1))
+    return np.cumsum(buffer, axis=1)[:, :cols] > 0
 
 
 def write_board(
-    target: CharucoTarget,
+    target: PlanarTarget,
     path: str | os.PathLike,
     dpi: float = 600.0,
     margin: float = 0.005,
@@ -254,10 +305,11 @@ def write_board(
 
     The PNG records its resolution (pHYs chunk) so that printing at that resolution gives the
     true size. The PDF page is the board plus margins in physical units, with a caption stating
-    the board, the square and marker sizes, and a 10 mm scale bar for checking the print.
+    the target and its sizes (:meth:`PlanarTarget.describe`), and a 10 mm scale bar for checking
+    the print.
 
     Args:
-        target: The board.
+        target: The target (any type).
         path: Output file, ``.png`` or ``.pdf``.
         dpi: PNG resolution, dots per inch (ignored for PDF).
         margin: White margin around the board, m.
@@ -285,11 +337,12 @@ def write_board(
             (w / dpi * METRES_PER_INCH, h / dpi * METRES_PER_INCH),
             (w, h),
             dpi,
-            target.square_length,
+            target.pitch,
+            target.pitch_name,
         )
     else:
         data, page = _board_pdf(target, margin)
-        result = BoardImageResult(path, page, None, None, target.square_length)
+        result = BoardImageResult(path, page, None, None, target.pitch, target.pitch_name)
     _write_bytes_atomically(data, path)
     return result
 
@@ -317,7 +370,7 @@ def _png_with_resolution(png: bytes, pixels_per_metre: float) -> bytes:
     return png[:ihdr_end] + chunk + png[ihdr_end:]
 
 
-def _board_pdf(target: CharucoTarget, margin: float) -> tuple[bytes, tuple[float, float]]:
+def _board_pdf(target: PlanarTarget, margin: float) -> tuple[bytes, tuple[float, float]]:
     """A one-page vector PDF of the board; returns (bytes, page size (w, h) in m)."""
     pt = POINTS_PER_INCH / METRES_PER_INCH  # points per metre
     width_m, height_m = target.size
@@ -332,20 +385,23 @@ def _board_pdf(target: CharucoTarget, margin: float) -> tuple[bytes, tuple[float
         return (x_off + x) * pt, (top - y) * pt
 
     ops = ["0 g"]
-    for x0, y0, x1, y1 in BoardTexture.of(target).black_rectangles():
-        px, py = to_pdf(x0, y1)
-        ops.append(f"{px:.4f} {py:.4f} {(x1 - x0) * pt:.4f} {(y1 - y0) * pt:.4f} re")
-    ops.append("f")
+    rects = target.black_rectangles()
+    if rects is not None:  # in {B}
+        for x0, y0, x1, y1 in rects:
+            px, py = to_pdf(x0, y1)
+            ops.append(f"{px:.4f} {py:.4f} {(x1 - x0) * pt:.4f} {(y1 - y0) * pt:.4f} re")
+        ops.append("f")
+    else:
+        for cycle in _cycles(board_frame_edges(target)):
+            (x, y), rest = cycle[0], cycle[1:]
+            ops.append("{:.4f} {:.4f} m".format(*to_pdf(x, y)))
+            ops += ["{:.4f} {:.4f} l".format(*to_pdf(x, y)) for x, y in rest]
+            ops.append("h")
+        ops.append("f")  # the non-zero winding rule: holes are cycles of the other sense
     # 10 mm scale bar and the caption below the board.
     bar_y = (caption_m - 0.004) * pt
     ops.append(f"{x_off * pt:.4f} {bar_y:.4f} {0.010 * pt:.4f} {0.0008 * pt:.4f} re f")
-    lines = [
-        f"ChArUco {target.squares_x} x {target.squares_y} squares, {target.dictionary}"
-        + (", legacy pattern" if target.legacy_pattern else ""),
-        f"square {target.square_length * 1e3:.3f} mm, marker {target.marker_length * 1e3:.3f} mm;"
-        f" board {width_m * 1e3:.3f} x {height_m * 1e3:.3f} mm",
-        "Print at 100 % (no scaling). The bar above is 10.000 mm.",
-    ]
+    lines = [*target.describe(), "Print at 100 % (no scaling). The bar above is 10.000 mm."]
     ops.append("BT /F1 6 Tf")
     for i, line in enumerate(lines):
         y = (caption_m - 0.0075 - i * 0.0027) * pt
@@ -376,3 +432,27 @@ def _board_pdf(target: CharucoTarget, margin: float) -> tuple[bytes, tuple[float
         f"trailer\n<< /Size {len(objects) + 1} /Root 1 0 R >>\nstartxref\n{xref}\n%%EOF\n"
     ).encode()
     return bytes(out), (page_w, page_h)
+
+
+def _cycles(edges: np.ndarray) -> list[np.ndarray]:
+    """Chain directed edges (E, 4) into closed polygons (each (n, 2), its start not repeated):
+    each edge is followed by one that starts where it ends (ends matched to 1e-12 m)."""
+    key = [tuple(np.round(e, 12)) for e in np.asarray(edges, dtype=float)]
+    starts: dict[tuple[float, float], list[int]] = {}
+    for k, e in enumerate(key):
+        starts.setdefault((e[0], e[1]), []).append(k)
+    used = np.zeros(len(key), dtype=bool)
+    cycles = []
+    for k0 in range(len(key)):
+        if used[k0]:
+            continue
+        cycle, k = [], k0
+        while not used[k]:
+            used[k] = True
+            cycle.append(edges[k, :2])
+            candidates = [c for c in starts.get((key[k][2], key[k][3]), []) if not used[c]]
+            if not candidates:
+                break
+            k = candidates[0]
+        cycles.append(np.array(cycle))
+    return cycles

@@ -48,7 +48,7 @@ import numpy as np
 from spherical_calib.exceptions import DeviceError
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import Detection, DetectionOptions, Detector, read_gray
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Variance of a pixel's box filter, px^2.
 _PIXEL_BOX_VARIANCE = 1.0 / 12.0
@@ -152,7 +152,7 @@ def load_picture(path: str | os.PathLike, camera: Camera) -> np.ndarray:
 
 
 def board_outline_px(
-    camera: Camera, T_cam_target: np.ndarray, target: CharucoTarget, per_side: int = 8
+    camera: Camera, T_cam_target: np.ndarray, target: PlanarTarget, per_side: int = 8
 ) -> np.ndarray:
     """The board's outer edge in the picture (lens distortion included), px. Shape
     (4 per_side, 2); NaN where a point is behind the camera."""
@@ -231,7 +231,7 @@ class PictureChecker:
     """
 
     def __init__(
-        self, target: CharucoTarget, camera: Camera, options: PictureCheckOptions | None = None
+        self, target: PlanarTarget, camera: Camera, options: PictureCheckOptions | None = None
     ) -> None:
         self.target = target
         self.camera = camera
@@ -239,7 +239,7 @@ class PictureChecker:
         self._detector = Detector(target, camera, self.options.detection)
         wanted = self.options.min_corners
         if wanted is None:
-            wanted = max(self.options.detection.min_corners, math.ceil(target.n_corners / 2))
+            wanted = max(self.options.detection.min_corners, math.ceil(target.n_points / 2))
         self.min_corners = int(wanted)
 
     def check(self, gray: np.ndarray, name: str = "<picture>") -> PictureCheck:
@@ -264,7 +264,7 @@ class PictureChecker:
         )
         reason = None
         if n < self.min_corners:
-            reason = f"only {n} of the board's {self.target.n_corners} corners found "
+            reason = f"only {n} of the board's {self.target.n_points} corners found "
             reason += f"(minimum {self.min_corners})"
         elif not result.margin_px >= opts.margin_px:
             reason = (

@@ -1,11 +1,13 @@
-"""ChArUco detection and board pose (PnP) with its covariance, for one picture.
+"""Target detection and board pose (PnP) with its covariance, for one picture.
 
-Pipeline (:class:`Detector`):
+Pipeline (:class:`Detector`), the same for every target type (the target's ``finder`` gives the
+points, :mod:`spherical_calib.vision.target`):
 
 1. Read the picture as 8-bit grayscale; reject it if unreadable or not the camera's size.
-2. ``cv2.aruco.CharucoDetector.detectBoard`` finds the markers and interpolates the ChArUco
-   corners, refined by ``cornerSubPix`` with OpenCV's per-corner window (limited by the
-   distance to the nearest marker corner). OpenCV 5 returns the corners as (M, 2) float32 and
+2. The target's points; for ChArUco (:class:`CornerFinder`),
+   ``cv2.aruco.CharucoDetector.detectBoard`` finds the markers and interpolates the corners,
+   refined by ``cornerSubPix`` with OpenCV's per-corner window (limited by the distance to the
+   nearest marker corner). OpenCV 5 returns the corners as (M, 2) float32 and
    the ids as (M,) int32 (OpenCV 4 used (M, 1, 2) and (M, 1)); both are accepted. Then (by
    default) each corner is refined again to the picture's centre of point symmetry
    (:mod:`spherical_calib.vision.corners`, cardinal-spline interpolation), about 4x more
@@ -56,7 +58,7 @@ from spherical_calib.vision.corners import (
     refine_corners_symmetric,
     symmetric_radius,
 )
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget
 
 STATUS_OK = "ok"
 STATUS_REJECTED = "rejected"
@@ -129,10 +131,11 @@ class Detection:
         image: Name of the picture (as given, e.g. relative to the data set).
         status: ``"ok"`` or ``"rejected"``.
         reason: Why the picture was rejected, None if ok.
-        corner_ids: ChArUco corner ids found (index into ``CharucoTarget.chessboard_corners``).
+        corner_ids: The target's point ids found (``PlanarTarget.point_ids``; for ChArUco the
+            corner ids, indices into ``CharucoTarget.chessboard_corners``).
             Shape (M,).
         corners_px: Their pixel positions (OpenCV convention). Shape (M, 2).
-        n_markers: Number of ArUco markers found.
+        n_markers: Number of markers found (for a target without markers, of grids: 0 or 1).
         T_cam_target: Pose of {T} in {C}, m (None when no pose was computed). Shape (4, 4).
         covariance: Pose covariance over [t, r] in {C} (m^2, m rad, rad^2; see module doc).
             Shape (6, 6). None when no pose.
@@ -206,12 +209,12 @@ class Detector:
     """
 
     def __init__(
-        self, target: CharucoTarget, camera: Camera, options: DetectionOptions | None = None
+        self, target: PlanarTarget, camera: Camera, options: DetectionOptions | None = None
     ) -> None:
         self.target = target
         self.camera = camera
         self.options = options or DetectionOptions()
-        self._finder = CornerFinder(target, self.options)
+        self._finder = target.finder(self.options)
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
 
@@ -265,13 +268,14 @@ class Detector:
             name, STATUS_REJECTED, corner_ids=ids, corners_px=corners, n_markers=n_markers
         )
         if n_markers == 0:
-            return replace(base, reason="no marker of the target found")
+            return replace(base, reason=self.target.not_found)
         if len(ids) < opts.min_corners:
             return replace(
                 base,
-                reason=f"only {len(ids)} ChArUco corners found (minimum {opts.min_corners})",
+                reason=f"only {len(ids)} {self.target.point_name} found "
+                f"(minimum {opts.min_corners})",
             )
-        p_target = self.target.chessboard_corners[ids]
+        p_target = self.target.points_of(ids)
         if collinear(p_target[:, :2]):
             return replace(base, reason="the corners found lie on one line")
         solutions = self._pnp(p_target, corners)
@@ -306,7 +310,10 @@ class Detector:
             T2, _, ssr2 = solutions[1]
             second_rms = math.sqrt(ssr2 / (2 * len(ids)))
             result = replace(result, second_rms_px=second_rms)
-            if _plausible(T2, opts) is None and second_rms < opts.ambiguity_ratio * rms:
+            if (
+                _plausible(T2, opts, self.target.front_z) is None
+                and second_rms < opts.ambiguity_ratio * rms
+            ):
                 dr = so3_log(T2[:3, :3] @ T[:3, :3].T)
                 cov_r = covariance[3:, 3:]
                 try:
@@ -322,7 +329,7 @@ class Detector:
                             f"{math.degrees(float(np.linalg.norm(dr))):.2f} deg away"
                         ),
                     )
-        why = _plausible(T, opts)
+        why = _plausible(T, opts, self.target.front_z)
         if why is not None:
             return replace(result, reason=f"implausible pose: {why}")
         if not rms <= opts.max_rms_px:
@@ -556,7 +563,7 @@ def read_gray(path: str | os.PathLike) -> np.ndarray | None:
 
 def detect_image(
     image: str | os.PathLike | np.ndarray,
-    target: CharucoTarget,
+    target: PlanarTarget,
     camera: Camera,
     options: DetectionOptions | None = None,
     *,
@@ -578,7 +585,7 @@ def detect_image(
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_detector(target: CharucoTarget, camera: Camera, options: DetectionOptions) -> Detector:
+def _cached_detector(target: PlanarTarget, camera: Camera, options: DetectionOptions) -> Detector:
     return Detector(target, camera, options)
 
 
@@ -608,8 +615,9 @@ def _outliers(residuals: np.ndarray, options: DetectionOptions) -> np.ndarray:
     return e > max(options.outlier_min_px, options.outlier_sigmas * sigma)
 
 
-def _plausible(T_cam_target: np.ndarray, options: DetectionOptions) -> str | None:
-    """None if the pose is physically plausible, else why not."""
+def _plausible(T_cam_target: np.ndarray, options: DetectionOptions, front_z: int) -> str | None:
+    """None if the pose is physically plausible, else why not (``front_z``: the sign of z in
+    {T} on the target's printed side)."""
     t = T_cam_target[:3, 3]
     if t[2] <= 0:
         return "target behind the camera"
@@ -617,6 +625,6 @@ def _plausible(T_cam_target: np.ndarray, options: DetectionOptions) -> str | Non
     lo, hi = options.distance_range
     if not lo <= distance <= hi:
         return f"distance {distance:.4g} m outside [{lo}, {hi}] m"
-    if pose_inverse(T_cam_target)[2, 3] >= 0:
+    if front_z * pose_inverse(T_cam_target)[2, 3] <= 0:
         return "target seen from its back"
     return None

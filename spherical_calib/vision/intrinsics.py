@@ -1,7 +1,8 @@
-"""Intrinsic camera calibration from ChArUco pictures (``spherical-calib camera``).
+"""Intrinsic camera calibration from pictures of any target (``spherical-calib camera``).
 
-Every picture of a folder is searched for ChArUco corners (``CharucoDetector``, no camera
-model needed); corners are refined by point symmetry (:mod:`.corners`); pictures with at least
+Every picture of a folder is searched for the target's points (its ``finder``, no camera model
+needed; for ChArUco ``CharucoDetector``, corners refined by point symmetry, :mod:`.corners`);
+pictures with at least
 ``min_corners`` corners not on one line enter OpenCV's
 ``calibrateCameraExtended`` with the standard radial-tangential model [k1, k2, p1, p2, k3]. It
 returns the RMS reprojection error, each picture's RMS, and the standard deviations of the
@@ -24,13 +25,12 @@ import numpy as np
 from spherical_calib.exceptions import InputError
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import (
-    CornerFinder,
     collinear,
     format_rejections,
     read_gray,
 )
 from spherical_calib.vision.parallel import parallel_map
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -115,9 +115,12 @@ class IntrinsicsResult:
         return "\n".join(lines)
 
 
-def _find(
-    finder: CornerFinder, path: str
-) -> tuple[str, np.ndarray, np.ndarray, tuple[int, int] | None]:
+def _finder(target: PlanarTarget) -> Any:
+    """The target's point finder with the default options (a worker's setup)."""
+    return target.finder(None)
+
+
+def _find(finder: Any, path: str) -> tuple[str, np.ndarray, np.ndarray, tuple[int, int] | None]:
     gray = read_gray(path)
     if gray is None:
         return "unreadable image", np.zeros((0, 2)), np.zeros(0, int), None
@@ -142,7 +145,7 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
 
 def calibrate_intrinsics(
     images: str | os.PathLike | list[str | os.PathLike],
-    target: CharucoTarget,
+    target: PlanarTarget,
     *,
     min_corners: int = 8,
     min_pictures: int = 3,
@@ -152,7 +155,7 @@ def calibrate_intrinsics(
     workers: int = 2,
     progress: bool = True,
 ) -> IntrinsicsResult:
-    """Calibrate a camera's intrinsics from pictures of a ChArUco board.
+    """Calibrate a camera's intrinsics from pictures of a target (any type).
 
     Args:
         images: A folder of pictures, or a list of picture files.
@@ -185,7 +188,7 @@ def calibrate_intrinsics(
     found = parallel_map(
         _find,
         [str(p) for p in files],
-        setup=CornerFinder,
+        setup=_finder,
         setup_args=(target,),
         workers=workers,
         progress=progress,
@@ -202,8 +205,8 @@ def calibrate_intrinsics(
                 f"picture is {size[0]}x{size[1]} px, the others {image_size[0]}x{image_size[1]} px"
             )
         elif len(ids) < min_corners:
-            status[k] = f"only {len(ids)} ChArUco corners found (minimum {min_corners})"
-        elif collinear(target.chessboard_corners[ids][:, :2]):
+            status[k] = f"only {len(ids)} {target.point_name} found (minimum {min_corners})"
+        elif collinear(target.points_of(ids)[:, :2]):
             status[k] = "the corners found lie on one line"
         else:
             status[k] = None
@@ -217,7 +220,7 @@ def calibrate_intrinsics(
                 + (f"; {reasons}" if reasons else ""),
                 source,
             )
-        obj = [target.chessboard_corners[found[k][2]].astype(np.float32) for k in used]
+        obj = [target.points_of(found[k][2]).astype(np.float32) for k in used]
         img = [found[k][1].astype(np.float32).reshape(-1, 1, 2) for k in used]
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
         rms, K, dist, _, _, std_intr, _, per_view = cv2.calibrateCameraExtended(

@@ -1,4 +1,4 @@
-"""A synthetic camera: unbiased pictures of the ChArUco board at a known pose.
+"""A synthetic camera: unbiased pictures of a target (any type) at a known pose.
 
 The picture is the board's radiance (texture x uneven light) blurred by the lens' PSF (a
 Gaussian), integrated over each pixel's area and sampled, in that physical order; then additive
@@ -13,9 +13,12 @@ depending on the sub-pixel phase; see ``benchmarks/detector_bias.py``.)
 rasterisation with exact area coverage, in four steps.
 
 1. *Polygons.* The board is the paper (board and margin, white) with the black regions on it
-   (:meth:`~spherical_calib.vision.board.BoardTexture.black_outline`: the edges between black
-   and white squares and marker cells), as directed straight edges of the board plane z = 0 of
-   {T}. The radiance is ``background + (white - background) cover(paper) + (black - white)
+   (the target's ``black_outline``, :mod:`spherical_calib.vision.target`; for ChArUco
+   :meth:`~spherical_calib.vision.board.BoardTexture.black_outline`: the edges between black
+   and white squares and marker cells), as directed straight edges of the board plane z = 0,
+   written in the board frame {B} (x right, y down seen from the front, z into the board; the
+   target's ``T_board_target``, the identity for ChArUco) so that one orientation rule serves
+   every target. The radiance is ``background + (white - background) cover(paper) + (black - white)
    cover(black)``: one weighted winding number, so the edges carry these weights.
 2. *Projection.* (X, Y, Z) = [r1 r2 t] (x, y, 1) maps the board plane into {C}. The edges are
    first clipped (:func:`~spherical_calib.vision.raster.clip_edges`) to the half-planes of the
@@ -75,10 +78,10 @@ import cv2
 import numpy as np
 
 from spherical_calib.kinematics.lie import pose_inverse
-from spherical_calib.vision.board import BoardTexture
+from spherical_calib.vision.board import BoardTexture, board_frame_edges
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.raster import clip_edges, edge_coverage, ragged_range
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget
 
 
 @dataclass(frozen=True)
@@ -95,7 +98,8 @@ class RenderOptions:
         black_level: Grey level of the black ink under uniform light.
         white_level: Grey level of the white paper under uniform light.
         background_level: Grey level of everything that is not the board or its margin.
-        margin_squares: Width of the white paper margin around the board, in squares.
+        margin_squares: Width of the white paper margin around the board, in the target's
+            pitch (squares of a ChArUco board or a chessboard).
         adaptive: Lattice method only: supersample only near edges (see
             :func:`render_target`).
         blur_stage: ``"optical"`` (blur the scene before the pixels sample it, the physical
@@ -139,7 +143,7 @@ def psf_oversample(blur_sigma_px: float) -> int:
 
 def render_target(
     T_cam_target: np.ndarray,
-    target: CharucoTarget,
+    target: PlanarTarget,
     camera: Camera,
     *,
     supersample: int = 6,
@@ -190,6 +194,8 @@ def render_target(
     if method not in ("exact", "lattice"):
         raise ValueError(f"method must be 'exact' or 'lattice', got {method!r}")
     if method == "lattice":
+        if not isinstance(target, CharucoTarget):
+            raise ValueError("the lattice reference renderer draws ChArUco boards only")
         return _render_lattice(T_cam_target, target, camera, supersample, blur_sigma_px,
                                noise_std, illumination, rng, black_level, white_level,
                                background_level, margin_squares, adaptive, blur_stage)  # fmt: skip
@@ -204,7 +210,7 @@ def render_target(
 
 def render_with_options(
     T_cam_target: np.ndarray,
-    target: CharucoTarget,
+    target: PlanarTarget,
     camera: Camera,
     options: RenderOptions,
     rng: np.random.Generator | None = None,
@@ -215,7 +221,7 @@ def render_with_options(
 
 def render_clean(
     T_cam_target: np.ndarray,
-    target: CharucoTarget,
+    target: PlanarTarget,
     camera: Camera,
     *,
     blur_sigma_px: float = 0.7,
@@ -299,14 +305,15 @@ def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _board_edges(target: CharucoTarget, margin_squares: float) -> tuple[np.ndarray, np.ndarray]:
-    """The board's polygons as directed edges in {T}: the paper (board and margin) and the
-    black regions, positive orientation. ((E, 4) [x0, y0, x1, y1] m, (E,) True for paper)."""
-    m = margin_squares * target.square_length
+def _board_edges(target: PlanarTarget, margin_squares: float) -> tuple[np.ndarray, np.ndarray]:
+    """The board's polygons as directed edges in the board frame {B}: the paper (pattern and
+    margin, ``margin_squares`` pitches wide) and the black regions, positive orientation.
+    ((E, 4) [x0, y0, x1, y1] m, (E,) True for paper)."""
+    m = margin_squares * target.pitch
     width, height = target.size
     x0, y0, x1, y1 = -m, -m, width + m, height + m
     paper = np.array([[x0, y0, x1, y0], [x1, y0, x1, y1], [x1, y1, x0, y1], [x0, y1, x0, y0]])
-    black = BoardTexture.of(target).black_outline()
+    black = board_frame_edges(target)
     edges = np.concatenate([paper, black])
     is_paper = np.arange(len(edges)) < 4
     edges.setflags(write=False)
@@ -338,7 +345,7 @@ def _view_planes(camera: Camera) -> np.ndarray:
 
 def _coverage_cells(
     T_cam_target: np.ndarray,
-    target: CharucoTarget,
+    target: PlanarTarget,
     camera: Camera,
     levels: tuple[float, float, float],
     margin_squares: float,
@@ -353,10 +360,10 @@ def _coverage_cells(
         levels, float64 of shape (factor (v1 - v0), factor (u1 - u0)); None when the board is
         not seen (behind the camera, out of view, or its back facing the camera).
     """
-    T = np.asarray(T_cam_target, dtype=float)
+    T = np.asarray(T_cam_target, dtype=float) @ pose_inverse(target.T_board_target)  # T_cam_board
     black, white, background = levels
-    # (X, Y, Z) = H (x, y, 1) maps the board plane z = 0 of {T} to {C}; det H = -(camera
-    # centre in {T})_z > 0 when the printed side faces the camera, and then the projection
+    # (X, Y, Z) = H (x, y, 1) maps the board plane z = 0 of {B} to {C}; det H = -(camera
+    # centre in {B})_z > 0 when the printed side faces the camera, and then the projection
     # keeps the edges' orientation.
     H = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])
     if np.linalg.det(H) <= 0:
