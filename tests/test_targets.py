@@ -94,7 +94,9 @@ def test_unknown_target_type_exits_2_with_one_line(tmp_path, capsys, monkeypatch
     code = cli.main(["board", str(path), "-o", str(tmp_path / "b.pdf")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
-    assert str(path) in err[0] and "unknown target type 'hexagons'" in err[0] and "charuco" in err[0]
+    assert (
+        str(path) in err[0] and "unknown target type 'hexagons'" in err[0] and "charuco" in err[0]
+    )
     assert not (tmp_path / "b.pdf").exists()
 
 

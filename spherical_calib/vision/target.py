@@ -82,7 +82,10 @@ def _dictionary_name(name: str) -> str | None:
 #: Registered target types: SPEC ``type`` string -> class (see :func:`register_target`).
 TARGET_TYPES: dict[str, type[PlanarTarget]] = {}
 #: Modules that define and register target types; imported on the first look-up.
-TARGET_MODULES: tuple[str, ...] = ()
+TARGET_MODULES: tuple[str, ...] = (
+    "spherical_calib.vision.chessboard",
+    "spherical_calib.vision.aprilgrid",
+)
 
 
 def register_target(cls: type[PlanarTarget]) -> type[PlanarTarget]:

@@ -1,0 +1,235 @@
+"""Point finders of the grid targets: the chessboard and Kalibr's AprilGrid (OpenCV).
+
+Each finder holds the OpenCV settings of one target and returns, from an 8-bit grayscale
+picture, ``(points_px (M, 2), ids (M,), n_features)``: the points sorted by id in OpenCV's pixel
+convention, their ids (the target's ``point_ids``) and the number of features found (grids or
+tags; 0 when the target is not seen), the contract of
+:meth:`~spherical_calib.vision.target.PlanarTarget.finder`.
+
+Both end with the refinement the ChArUco corners get (``refinement="symmetric"``, the default
+of :class:`~spherical_calib.vision.detect.DetectionOptions`): each point is moved to the
+picture's centre of point symmetry (:func:`~spherical_calib.vision.corners.
+refine_corners_symmetric`) within a disc where the printed pattern is point-symmetric about
+it; ``refinement="opencv"`` keeps OpenCV's own sub-pixel positions.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from spherical_calib.vision.corners import refine_corners_symmetric
+
+if TYPE_CHECKING:
+    from spherical_calib.vision.aprilgrid import AprilGridTarget
+    from spherical_calib.vision.chessboard import ChessboardTarget
+    from spherical_calib.vision.detect import DetectionOptions
+
+#: ``findChessboardCornersSB`` flags: a normalised histogram.
+CHESSBOARD_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE
+#: Shortest picture side searched at half size first, px (:class:`ChessboardFinder`).
+HALF_SIZE_MIN_PX = 720
+#: Symmetric window radius = clip(FACTOR x zone - MARGIN_PX, *LIMITS_PX), zone in px.
+RADIUS_FACTOR = 0.85
+RADIUS_MARGIN_PX = 1.5
+RADIUS_LIMITS_PX = (3.0, 20.0)
+
+
+def _options(options: DetectionOptions | None) -> DetectionOptions:
+    from spherical_calib.vision.detect import DetectionOptions
+
+    return options or DetectionOptions()
+
+
+def symmetric_radius_px(zone_px: np.ndarray) -> np.ndarray:
+    """Window radius of the symmetric refinement for a point-symmetric zone of ``zone_px``
+    (the distance out to which the pattern is symmetric, in the picture), px. Shape as given."""
+    zone = np.asarray(zone_px, dtype=float)
+    return np.clip(RADIUS_FACTOR * zone - RADIUS_MARGIN_PX, *RADIUS_LIMITS_PX)
+
+
+class ChessboardFinder:
+    """The corners of a chessboard: ``findChessboardCornersSB`` then the symmetric refinement.
+
+    With the symmetric refinement, a picture of at least :data:`HALF_SIZE_MIN_PX` on its short
+    side is searched at half size first (``INTER_AREA``; 4x faster, and within ~0.2 px of the
+    full-size corners, well inside the refinement's reach); the full picture only when that
+    fails.
+
+    The refinement's zone is each corner's distance to its nearest grid neighbour (one square:
+    a chessboard is point-symmetric about an inner corner out to its four squares).
+
+    Args:
+        target: The board.
+        options: Detection settings (``refinement``, ``interpolation``).
+    """
+
+    def __init__(self, target: ChessboardTarget, options: DetectionOptions | None = None) -> None:
+        self.target = target
+        self.options = _options(options)
+        self.pattern = (target.inner_x, target.inner_y)
+
+    def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Corners of an 8-bit grayscale picture (all of them or none).
+
+        Returns:
+            (corners, ids, n_grids): corners in OpenCV's order (= id), px, shape (M, 2); ids,
+            shape (M,); 1 if the grid was found, else 0 (and no corners).
+        """
+        symmetric = self.options.refinement == "symmetric"
+        corners = None
+        h, w = gray.shape
+        if symmetric and min(h, w) >= HALF_SIZE_MIN_PX:
+            even = gray[: 2 * (h // 2), : 2 * (w // 2)]
+            half = cv2.resize(even, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            corners = self._grid(half)
+            if corners is not None:  # half-size pixel i covers full-size pixels 2i, 2i + 1
+                corners = 2.0 * corners + 0.5
+        if corners is None:
+            corners = self._grid(gray)
+        if corners is None:
+            return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
+        if symmetric:
+            nx, ny = self.pattern
+            grid = corners.reshape(ny, nx, 2)
+            d = np.full((ny, nx), np.inf)
+            dx = np.linalg.norm(np.diff(grid, axis=1), axis=-1)  # (ny, nx - 1)
+            dy = np.linalg.norm(np.diff(grid, axis=0), axis=-1)  # (ny - 1, nx)
+            d[:, :-1] = np.minimum(d[:, :-1], dx)
+            d[:, 1:] = np.minimum(d[:, 1:], dx)
+            d[:-1, :] = np.minimum(d[:-1, :], dy)
+            d[1:, :] = np.minimum(d[1:, :], dy)
+            radius = symmetric_radius_px(d.ravel())
+            corners, _ = refine_corners_symmetric(
+                gray, corners, radius, interpolation=self.options.interpolation
+            )
+        return corners, np.arange(len(corners)), 1
+
+    def _grid(self, gray: np.ndarray) -> np.ndarray | None:
+        """``findChessboardCornersSB``'s corners (N, 2) float64, or None when not found."""
+        found, corners = cv2.findChessboardCornersSB(gray, self.pattern, flags=CHESSBOARD_FLAGS)
+        if not found or corners is None:
+            return None
+        return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+
+
+@functools.lru_cache(maxsize=8)
+def marker_cells(dictionary: str, n: int, border_bits: int) -> np.ndarray:
+    """Black cells of markers 0 .. n - 1 of an OpenCV dictionary as ``generateImageMarker``
+    draws them (one pixel a cell, row 0 at the top), border included. Shape (n, k, k) bool,
+    k = marker size + 2 border_bits; read-only."""
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    k = d.markerSize + 2 * border_bits
+    cells = np.stack([
+        cv2.aruco.generateImageMarker(d, i, k, borderBits=border_bits) < 128 for i in range(n)
+    ])  # fmt: skip
+    cells.setflags(write=False)
+    return cells
+
+
+def make_aprilgrid_detector(target: AprilGridTarget, subpix: bool) -> cv2.aruco.ArucoDetector:
+    """OpenCV's marker detector for the grid's dictionary with Kalibr's 2-bit tag border;
+    ``subpix``: ``CORNER_REFINE_SUBPIX`` (else OpenCV's default, no corner refinement)."""
+    from spherical_calib.vision.aprilgrid import BORDER_BITS
+
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
+    params = cv2.aruco.DetectorParameters()
+    params.markerBorderBits = BORDER_BITS
+    if subpix:
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(dictionary, params)
+
+
+def detect_tags(
+    detector: cv2.aruco.ArucoDetector, gray: np.ndarray, n_tags: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's tags in a picture: (ids (K,), corners (K, 4, 2) px in OpenCV's order).
+
+    Tags whose id is not on the grid are dropped, and so is every copy of an id seen twice (a
+    stray tag of the same family: its corners cannot be told from the grid's)."""
+    corners, ids, _ = detector.detectMarkers(gray)
+    if ids is None or len(ids) == 0:
+        return np.zeros(0, dtype=int), np.zeros((0, 4, 2))
+    ids = np.asarray(ids).reshape(-1).astype(int)
+    xy = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners])
+    values, counts = np.unique(ids, return_counts=True)
+    keep = (ids < n_tags) & np.isin(ids, values[counts == 1])
+    order = np.argsort(ids[keep], kind="stable")
+    return ids[keep][order], xy[keep][order]
+
+
+class AprilGridFinder:
+    """The tag corners of Kalibr's AprilGrid: ``cv2.aruco`` (2-bit border) finds the tags,
+    ``cornerSubPix`` moves each corner to the saddle point, then the symmetric refinement.
+
+    Each tag corner touches a corner square, so the picture is point-symmetric about it out to
+    min(gap, 2 bits) on the board (:func:`symmetric_zone_fraction` of the tag's side): the
+    windows follow from the tag's shorter side at that corner in the picture. OpenCV's own
+    marker corners are off by ~3 px here (the blurred corner squares join the tag's contour;
+    ``CORNER_REFINE_SUBPIX`` with its 5 px window barely moves them on a rendered 65 px tag):
+    ``cornerSubPix`` with a window of half the symmetric zone brings them to ~0.05 px, inside
+    the symmetric refinement's reach.
+
+    Args:
+        target: The grid.
+        options: Detection settings (``refinement``, ``interpolation``, ``aruco3``).
+    """
+
+    def __init__(self, target: AprilGridTarget, options: DetectionOptions | None = None) -> None:
+        self.target = target
+        self.options = _options(options)
+        self._detector = make_aprilgrid_detector(target, subpix=False)
+        if self.options.aruco3:
+            params = self._detector.getDetectorParameters()
+            params.useAruco3Detection = True
+            self._detector.setDetectorParameters(params)
+
+    def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Tag corners of an 8-bit grayscale picture.
+
+        Returns:
+            (points, ids, n_tags): points sorted by id (4 t + j, Kalibr's corner j of tag t),
+            px, shape (M, 2); ids, shape (M,); the number of the grid's tags found.
+        """
+        from spherical_calib.vision.aprilgrid import KALIBR_FROM_OPENCV
+
+        tag_ids, xy = detect_tags(self._detector, gray, self.target.n_tags)
+        if len(tag_ids) == 0:
+            return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
+        sides = np.linalg.norm(xy - np.roll(xy, 1, axis=1), axis=-1)  # side k-1 -> k
+        shorter = np.minimum(sides, np.roll(sides, -1, axis=1))  # both sides at corner k
+        zone = (symmetric_zone_fraction(self.target) * shorter).ravel()
+        points = saddle_points(gray, xy.reshape(-1, 2), zone)
+        if self.options.refinement == "symmetric":
+            points, _ = refine_corners_symmetric(
+                gray, points, symmetric_radius_px(zone), interpolation=self.options.interpolation
+            )
+        xy = points.reshape(-1, 4, 2)
+        ids = 4 * tag_ids[:, None] + KALIBR_FROM_OPENCV[None, :]
+        ids, points = ids.ravel(), xy.reshape(-1, 2)
+        order = np.argsort(ids, kind="stable")
+        return points[order], ids[order], len(tag_ids)
+
+
+def symmetric_zone_fraction(target: AprilGridTarget) -> float:
+    """How far out, as a fraction of the tag's side, the grid is point-symmetric about a tag
+    corner: min(gap, the 2-bit border) / tag_size."""
+    from spherical_calib.vision.aprilgrid import BORDER_BITS
+
+    return min(target.tag_spacing, BORDER_BITS / target.bits)
+
+
+def saddle_points(gray: np.ndarray, points_px: np.ndarray, zone_px: np.ndarray) -> np.ndarray:
+    """``cornerSubPix`` of each point with a window of half its symmetric zone (half-width
+    clipped to 2 .. 10 px; one call per window size). (M, 2) px -> (M, 2) px float64."""
+    half = np.clip(np.round(0.5 * np.asarray(zone_px, dtype=float)), 2, 10).astype(int)
+    out = np.asarray(points_px, dtype=np.float64).reshape(-1, 2).copy()
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+    for w in np.unique(half):
+        k = half == w
+        start = np.ascontiguousarray(out[k], dtype=np.float32).reshape(-1, 1, 2)
+        out[k] = cv2.cornerSubPix(gray, start, (int(w), int(w)), (-1, -1), criteria).reshape(-1, 2)
+    return out
