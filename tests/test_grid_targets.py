@@ -189,3 +189,40 @@ def test_nothing_found_is_named():
                          (APRILGRID, "no AprilTag of the grid found")):  # fmt: skip
         d = Detector(target_from_dict(data), CAMERA).detect(blank)
         assert not d.ok and reason in d.reason
+
+
+@pytest.mark.parametrize(
+    "data, baseline, max_rms_px, max_ratio",
+    [(CHESSBOARD, "chessboard", 0.010, 0.40), (APRILGRID, "aprilgrid-kalibr", 0.014, 0.05)],
+)
+def test_points_beat_a_plain_opencv_loop(data, baseline, max_rms_px, max_ratio):
+    """Eight independent placements (pose, turn, sub-pixel position, noise, light) in this
+    800 x 640 camera gave RMS errors of 0.0073 px (chessboard; SB + cornerSubPix: 0.025 px)
+    and 0.0104 px (AprilGrid; aruco + Kalibr's 2 x 2 cornerSubPix: 1.65 px, its corners ~2 px
+    off); benchmarks/targets.py runs 30 a type in the default scene. The gates sit ~1.4x
+    above: the RMS of ~300 points from 8 pictures varies by ~10%."""
+    from spherical_calib.vision.point_study import point_study
+
+    s = point_study(target_from_dict(data), CAMERA, n_draws=8, seed=1, baseline=baseline)
+    assert s.found_ours.all() and s.gross_ours == 0 and len(s.ours) > 250
+    assert s.rms_ours_px < max_rms_px and s.ratio < max_ratio, (s.rms_ours_px, s.ratio)
+
+
+def test_a_wrong_chessboard_grid_is_not_returned():
+    """In this placement (a 45 degree turn) findChessboardCornersSB returns a wrong grid (its
+    last column repeats a neighbour's, up to 168 px off): the finder returns the right grid or
+    none, never that one."""
+    import cv2
+
+    from spherical_calib.vision.point_study import random_placement
+    from spherical_calib.vision.render import RenderOptions, render_with_options
+
+    target = ChessboardTarget(7, 6, 0.004)
+    rng = np.random.default_rng([2, 6])
+    T = random_placement(target, rng)
+    gray = render_with_options(T, target, CAMERA, RenderOptions(), rng)
+    truth = truth_px(target, T)
+    found, sb = cv2.findChessboardCornersSB(gray, (7, 6), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    assert found and np.max(np.linalg.norm(sb.reshape(-1, 2) - truth, axis=1)) > 10
+    points, ids, n = target.finder(None).find(gray)
+    assert n == len(ids) == 0 or np.max(np.linalg.norm(points - truth[ids], axis=1)) < 0.05

@@ -83,6 +83,9 @@ class AprilGridTarget(PlanarTarget):
     not_found: ClassVar[str] = "no AprilTag of the grid found"
     pitch_name: ClassVar[str] = "tag"
     front_z: ClassVar[int] = 1
+    #: ChArUco's planning figure (0.0185 px) times this type's point noise over ChArUco's on
+    #: the same rendered placements (benchmarks/targets.py: 0.0053 / 0.0043 px per axis).
+    nominal_sigma_px: ClassVar[float | None] = 0.023
     LENGTH_FIELDS: ClassVar[tuple[str, ...]] = ("tag_size",)
 
     def __post_init__(self) -> None:

@@ -75,45 +75,75 @@ class ChessboardFinder:
     def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """Corners of an 8-bit grayscale picture (all of them or none).
 
+        A grid is kept only if it is one: no two corners closer than half the median spacing
+        and, with the symmetric refinement, every corner's refinement converged (SB has been
+        seen to return a grid with a column repeated, near a 45 degree turn); else the full
+        picture is tried, then nothing is returned.
+
         Returns:
             (corners, ids, n_grids): corners in OpenCV's order (= id), px, shape (M, 2); ids,
             shape (M,); 1 if the grid was found, else 0 (and no corners).
         """
         symmetric = self.options.refinement == "symmetric"
-        corners = None
         h, w = gray.shape
-        if symmetric and min(h, w) >= HALF_SIZE_MIN_PX:
-            even = gray[: 2 * (h // 2), : 2 * (w // 2)]
-            half = cv2.resize(even, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-            corners = self._grid(half)
-            if corners is not None:  # half-size pixel i covers full-size pixels 2i, 2i + 1
-                corners = 2.0 * corners + 0.5
-        if corners is None:
-            corners = self._grid(gray)
-        if corners is None:
-            return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
-        if symmetric:
-            nx, ny = self.pattern
-            grid = corners.reshape(ny, nx, 2)
-            d = np.full((ny, nx), np.inf)
-            dx = np.linalg.norm(np.diff(grid, axis=1), axis=-1)  # (ny, nx - 1)
-            dy = np.linalg.norm(np.diff(grid, axis=0), axis=-1)  # (ny - 1, nx)
-            d[:, :-1] = np.minimum(d[:, :-1], dx)
-            d[:, 1:] = np.minimum(d[:, 1:], dx)
-            d[:-1, :] = np.minimum(d[:-1, :], dy)
-            d[1:, :] = np.minimum(d[1:, :], dy)
-            radius = symmetric_radius_px(d.ravel())
-            corners, _ = refine_corners_symmetric(
-                gray, corners, radius, interpolation=self.options.interpolation
-            )
-        return corners, np.arange(len(corners)), 1
+        tries = [1.0] if not symmetric or min(h, w) < HALF_SIZE_MIN_PX else [0.5, 1.0]
+        for scale in tries:
+            if scale == 1.0:
+                corners = self._grid(gray)
+            else:
+                even = gray[: 2 * (h // 2), : 2 * (w // 2)]
+                corners = self._grid(cv2.resize(even, (w // 2, h // 2),
+                                                interpolation=cv2.INTER_AREA))  # fmt: skip
+                if corners is not None:  # half-size pixel i covers full-size 2i, 2i + 1
+                    corners = 2.0 * corners + 0.5
+            if corners is None:
+                continue
+            spacing = self._spacing(corners)
+            ok = np.ones(len(corners), dtype=bool)
+            if symmetric:
+                corners, ok = refine_corners_symmetric(
+                    gray, corners, symmetric_radius_px(spacing),
+                    interpolation=self.options.interpolation,
+                )  # fmt: skip
+            gaps = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
+            np.fill_diagonal(gaps, np.inf)
+            if ok.all() and gaps.min() > 0.5 * np.median(spacing):
+                return corners, np.arange(len(corners)), 1
+        return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
+
+    def _spacing(self, corners: np.ndarray) -> np.ndarray:
+        """Each corner's distance to its nearest grid neighbour (along a row or a column), px.
+        Shape (N,)."""
+        nx, ny = self.pattern
+        grid = corners.reshape(ny, nx, 2)
+        d = np.full((ny, nx), np.inf)
+        dx = np.linalg.norm(np.diff(grid, axis=1), axis=-1)  # (ny, nx - 1)
+        dy = np.linalg.norm(np.diff(grid, axis=0), axis=-1)  # (ny - 1, nx)
+        d[:, :-1] = np.minimum(d[:, :-1], dx)
+        d[:, 1:] = np.minimum(d[:, 1:], dx)
+        d[:-1, :] = np.minimum(d[:-1, :], dy)
+        d[1:, :] = np.minimum(d[1:, :], dy)
+        return d.ravel()
 
     def _grid(self, gray: np.ndarray) -> np.ndarray | None:
-        """``findChessboardCornersSB``'s corners (N, 2) float64, or None when not found."""
+        """``findChessboardCornersSB``'s corners (N, 2) float64 in the target's order, or None
+        when not found.
+
+        SB starts next to a white outer square, but not always: near a 45 degree turn it can
+        return the grid turned by 180 degrees (seen on rendered pictures). The order is
+        therefore checked on the picture: the square between corners 0, 1, nx, nx + 1 is white
+        and its neighbour between corners 1, 2, nx + 1, nx + 2 black; where the picture says
+        the opposite, the order is reversed (the grid turned by 180 degrees)."""
         found, corners = cv2.findChessboardCornersSB(gray, self.pattern, flags=CHESSBOARD_FLAGS)
         if not found or corners is None:
             return None
-        return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+        corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+        nx = self.pattern[0]
+        white = corners[[0, 1, nx, nx + 1]].mean(axis=0)
+        black = corners[[1, 2, nx + 1, nx + 2]].mean(axis=0)
+        if _mean_around(gray, white) < _mean_around(gray, black):
+            corners = corners[::-1].copy()
+        return corners
 
 
 @functools.lru_cache(maxsize=8)
@@ -170,8 +200,9 @@ class AprilGridFinder:
     windows follow from the tag's shorter side at that corner in the picture. OpenCV's own
     marker corners are off by ~3 px here (the blurred corner squares join the tag's contour;
     ``CORNER_REFINE_SUBPIX`` with its 5 px window barely moves them on a rendered 65 px tag):
-    ``cornerSubPix`` with a window of half the symmetric zone brings them to ~0.05 px, inside
-    the symmetric refinement's reach.
+    ``cornerSubPix`` with a window of 3/4 of the symmetric zone brings them to ~0.05 px, inside
+    the symmetric refinement's reach. A corner whose symmetric refinement does not converge is
+    dropped.
 
     Args:
         target: The grid.
@@ -203,13 +234,12 @@ class AprilGridFinder:
         shorter = np.minimum(sides, np.roll(sides, -1, axis=1))  # both sides at corner k
         zone = (symmetric_zone_fraction(self.target) * shorter).ravel()
         points = saddle_points(gray, xy.reshape(-1, 2), zone)
+        ids = (4 * tag_ids[:, None] + KALIBR_FROM_OPENCV[None, :]).ravel()
         if self.options.refinement == "symmetric":
-            points, _ = refine_corners_symmetric(
+            points, ok = refine_corners_symmetric(
                 gray, points, symmetric_radius_px(zone), interpolation=self.options.interpolation
             )
-        xy = points.reshape(-1, 4, 2)
-        ids = 4 * tag_ids[:, None] + KALIBR_FROM_OPENCV[None, :]
-        ids, points = ids.ravel(), xy.reshape(-1, 2)
+            points, ids = points[ok], ids[ok]  # a corner whose refinement failed is dropped
         order = np.argsort(ids, kind="stable")
         return points[order], ids[order], len(tag_ids)
 
@@ -222,10 +252,19 @@ def symmetric_zone_fraction(target: AprilGridTarget) -> float:
     return min(target.tag_spacing, BORDER_BITS / target.bits)
 
 
+def _mean_around(gray: np.ndarray, xy: np.ndarray) -> float:
+    """Mean grey level of the 3 x 3 pixels around a point (clipped to the picture)."""
+    h, w = gray.shape
+    u, v = int(round(xy[0])), int(round(xy[1]))
+    patch = gray[max(v - 1, 0) : min(v + 2, h), max(u - 1, 0) : min(u + 2, w)]
+    return float(patch.mean()) if patch.size else 0.0
+
+
 def saddle_points(gray: np.ndarray, points_px: np.ndarray, zone_px: np.ndarray) -> np.ndarray:
-    """``cornerSubPix`` of each point with a window of half its symmetric zone (half-width
-    clipped to 2 .. 10 px; one call per window size). (M, 2) px -> (M, 2) px float64."""
-    half = np.clip(np.round(0.5 * np.asarray(zone_px, dtype=float)), 2, 10).astype(int)
+    """``cornerSubPix`` of each point with a window of 3/4 of its symmetric zone (half-width
+    clipped to 4 .. 10 px: OpenCV's marker corners start up to ~4 px off; one call per window
+    size). (M, 2) px -> (M, 2) px float64."""
+    half = np.clip(np.round(0.75 * np.asarray(zone_px, dtype=float)), 4, 10).astype(int)
     out = np.asarray(points_px, dtype=np.float64).reshape(-1, 2).copy()
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
     for w in np.unique(half):

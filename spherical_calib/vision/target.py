@@ -123,8 +123,10 @@ class PlanarTarget:
     front_z: ClassVar[int] = -1
     #: What :attr:`pitch` is, for messages ("square", "spacing").
     pitch_name: ClassVar[str] = "pitch"
-    #: The point noise per image axis of this type's finder on the renderer's pictures, px (the
-    #: planner's default; measured by ``benchmarks/targets.py``); None: not measured.
+    #: The point noise per image axis to plan with, px (the planner's default): ChArUco's
+    #: figure of issue 10, and for another type that figure times the ratio of the type's
+    #: point noise to ChArUco's on the same rendered placements (``benchmarks/targets.py``);
+    #: None: not measured (the planner then uses ChArUco's).
     nominal_sigma_px: ClassVar[float | None] = None
     #: The dataclass fields that are lengths (m), scaled by :meth:`scaled`.
     LENGTH_FIELDS: ClassVar[tuple[str, ...]] = ()
