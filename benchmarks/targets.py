@@ -9,11 +9,13 @@ and by a plain OpenCV loop, against the renderer's truth. Boards of the default 
 AprilGrid 4 x 3 tags of 6 mm, spacing 0.3.
 
 NEES (:func:`spherical_calib.validation.corner_study.corner_study`, the five-bar "clean"
-case): D independent devices and placements per type, each rendered, detected and calibrated
+case): D independent devices and placements per type (chessboard and AprilGrid; ChArUco's
+are benchmarks/corner_level.py's), each rendered (grid x grid poses), detected and calibrated
 at the corner level; NEES/14 per draw (1 when the sigmas are honest, standard error of the
-mean sqrt(2 / (14 D))).
+mean sqrt(2 / (14 D))). ``--nees-draws 12 --grid 4 --seed 5`` is the slow test's run
+(tests/test_target_calibration.py).
 
-    python benchmarks/targets.py [--draws 30] [--nees-draws 0] [--grid 5] [--seed 0]
+    python benchmarks/targets.py [--draws 30] [--nees-draws 0] [--grid 4] [--seed 0]
 """
 
 from __future__ import annotations
@@ -65,22 +67,23 @@ def nees_table(draws: int, grid: int, seed: int) -> str:
     from spherical_calib.validation.corner_study import corner_study
 
     lines = [f"corner-level NEES/n over {draws} independent devices ({grid}x{grid} pictures)",
-             f"{'target':<11} {'NEES/n':>7} {'+-se':>6} {'NSE/n':>6} {'chi2/6':>7} "
+             f"{'target':<11} {'NEES/n':>7} {'+-se':>6} {'NSE/n':>6} {'held-out chi2/6':>15} "
              f"{'outliers':>8} {'sigma px':>8}"]  # fmt: skip
-    for name in TARGETS:
+    for name in ("chessboard", "aprilgrid"):
         with tempfile.TemporaryDirectory() as tmp:
-            s = corner_study(tmp, case="clean", n_draws=draws, grid=grid, seed=seed,
-                             target=target_from_dict(TARGETS[name]))  # fmt: skip
+            s = corner_study(tmp, case="clean", n_draws=draws, grid=grid, n_holdout=2,
+                             seed=seed, target=target_from_dict(TARGETS[name]))  # fmt: skip
         se = math.sqrt(2 / (s.n_params * draws))
         lines.append(f"{name:<11} {np.mean(s.nees):>7.3f} {se:>6.3f} {np.mean(s.nse):>6.3f} "
-                     f"{np.mean(s.predictive):>7.3f} {int(np.sum(s.false_outliers)):>8} "
+                     f"{np.mean(s.predictive):>15.3f} {int(np.sum(s.false_outliers)):>8} "
                      f"{np.mean(s.detector_sigma_px):>8.4f}")  # fmt: skip
     lines.append("target: NEES/n in 0.8-1.25 (issue 27)")
     return "\n".join(lines)
 
 
-def main(draws: int = 30, nees_draws: int = 0, grid: int = 5, seed: int = 0) -> None:
-    print(points_table(draws, seed))
+def main(draws: int = 30, nees_draws: int = 0, grid: int = 4, seed: int = 0) -> None:
+    if draws:
+        print(points_table(draws, seed))
     if nees_draws:
         print()
         print(nees_table(nees_draws, grid, seed))
@@ -90,7 +93,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--draws", type=int, default=30)
     parser.add_argument("--nees-draws", type=int, default=0)
-    parser.add_argument("--grid", type=int, default=5)
+    parser.add_argument("--grid", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     a = parser.parse_args()
     main(a.draws, a.nees_draws, a.grid, a.seed)

@@ -25,7 +25,8 @@ from spherical_calib.vision.target import (
 )
 
 CHARUCO = {"type": "charuco", "squares_x": 8, "squares_y": 6, "square_length": 0.004,
-           "marker_length": 0.003, "dictionary": "DICT_5X5_100", "legacy_pattern": False}  # fmt: skip
+           "marker_length": 0.003, "dictionary": "DICT_5X5_100",
+           "legacy_pattern": False}  # fmt: skip
 CAMERA = Camera((640, 512), np.array([[1800.0, 0, 319.5], [0, 1800, 255.5], [0, 0, 1]]),
                 np.zeros(5))  # fmt: skip
 
