@@ -62,6 +62,9 @@ class UpSquare(PlanarTarget):
     def as_dict(self) -> dict[str, Any]:
         return {"type": self.type}
 
+    def describe(self) -> list[str]:
+        return ["a 4 x 4 mm test sheet"]
+
 
 def test_target_json_dispatches_on_type(tmp_path):
     types = target_types()
@@ -142,3 +145,24 @@ def test_a_target_with_y_up_is_printed_and_rendered_from_the_front():
     back = T @ make_pose(so3_exp(np.array([np.pi, 0.0, 0.0])), np.zeros(3))
     behind = render_clean(back, target, CAMERA, blur_sigma_px=0.0, illumination=0.0)
     assert np.all(behind == 80.0)
+
+
+def test_pdf_of_a_target_without_rectangles_fills_its_outline(tmp_path):
+    """A target made of other shapes is filled along its outline's cycles: UpSquare's one
+    rectangle, turned into the board frame (y down) and onto the page (y up again)."""
+    import re
+
+    from spherical_calib.vision.board import write_board
+
+    result = write_board(UpSquare(), tmp_path / "b.pdf", margin=0.0)
+    text = result.path.read_bytes().decode("latin-1")
+    path = re.findall(r"([\d.]+) ([\d.]+) ([ml])\n", text)
+    assert [op for _, _, op in path] == ["m", "l", "l", "l"] and "\nh\nf\n" in text
+    pt = 72 / 0.0254
+    page_w, page_h = result.page_size_m
+    x_off, top = (page_w - 0.004) / 2, page_h  # the caption is below the board
+    xy = np.array([[float(x), float(y)] for x, y, _ in path]) / pt
+    # {B} corners of the rectangle: x in [1, 2] mm, y_B in [0.5, 1.5] mm; page y = top - y_B
+    expected = {(x_off + x, top - y) for x in (0.001, 0.002) for y in (0.0005, 0.0015)}
+    got = {tuple(p) for p in np.round(xy, 7)}
+    assert got == {tuple(np.round(p, 7)) for p in expected}

@@ -81,7 +81,7 @@ def test_target_dict_round_trip(sx, sy, square, ratio, legacy):
 @pytest.mark.parametrize(
     "change, message",
     [
-        ({"type": "hexagons"}, "unknown target type 'hexagons'; known types: charuco"),
+        ({"type": "hexagons"}, "unknown target type 'hexagons'; known types: "),
         ({"dictionary": "DICT_9X9_1"}, "unknown dictionary"),
         ({"dictionary": 5}, "unknown dictionary"),
         ({"squares_x": 1}, "squares_x must be an integer >= 2"),

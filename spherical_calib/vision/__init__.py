@@ -1,5 +1,6 @@
-"""The vision measurement system: ChArUco target, camera model, detection and PnP with pose
-covariance, the synthetic renderer, intrinsic calibration and the accuracy study.
+"""The vision measurement system: the targets (ChArUco, chessboard, AprilGrid, behind one
+protocol), camera model, detection and PnP with pose covariance, the synthetic renderer,
+intrinsic calibration and the accuracy studies.
 
 The only package that imports cv2. This file imports nothing, so that the numpy-only modules
 (:mod:`.target`, :mod:`.camera`) can be used without loading OpenCV. Module dependencies run

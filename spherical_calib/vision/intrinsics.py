@@ -44,7 +44,7 @@ class PictureCalibration:
         image: The picture's file name.
         used: Whether it entered the final calibration.
         reason: Why not, None if used.
-        n_corners: ChArUco corners found.
+        n_corners: The target's points found.
         rms_px: Its reprojection RMS in the final calibration, px (NaN if not used).
     """
 

@@ -135,7 +135,7 @@ class PlanarTarget:
 
     @property
     def point_ids(self) -> np.ndarray:
-        """Ids of the target's points (SPEC §9.2). Shape (N,) int."""
+        """Ids of the target's points (SPEC §9.2), ascending. Shape (N,) int."""
         raise NotImplementedError
 
     @property
