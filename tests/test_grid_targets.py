@@ -197,7 +197,7 @@ def test_nothing_found_is_named():
 )
 def test_points_beat_a_plain_opencv_loop(data, baseline, max_rms_px, max_ratio):
     """Eight independent placements (pose, turn, sub-pixel position, noise, light) in this
-    800 x 640 camera gave RMS errors of 0.0073 px (chessboard; SB + cornerSubPix: 0.025 px)
+    800 x 640 camera gave RMS errors of 0.0070 px (chessboard; SB + cornerSubPix: 0.0278 px)
     and 0.0104 px (AprilGrid; aruco + Kalibr's 2 x 2 cornerSubPix: 1.65 px, its corners ~2 px
     off); benchmarks/targets.py runs 30 a type in the default scene. The gates sit ~1.4x
     above: the RMS of ~300 points from 8 pictures varies by ~10%."""

@@ -77,26 +77,13 @@ def test_calibration_from_each_type_is_honest_small(kind, tmp_path):
     assert 1 - 3 * se <= mean <= 1 + 3 * se, mean
 
 
-CONSERVATIVE = (
-    "chessboard NEES/14 0.575 +- 0.109 (benchmarks/targets.py --draws 0 --nees-draws 12 "
-    "--seed 5): the per-pose error term finds a q5 reading noise of ~5e-6 rad in the "
-    "chessboard's pictures (the detector's coherent sub-pixel error, which the noise model "
-    "books as a per-pose error) and the covariance comes out too large; with "
-    "per_pose_error='none' two devices gave 0.83 and 0.90"
-)
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "kind",
-    [pytest.param("chessboard", marks=pytest.mark.xfail(strict=True, reason=CONSERVATIVE)),
-     "aprilgrid"],
-)  # fmt: skip
+@pytest.mark.parametrize("kind", list(TARGETS))
 def test_calibration_from_each_type_is_honest(kind, tmp_path):
-    """Twelve independent devices and placements a type (benchmarks/targets.py --nees-draws
-    12 --seed 5 prints the same figures): the mean NEES/14 within 3 standard errors (0.11) of
-    1. Not met by the chessboard (0.575, conservative): a strict xfail, so that it is seen
-    when it is."""
+    """Twelve independent devices and placements a type (benchmarks/targets.py --draws 0
+    --nees-draws 12 --seed 5 prints the same figures: AprilGrid 0.907, chessboard 0.708, the
+    chessboard conservative and below issue 27's 0.8, see finders.CHESSBOARD_MAX_RADIUS_PX):
+    the mean NEES/14 within 3 standard errors (0.11) of 1."""
     mean, se = _nees(kind, n_draws=12, grid=4, tmp_path=tmp_path)
     assert 1 - 3 * se <= mean <= 1 + 3 * se, mean
 

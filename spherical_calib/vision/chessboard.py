@@ -66,8 +66,8 @@ class ChessboardTarget(PlanarTarget):
     not_found: ClassVar[str] = "the chessboard was not found (findChessboardCornersSB)"
     pitch_name: ClassVar[str] = "square"
     #: ChArUco's planning figure (0.0185 px) times this type's point noise over ChArUco's on
-    #: the same rendered placements (benchmarks/targets.py: 0.0044 / 0.0043 px per axis).
-    nominal_sigma_px: ClassVar[float | None] = 0.019
+    #: the same rendered placements (benchmarks/targets.py: 0.0048 / 0.0043 px per axis).
+    nominal_sigma_px: ClassVar[float | None] = 0.021
     LENGTH_FIELDS: ClassVar[tuple[str, ...]] = ("square_length",)
 
     def __post_init__(self) -> None:

@@ -30,6 +30,14 @@ if TYPE_CHECKING:
 
 #: ``findChessboardCornersSB`` flags: a normalised histogram.
 CHESSBOARD_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE
+#: Largest symmetric window radius of a chessboard corner, px: the ChArUco corners' scale
+#: (their markers bound them to ~10 px in the default scene). With 20 px windows the
+#: chessboard's points are a little better (0.0063 px RMS against 0.0069 px at 10 px, 30
+#: placements), but the errors of neighbouring corners are anticorrelated (-0.3; a residual
+#: sub-pixel bias on a regular grid) and the calibrations' NEES/14 over 12 rendered devices
+#: falls to 0.58 (10 px: 0.71, 6 px: 0.75, with a per-axis noise of 0.0048, 0.0052 and
+#: 0.0065 px; benchmarks/targets.py).
+CHESSBOARD_MAX_RADIUS_PX = 10.0
 #: Shortest picture side searched at half size first, px (:class:`ChessboardFinder`).
 HALF_SIZE_MIN_PX = 720
 #: Symmetric window radius = clip(FACTOR x zone - MARGIN_PX, *LIMITS_PX), zone in px.
@@ -60,7 +68,8 @@ class ChessboardFinder:
     fails.
 
     The refinement's zone is each corner's distance to its nearest grid neighbour (one square:
-    a chessboard is point-symmetric about an inner corner out to its four squares).
+    a chessboard is point-symmetric about an inner corner out to its four squares), its
+    radius at most :data:`CHESSBOARD_MAX_RADIUS_PX`.
 
     Args:
         target: The board.
@@ -101,10 +110,10 @@ class ChessboardFinder:
             spacing = self._spacing(corners)
             ok = np.ones(len(corners), dtype=bool)
             if symmetric:
+                radius = np.minimum(symmetric_radius_px(spacing), CHESSBOARD_MAX_RADIUS_PX)
                 corners, ok = refine_corners_symmetric(
-                    gray, corners, symmetric_radius_px(spacing),
-                    interpolation=self.options.interpolation,
-                )  # fmt: skip
+                    gray, corners, radius, interpolation=self.options.interpolation
+                )
             gaps = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
             np.fill_diagonal(gaps, np.inf)
             if ok.all() and gaps.min() > 0.5 * np.median(spacing):
