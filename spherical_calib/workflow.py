@@ -27,7 +27,7 @@ from spherical_calib.kinematics.scene import (
 from spherical_calib.outputs import StagedOutputs, check_output_dir, check_outputs
 from spherical_calib.simulation import Device, random_errors
 from spherical_calib.vision.camera import Camera, default_camera
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget
 
 TRUTH_FILE = "truth.json"
 
@@ -57,14 +57,19 @@ class SimulatedDataset:
     images: tuple[str, ...]
 
 
-def default_device(seed: int = 0, length_m: float = 3e-4, angle_deg: float = 0.3) -> Device:
+def default_device(
+    seed: int = 0,
+    length_m: float = 3e-4,
+    angle_deg: float = 0.3,
+    target: PlanarTarget | None = None,
+) -> Device:
     """A device with seeded random errors (tenths of a mm and of a degree) in the default
-    scene, its board centred on the platform axis."""
-    target = default_target()
+    scene, its board (default :func:`default_target`) centred on the platform axis."""
+    target = target or default_target()
     return Device(
         errors=random_errors(np.random.default_rng(seed), length_m, angle_deg),
         T_cam_base=default_T_cam_base(),
-        T_M_target=default_T_M_target(target.size),
+        T_M_target=default_T_M_target(target.size) @ target.T_board_target,
     )
 
 
@@ -75,11 +80,12 @@ def mechanism_device(
     length_m: float = 3e-4,
     angle_deg: float = 0.3,
     camera: Camera | None = None,
-) -> tuple[Device, CharucoTarget]:
+    target: PlanarTarget | None = None,
+) -> tuple[Device, PlanarTarget]:
     """A device of any mechanism with seeded random errors, and a board, in a scene that sees
     the board at the poses ``q`` (:func:`~spherical_calib.kinematics.scene.scene_facing`).
 
-    The board is the default 8 x 6 one, its squares scaled so that it spans at least a third of
+    The board is ``target`` (default the 8 x 6 one), scaled so that it spans at least a third of
     the reach of its centre over the poses (a long arm needs a bigger board to be seen)."""
     from spherical_calib.kinematics.scene import scene_facing
     from spherical_calib.simulation import random_parameters
@@ -89,13 +95,12 @@ def mechanism_device(
     T_base_M = mechanism.pose_and_jacobian(np.zeros(mechanism.n_params), np.asarray(q))[0]
     p = T_base_M[:, :3, 3]
     reach = float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=-1)))
-    base = default_target().as_dict()
-    scale = max(1.0, reach / 3 / default_target().size[0])
-    target = CharucoTarget.from_dict(
-        base | {"square_length": base["square_length"] * scale,
-                "marker_length": base["marker_length"] * scale}
-    )  # fmt: skip
+    target = target or default_target()
+    scale = max(1.0, reach / 3 / target.size[0])
+    if scale > 1.0:
+        target = target.scaled(scale)
     X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    Y = Y @ target.T_board_target
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, mechanism=mechanism), target
 
 
@@ -125,7 +130,7 @@ def platform_device(
     seed: int = 0,
     length_m: float = 3e-4,
     angle_deg: float = 0.3,
-    target: CharucoTarget | None = None,
+    target: PlanarTarget | None = None,
     T_M_cam: np.ndarray | None = None,
     distance_m: float | None = None,
 ) -> Device:
@@ -154,6 +159,7 @@ def platform_device(
         errors = random_parameters(mech.device, rng, length_m, angle_deg)
     target = target or platform_target()
     X, Y = default_platform_placement(mech, target.size, T_M_cam, distance_m)
+    Y = Y @ target.T_board_target  # the placement is of the canonical board frame
     geometry = getattr(mech, "geometry", None) or Geometry.nominal()
     return Device(errors=errors, T_cam_base=X, T_M_target=Y, geometry=geometry, mechanism=mech)
 
@@ -165,7 +171,7 @@ VISIBLE_MARGIN_PX = 20.0
 def visible_range_deg(
     device: Device,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     grid: int,
     max_deg: float,
     margin_px: float = VISIBLE_MARGIN_PX,
@@ -240,7 +246,7 @@ class RobotScene:
     q_reported: np.ndarray
     q_true: np.ndarray
     camera: Camera
-    target: CharucoTarget
+    target: PlanarTarget
     sigma_t_m: float
     sigma_r_rad: float
 
@@ -298,7 +304,7 @@ def _pose_columns(T: np.ndarray) -> np.ndarray:
 
 
 def truth_dict(device: Device, q: np.ndarray, images, T_cam_target, camera: Camera,
-               target: CharucoTarget, render: dict) -> dict:  # fmt: skip
+               target: PlanarTarget, render: dict) -> dict:  # fmt: skip
     """The content of ``truth.json``."""
     mech = device.model
     names = mech.joint_names
@@ -366,7 +372,7 @@ def simulate_dataset(
     range_deg: float = 40.0,
     seed: int = 0,
     camera: Camera | None = None,
-    target: CharucoTarget | None = None,
+    target: PlanarTarget | None = None,
     render=None,
     progress: bool = True,
     workers: int = 2,

@@ -49,7 +49,7 @@ from spherical_calib.simulation import Device as Truth
 from spherical_calib.simulation import random_errors, random_parameters
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.render import RenderOptions, render_with_options, write_image
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Default positioning error (1 sigma per joint): revolute rad, prismatic m.
 POSITIONING_ERROR = (math.radians(3.0 / 60.0), 20e-6)
@@ -195,7 +195,7 @@ def simulated(
 def simulated_scene(
     mechanism: Mechanism,
     camera: Camera,
-    target: CharucoTarget,
+    target: PlanarTarget,
     plan: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The true placement (the chain's X, Y: T_cam_base, T_M_target) when none is given: the
@@ -206,13 +206,15 @@ def simulated_scene(
     if rig_of(mechanism) == "platform":
         from spherical_calib.kinematics.scene import default_platform_placement
 
-        return default_platform_placement(mechanism, target.size)
+        X, Y = default_platform_placement(mechanism, target.size)
+        return X, Y @ target.T_board_target
     if isinstance(mechanism, FiveBar):
-        return default_T_cam_base(), default_T_M_target(target.size)
+        return default_T_cam_base(), default_T_M_target(target.size) @ target.T_board_target
     from spherical_calib.kinematics.scene import scene_facing
 
     T_base_M = mechanism.pose_and_jacobian(np.zeros(mechanism.n_params), plan)[0]
-    return scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    X, Y = scene_facing(T_base_M, target.size, float(camera.K[0, 0]), float(camera.width))
+    return X, Y @ target.T_board_target
 
 
 class SimulatedCamera:
@@ -231,7 +233,7 @@ class SimulatedCamera:
         device: SimulatedDevice,
         truth: Truth,
         camera: Camera,
-        target: CharucoTarget,
+        target: PlanarTarget,
         render: RenderOptions | None = None,
     ) -> None:
         self.device = device

@@ -112,7 +112,9 @@ def placement(args: argparse.Namespace, mechanism):
         from spherical_calib.kinematics.scene import default_platform_placement
         from spherical_calib.workflow import platform_target
 
-        X, Y = default_platform_placement(mechanism, platform_target().size)
+        board = platform_target()
+        X, Y = default_platform_placement(mechanism, board.size)
+        Y = Y @ board.T_board_target
         return (X, Y, None, mechanism, "the built-in camera-on-platform scene (the board "
                 "0.45 m ahead at home); give --dataset, --scene or --model for your own",
                 None)  # fmt: skip

@@ -13,8 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="render a synthetic device's pictures: a DATASET plus truth.json",
-        description="Draw a device with random errors (or seed it), render ChArUco pictures over "
-        "a grid of the workspace and write a DATASET (joints.csv, camera.json, target.json, "
+        description="Draw a device with random errors (or seed it), render pictures of the target "
+        "(the built-in ChArUco board, or --target) over a grid of the workspace and write a "
+        "DATASET (joints.csv, camera.json, target.json, "
         "images/) with truth.json.",
     )
     p.add_argument("outdir", metavar="OUTDIR")
@@ -27,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--joint-noise-deg", type=float, default=0.0, metavar="SIGMA",
                    help="the revolute joints' readings off the joints the pictures show by "
                    "N(0, SIGMA^2) per picture, deg (default 0: exact readings)")  # fmt: skip
+    p.add_argument("--target", metavar="JSON",
+                   help="target.json of the board to render (SPEC §9.2; default an 8 x 6 ChArUco "
+                   "board of 4 mm squares, the size the default scene is made for)")  # fmt: skip
     p.add_argument("--mechanism", metavar="FILE",
                    help="simulate this mechanism (SPEC §5; a serial chain: N per joint over "
                    "+-range-deg around zero, within the joint limits)")  # fmt: skip
@@ -76,10 +80,14 @@ def run_simulate(args: argparse.Namespace) -> int:
     _check_joint_noise(args.joint_noise_deg)
     check_simulate_outputs(args.outdir)
     q = target = camera = None
+    if args.target:
+        from spherical_calib.vision.target import load_target
+
+        target = load_target(args.target)
     mechanism = mechanism_from_args(args)
     rig_note = ""
     if rig_of(mechanism) == "platform":
-        device, camera, target, q, half = platform_simulation(mechanism, args)
+        device, camera, target, q, half = platform_simulation(mechanism, args, target)
         rig_note = (f" (camera on the platform: the board stays in view over +-{half:.1f} "
                     f"deg)")  # fmt: skip
     elif args.mechanism:
@@ -91,9 +99,9 @@ def run_simulate(args: argparse.Namespace) -> int:
                              f"a five-bar or a serial chain")  # fmt: skip
         q = joint_grid(mechanism, args.grid, args.range_deg)
         device, target = mechanism_device(mechanism, q, args.seed, args.error_mm * 1e-3,
-                                          args.error_deg)  # fmt: skip
+                                          args.error_deg, target=target)  # fmt: skip
     else:
-        device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg)
+        device = default_device(args.seed, args.error_mm * 1e-3, args.error_deg, target)
     sim = simulate_dataset(
         args.outdir, device=device, q=q, grid=args.grid, range_deg=args.range_deg,
         seed=args.seed, progress=_progress(args), workers=args.workers, target=target,
@@ -109,10 +117,10 @@ def run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def platform_simulation(mechanism, args: argparse.Namespace):
+def platform_simulation(mechanism, args: argparse.Namespace, target=None):
     """(device, camera, target, joints, half range deg) of a simulated camera on the platform:
     the joint grid spans the range where the fixed board stays in view (at most
-    ``--range-deg``)."""
+    ``--range-deg``); the board ``target`` (default the platform's 160 x 120 mm ChArUco)."""
     from spherical_calib.exceptions import InputError
     from spherical_calib.kinematics.scene import joint_grid
     from spherical_calib.workflow import (
@@ -125,7 +133,7 @@ def platform_simulation(mechanism, args: argparse.Namespace):
     if mechanism.joint_limits is None:
         raise InputError(f"a {mechanism.kind} mechanism has no joints to simulate; simulate a "
                          f"five-bar or a serial chain")  # fmt: skip
-    camera, target = platform_camera(), platform_target()
+    camera, target = platform_camera(), target or platform_target()
     device = platform_device(mechanism, args.seed, args.error_mm * 1e-3, args.error_deg, target)
     half = visible_range_deg(device, camera, target, args.grid, args.range_deg)
     return device, camera, target, joint_grid(device.model, args.grid, half, half * 1e-3), half

@@ -98,7 +98,7 @@ from spherical_calib.vision.detect import (
     pixel_D_pose,
     read_gray,
 )
-from spherical_calib.vision.target import CharucoTarget
+from spherical_calib.vision.target import PlanarTarget
 
 #: Variance of a pixel's box filter, px^2.
 _PIXEL_BOX_VARIANCE = 1.0 / 12.0
@@ -234,7 +234,7 @@ def load_picture(path: str | os.PathLike, camera: Camera) -> np.ndarray:
 
 
 def board_outline_px(
-    camera: Camera, T_cam_target: np.ndarray, target: CharucoTarget, per_side: int = 8
+    camera: Camera, T_cam_target: np.ndarray, target: PlanarTarget, per_side: int = 8
 ) -> np.ndarray:
     """The board's outer edge in the picture (lens distortion included), px. Shape
     (4 per_side, 2); NaN where a point is behind the camera."""
@@ -407,7 +407,7 @@ class PictureChecker:
     """
 
     def __init__(
-        self, target: CharucoTarget, camera: Camera, options: PictureCheckOptions | None = None
+        self, target: PlanarTarget, camera: Camera, options: PictureCheckOptions | None = None
     ) -> None:
         self.target = target
         self.camera = camera
