@@ -318,7 +318,7 @@ def build_poses(ctx: Context) -> dict | Note:
         poses.append(entry)
     if not poses:
         return Note("The result has no {} / {}.".format(*pose_names_of(r)))
-    return {"poses": poses, "has_sigma": bool(sig)}
+    return {"poses": poses, "has_sigma": bool(sig), "platform": pose_names_of(r)[0] == "T_M_cam"}
 
 
 # --------------------------------------------------------------------------- correlation
