@@ -20,9 +20,8 @@ import yaml
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.lie import make_pose, pose_inverse, quat_to_matrix, so3_exp, so3_log
 from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.circle_finder import CircleGridFinder, CircleGridNotFound
 from spherical_calib.vision.circles import (
-    CircleGridFinder,
-    CircleGridNotFound,
     CirclesTarget,
     ModifiedCircleGridTarget,
     circle_image_centre,
@@ -124,8 +123,9 @@ def test_points_and_outline():
         cy = ((y0 + y1) * cross).sum(-1) / (6 * area)
         assert np.allclose(np.stack([cx, cy], -1), t.points[:, :2], atol=1e-15)
         assert np.allclose(e[:, :, 2:], np.roll(e[:, :, :2], -1, axis=1))  # closed cycles
-        x0, y0, x1, y1 = t.paper
-        assert np.all(t.points[:, 0] - t.radii > x0) and np.all(t.points[:, 1] + t.radii < y1)
+        x0, y0, x1, y1 = t.extent
+        assert np.isclose(np.min(t.points[:, 0] - t.radii), x0)
+        assert np.isclose(np.max(t.points[:, 1] + t.radii), y1)
 
 
 def test_target_json_round_trip_and_errors():
@@ -173,7 +173,8 @@ def draw_dots(target, T, camera: Camera, rng, blur_px=0.8, noise=1.5, ss=8, ligh
     black, white, background = 30.0, 220.0, 90.0
     yy, xx = np.mgrid[0:h, 0:w]
     p = _board_points(camera, T, np.stack([xx, yy], -1).astype(float))
-    x0, y0, x1, y1 = target.paper
+    x0, y0, x1, y1 = target.extent
+    x0, y0, x1, y1 = x0 - target.pitch, y0 - target.pitch, x1 + target.pitch, y1 + target.pitch
     paper = (p[..., 0] > x0) & (p[..., 0] < x1) & (p[..., 1] > y0) & (p[..., 1] < y1)
     img = np.where(paper, white, background)
     s = (np.arange(ss) + 0.5) / ss - 0.5
@@ -207,7 +208,7 @@ def test_opencv_order_is_the_targets(rng):
                     np.zeros(5))  # fmt: skip
     for target in (CirclesTarget(4, 5, 0.012), CirclesTarget(4, 11, 0.008, asymmetric=True)):
         w, h = target.size
-        x0, y0, _, _ = target.paper
+        x0, y0, _, _ = target.extent
         T = _pose([0.1, -0.05, 0.03], [-(x0 + w / 2) + 0.002, -(y0 + h / 2), 0.2])
         gray = draw_dots(target, T, camera, rng, ss=4)
         flags = cv2.CALIB_CB_ASYMMETRIC_GRID if target.asymmetric else cv2.CALIB_CB_SYMMETRIC_GRID
@@ -225,7 +226,7 @@ def test_finder_removes_the_perspective_bias(rng):
                     np.array([-0.1, 0.05, 0, 0, 0]))  # fmt: skip
     target = ModifiedCircleGridTarget(5, 6, 0.012)
     w, h = target.size
-    x0, y0, _, _ = target.paper
+    x0, y0, _, _ = target.extent
     centre = np.array([x0 + w / 2, y0 + h / 2, 0.0])
     R = so3_exp(np.array([math.radians(50), 0.0, 0.0])) @ np.diag([1.0, -1.0, -1.0])
     T = make_pose(R, np.array([0.0, 0.0, 0.16]) - R @ centre)
