@@ -150,13 +150,13 @@ class CircleGridFinder:
         rows, cols = t.rows, t.cols
         G = np.arange(rows * cols).reshape(rows, cols)  # OpenCV's index, [i, j]
         corners = [(0, 0), (0, cols - 1), (rows - 1, 0), (rows - 1, cols - 1)]
-        # Every dot's darkness, measured with the small dots' windows (which hold the large
-        # dot's inner part only: 4x a small dot's area for the default sizes).
-        _, weight, inside = dot_centroids(gray, coarse, xy_grid, np.full(len(coarse),
-                                          0.5 * t.diameter), t.spacing)  # fmt: skip
+        # Every dot's darkness, each corner's measured in a window for the large dot.
+        radii = np.full(len(coarse), 0.5 * t.diameter)
+        radii[[G[c] for c in corners]] = 0.5 * t.large_diameter
+        _, weight, inside = dot_centroids(gray, coarse, xy_grid, radii, t.spacing)
         corner_weight = np.array([weight[G[c]] if inside[G[c]] else 0.0 for c in corners])
         best = int(np.argmax(corner_weight))
-        expected = min((t.large_diameter / t.diameter) ** 2, 4.0)
+        expected = (t.large_diameter / t.diameter) ** 2
         typical = float(np.median(weight[inside])) if inside.any() else 0.0
         if not corner_weight[best] > math.sqrt(expected) * typical:
             raise CircleGridNotFound(
@@ -251,6 +251,13 @@ def solve_pnp(
     return make_pose(so3_exp(rvec.ravel()), tvec.ravel())
 
 
+#: The window's margin around the dot, px, and the width of the paper's ring outside it, px.
+WINDOW_MARGIN_PX = 2.5
+RING_PX = 4.0
+#: Farthest a dot's centroid may lie from its start, px.
+MAX_SHIFT_PX = 3
+
+
 @functools.lru_cache(maxsize=4)
 def _offsets(half: int) -> np.ndarray:
     g = np.arange(-half, half + 1)
@@ -265,6 +272,7 @@ def dot_centroids(
     spacing: float,
     max_iterations: int = 20,
     tol_px: float = 1e-4,
+    window_margin_px: float = WINDOW_MARGIN_PX,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each dot's intensity centroid in an elliptical window that follows it (module doc).
 
@@ -308,12 +316,18 @@ def dot_centroids(
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) - radii[None, :]
     np.fill_diagonal(d, np.inf)
     clearance = d.min(axis=1)
-    rho = 0.5 * (radii + clearance)
     Jinv = np.linalg.inv(J)
+    sv = np.linalg.svd(J, compute_uv=False)  # px per m, largest and smallest
+    # The window: the dot and WINDOW_MARGIN_PX more all round (its blurred edge), at most
+    # half-way to the nearest other dot's edge; the ring RING_PX wide outside it, short of that
+    # edge by a pixel.
+    rho = np.minimum(radii + window_margin_px / sv[:, 1], 0.5 * (radii + clearance))
+    ring_out = np.minimum(rho + RING_PX / sv[:, 1], clearance - 1.0 / sv[:, 1])
+    ring_out = np.maximum(ring_out, rho + 1.0 / sv[:, 1])
     M = np.transpose(Jinv, (0, 2, 1)) @ Jinv / (rho**2)[:, None, None]  # window: rel^T M rel <= 1
-    sv = np.linalg.svd(J, compute_uv=False)
     minor = rho * sv[:, 1]  # the window's semi-minor axis, px
-    extent = rho * sv[:, 0] * RING  # the ring's outer radius, px
+    ring_ratio = ring_out / rho
+    extent = ring_out * sv[:, 0]  # the ring's outer radius, px
     half = int(math.ceil(extent.max())) + MAX_SHIFT_PX + 1
     off = _offsets(half)  # (P, 2)
     base = np.round(q).astype(np.intp)
@@ -330,7 +344,7 @@ def dot_centroids(
 
     start = q.copy()
     nr = window_radius(q)
-    ring = valid & (nr > 1.0) & (nr <= RING)
+    ring = valid & (nr > 1.0) & (nr <= ring_ratio[:, None])
     darkness = 1.0 - values / _paper_plane(values, pix - q[:, None, :], ring)
     weight = np.zeros(n)
     for _ in range(max_iterations):
@@ -351,12 +365,6 @@ def dot_centroids(
     inside &= (np.max(np.abs(q - start), axis=1) <= MAX_SHIFT_PX) & (weight > 0)
     q[~inside] = start[~inside]
     return q, weight, inside
-
-
-#: The paper's ring around a window, relative to its size.
-RING = 1.25
-#: Farthest a dot's centroid may lie from its start, px.
-MAX_SHIFT_PX = 3
 
 
 def _paper_plane(values: np.ndarray, rel: np.ndarray, ring: np.ndarray) -> np.ndarray:

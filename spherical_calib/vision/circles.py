@@ -69,6 +69,13 @@ import numpy as np
 
 from factors.camera import distort
 from spherical_calib.exceptions import InputError
+from spherical_calib.vision.target import (
+    PlanarTarget,
+    check_keys,
+    positive_int,
+    positive_length,
+    register_target,
+)
 
 #: Sides of the regular polygon that draws a dot (its area made the circle's).
 DOT_POLYGON_SIDES = 256
@@ -77,37 +84,6 @@ _QUAD_RADIAL, _QUAD_ANGULAR = 5, 24
 
 
 # -- the targets ----------------------------------------------------------------------------------
-
-
-def _positive_int(data: Mapping[str, Any], key: str, least: int, source: str | None) -> int:
-    v = data[key]
-    if isinstance(v, bool) or not isinstance(v, int) or v < least:
-        raise InputError(f"{key} must be an integer >= {least}, got {v!r}", source)
-    return v
-
-
-def _length(data: Mapping[str, Any], key: str, source: str | None) -> float:
-    v = data[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-        raise InputError(f"{key} must be a positive number (metres), got {v!r}", source)
-    return float(v)
-
-
-def _check_keys(data: Any, kind: str, required: tuple, optional: tuple, source: str | None):
-    if not isinstance(data, Mapping):
-        raise InputError("target description must be a JSON object", source)
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise InputError(f"{kind} target lacks key(s) {', '.join(missing)}", source)
-    unknown = sorted(set(data) - set(required) - set(optional))
-    if unknown:
-        raise InputError(
-            f"{kind} target has unknown key(s) {', '.join(unknown)}; allowed: "
-            f"{', '.join(required + optional)}",
-            source,
-        )
-    if data["type"] != kind:
-        raise InputError(f"target type must be {kind!r}, got {data['type']!r}", source)
 
 
 def dot_polygons(centres: np.ndarray, radii: np.ndarray, sides: int = DOT_POLYGON_SIDES):
@@ -122,7 +98,7 @@ def dot_polygons(centres: np.ndarray, radii: np.ndarray, sides: int = DOT_POLYGO
     return np.concatenate([pts[:, :-1], pts[:, 1:]], axis=-1).reshape(-1, 4)
 
 
-class _CircleGrid:
+class _CircleGrid(PlanarTarget):
     """What the circle targets share (their geometry from :meth:`_xy` and :attr:`radii`)."""
 
     type: ClassVar[str]
@@ -134,14 +110,9 @@ class _CircleGrid:
     LENGTH_FIELDS: ClassVar[tuple[str, ...]]
 
     @property
-    def n_points(self) -> int:
-        """Number of dots."""
-        return self.rows * self.cols
-
-    @property
     def point_ids(self) -> np.ndarray:
         """Point ids 0 .. N - 1. Shape (N,)."""
-        return np.arange(self.n_points)
+        return np.arange(self.rows * self.cols)
 
     @property
     def points(self) -> np.ndarray:
@@ -164,21 +135,11 @@ class _CircleGrid:
         lo, hi = (xy - r).min(axis=0), (xy + r).max(axis=0)
         return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
-    @property
-    def size(self) -> tuple[float, float]:
-        """The pattern's size (width along x, height along y), m."""
-        x0, y0, x1, y1 = self.extent
-        return (x1 - x0, y1 - y0)
-
     def black_outline(self) -> np.ndarray:
         """The dots as directed edges [x0, y0, x1, y1] in {T}, m: regular polygons of
         :data:`DOT_POLYGON_SIDES` sides with the circles' areas (their centroids the circles'
         centres), positive orientation, closed cycles. Shape (N sides, 4)."""
         return dot_polygons(self._xy(), self.radii)
-
-    def black_rectangles(self) -> None:
-        """Not made of rectangles (the PDF fills the outline)."""
-        return None
 
     def finder(self, options: Any = None, camera: Any = None) -> Any:
         """A :class:`~spherical_calib.vision.circle_finder.CircleGridFinder` (``camera``:
@@ -201,6 +162,7 @@ class _CircleGrid:
                              T_cam_target)  # fmt: skip
 
 
+@register_target
 @dataclass(frozen=True)
 class CirclesTarget(_CircleGrid):
     """OpenCV's circle grid (SPEC §9.2), symmetric or asymmetric.
@@ -250,15 +212,14 @@ class CirclesTarget(_CircleGrid):
         Raises:
             InputError: a missing or unknown key, a wrong type or value.
         """
-        _check_keys(data, "circles", ("type", "cols", "rows", "spacing"),
-                    ("asymmetric", "diameter"), source)  # fmt: skip
-        cols = _positive_int(data, "cols", 2, source)
-        rows = _positive_int(data, "rows", 2, source)
-        spacing = _length(data, "spacing", source)
+        check_keys(data, ("type", "cols", "rows", "spacing"), ("asymmetric", "diameter"), source)
+        cols = positive_int(data, "cols", 2, source)
+        rows = positive_int(data, "rows", 2, source)
+        spacing = positive_length(data, "spacing", source)
         asym = data.get("asymmetric", False)
         if not isinstance(asym, bool):
             raise InputError(f"asymmetric must be true or false, got {asym!r}", source)
-        diameter = _length(data, "diameter", source) if "diameter" in data else None
+        diameter = positive_length(data, "diameter", source) if "diameter" in data else None
         try:
             return CirclesTarget(cols, rows, spacing, asym, diameter)
         except ValueError as exc:
@@ -279,6 +240,7 @@ class CirclesTarget(_CircleGrid):
                 f"pattern {w * 1e3:.3f} x {h * 1e3:.3f} mm"]  # fmt: skip
 
 
+@register_target
 @dataclass(frozen=True)
 class ModifiedCircleGridTarget(_CircleGrid):
     """ros-industrial's modified circle grid (SPEC §9.2): the large dot is id 0 at the origin.
@@ -332,13 +294,13 @@ class ModifiedCircleGridTarget(_CircleGrid):
         Raises:
             InputError: a missing or unknown key, a wrong type or value.
         """
-        _check_keys(data, "modified-circle-grid", ("type", "rows", "cols", "spacing"),
-                    ("diameter", "large_diameter"), source)  # fmt: skip
-        rows = _positive_int(data, "rows", 2, source)
-        cols = _positive_int(data, "cols", 2, source)
-        spacing = _length(data, "spacing", source)
-        d = _length(data, "diameter", source) if "diameter" in data else None
-        big = _length(data, "large_diameter", source) if "large_diameter" in data else None
+        check_keys(data, ("type", "rows", "cols", "spacing"), ("diameter", "large_diameter"),
+                   source)  # fmt: skip
+        rows = positive_int(data, "rows", 2, source)
+        cols = positive_int(data, "cols", 2, source)
+        spacing = positive_length(data, "spacing", source)
+        d = positive_length(data, "diameter", source) if "diameter" in data else None
+        big = positive_length(data, "large_diameter", source) if "large_diameter" in data else None
         try:
             return ModifiedCircleGridTarget(rows, cols, spacing, d, big)
         except ValueError as exc:

@@ -289,6 +289,13 @@ class Detector:
             solutions = self._pnp(p_target, corners)
             if isinstance(solutions, str):
                 return replace(base, reason=solutions)
+        centred, _ = self.target.centred_points(self.camera, ids, corners, solutions[0][0])
+        if centred is not corners:  # the finder's points were not the projections: solve again
+            corners = centred
+            base = replace(base, corners_px=corners)
+            solutions = self._pnp(p_target, corners)
+            if isinstance(solutions, str):
+                return replace(base, reason=solutions)
         T, residuals, ssr = solutions[0]
         dof = 2 * len(ids) - 6
         rms = math.sqrt(ssr / (2 * len(ids)))

@@ -82,7 +82,7 @@ def _dictionary_name(name: str) -> str | None:
 #: Registered target types: SPEC ``type`` string -> class (see :func:`register_target`).
 TARGET_TYPES: dict[str, type[PlanarTarget]] = {}
 #: Modules that define and register target types; imported on the first look-up.
-TARGET_MODULES: tuple[str, ...] = ()
+TARGET_MODULES: tuple[str, ...] = ("spherical_calib.vision.circles",)
 
 
 def register_target(cls: type[PlanarTarget]) -> type[PlanarTarget]:
@@ -167,6 +167,16 @@ class PlanarTarget:
     def as_dict(self) -> dict[str, Any]:
         """The ``target.json`` mapping (SPEC §9.2)."""
         raise NotImplementedError
+
+    def centred_points(
+        self, camera: Any, ids: np.ndarray, points_px: np.ndarray, T_cam_target: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The finder's points moved, with the pose, to the projections of the target's points,
+        for a finder that measures something else (a circle grid's dots: the area centroid of
+        each dot's image, :mod:`spherical_calib.vision.circles`); the detector calls it after
+        its PnP and solves again. Returns (points_px (M, 2), T_cam_target (4, 4)); the default
+        returns them unchanged."""
+        return points_px, T_cam_target
 
     def black_rectangles(self) -> np.ndarray | None:
         """The black regions as axis-aligned rectangles [x0, y0, x1, y1] in the board frame {B},
