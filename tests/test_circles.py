@@ -10,6 +10,8 @@ package's renderer) for the finder's accuracy.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -19,7 +21,7 @@ import yaml
 
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.lie import make_pose, pose_inverse, quat_to_matrix, so3_exp, so3_log
-from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.camera import Camera, load_camera
 from spherical_calib.vision.circle_finder import CircleGridFinder, CircleGridNotFound
 from spherical_calib.vision.circles import (
     CirclesTarget,
@@ -27,6 +29,8 @@ from spherical_calib.vision.circles import (
     circle_image_centre,
     circle_image_centroid,
 )
+from spherical_calib.vision.detect import Detector
+from spherical_calib.vision.target import TargetNotFound, load_target
 
 REAL = Path(__file__).parent / "data" / "real_circlegrid"
 REAL_PICTURES = (0, 3, 6, 9, 12)
@@ -292,24 +296,57 @@ def test_real_grid_found_in_every_picture_in_one_order(real_found):
                 assert abs(math.degrees(angle_cam - angle_robot)) < 8.0
 
 
+def _without_large_dot(gray: np.ndarray, found) -> np.ndarray:
+    """The photograph with its large dot painted over by the paper and a copy of its
+    neighbour (a small dot) put in its place."""
+    painted = gray.copy()
+    x, y = np.round(found.points_px[0]).astype(int)
+    around = gray[y - 14 : y + 15, x - 14 : x + 15]
+    cv2.circle(painted, (int(x), int(y)), 11, int(np.median(around[around > 150])), -1)
+    small = np.round(found.points_px[1]).astype(int)
+    painted[y - 7 : y + 8, x - 7 : x + 8] = gray[small[1] - 7 : small[1] + 8,
+                                                 small[0] - 7 : small[0] + 8]  # fmt: skip
+    return painted
+
+
 def test_real_missing_large_dot_and_no_grid(real_found):
     """The large dot painted over with a small one: "no large dot"; a blank picture: "not
     found"."""
     target, found = real_found
     gray, f = found[0]
-    painted = gray.copy()
-    x, y = np.round(f.points_px[0]).astype(int)
-    around = gray[y - 14 : y + 15, x - 14 : x + 15]
-    paper = int(np.median(around[around > 150]))
-    cv2.circle(painted, (int(x), int(y)), 11, paper, -1)
-    small = np.round(f.points_px[1]).astype(int)
-    patch = gray[small[1] - 7 : small[1] + 8, small[0] - 7 : small[0] + 8]
-    painted[y - 7 : y + 8, x - 7 : x + 8] = patch
     finder = CircleGridFinder(target, _real_camera())
     with pytest.raises(CircleGridNotFound, match="no large dot at a corner"):
-        finder.find_grid(painted)
+        finder.find_grid(_without_large_dot(gray, f))
     blank = np.full_like(gray, 200)
     with pytest.raises(CircleGridNotFound, match="circle grid 10 x 10 not found"):
         finder.find_grid(blank)
-    points, ids, n = finder.find(blank)
-    assert points.shape == (0, 2) and ids.shape == (0,) and n == 0
+    with pytest.raises(TargetNotFound, match="circle grid 10 x 10 not found"):
+        finder.find(blank)
+
+
+def test_real_detection_and_bad_input_through_the_detector_and_the_cli(tmp_path, real_found):
+    """The Detector (what ``detect`` runs) gives the finder's corrected points and pose on a
+    real photograph; ``detect DATASET`` on pictures without the grid or without its large dot
+    ends with exit 2 and one line naming the reasons, and writes nothing."""
+    target, found = real_found
+    detection = Detector(load_target(REAL / "target.json"), load_camera(REAL / "camera.json")
+                         ).detect(REAL / "images" / "0.png")  # fmt: skip
+    assert detection.ok, detection.reason
+    assert np.abs(detection.corners_px - found[0][1].points_px).max() < 1e-6
+    gray, f = found[0]
+    ds = tmp_path / "ds"
+    (ds / "images").mkdir(parents=True)
+    for name in ("camera.json", "target.json"):
+        (ds / name).write_text((REAL / name).read_text())
+    cv2.imwrite(str(ds / "images" / "blank.png"), np.full_like(gray, 200))
+    cv2.imwrite(str(ds / "images" / "small.png"), _without_large_dot(gray, f))
+    (ds / "joints.csv").write_text("image,q1,q5\nimages/blank.png,0.1,0.2\n"
+                                   "images/small.png,0.2,0.1\n")  # fmt: skip
+    run = subprocess.run([sys.executable, "-m", "spherical_calib.cli.main", "detect", str(ds)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in run.stderr
+    assert "circle grid 10 x 10 not found" in lines[0]
+    assert "no large dot at a corner" in lines[0]
+    assert not (ds / "observations.csv").exists()

@@ -18,6 +18,7 @@ from spherical_calib.vision.circles import (
     ModifiedCircleGridTarget,
     circle_image_centroid,
 )
+from spherical_calib.vision.target import TargetNotFound
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,7 @@ class CircleGridFound:
     T_cam_target: np.ndarray | None = None
 
 
-class CircleGridNotFound(Exception):
+class CircleGridNotFound(TargetNotFound):
     """The grid was not found in a picture (the message says why; ``n_blobs``: the dark blobs
     the blob detector found)."""
 
@@ -90,13 +91,14 @@ class CircleGridFinder:
         self._pattern = (target.cols, target.rows)
 
     def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        """The protocol's call: (points_px (M, 2), ids (M,), n_features = the blobs found);
-        nothing (M = 0) when the grid is not found."""
-        try:
-            found = self.find_grid(gray)
-        except CircleGridNotFound as exc:
-            return np.zeros((0, 2)), np.zeros(0, dtype=int), exc.n_blobs
-        return found.points_px, found.ids, found.n_blobs
+        """The protocol's call: (points_px (M, 2), ids (M,), n_features = 1, the grid).
+
+        Raises:
+            CircleGridNotFound: (a :class:`~spherical_calib.vision.target.TargetNotFound`)
+                why the grid is not in the picture.
+        """
+        found = self.find_grid(gray)
+        return found.points_px, found.ids, 1
 
     def find_grid(self, gray: np.ndarray) -> CircleGridFound:
         """Find the grid, measure every dot, and (with a camera) correct it.

@@ -58,7 +58,7 @@ from spherical_calib.vision.corners import (
     refine_corners_symmetric,
     symmetric_radius,
 )
-from spherical_calib.vision.target import CharucoTarget, PlanarTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget, TargetNotFound
 
 STATUS_OK = "ok"
 STATUS_REJECTED = "rejected"
@@ -254,6 +254,8 @@ class Detector:
             return Detection(name, STATUS_REJECTED, f"OpenCV error: {_cv_message(exc)}")
         except np.linalg.LinAlgError as exc:
             return Detection(name, STATUS_REJECTED, f"degenerate detection: {exc}")
+        except TargetNotFound as exc:
+            return Detection(name, STATUS_REJECTED, str(exc))
 
     def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
         """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`).

@@ -30,7 +30,7 @@ from spherical_calib.vision.detect import (
     read_gray,
 )
 from spherical_calib.vision.parallel import parallel_map
-from spherical_calib.vision.target import PlanarTarget
+from spherical_calib.vision.target import PlanarTarget, TargetNotFound
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -124,7 +124,10 @@ def _find(finder: Any, path: str) -> tuple[str, np.ndarray, np.ndarray, tuple[in
     gray = read_gray(path)
     if gray is None:
         return "unreadable image", np.zeros((0, 2)), np.zeros(0, int), None
-    corners, ids, _ = finder.find(gray)
+    try:
+        corners, ids, _ = finder.find(gray)
+    except TargetNotFound as exc:
+        return str(exc), np.zeros((0, 2)), np.zeros(0, int), (gray.shape[1], gray.shape[0])
     return "", corners, ids, (gray.shape[1], gray.shape[0])
 
 

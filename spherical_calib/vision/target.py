@@ -101,6 +101,12 @@ def target_types() -> dict[str, type[PlanarTarget]]:
     return TARGET_TYPES
 
 
+class TargetNotFound(Exception):
+    """Raised by a finder's ``find`` that can say why the target is not in a picture (a grid
+    not found, a modified circle grid without its large dot); the detector rejects the picture
+    with this message as its reason (a finder may also just return no points)."""
+
+
 class PlanarTarget:
     """The protocol of a printed planar target (see the module doc); a base for frozen dataclasses.
 
