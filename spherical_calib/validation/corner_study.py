@@ -134,7 +134,7 @@ def _true_pixels(root: Path, corners, obs) -> np.ndarray:
 
 
 def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
-           scene_jitter: float, n_holdout: int, n_robot: int):  # fmt: skip
+           scene_jitter: float, n_holdout: int, n_robot: int, target=None):  # fmt: skip
     """(device, readings q, true joints, camera, target, truth sigmas, n_fit)."""
     from spherical_calib.kinematics.scene import workspace_grid
     from spherical_calib.simulation import random_device
@@ -157,7 +157,16 @@ def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
         truth = {"q1 reading": JOINT_NOISE_RAD, "q5 reading": JOINT_NOISE_RAD}
     elif case == "lens":
         camera = Camera(camera.image_size, camera.K, np.array(STRONG_LENS))
-    return device, q, q_true, camera, default_target(), truth, grid * grid
+    if target is not None:  # its board in the device's (jittered) place, centred as the default
+        import dataclasses
+
+        from spherical_calib.kinematics.lie import pose_inverse
+        from spherical_calib.workflow import default_T_M_target
+
+        jitter = pose_inverse(default_T_M_target()) @ device.T_M_target
+        device = dataclasses.replace(device, T_M_target=default_T_M_target(target.size) @ jitter
+                                     @ target.T_board_target)  # fmt: skip
+    return device, q, q_true, camera, target or default_target(), truth, grid * grid
 
 
 def corner_study(
@@ -174,6 +183,7 @@ def corner_study(
     scene_jitter: float = 0.03,
     progress: bool = False,
     workers: int = 2,
+    target=None,
 ) -> CornerStudy:
     """Run the study of one case (module docstring); each draw's pictures are deleted once
     scored.
@@ -186,6 +196,8 @@ def corner_study(
         range_deg: The five-bar's joint range. seed: seeds everything.
         render: :class:`~spherical_calib.vision.render.RenderOptions`.
         scene_jitter: The placement's random change per draw (rad; 1/100 of it in m).
+        target: The five-bar cases' target (default
+            :func:`~spherical_calib.workflow.default_target`, the SPEC's ChArUco board).
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
@@ -210,7 +222,7 @@ def corner_study(
     for d in draws:
         rng = np.random.default_rng([seed, d, CASES.index(case)])
         device, q, q_true, camera, target, truth, n_fit = _scene(
-            case, rng, grid, range_deg, scene_jitter, n_holdout, n_robot)  # fmt: skip
+            case, rng, grid, range_deg, scene_jitter, n_holdout, n_robot, target)  # fmt: skip
         root = Path(workdir) / f"{case}{d}"
         simulate_dataset(root, device=device, q=q, q_true=q_true, camera=camera, target=target,
                          seed=seed * 100_000 + d, render=render, progress=False,
