@@ -21,7 +21,7 @@ import yaml
 
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.lie import make_pose, pose_inverse, quat_to_matrix, so3_exp, so3_log
-from spherical_calib.vision.camera import Camera, load_camera
+from spherical_calib.vision.camera import Camera, default_camera, load_camera
 from spherical_calib.vision.circle_finder import CircleGridFinder, CircleGridNotFound
 from spherical_calib.vision.circles import (
     CirclesTarget,
@@ -30,6 +30,7 @@ from spherical_calib.vision.circles import (
     circle_image_centroid,
 )
 from spherical_calib.vision.detect import Detector
+from spherical_calib.vision.render import render_target
 from spherical_calib.vision.target import TargetNotFound, load_target
 
 REAL = Path(__file__).parent / "data" / "real_circlegrid"
@@ -243,6 +244,80 @@ def test_finder_removes_the_perspective_bias(rng):
     assert before.max() > 0.1
     assert after.mean() < 0.03
     assert after.mean() < 0.25 * before.mean()
+
+
+# -- the package's renderer ----------------------------------------------------------------------
+
+
+def _placement(target, tilt: float, axis: float, roll: float, distance: float, shift) -> np.ndarray:
+    """T_cam_target: the pattern's centre at ``distance`` on the optical axis (+ ``shift``),
+    rolled about its normal, tilted about an in-plane axis (the board frame {B} faces the
+    camera at zero tilt)."""
+    R = so3_exp(np.array([math.cos(axis), math.sin(axis), 0.0]) * tilt) @ so3_exp(
+        np.array([0.0, 0.0, roll])
+    )
+    x0, y0, x1, y1 = target.extent
+    centre = (target.T_board_target @ np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0, 1.0]))[:3]
+    T_cam_board = make_pose(R, np.array([shift[0], shift[1], distance]) - R @ centre)
+    return T_cam_board @ target.T_board_target
+
+
+def _opencv_error(gray, target, truth) -> np.ndarray:
+    """cv2.findCirclesGrid with its defaults, each point against its nearest true dot."""
+    flags = cv2.CALIB_CB_ASYMMETRIC_GRID if getattr(target, "asymmetric", False) else \
+        cv2.CALIB_CB_SYMMETRIC_GRID  # fmt: skip
+    ok, centres = cv2.findCirclesGrid(gray, (target.cols, target.rows), flags=flags)
+    assert ok
+    c = centres.reshape(-1, 2).astype(float)
+    return c - truth[np.argmin(np.linalg.norm(c[:, None] - truth[None], axis=-1), axis=1)]
+
+
+def test_detector_on_rendered_tilted_board(rng):
+    """The package's renderer, a modified grid of 4 mm dots at 0.3 m tilted by 40 degrees
+    (f = 1400 px): the plain centroids are off by the closed-form bias (0.13 px on average),
+    the detector's points by < 0.015 px on average, and its PnP pose error is within its own
+    covariance (chi2 over 6 dof below its 0.999 quantile, 22.5)."""
+    camera = Camera((1280, 1024), np.array([[1400.0, 0, 639.5], [0, 1400.0, 511.5], [0, 0, 1]]),
+                    np.zeros(5))  # fmt: skip
+    target = ModifiedCircleGridTarget(6, 7, 0.016)
+    T = _placement(target, math.radians(40), 0.0, 0.05, 0.3, [3e-4, -2e-4])
+    gray = render_target(T, target, camera, rng=rng)
+    truth = _truth_px(target, T, camera)
+    found = CircleGridFinder(target).find_grid(gray)  # no camera: the centroids
+    before = np.linalg.norm(found.points_px - truth[found.ids], axis=1)
+    det = Detector(target, camera).detect(gray)
+    assert det.ok, det.reason
+    after = np.linalg.norm(det.corners_px - truth[det.corner_ids], axis=1)
+    assert before.mean() > 0.1 and after.mean() < 0.015
+    dt = det.T_cam_target[:3, 3] - T[:3, 3]
+    dr = so3_log(det.T_cam_target[:3, :3] @ T[:3, :3].T)
+    e = np.concatenate([dt, dr])
+    assert float(e @ np.linalg.solve(det.covariance, e)) < 22.5
+
+
+@pytest.mark.slow
+def test_rendered_point_error_half_of_opencvs():
+    """30 independent placements per circle type (tilt 0-50 degrees about a random axis, 0.25-
+    0.4 m, roll, sub-pixel position, noise and light), the default camera: the detector's RMS
+    point error against the renderer's truth is at most half findCirclesGrid's (defaults)."""
+    camera = default_camera()
+    targets = (CirclesTarget(6, 5, 0.008), CirclesTarget(4, 11, 0.006, asymmetric=True),
+               ModifiedCircleGridTarget(7, 6, 0.008))  # fmt: skip
+    for k, target in enumerate(targets):
+        rng = np.random.default_rng([7, k])
+        ours, theirs = [], []
+        for _ in range(30):
+            T = _placement(target, rng.uniform(0, math.radians(50)), rng.uniform(-math.pi, math.pi),
+                           rng.uniform(-0.4, 0.4), rng.uniform(0.25, 0.4),
+                           rng.uniform(-0.01, 0.01, 2))  # fmt: skip
+            gray = render_target(T, target, camera, rng=rng)
+            truth = _truth_px(target, T, camera)
+            det = Detector(target, camera).detect(gray)
+            assert det.ok, det.reason
+            ours.append(det.corners_px - truth[det.corner_ids])
+            theirs.append(_opencv_error(gray, target, truth))
+        rms = [math.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (ours, theirs)]
+        assert rms[0] <= 0.5 * rms[1], (type(target).__name__, rms)
 
 
 # -- the real set ------------------------------------------------------------------------------

@@ -107,6 +107,9 @@ class _CircleGrid(PlanarTarget):
     front_z: ClassVar[int]
     point_name: ClassVar[str] = "dots"
     pitch_name: ClassVar[str] = "spacing"
+    #: The corrected dots' noise per image axis on the renderer's pictures (0.0044-0.0052 px
+    #: over 30 placements per type, ``benchmarks/circle_bias.py``), px.
+    nominal_sigma_px: ClassVar[float | None] = 0.005
     LENGTH_FIELDS: ClassVar[tuple[str, ...]]
 
     @property
