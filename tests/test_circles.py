@@ -425,3 +425,28 @@ def test_real_detection_and_bad_input_through_the_detector_and_the_cli(tmp_path,
     assert "circle grid 10 x 10 not found" in lines[0]
     assert "no large dot at a corner" in lines[0]
     assert not (ds / "observations.csv").exists()
+
+
+@pytest.mark.slow
+def test_camera_intrinsics_from_rendered_circle_grids(tmp_path):
+    """``camera``'s calibration from 12 rendered pictures of a tilted modified grid (f = 1400
+    px, a mild lens): with the dots centred by each picture's pose the intrinsics are within 4
+    of their reported sigmas of the truth (the plain centroids put fx 3.5 sigmas off in this
+    set)."""
+    from spherical_calib.vision.intrinsics import calibrate_intrinsics
+
+    camera = Camera((1280, 1024), np.array([[1400.0, 0, 639.5], [0, 1400.0, 511.5], [0, 0, 1]]),
+                    np.array([-0.1, 0.05, 0, 0, 0]))  # fmt: skip
+    target = ModifiedCircleGridTarget(6, 7, 0.016)
+    rng = np.random.default_rng(3)
+    for i in range(12):
+        T = _placement(target, rng.uniform(0.3, 0.9), rng.uniform(-math.pi, math.pi),
+                       rng.uniform(-0.5, 0.5), rng.uniform(0.3, 0.45),
+                       rng.uniform(-0.04, 0.04, 2))  # fmt: skip
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), render_target(T, target, camera, rng=rng))
+    result = calibrate_intrinsics(tmp_path, target, progress=False, fix_k3=True)
+    K = result.camera.K
+    for name, value, truth in (("fx", K[0, 0], 1400.0), ("fy", K[1, 1], 1400.0),
+                               ("cx", K[0, 2], 639.5), ("cy", K[1, 2], 511.5),
+                               ("k1", result.camera.dist[0], -0.1)):  # fmt: skip
+        assert abs(value - truth) < 4 * result.std[name], (name, value, result.std[name])

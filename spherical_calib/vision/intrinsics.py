@@ -8,7 +8,10 @@ pictures with at least
 returns the RMS reprojection error, each picture's RMS, and the standard deviations of the
 intrinsics (from the Jacobian and the residual variance). Pictures whose RMS exceeds
 ``outlier_factor`` times the median (and 0.5 px) are dropped, with their reason, and the
-calibration is run once more without them.
+calibration is run once more without them. A target whose finder does not measure its points'
+projections (the circle grids: the dots' area centroids) corrects them with each picture's pose
+and the camera of a first calibration (``PlanarTarget.centred_points``), and the calibration is
+run again until the points stop moving.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import cv2
 import numpy as np
 
 from spherical_calib.exceptions import InputError
+from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.vision.camera import Camera
 from spherical_calib.vision.detect import (
     collinear,
@@ -113,6 +117,10 @@ class IntrinsicsResult:
             lines.append(f"  not used ({len(failed)}):")
             lines += [f"    {p.image}: {p.reason}" for p in failed]
         return "\n".join(lines)
+
+
+#: Most calibrations of the centring loop (for targets that correct their points by the pose).
+CENTRING_ROUNDS = 4
 
 
 def _finder(target: PlanarTarget) -> Any:
@@ -224,11 +232,27 @@ def calibrate_intrinsics(
                 source,
             )
         obj = [target.points_of(found[k][2]).astype(np.float32) for k in used]
-        img = [found[k][1].astype(np.float32).reshape(-1, 1, 2) for k in used]
+        points = [found[k][1] for k in used]
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        rms, K, dist, _, _, std_intr, _, per_view = cv2.calibrateCameraExtended(
-            obj, img, image_size, None, None, flags=flags, criteria=criteria
-        )
+        for _ in range(CENTRING_ROUNDS):
+            img = [p.astype(np.float32).reshape(-1, 1, 2) for p in points]
+            rms, K, dist, rvecs, tvecs, std_intr, _, per_view = cv2.calibrateCameraExtended(
+                obj, img, image_size, None, None, flags=flags, criteria=criteria
+            )
+            # A target whose finder measures something else than its points' projections (a
+            # circle grid's dots: the area centroids of their images) moves them with each
+            # picture's pose and the camera; calibrate again until they stop moving.
+            camera = Camera(image_size, K, np.asarray(dist, float).ravel()[:5])
+            centred = [
+                target.centred_points(camera, found[k][2], found[k][1],
+                                      make_pose(so3_exp(np.ravel(r)), np.ravel(t)))[0]
+                for k, r, t in zip(used, rvecs, tvecs, strict=True)
+            ]  # fmt: skip
+            pairs = zip(centred, points, strict=True)
+            moved = max((float(np.max(np.abs(c - p))) for c, p in pairs), default=0.0)
+            points = centred
+            if moved < 1e-4:
+                break
         per_view = np.asarray(per_view, dtype=float).ravel()
         rms_by_picture = dict(zip(used, per_view, strict=True))
         if attempt == 1:
