@@ -152,14 +152,18 @@ class CircleGridFinder:
         rows, cols = t.rows, t.cols
         G = np.arange(rows * cols).reshape(rows, cols)  # OpenCV's index, [i, j]
         corners = [(0, 0), (0, cols - 1), (rows - 1, 0), (rows - 1, cols - 1)]
-        # Every dot's darkness, each corner's measured in a window for the large dot.
+        # The corner dots' darkness, measured in windows for the large dot, and a few others'.
+        k = np.array([G[c] for c in corners])
+        others = np.setdiff1d(np.arange(len(coarse)), k)[:: max(1, (len(coarse) - 4) // 12)]
         radii = np.full(len(coarse), 0.5 * t.diameter)
-        radii[[G[c] for c in corners]] = 0.5 * t.large_diameter
-        _, weight, inside = dot_centroids(gray, coarse, xy_grid, radii, t.spacing)
-        corner_weight = np.array([weight[G[c]] if inside[G[c]] else 0.0 for c in corners])
+        radii[k] = 0.5 * t.large_diameter
+        _, weight, inside = dot_centroids(gray, coarse, xy_grid, radii, t.spacing,
+                                          subset=np.concatenate([k, others]))  # fmt: skip
+        corner_weight = np.where(inside[:4], weight[:4], 0.0)
+        weight, inside = weight[4:], inside[4:]
         best = int(np.argmax(corner_weight))
         expected = (t.large_diameter / t.diameter) ** 2
-        typical = float(np.median(weight[inside])) if inside.any() else 0.0
+        typical = float(np.median(weight[inside])) if inside.any() else math.nan
         if not corner_weight[best] > math.sqrt(expected) * typical:
             raise CircleGridNotFound(
                 f"no large dot at a corner of the {cols} x {rows} circle grid (the corner dots "
@@ -275,6 +279,7 @@ def dot_centroids(
     max_iterations: int = 20,
     tol_px: float = 1e-4,
     window_margin_px: float = WINDOW_MARGIN_PX,
+    subset: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each dot's intensity centroid in an elliptical window that follows it (module doc).
 
@@ -289,6 +294,7 @@ def dot_centroids(
         xy: The dots' centres in the board plane, m. Shape (N, 2).
         radii: Their radii, m. Shape (N,).
         spacing: The grid's spacing, m (for the neighbours).
+        subset: Indices of the dots to measure (default all); the results are theirs.
 
     Returns:
         (centroid (N, 2) px, weight (N,) sum of w, inside (N,) whether the window and its ring
@@ -330,6 +336,9 @@ def dot_centroids(
     minor = rho * sv[:, 1]  # the window's semi-minor axis, px
     ring_ratio = ring_out / rho
     extent = ring_out * sv[:, 0]  # the ring's outer radius, px
+    if subset is not None:  # measure these dots only (their windows from the whole grid)
+        q, M, minor, ring_ratio, extent = (a[subset] for a in (q, M, minor, ring_ratio, extent))
+        n = len(q)
     half = int(math.ceil(extent.max())) + MAX_SHIFT_PX + 1
     off = _offsets(half)  # (P, 2)
     base = np.round(q).astype(np.intp)
