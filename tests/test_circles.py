@@ -262,12 +262,14 @@ def _placement(target, tilt: float, axis: float, roll: float, distance: float, s
     return T_cam_board @ target.T_board_target
 
 
-def _opencv_error(gray, target, truth) -> np.ndarray:
-    """cv2.findCirclesGrid with its defaults, each point against its nearest true dot."""
+def _opencv_error(gray, target, truth) -> np.ndarray | None:
+    """cv2.findCirclesGrid with its defaults, each point against its nearest true dot (None
+    when OpenCV does not find the grid)."""
     flags = cv2.CALIB_CB_ASYMMETRIC_GRID if getattr(target, "asymmetric", False) else \
         cv2.CALIB_CB_SYMMETRIC_GRID  # fmt: skip
     ok, centres = cv2.findCirclesGrid(gray, (target.cols, target.rows), flags=flags)
-    assert ok
+    if not ok:
+        return None
     c = centres.reshape(-1, 2).astype(float)
     return c - truth[np.argmin(np.linalg.norm(c[:, None] - truth[None], axis=-1), axis=1)]
 
@@ -299,7 +301,8 @@ def test_detector_on_rendered_tilted_board(rng):
 def test_rendered_point_error_half_of_opencvs():
     """30 independent placements per circle type (tilt 0-50 degrees about a random axis, 0.25-
     0.4 m, roll, sub-pixel position, noise and light), the default camera: the detector's RMS
-    point error against the renderer's truth is at most half findCirclesGrid's (defaults)."""
+    point error against the renderer's truth is at most half findCirclesGrid's (defaults), on
+    the pictures where OpenCV finds the grid (all but a few); ours finds it in every one."""
     camera = default_camera()
     targets = (CirclesTarget(6, 5, 0.008), CirclesTarget(4, 11, 0.006, asymmetric=True),
                ModifiedCircleGridTarget(7, 6, 0.008))  # fmt: skip
@@ -313,9 +316,12 @@ def test_rendered_point_error_half_of_opencvs():
             gray = render_target(T, target, camera, rng=rng)
             truth = _truth_px(target, T, camera)
             det = Detector(target, camera).detect(gray)
-            assert det.ok, det.reason
-            ours.append(det.corners_px - truth[det.corner_ids])
-            theirs.append(_opencv_error(gray, target, truth))
+            assert det.ok, det.reason  # ours finds every picture
+            theirs_k = _opencv_error(gray, target, truth)
+            if theirs_k is not None:  # compared where both find the grid
+                ours.append(det.corners_px - truth[det.corner_ids])
+                theirs.append(theirs_k)
+        assert len(ours) >= 25
         rms = [math.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (ours, theirs)]
         assert rms[0] <= 0.5 * rms[1], (type(target).__name__, rms)
 

@@ -22,15 +22,19 @@ grid), defaulting to the patterns' generators: OpenCV's ``gen_pattern.py`` draws
 ros-industrial's draws diameter s / 2 and a large dot of twice that (the real set's dots
 measure so).
 
-**Where a dot is** (:class:`CircleGridFinder`). ``cv2.findCirclesGrid`` (a blob detector for
-dark blobs) finds the grid and OpenCV's order; its blob centres come from thresholded
-contours and are coarse (~0.05-0.1 px). Each dot is then measured by its intensity centroid
-in a window: ``w = 1 - I / b`` over the pixels of an ellipse around it (the dot's image
-stretched by the grid's local scale, reaching half-way to the nearest neighbour's edge), with
-b the paper's brightness fitted as a plane on a ring outside the window (trimmed of dark
-pixels). Blur (a symmetric PSF) and the pixel box do not move a centroid, so this measures
-the *area centroid of the dot's image* wherever the window holds the blurred dot and nothing
-else; the window is re-centred until it stops moving.
+**Where a dot is** (:class:`~spherical_calib.vision.circle_finder.CircleGridFinder`).
+``cv2.findCirclesGrid`` (a blob detector for dark blobs) finds the grid and OpenCV's order; its
+blob centres come from thresholded contours (on the renderer's pictures 0.012-0.03 px per axis
+from the truth, besides the perspective bias below). Each dot is then measured by its intensity
+centroid in a window: ``w = 1 - I / b`` over the pixels of an ellipse around it (the dot's
+image stretched by the grid's local scale: the dot and 2.5 px all round, at most half-way to
+the nearest other dot's edge; each pixel weighted by its share of the window, so the centroid
+moves continuously with it), with b the paper's brightness fitted as a plane on a 4 px ring
+outside the window (trimmed of dark pixels). Blur (a symmetric PSF) and the pixel box do not
+move a centroid, and a window centred on a point-symmetric image cuts its blurred edge
+symmetrically, so this measures the *area centroid of the dot's image*; the window is
+re-centred until it stops moving. A wider window only adds the background's noise (6 rendered
+placements per type: a 5 px margin gave 0.0062-0.0087 px per axis, 2.5 px 0.0042-0.0052).
 
 **The centre of the projected circle is not that centroid.** The image of a circle under
 perspective is an ellipse, and its centre is not the image of the circle's centre. In closed
