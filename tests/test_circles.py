@@ -456,3 +456,31 @@ def test_camera_intrinsics_from_rendered_circle_grids(tmp_path):
                                ("cx", K[0, 2], 639.5), ("cy", K[1, 2], 511.5),
                                ("k1", result.camera.dist[0], -0.1)):  # fmt: skip
         assert abs(value - truth) < 4 * result.std[name], (name, value, result.std[name])
+
+
+def test_board_prints_the_grids_at_true_scale(tmp_path):
+    """``board`` PNG and PDF of the circle targets: in the PNG (seen from the front) every dot
+    has the circle's area at the print's resolution and its place (spacing apart), and the
+    modified grid's large dot is at the bottom left; the PDF's page is the pattern plus the
+    margins."""
+    from spherical_calib.vision.board import write_board
+
+    for target in (ModifiedCircleGridTarget(4, 5, 0.01), CirclesTarget(4, 5, 0.01, True)):
+        png = write_board(target, tmp_path / "b.png", dpi=600, margin=0.005)
+        gray = cv2.imread(str(png.path), cv2.IMREAD_GRAYSCALE)
+        n, labels, stats, centres = cv2.connectedComponentsWithStats((gray < 128).astype(np.uint8))
+        ppm = 600 / 0.0254
+        area = stats[1:, cv2.CC_STAT_AREA] / ppm**2
+        assert n - 1 == target.n_points
+        assert np.allclose(np.sort(area), np.sort(math.pi * target.radii**2), rtol=0.01)
+        c = centres[1:] / ppm
+        d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c))
+        nearest = target.spacing * (math.sqrt(2) if getattr(target, "asymmetric", False) else 1)
+        assert np.allclose(d.min(axis=1), nearest, atol=2 / ppm)
+        if isinstance(target, ModifiedCircleGridTarget):
+            big = c[np.argmax(area)]
+            assert big[0] < c[:, 0].min() + 1e-3 and big[1] > c[:, 1].max() - 1e-3
+        pdf = write_board(target, tmp_path / "b.pdf", margin=0.005)
+        w, h = target.size
+        assert pdf.page_size_m[0] == pytest.approx(max(w + 0.01, 0.09))
+        assert pdf.path.read_bytes().startswith(b"%PDF")
