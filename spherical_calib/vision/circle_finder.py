@@ -33,7 +33,8 @@ class CircleGridFound:
         coarse_px: OpenCV's blob centres, px. Shape (M, 2).
         weight: Each dot's summed darkness sum(w) (~ its image's area in px times its
             contrast). Shape (M,).
-        n_blobs: Dark blobs the blob detector found.
+        n_blobs: The dots of the grid OpenCV found (all of them; a failure counts every dark
+            blob in :class:`CircleGridNotFound`).
         T_cam_target: The pose from the corrected points (None without a camera).
     """
 
@@ -108,16 +109,16 @@ class CircleGridFinder:
                 is not at one of its corners, or the grid is seen mirrored.
         """
         gray = np.ascontiguousarray(gray)
-        keypoints = self._blobs.detect(gray)
-        n_blobs = len(keypoints)
         t = self.target
         ok, coarse = cv2.findCirclesGrid(gray, self._pattern, flags=self._flags,
                                          blobDetector=self._blobs)  # fmt: skip
         if not ok or coarse is None:
+            n_blobs = len(self._blobs.detect(gray))  # for the message only
             raise CircleGridNotFound(
                 f"circle grid {t.cols} x {t.rows} not found ({n_blobs} dark blobs)", n_blobs
             )
         coarse = np.asarray(coarse, float).reshape(-1, 2)
+        n_blobs = len(coarse)  # (the blobs of the grid; all of them are counted on a failure)
         # OpenCV's order as ids of its own (cols, rows) grid; the modified grid reorders below.
         grid_ids = np.arange(len(coarse))
         xy_grid = CirclesTarget(t.cols, t.rows, t.spacing, getattr(t, "asymmetric", False),
