@@ -484,3 +484,25 @@ def test_board_prints_the_grids_at_true_scale(tmp_path):
         w, h = target.size
         assert pdf.page_size_m[0] == pytest.approx(max(w + 0.01, 0.09))
         assert pdf.path.read_bytes().startswith(b"%PDF")
+
+
+def test_symmetric_grid_order_is_a_front_view_at_any_roll(rng):
+    """A symmetric grid at in-plane rotations all round (tilted by 30 degrees): every picture
+    gives a pose in front of the print (OpenCV's mirrored orders are turned round), and its
+    points are the truth's in OpenCV's order or in that order turned by 180 degrees (the
+    grid's own symmetry, which no detector can resolve)."""
+    camera = default_camera()
+    target = CirclesTarget(7, 5, 0.0045, diameter=0.00225)
+    turned = (target.n_points - 1) - np.arange(target.n_points)  # id -> the 180-degree id
+    kinds = set()
+    for roll in np.linspace(0, 2 * math.pi, 8, endpoint=False):
+        T = _placement(target, math.radians(30), rng.uniform(-3, 3), roll, 0.27,
+                       rng.uniform(-0.005, 0.005, 2))  # fmt: skip
+        det = Detector(target, camera).detect(render_target(T, target, camera, rng=rng))
+        assert det.ok, det.reason
+        truth = _truth_px(target, T, camera)
+        same = np.abs(det.corners_px - truth[det.corner_ids]).max()
+        flipped = np.abs(det.corners_px - truth[turned[det.corner_ids]]).max()
+        assert min(same, flipped) < 0.05
+        kinds.add(same < flipped)
+    assert kinds == {True, False}  # both happen: the ambiguity is real

@@ -63,7 +63,9 @@ class CircleGridFinder:
         target: A :class:`CirclesTarget` or :class:`ModifiedCircleGridTarget`.
         camera: A :class:`~spherical_calib.vision.camera.Camera` (K, dist): correct each dot
             to the image of its centre by PnP. None: report the area centroids.
-        min_area_px, max_area_px: The blob detector's area range, px.
+        min_area_px, max_area_px: The blob detector's area range, px (a larger maximum lets
+            the paper's dark surroundings in at the high thresholds, and OpenCV's grid finder
+            then failed on a quarter of tilted 7 x 5 grids).
         correction_rounds: PnP + correction rounds at most (stops when the correction moves no
             dot by more than ``tol_px``).
         tol_px: Convergence of the centroid window and of the correction, px.
@@ -74,7 +76,7 @@ class CircleGridFinder:
         target: CirclesTarget | ModifiedCircleGridTarget,
         camera: Any = None,
         min_area_px: float = 9.0,
-        max_area_px: float = 1e5,
+        max_area_px: float = 20000.0,
         correction_rounds: int = 4,
         tol_px: float = 1e-4,
     ) -> None:
@@ -125,6 +127,8 @@ class CircleGridFinder:
                                 0.5 * t.spacing)._xy()  # fmt: skip
         if isinstance(t, ModifiedCircleGridTarget):
             ids = self._modified_ids(gray, coarse, xy_grid, n_blobs)
+        elif not getattr(t, "asymmetric", False):
+            ids = grid_ids[_front_handed(coarse, t.rows, t.cols)]
         else:
             ids = grid_ids
         xy = t.points[ids, :2]
@@ -192,6 +196,19 @@ class CircleGridFinder:
         ids = np.empty(rows * cols, dtype=int)
         ids[G.ravel()] = (r * cols + c).ravel()
         return ids
+
+
+def _front_handed(coarse: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """OpenCV's symmetric grid order made that of a print seen from the front: x along a row
+    then y down a column turn clockwise on screen (x right, y down: a positive cross product);
+    findCirclesGrid returns either handedness, and the mirrored one has no pose in front of
+    the print. Returns the permutation of OpenCV's points, (rows cols,)."""
+    index = np.arange(rows * cols).reshape(rows, cols)
+    x_dir = coarse[index[0, -1]] - coarse[index[0, 0]]
+    y_dir = coarse[index[-1, 0]] - coarse[index[0, 0]]
+    if x_dir[0] * y_dir[1] - x_dir[1] * y_dir[0] < 0:
+        index = index[::-1]  # the rows in the other order
+    return index.ravel()
 
 
 def centre_points(
