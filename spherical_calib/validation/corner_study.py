@@ -135,7 +135,9 @@ def _true_pixels(root: Path, corners, obs) -> np.ndarray:
 
 def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
            scene_jitter: float, n_holdout: int, n_robot: int, target=None):  # fmt: skip
-    """(device, readings q, true joints, camera, target, truth sigmas, n_fit)."""
+    """(device, readings q, true joints, camera, target, truth sigmas, n_fit); the five-bar's
+    board ``target`` (default :func:`~spherical_calib.workflow.default_target`) is centred
+    where the default board's centre is, its board frame where the default board's is."""
     from spherical_calib.kinematics.scene import workspace_grid
     from spherical_calib.simulation import random_device
     from spherical_calib.vision.camera import Camera
@@ -147,6 +149,14 @@ def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
         return (scene.device, scene.q_reported, scene.q_true, scene.camera, scene.target, truth,
                 n_robot)  # fmt: skip
     device = random_device(rng, scene_jitter=scene_jitter)
+    if target is not None:
+        from dataclasses import replace
+
+        from spherical_calib.kinematics.lie import make_pose
+
+        centre_board = (target.T_board_target @ np.r_[target.centre, 1.0])[:3]
+        shift = make_pose(np.eye(3), default_target().centre - centre_board)  # in {B}
+        device = replace(device, T_M_target=device.T_M_target @ shift @ target.T_board_target)
     lim = math.radians(range_deg)
     q = np.concatenate([workspace_grid(grid, range_deg), rng.uniform(-lim, lim, (n_holdout, 2))])
     camera = default_camera()
@@ -157,15 +167,6 @@ def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
         truth = {"q1 reading": JOINT_NOISE_RAD, "q5 reading": JOINT_NOISE_RAD}
     elif case == "lens":
         camera = Camera(camera.image_size, camera.K, np.array(STRONG_LENS))
-    if target is not None:  # its board in the device's (jittered) place, centred as the default
-        import dataclasses
-
-        from spherical_calib.kinematics.lie import pose_inverse
-        from spherical_calib.workflow import default_T_M_target
-
-        jitter = pose_inverse(default_T_M_target()) @ device.T_M_target
-        device = dataclasses.replace(device, T_M_target=default_T_M_target(target.size) @ jitter
-                                     @ target.T_board_target)  # fmt: skip
     return device, q, q_true, camera, target or default_target(), truth, grid * grid
 
 
@@ -196,8 +197,7 @@ def corner_study(
         range_deg: The five-bar's joint range. seed: seeds everything.
         render: :class:`~spherical_calib.vision.render.RenderOptions`.
         scene_jitter: The placement's random change per draw (rad; 1/100 of it in m).
-        target: The five-bar cases' target (default
-            :func:`~spherical_calib.workflow.default_target`, the SPEC's ChArUco board).
+        target: The five-bar cases' board (any target type; default the 8 x 6 ChArUco board).
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level

@@ -82,7 +82,11 @@ def _dictionary_name(name: str) -> str | None:
 #: Registered target types: SPEC ``type`` string -> class (see :func:`register_target`).
 TARGET_TYPES: dict[str, type[PlanarTarget]] = {}
 #: Modules that define and register target types; imported on the first look-up.
-TARGET_MODULES: tuple[str, ...] = ("spherical_calib.vision.circles",)
+TARGET_MODULES: tuple[str, ...] = (
+    "spherical_calib.vision.chessboard",
+    "spherical_calib.vision.aprilgrid",
+    "spherical_calib.vision.circles",
+)
 
 
 def register_target(cls: type[PlanarTarget]) -> type[PlanarTarget]:
@@ -126,8 +130,10 @@ class PlanarTarget:
     front_z: ClassVar[int] = -1
     #: What :attr:`pitch` is, for messages ("square", "spacing").
     pitch_name: ClassVar[str] = "pitch"
-    #: The point noise per image axis of this type's finder on the renderer's pictures, px (the
-    #: planner's default; measured by ``benchmarks/targets.py``); None: not measured.
+    #: The point noise per image axis to plan with, px (the planner's default): ChArUco's
+    #: figure of issue 10, and for another type that figure times the ratio of the type's
+    #: point noise to ChArUco's on the same rendered placements (``benchmarks/targets.py``);
+    #: None: not measured (the planner then uses ChArUco's).
     nominal_sigma_px: ClassVar[float | None] = None
     #: The dataclass fields that are lengths (m), scaled by :meth:`scaled`.
     LENGTH_FIELDS: ClassVar[tuple[str, ...]] = ()
@@ -136,7 +142,7 @@ class PlanarTarget:
 
     @property
     def point_ids(self) -> np.ndarray:
-        """Ids of the target's points (SPEC §9.2). Shape (N,) int."""
+        """Ids of the target's points (SPEC §9.2), ascending. Shape (N,) int."""
         raise NotImplementedError
 
     @property
