@@ -14,7 +14,11 @@ each point at the true pose (lens distortion included):
 - ``aprilgrid``: ``ArucoDetector`` with Kalibr's 2-bit border and OpenCV's default settings
   (no corner refinement); ``"aprilgrid-subpix"``: the same with ``CORNER_REFINE_SUBPIX``, the
   usual choice; ``"aprilgrid-kalibr"``: the default corners then ``cornerSubPix`` with Kalibr's
-  2 x 2 window (``GridCalibrationTargetAprilgrid::computeObservation``).
+  2 x 2 window (``GridCalibrationTargetAprilgrid::computeObservation``);
+- ``circles``, ``modified-circle-grid``: ``findCirclesGrid`` with its defaults (for the
+  modified grid its points are paired with the package's by position). The package's dots are
+  corrected to the images of their centres at their own PnP pose, as the detector does
+  (``PlanarTarget.centred_points``; the corner targets' points do not move).
 
 Scores: the RMS point error (the norm of the 2-D error, px) of each method over the points
 both found, and the package's per-axis noise (RMS / sqrt 2), the figure a target type states
@@ -35,8 +39,9 @@ import numpy as np
 
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.vision.camera import Camera
+from spherical_calib.vision.circle_finder import solve_pnp
 from spherical_calib.vision.render import RenderOptions, render_with_options
-from spherical_calib.vision.target import PlanarTarget
+from spherical_calib.vision.target import PlanarTarget, TargetNotFound
 
 #: A picture whose median point error exceeds this is a gross failure (px).
 GROSS_PX = 10.0
@@ -74,6 +79,17 @@ def _aprilgrid(target, gray, subpix=False, kalibr=False):
     return np.asarray(xy, float), ids
 
 
+def _circles(target, gray):
+    """``findCirclesGrid`` with its defaults, in OpenCV's order (the ids of ``circles``; for
+    the modified grid, whose ids OpenCV does not know, the caller pairs by position)."""
+    flags = cv2.CALIB_CB_ASYMMETRIC_GRID if getattr(target, "asymmetric", False) else \
+        cv2.CALIB_CB_SYMMETRIC_GRID  # fmt: skip
+    ok, centres = cv2.findCirclesGrid(gray, (target.cols, target.rows), flags=flags)
+    if not ok:
+        return np.zeros((0, 2)), np.zeros(0, int)
+    return np.asarray(centres, float).reshape(-1, 2), np.arange(target.n_points)
+
+
 #: Plain OpenCV loops by name: (target, gray) -> (points_px (M, 2), ids (M,)).
 BASELINES = {
     "charuco": _charuco,
@@ -81,6 +97,8 @@ BASELINES = {
     "aprilgrid": _aprilgrid,
     "aprilgrid-subpix": lambda target, gray: _aprilgrid(target, gray, subpix=True),
     "aprilgrid-kalibr": lambda target, gray: _aprilgrid(target, gray, kalibr=True),
+    "circles": _circles,
+    "modified-circle-grid": _circles,
 }
 
 
@@ -172,9 +190,20 @@ def point_study(
         gray = render_with_options(T, target, camera, render, rng)
         truth = camera.pixel_from_camera_point(target.points @ T[:3, :3].T + T[:3, 3])
         t0 = time.perf_counter()
-        p_ours, id_ours, _ = finder.find(gray)
+        try:
+            p_ours, id_ours, _ = finder.find(gray)
+        except TargetNotFound:
+            p_ours, id_ours = np.zeros((0, 2)), np.zeros(0, int)
+        if len(id_ours) >= 4:  # a circle grid's dots to the images of their centres
+            xy = target.points_of(id_ours)[:, :2]
+            T_pnp = solve_pnp(xy, p_ours, camera.K, camera.dist)
+            p_ours, _ = target.centred_points(camera, id_ours, p_ours, T_pnp)
         t1 = time.perf_counter()
         p_plain, id_plain = plain_loop(target, gray)
+        if baseline == "modified-circle-grid" and len(id_plain) and len(id_ours):
+            # OpenCV does not know the large dot: pair its points with ours by position
+            d = np.linalg.norm(p_plain[:, None] - p_ours[None], axis=-1)
+            id_plain = id_ours[np.argmin(d, axis=1)]
         t2 = time.perf_counter()
         t_ours, t_plain = t_ours + t1 - t0, t_plain + t2 - t1
         found_ours.append(len(id_ours) > 0)
