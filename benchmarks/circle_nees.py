@@ -16,6 +16,10 @@ The targets have the size of the default ChArUco board (32 x 24 mm): a modified 
 4.5 mm.
 
     python benchmarks/circle_nees.py [--draws 10] [--grid 7] [--targets modified,asymmetric]
+
+``--draws 10 --grid 6`` (seed 1): NEES/14 0.945 (modified), 0.926 (asymmetric), 0.898
+(symmetric), standard error 0.120; point noise 0.0048, 0.0066, 0.0053 px RMS against the
+truth; no false outliers; held-out chi2/6 0.950, 0.845, 0.912.
 """
 
 from __future__ import annotations
