@@ -25,6 +25,12 @@ camera's mild distortion): the RMS point error per axis of each method, and the 
 corrected / opencv (the issue's target: <= 0.5).
 
     python benchmarks/circle_bias.py [--draws 6] [--placements 30] [--seed 0]
+
+Seed 0: table 1, closed-form bias 0.046 / 0.086 / 0.117 / 0.134 / 0.136 / 0.122 px at 10-60
+degrees, the centroids' and OpenCV's mean errors the same, the corrected 0.005-0.007 px with a
+coherent part <= 0.0004 px; table 2, corrected / OpenCV RMS per axis 0.0046 / 0.0224 (0.20,
+symmetric 6x5), 0.0052 / 0.0124 (0.42, asymmetric 4x11), 0.0044 / 0.0302 (0.14, modified 7x6),
+30 of 30 found each.
 """
 
 from __future__ import annotations
