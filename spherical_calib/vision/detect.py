@@ -58,7 +58,7 @@ from spherical_calib.vision.corners import (
     refine_corners_symmetric,
     symmetric_radius,
 )
-from spherical_calib.vision.target import CharucoTarget, PlanarTarget
+from spherical_calib.vision.target import CharucoTarget, PlanarTarget, TargetNotFound
 
 STATUS_OK = "ok"
 STATUS_REJECTED = "rejected"
@@ -254,6 +254,8 @@ class Detector:
             return Detection(name, STATUS_REJECTED, f"OpenCV error: {_cv_message(exc)}")
         except np.linalg.LinAlgError as exc:
             return Detection(name, STATUS_REJECTED, f"degenerate detection: {exc}")
+        except TargetNotFound as exc:
+            return Detection(name, STATUS_REJECTED, str(exc))
 
     def detect_gray(self, gray: np.ndarray, name: str) -> Detection:
         """Detect in an 8-bit grayscale image of the camera's size (see :meth:`detect`).
@@ -286,6 +288,13 @@ class Detector:
             base = replace(base, outlier_ids=ids[outliers], corner_ids=ids[~outliers],
                            corners_px=corners[~outliers])  # fmt: skip
             ids, corners, p_target = ids[~outliers], corners[~outliers], p_target[~outliers]
+            solutions = self._pnp(p_target, corners)
+            if isinstance(solutions, str):
+                return replace(base, reason=solutions)
+        centred, _ = self.target.centred_points(self.camera, ids, corners, solutions[0][0])
+        if centred is not corners:  # the finder's points were not the projections: solve again
+            corners = centred
+            base = replace(base, corners_px=corners)
             solutions = self._pnp(p_target, corners)
             if isinstance(solutions, str):
                 return replace(base, reason=solutions)

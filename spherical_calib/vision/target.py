@@ -85,6 +85,7 @@ TARGET_TYPES: dict[str, type[PlanarTarget]] = {}
 TARGET_MODULES: tuple[str, ...] = (
     "spherical_calib.vision.chessboard",
     "spherical_calib.vision.aprilgrid",
+    "spherical_calib.vision.circles",
 )
 
 
@@ -102,6 +103,12 @@ def target_types() -> dict[str, type[PlanarTarget]]:
     for module in TARGET_MODULES:
         importlib.import_module(module)
     return TARGET_TYPES
+
+
+class TargetNotFound(Exception):
+    """Raised by a finder's ``find`` that can say why the target is not in a picture (a grid
+    not found, a modified circle grid without its large dot); the detector rejects the picture
+    with this message as its reason (a finder may also just return no points)."""
 
 
 class PlanarTarget:
@@ -172,6 +179,16 @@ class PlanarTarget:
     def as_dict(self) -> dict[str, Any]:
         """The ``target.json`` mapping (SPEC §9.2)."""
         raise NotImplementedError
+
+    def centred_points(
+        self, camera: Any, ids: np.ndarray, points_px: np.ndarray, T_cam_target: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The finder's points moved, with the pose, to the projections of the target's points,
+        for a finder that measures something else (a circle grid's dots: the area centroid of
+        each dot's image, :mod:`spherical_calib.vision.circles`); the detector calls it after
+        its PnP and solves again. Returns (points_px (M, 2), T_cam_target (4, 4)); the default
+        returns them unchanged."""
+        return points_px, T_cam_target
 
     def black_rectangles(self) -> np.ndarray | None:
         """The black regions as axis-aligned rectangles [x0, y0, x1, y1] in the board frame {B},
