@@ -179,3 +179,17 @@ def test_robust_kernels_work_on_the_real_hand_eye_set(tmp_path):
         assert res.outliers == gauss.outliers == ()
         np.testing.assert_allclose(res.covariance.diagonal(), gauss.covariance.diagonal(),
                                    rtol=0.02)  # fmt: skip
+
+
+def test_real_circlegrid_on_the_wrist_meets_its_source_limits():
+    """The real camera-on-wrist circle-grid set (issue 27): with the nominal intrinsics and the
+    robot's poses as given (the source project's own model) its limits hold, sqrt(cost per
+    residual) < 1.5 px and the calibrated camera-to-target poses within 20 mm and 3 deg of each
+    picture's PnP on average (achieved 1.07 px, 9.1 mm, 2.65 deg); with the intrinsics refined
+    and the robot's per-pose error estimated the poses agree to 7.4 mm and 0.59 deg (gated at
+    1.5x)."""
+    figures = load("real_circlegrid_on_wrist").main(crossval=False)
+    given = figures[(False, "none")]
+    assert given["cost_px"] < 1.5 and given["pose_mm"] < 20.0 and given["pose_deg"] < 3.0
+    best = figures[(True, "estimate")]
+    assert best["pose_mm"] < 11.0 and best["pose_deg"] < 0.9
