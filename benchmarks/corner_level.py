@@ -33,13 +33,17 @@ from spherical_calib.vision.render import RenderOptions
 
 
 def main(draws: int = 30, cases=CASES, seed: int = 1, workers: int = 2,
-         noise_grey: float | None = None) -> None:  # fmt: skip
+         noise_grey: float | None = None, ideal_corners: bool = False) -> None:  # fmt: skip
     render = None if noise_grey is None else RenderOptions(noise_std=noise_grey)
     for case in cases:
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             s = corner_study(tmp, case=case, n_draws=draws, seed=seed, progress=True,
-                             workers=workers, render=render)  # fmt: skip
+                             workers=workers, render=render,
+                             ideal_corners=ideal_corners)  # fmt: skip
+        if ideal_corners:
+            print("(ideal corners: each detected corner replaced by its true projection plus "
+                  "Gaussian noise of its picture's detector RMS)")  # fmt: skip
         print(s.table())
         print(f"  ({time.perf_counter() - t0:.0f} s)\n", flush=True)
 
@@ -51,5 +55,12 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--noise-grey", type=float, default=None,
                     help="picture noise std in grey levels (default the renderer's 2)")  # fmt: skip
+    ap.add_argument(
+        "--ideal-corners",
+        action="store_true",
+        help="the detections replaced by the true projections plus Gaussian noise of "
+        "each picture's detector RMS (the model without the detector's own error)",
+    )
     a = ap.parse_args()
-    main(a.draws, [c for c in a.cases.split(",") if c], a.seed, noise_grey=a.noise_grey)
+    main(a.draws, [c for c in a.cases.split(",") if c], a.seed, noise_grey=a.noise_grey,
+         ideal_corners=a.ideal_corners)  # fmt: skip

@@ -292,6 +292,23 @@ def test_a_ros2_storage_file_stands_for_its_bag(kit, tmp_path):
     assert dataset_contents(tmp_path / "ds") == dataset_contents(kit["dir"] / "ref_ds")
 
 
+def test_a_mechanism_file_with_its_rig_imports_the_same_dataset(kit, tmp_path):
+    """The import is the rig's business only through the mechanism it is given: a five-bar
+    file whose camera rides the platform ([rig], SPEC §9.1) takes the same still periods and
+    rows, so the DATASET is byte for byte the reference's; a misspelt [rigg] is refused."""
+    (tmp_path / "m.toml").write_text('[mechanism]\ntype = "five-bar"\n[rig]\ncamera = "platform"\n')
+    db3 = next((kit["dir"] / "ref").glob("*.db3"))
+    out = tmp_path / "ds"
+    code, _, err = run_cli(import_argv(kit["dir"], db3, out, "-q", "--mechanism",
+                                       tmp_path / "m.toml"))  # fmt: skip
+    assert code == 0, err
+    assert dataset_contents(out) == dataset_contents(kit["dir"] / "ref_ds")
+    (tmp_path / "bad.toml").write_text('[mechanism]\ntype = "five-bar"\n[rigg]\ncamera = "x"\n')
+    code, _, err = run_cli(import_argv(kit["dir"], db3, tmp_path / "ds2", "-q", "--mechanism",
+                                       tmp_path / "bad.toml"))  # fmt: skip
+    assert code == 2 and "[rigg]" in err and not (tmp_path / "ds2").exists()
+
+
 def test_jpeg_images_and_other_joint_names(kit):
     """JPEG-compressed images and a JointState that names the joints otherwise (and in the
     other order): --joint-names maps them; still one picture per stop, rows as before."""

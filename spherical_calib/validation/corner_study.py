@@ -289,6 +289,7 @@ def corner_study(
     progress: bool = False,
     workers: int = 2,
     target=None,
+    ideal_corners: bool = False,
 ) -> CornerStudy:
     """Run the study of one case (module docstring); each draw's pictures are deleted once
     scored.
@@ -302,6 +303,10 @@ def corner_study(
         render: :class:`~spherical_calib.vision.render.RenderOptions`.
         scene_jitter: The placement's random change per draw (rad; 1/100 of it in m).
         target: The five-bar cases' board (any target type; default the 8 x 6 ChArUco board).
+        ideal_corners: Replace every detected corner by its true projection plus Gaussian
+            noise of its picture's own detector RMS (the same corners, noise and geometry,
+            without the detector's coherent error): separates what the model and the solve
+            do from what the detector does.
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
@@ -339,11 +344,15 @@ def corner_study(
         index = {im: k for k, im in enumerate(_images(root))}
         rows = np.array([index[im] for im in obs.image])
         fit, hold = np.flatnonzero(rows < n_fit), np.flatnonzero(rows >= n_fit)
-        problem = prepare(obs.subset(fit), mech, check_identifiability=False)
-        res = solve_corner_level(problem, corners.subset(fit), None)
-        err = corners.pixels - _true_pixels(root, corners, obs)
+        true_px = _true_pixels(root, corners, obs)
+        err = corners.pixels - true_px
         sig = np.sqrt(np.bincount(corners.picture, np.sum(err**2, axis=-1), corners.n_rows)
                       / (2 * corners.corners_per_picture()))  # fmt: skip
+        if ideal_corners:
+            noise = rng.normal(0.0, 1.0, true_px.shape) * sig[corners.picture][:, None]
+            corners = replace(corners, pixels=true_px + noise)
+        problem = prepare(obs.subset(fit), mech, check_identifiability=False)
+        res = solve_corner_level(problem, corners.subset(fit), None)
         det_sigma.append(sig[fit])
         sel = np.flatnonzero(res.estimated) if mech.n_params else mech.n_params + np.arange(12)
         n_params = sel.size
