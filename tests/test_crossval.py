@@ -158,6 +158,11 @@ def test_a_fold_whose_calibration_does_not_converge_is_flagged(monkeypatch):
     rng = np.random.default_rng(2)
     device = random_device(rng)
     obs, _ = simulate_observations(device, workspace_grid(4, 40.0), 20e-6, 1e-4, rng)
+    # No noise given: the noise model estimates it, so it has rounds to settle (with the noise
+    # given and no per-pose term supported, one round settles it).
+    from spherical_calib.measurements import Observations
+
+    obs = Observations.from_arrays(obs.joints, obs.T_cam_target)
     real, rounds = calibration.calibrate_rows, noise_model.NOISE_ROUNDS
 
     def one_round_for_row_3(observations, corners=None, **options):
