@@ -12,9 +12,12 @@ import numpy as np
 import pytest
 import scipy.stats as st
 
+from spherical_calib.api import calibrate
 from spherical_calib.cli.main import main
+from spherical_calib.io.observations import Observations
 from spherical_calib.kinematics.scene import workspace_grid
 from spherical_calib.simulation import random_device, simulate_observations
+from spherical_calib.validation import validate
 from spherical_calib.validation.crossval import cross_validate_rows, spread_folds
 
 POSITIONER = Path(__file__).parent / "data" / "real_positioner"
@@ -50,24 +53,48 @@ def test_small_sets_are_left_out_one_row_at_a_time_and_seven_columns_work():
 
 
 def test_predictive_chi2_of_a_simulated_device_is_near_its_dof():
-    """A five-bar with known pose noise (the rows' sigmas) and no per-pose error: 10 folds
-    dealt 3 times over 64 rows; the held-out rows' chi2/6 has mean 1 and sd sqrt(2/6) each,
-    so the mean of 192 is within 4 x 0.042 of 1. The calibration predicts far better than
-    the nominal model (errors of tenths of a mm and a degree)."""
+    """A five-bar with known pose noise (the rows' sigmas) and no per-pose error, 10 folds
+    over 64 rows dealt once (a row dealt again is not a new draw): the held-out rows' chi2 / 6
+    has mean 1 and sd sqrt(2 / 6) each, so the mean of the 64 is within 4 x 0.072 of 1. The
+    calibration predicts far better than the nominal model (errors of tenths of a mm and a
+    degree).
+
+    That tolerance cannot see the estimate's own share of the prediction, H C H^T (about 7% of
+    chi2 / 6 at 58 fitted rows), so it is checked against the truth: 20 independent devices
+    (each a new device, placement and poses), each calibrated on 16 noisy rows and predicting
+    one new pose of its truth without noise. Its residual is then the prediction error alone,
+    whose covariance is the predicted covariance less the (known) noise of a row: the sum of
+    the 20 chi2 is chi2(120), within its 99.9% interval [75, 178]. Without H C H^T that
+    covariance is 0; with it doubled the sum is 56 here, halved 224."""
     rng = np.random.default_rng(5)
     device = random_device(rng)
     q = workspace_grid(8, 40.0)
     obs, _ = simulate_observations(device, q, 20e-6, 1e-4, rng)
-    cv = cross_validate_rows(obs, level="pose", folds=10, repeat=3, seed=1, workers=1)
+    cv = cross_validate_rows(obs, level="pose", folds=10, repeat=1, seed=1, workers=1)
     chi = cv.rows_chi2()
-    assert chi.size == 3 * 64
+    assert sorted(np.concatenate([f.rows for f in cv.folds])) == list(range(64))
     assert abs(np.mean(chi) - 1.0) < 4 * math.sqrt(2 / 6 / chi.size)
-    for r in range(3):
-        rows = np.concatenate([f.rows for f in cv.folds if f.repeat == r])
-        assert sorted(rows) == list(range(64))
     assert cv.figure("position_mean_m")["mean"] < 0.2 * cv.nominal_figure("position_mean_m")["mean"]
     data = cv.to_json_dict()
     assert data["pointing_rms_arcmin"]["mean"] > 0 and "nominal" in data
+
+    sigma_t, sigma_r = 20e-6, 1e-4
+    noise = np.diag([sigma_t**2] * 3 + [sigma_r**2] * 3)
+    total, n = 0.0, 20
+    for k in range(n):
+        rng = np.random.default_rng(1000 + k)
+        device = random_device(rng, scene_jitter=0.05)
+        q = rng.uniform(-1, 1, (17, 2)) * np.radians(40.0)
+        fit, _ = simulate_observations(device, q[:16], sigma_t, sigma_r, rng)
+        result = calibrate(fit, "factor-graph", per_pose_error="none")
+        truth = Observations.from_arrays(q[16:], device.T_cam_target(q[16:]), sigma_t, sigma_r)
+        v = validate(result, truth)
+        own = v.predicted_covariance[0] - noise  # H C H^T
+        assert np.linalg.eigvalsh(own).min() > 0, "no estimate's uncertainty in the prediction"
+        e = v.residuals_after.r[0]
+        total += float(e @ np.linalg.solve(own, e))
+    lo, hi = st.chi2.ppf([5e-4, 1 - 5e-4], 6 * n)
+    assert lo < total < hi, (total, lo, hi)
 
 
 def test_crossval_command_json_follows_the_spec(tmp_path, capsys):
