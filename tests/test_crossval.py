@@ -11,10 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.stats as st
+from dof_reference import reference_dof
 
 from spherical_calib.api import calibrate
+from spherical_calib.calibration import calibrate_rows
 from spherical_calib.cli.main import main
-from spherical_calib.io.observations import Observations
+from spherical_calib.io.observations import Observations, read_observations
+from spherical_calib.kinematics.mechanism import load_mechanism
 from spherical_calib.kinematics.scene import workspace_grid
 from spherical_calib.simulation import random_device, simulate_observations
 from spherical_calib.validation import validate
@@ -125,6 +128,19 @@ def test_crossval_command_json_follows_the_spec(tmp_path, capsys):
         assert f["mean_chi2_equivalent_per_dof"] == pytest.approx(
             np.mean(st.chi2.isf(p, 6) / 6), rel=1e-7)  # fmt: skip
     assert set(data["mean_chi2_equivalent_per_dof"]) == {"mean", "sd"}
+    # nu itself, for the first fold: its calibration again (the same predicted covariances),
+    # and Satterthwaite's nu rebuilt from its definition (tests/dof_reference.py)
+    mech = load_mechanism(POSITIONER / "mechanism.toml")
+    obs = read_observations(POSITIONER / "observations.csv", mech.joint_names)
+    fold = data["folds"][0]
+    held = np.array(fold["rows"])
+    fit = calibrate_rows(obs.subset(np.setdiff1d(np.arange(103), held)), level="pose",
+                         mechanism=mech)  # fmt: skip
+    S = np.array([r["predicted_covariance"] for r in fold["held_out"]])
+    np.testing.assert_allclose(validate(fit, obs.subset(held)).predicted_covariance, S,
+                               rtol=1e-6, atol=1e-18)  # fmt: skip
+    nu = np.array([r["reference_dof"] for r in fold["held_out"]], float)
+    np.testing.assert_allclose(nu, reference_dof(fit, mech, obs.subset(held), S), rtol=1e-5)
     page = html.read_text()
     assert "Cross-validation" in page and "Predicted against actual" in page
     assert "referred to F(6, ν)" in page

@@ -7,8 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from dof_reference import reference_dof
 
 from spherical_calib.api import calibrate
+from spherical_calib.calibration.problem import as_mechanism
 from spherical_calib.cli.main import main
 from spherical_calib.compensation import angle_between
 from spherical_calib.io.observations import Observations, write_observations
@@ -155,8 +157,10 @@ def test_validate_takes_the_results_own_mechanism_and_refuses_another(scenario, 
 
 def test_held_out_rows_are_referred_to_f_with_the_noise_models_dof(scenario):
     """Each held-out row's chi2 / 6 against F(6, nu), nu from what the noise model estimated
-    (here the measurement noise, from 24 rows without sigmas): the p-value and the chi2
-    equivalent are scipy's F and chi2 of that nu, the same after result.json is read back
+    (here the measurement noise, from 24 rows without sigmas): nu is Satterthwaite's from
+    the recorded Cov(theta), rebuilt from its definition (tests/dof_reference.py: the
+    components' dS by central differences), the p-value and the chi2 equivalent are scipy's
+    F and chi2 of that nu, the same after result.json is read back
     (Cov(theta) is recorded), and with nothing estimated nu is infinite (chi2(6))."""
     import scipy.stats as st
 
@@ -177,6 +181,10 @@ def test_held_out_rows_are_referred_to_f_with_the_noise_models_dof(scenario):
     nu = np.array([r["reference_dof"] for r in j["rows"]], float)
     chi2 = np.array([r["chi2"] for r in j["rows"]])
     assert np.all(np.isfinite(nu)) and np.all((nu > 6) & (nu < 500)), nu
+    # nu itself against Satterthwaite's, built from its definition (tests/dof_reference.py)
+    mech = as_mechanism(result.mechanism)
+    np.testing.assert_allclose(nu, reference_dof(result, mech, held, v.predicted_covariance),
+                               rtol=1e-5)  # fmt: skip
     p = st.f.sf(chi2 / 6, 6, nu)
     np.testing.assert_allclose([r["p_value"] for r in j["rows"]], p, rtol=1e-7)
     np.testing.assert_allclose([r["chi2_equivalent_per_dof"] for r in j["rows"]],
