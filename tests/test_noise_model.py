@@ -24,6 +24,7 @@ import scipy.stats as st
 from spherical_calib import stats
 from spherical_calib.calibration.variance import (
     LRT_THRESHOLD,
+    SELECTION_THRESHOLD,
     Rows,
     moderated_variances,
     orthogonal_terms,
@@ -112,16 +113,43 @@ def test_reml_holds_a_component_at_zero_when_the_data_want_it_negative():
     np.testing.assert_allclose(fit.theta[1], np.var(y, ddof=1), rtol=1e-8)
 
 
+def _one_way_lrt(y: np.ndarray) -> float:
+    """The REML likelihood-ratio statistic for the group variance of a balanced one-way data
+    set (g groups of m) in closed form: the restricted likelihood depends on the data through
+    the ANOVA sums of squares only (SSW on g (m - 1) dof with mean theta_e, SSB on g - 1 with
+    theta_e + m theta_a); 0 where the ANOVA estimate of theta_a is not positive."""
+    g, m = y.shape
+    ssw = float(np.sum((y - y.mean(1, keepdims=True)) ** 2))
+    ssb = float(m * np.sum((y.mean(1) - y.mean()) ** 2))
+    fw, fb = g * (m - 1), g - 1
+    if ssb / fb <= ssw / fw:
+        return 0.0
+    # alternative: theta_e = MSW, theta_e + m theta_a = MSB; null: one variance on g m - 1 dof
+    l1 = -0.5 * (fw * math.log(ssw / fw) + fb * math.log(ssb / fb) + fw + fb)
+    l0 = -0.5 * (fw + fb) * (math.log((ssw + ssb) / (fw + fb)) + 1.0)
+    return 2.0 * (l1 - l0)
+
+
 def test_selection_keeps_an_absent_component_at_about_its_level():
-    """Under the null (no group effect) the LRT selection keeps the component in ~1% of data
-    sets: 400 independent data sets, binomial(400, 0.01): at most 11 (P = 0.999)."""
+    """select() keeps the group variance exactly when its likelihood-ratio statistic (closed
+    form, :func:`_one_way_lrt`) exceeds 5.41, the 99% point of 1/2 chi2(0) + 1/2 chi2(1)
+    (scipy): checked on 200 data sets without a group effect and 100 with a weak one (whose
+    statistic falls about the threshold, so that one too high or too low shows). Under the null
+    it is kept in ~1%: binomial(200, 0.01), at most 7 (P = 0.999)."""
     rng = np.random.default_rng(4)
-    kept = 0
-    for _ in range(400):
-        _, rows = _one_way(rng, 25, 4, 0.0, 1.0)
-        kept += bool(select(rows, np.array([0.1, 1.0])).active[0])
-    assert kept <= 11
-    assert LRT_THRESHOLD == pytest.approx(st.chi2.ppf(0.98, 1))
+    threshold = st.chi2.ppf(0.98, 1)
+    assert SELECTION_THRESHOLD == pytest.approx(threshold, rel=1e-9)
+    kept_null, near = 0, 0
+    for k in range(300):
+        y, rows = _one_way(rng, 25, 4, 0.0 if k < 200 else 0.15, 1.0)
+        kept = bool(select(rows, np.array([0.1, 1.0])).active[0])
+        lrt = _one_way_lrt(y)
+        if abs(lrt - threshold) > 1e-6:
+            assert kept == (lrt > threshold), (k, lrt)
+        near += 1.0 < lrt < 20.0
+        kept_null += kept and k < 200
+    assert kept_null <= 7
+    assert near > 30  # the check above saw statistics on both sides of the threshold
 
 
 def test_selection_keeps_a_present_component():
@@ -237,7 +265,8 @@ def test_corner_noise_prior_follows_its_trend_in_tilt_and_distance():
     scatter is trigamma(nu0 / 2) + trigamma(nu_k / 2)), s0 within 5% and nu0 within 1.5x,
     and its test's p-values are uniform, also among the noisiest and the sharpest pictures;
     the prior without the trend reads the trend as spread (a smaller nu0), and its test
-    rejects the noisiest pictures three times too often and the sharpest never."""
+    rejects the noisiest pictures three times too often and the sharpest almost never: each
+    rate within 4 SE of the chance the truth gives it at that prior's critical value."""
     rng = np.random.default_rng(12)
     n, slopes, nu0 = 2000, np.array([-0.8, 0.5]), 40.0
     X, dof, s2 = _trend_pictures(rng, n, slopes, nu0=nu0)
@@ -257,8 +286,19 @@ def test_corner_noise_prior_follows_its_trend_in_tilt_and_distance():
     ends = (g >= np.quantile(g, 0.8), g <= np.quantile(g, 0.2))
     for sel in ends:
         assert abs(np.mean(prior.p_value[sel] < 0.05) - 0.05) < 4 * math.sqrt(0.05 * 0.95 / 400)
-    assert np.mean(flat.p_value[ends[0]] < 0.05) > 0.1
-    assert np.mean(flat.p_value[ends[1]] < 0.05) < 0.01
+    # without the trend: each picture's chance of rejection under the truth, s_k^2 / s0_k^2
+    # ~ F(nu_k, nu0), at the flat prior's critical value (scipy): about three times 5% among
+    # the noisiest, under 1% among the sharpest, each rate within 4 SE of its own chance
+    truth = 0.01**2 * np.exp((X - X.mean(axis=0)) @ slopes)
+    crit = st.f.isf(0.05, dof, flat.prior_dof) * flat.s0_px**2
+    chance = st.f.sf(crit / truth, dof, nu0)
+    rates = []
+    for sel in ends:
+        want = float(np.mean(chance[sel]))
+        rates.append(want)
+        se = math.sqrt(want * (1 - want) / sel.sum())
+        assert abs(np.mean(flat.p_value[sel] < 0.05) - want) < 4 * se + 1e-3, (sel.sum(), want)
+    assert 2.0 < rates[0] / 0.05 < 4.0 and rates[1] < 0.01, rates
     # too few pictures to fit the trend: one scale for all
     few = moderated_variances(s2[:9], dof[:9], covariates=X[:9])
     assert few.trend.size == 0 and np.allclose(few.s0sq_px2, few.s0_px**2)
@@ -370,7 +410,7 @@ def test_a_variance_held_at_zero_still_counts_in_a_predictions_dof():
     se = math.sqrt(0.05 * 0.95 / reps)
     assert abs(np.mean(p_new < 0.05) - 0.05) < 4 * se, np.mean(p_new < 0.05)
     se_b = math.sqrt(0.05 * 0.95 / b.sum())
-    assert np.mean(p_new[b] < 0.05) < 0.05 + 4 * se_b, np.mean(p_new[b] < 0.05)
+    assert abs(np.mean(p_new[b] < 0.05) - 0.05) < 4 * se_b, np.mean(p_new[b] < 0.05)
     assert np.mean(p_old[b] < 0.05) > 0.05 + 4 * se_b, np.mean(p_old[b] < 0.05)
 
 
