@@ -76,10 +76,41 @@ MODULES = {
                  "tests/test_holdout_mutants.py"]),
 }  # fmt: skip
 
-#: Survivors no input can tell from the code: (module, source line stripped, mutation) ->
-#: why. Filled in from the runs' survivors after reading each one.
-EQUIVALENT: dict[tuple[str, str, str], str] = {}
+_START = (
+    "a Newton start: the iteration that follows converges to the same root (to 1e-13), "
+    "only the number of steps changes"
+)
+#: Survivors no input can tell from the code (in result), from reading each survivor of the
+#: runs: (module, function, the first and the last line of a block, by how they start; "*":
+#: the whole function) -> why.
+EQUIVALENT: dict[tuple[str, str, str, str], str] = {
+    ("stats", "_t_expansion", "*", "*"): _START,
+    # _quantiles' starting points (Wilson-Hilferty, Paulson, the large-d2 expansion)
+    ("stats", "_quantiles", "x = np.ones(d1.shape)", "x[large] = np.where(a == 1.0"): _START,
+    ("stats", "trigamma_inverse", "x = 0.5 + 1.0 / y", "x = 0.5 + 1.0 / y"): _START,
+}
 
+
+def equivalent_lines(module: str, source: str) -> dict[int, str]:
+    """Line number -> why, for the blocks of :data:`EQUIVALENT` in a module's source."""
+    tree = ast.parse(source)
+    lines = source.splitlines()
+    out = {}
+    for (mod, func, first, last), why in EQUIVALENT.items():
+        if mod != module:
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef) and node.name == func:
+                a, b = node.lineno, node.end_lineno
+                if first != "*":
+                    body = range(node.lineno, node.end_lineno + 1)
+                    a = next(k for k in body if lines[k - 1].strip().startswith(first))
+                    b = next(k for k in body if k >= a and lines[k - 1].strip().startswith(last))
+                out.update({k: why for k in range(a, b + 1)})
+    return out
+
+
+EQUIVALENT_LINES: dict[str, dict[int, str]] = {}
 GUARD_MAGNITUDE = 1e-6
 TIMEOUT_FACTOR, TIMEOUT_EXTRA_S = 3.0, 20.0
 
@@ -243,7 +274,7 @@ def classify(module: str, m: Mutant) -> str | None:
         if 0 < abs(v) < GUARD_MAGNITUDE:
             m.reason = "a tolerance or floor below 1e-6 doubled: results move by rounding only"
             return "guard"
-    why = EQUIVALENT.get((module, m.source, m.how))
+    why = EQUIVALENT_LINES.get(module, {}).get(m.lineno)
     if why:
         m.reason = why
         return "equivalent"
@@ -508,6 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     summary, dump = [], {}
     for key in args.module or list(MODULES):
         source = (ROOT / MODULES[key][1]).read_text()
+        EQUIVALENT_LINES[key] = equivalent_lines(key, source)
         every = mutants_of(source)
         chosen = every
         if args.lines:
