@@ -13,6 +13,7 @@ import functools
 import io
 import json
 import logging
+import math
 import os
 import shlex
 import signal
@@ -23,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy import stats
 
 from spherical_calib.acquisition.commands import CommandTemplate, parse_readings, run_command
 from spherical_calib.acquisition.devices import (
@@ -456,9 +458,27 @@ def test_devices_from_entry_points(kit, tmp_path, capsys):
         "--device", "simulated", "--device-arg", "seed=4", "-q"])  # fmt: skip
     assert code == 0, err
     q = assert_valid_dataset(out, [1, 2, 3, 4])
-    # Readings: command + positioning error (3 arcmin) + encoder noise (0.5 arcsec).
-    z = (q - PLAN) / np.radians(3.0 / 60.0)
-    assert 0 < np.max(np.abs(z)) < 5.0
+    # Readings: command + positioning error (3 arcmin, a new draw each move) + encoder noise
+    # (0.5 arcsec, 0.003 of it): the 8 z are N(0, 1), their sum of squares chi2(8), within its
+    # 99.9% interval [0.71, 27.9] (scipy); without the positioning error it is 5e-5.
+    sigma_p, sigma_e = np.radians(3.0 / 60.0), np.radians(0.5 / 3600.0)
+    z = (q - PLAN) / sigma_p
+    lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], z.size)
+    assert z.size == 8 and lo < np.sum(z**2) < hi, (np.sum(z**2), lo, hi)
+    # 8 draws cannot tell 3 arcmin from 6: the device itself over 150 moves (300 draws of
+    # each; chi2(300) within [226, 387]): reading - command against the positioning error, and
+    # two readings of one pose against twice the encoder noise's variance
+    device = ep.load()(seed="4")
+    rng = np.random.default_rng(7)
+    pos, enc = [], []
+    for command in rng.uniform(-1, 1, (150, 2)) * np.radians(30.0):
+        device.move_to(command)
+        first, second = device.read_joints(), device.read_joints()
+        pos.append((first - command) / sigma_p)
+        enc.append((second - first) / (math.sqrt(2) * sigma_e))
+    lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], 300)
+    for name, v in (("positioning", pos), ("encoder", enc)):
+        assert lo < np.sum(np.square(v)) < hi, (name, np.sum(np.square(v)), lo, hi)
     code, _, err = run(capsys, acquire_argv(kit, tmp_path / "fake", capture) + [
         "--device", "test_acquire:FakeDevice", "--device-arg", "offset=0.002", "-q"])  # fmt: skip
     assert code == 0, err
