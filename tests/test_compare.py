@@ -151,13 +151,17 @@ def test_single_change_statistic_is_the_weighted_fit(rng):
 
 def test_model_level_draws_give_uniform_p_values(rng):
     """Results drawn around one truth with their covariances (truth = estimate (+) delta, the
-    body-frame pose convention): every block's p-values are uniform. A sign or frame error in
-    the pose difference, or a missed cross term, would show here."""
+    body-frame pose convention): every block's p-values are uniform, and each block's chi2
+    summed over the 150 independent draws is chi2(150 dof) exactly, within its 99.9% interval
+    (scipy; for the 26 dof of "all" 3900 +- 7.5%). A sign or frame error in the pose
+    difference, or a missed cross term, would show here, and so would a covariance of the
+    difference off by a third either way (Sigma_A + Sigma_B scaled by 4/3 or 3/4)."""
     C_a, C_b = _random_covariance(rng), _random_covariance(rng)
     X = make_pose(so3_exp([0.5, -1.0, 2.0]), [0.1, -0.05, 0.25])
     Y = make_pose(so3_exp([2.0, 0.3, -0.4]), [0.01, 0.02, 0.012])
     truth = rng.normal(0, 1e-4, 14)
     p = {k: [] for k in ("device", "T_cam_base", "T_M_target", "all")}
+    chi2 = {k: 0.0 for k in p}
     n = 150
     for _ in range(n):
         models = []
@@ -169,8 +173,12 @@ def test_model_level_draws_give_uniform_p_values(rng):
         c = compare(*models, labels=("a", "b"), grid_points=4)
         for k in p:
             p[k].append(c.tests[k].p_value)
+            chi2[k] += c.tests[k].chi2
     for k, v in p.items():
         assert stats.kstest(v, "uniform").statistic < KS_999 / math.sqrt(n), k
+        dof = n * {"device": 14, "all": 26}.get(k, 6)
+        lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], dof)
+        assert lo < chi2[k] < hi, (k, chi2[k], lo, hi)
 
 
 # ---- simulated devices ---------------------------------------------------------------------------
@@ -199,7 +207,11 @@ def test_same_device_twice_is_consistent_at_the_nominal_rate():
     """16 independent draws. At the nominal 0.1% false-alarm rate more than one "changed" of
     either test has a chance below 1e-3 (binomial); the p-values' KS distance to uniform is
     below its 99.9% point (0.49 for 16) and the summed chi2 (224 dof) within its 99.9%
-    interval (covariances off by a third fail it)."""
+    interval [161, 300]: the covariance of the difference halved or doubled fails it (the sum
+    near 460 or 115). Off by a third it would pass at 16 draws (the power against 4/3 is
+    0.22), and the calibrations' own covariances are a few per cent optimistic here (the slow
+    test), so that the exact scale is held by test_model_level_draws_give_uniform_p_values,
+    whose draws follow their covariances exactly."""
     _check_null(study("same", 16, seed=11))
 
 
@@ -216,10 +228,10 @@ def test_same_device_twice_is_consistent_at_the_nominal_rate_many_draws():
     _check_null(study("same", 300, seed=12), mean_tolerance=0.1)
 
 
-def _check_change(summary) -> None:
+def _check_change(summary, alpha: float = 1e-3) -> None:
     n = summary.n
-    # At a detection (and naming) rate of 99% (the benchmark's), fewer has a chance < 1e-3.
-    k_min = binomial_min(n, 0.99)
+    # At a detection (and naming) rate of 99% (the benchmark's), fewer has a chance < alpha.
+    k_min = binomial_min(n, 0.99, alpha)
     assert summary.device_changed >= k_min and summary.named_first >= k_min, summary
     assert summary.camera_moved <= binomial_max(n, 1e-3)
 
@@ -227,11 +239,12 @@ def _check_change(summary) -> None:
 def test_a_10_micrometre_change_of_da2_is_found_and_named_first():
     """8 draws, da2 + 10 µm (about 8 sigma of the difference at the demo's noise, da2 known
     to 0.9 µm in each calibration): the device test says "changed" and da2 comes first by |z|
-    in at least 7 (at a true rate of 99%, fewer has a chance below 1e-3), the camera stays
+    in at least 7 (at a true rate of 99%, fewer has a chance of 0.003), the camera stays
     put."""
     s = study("device", 8, seed=21, size=10e-6)
     assert 3.0 < 10e-6 / s.changed_sigma < 10.0  # "a few sigma"
-    _check_change(s)
+    assert binomial_min(8, 0.99, alpha=3e-3) == 7
+    _check_change(s, alpha=3e-3)
 
 
 @pytest.mark.slow
@@ -243,16 +256,28 @@ def test_a_10_micrometre_change_of_da2_many_draws():
     _check_change(s)
 
 
-def _check_camera(summary) -> None:
+def _check_camera(summary, mean_tolerance: float | None = None) -> None:
+    """The device block of "camera moved" draws against its law: uniform p-values and the
+    summed chi2 within the 99.9% interval of chi2(14 n) (with ``mean_tolerance``: its mean
+    chi2 / dof within 1 +- that, the calibrations' own slight optimism, see the slow test
+    of the same device twice)."""
     n = summary.n
     assert summary.camera_moved == n
     assert summary.device_changed <= binomial_max(n, 1e-3)
     assert stats.kstest(summary.p_values, "uniform").statistic < KS_999 / math.sqrt(n)
+    total = stats.chi2.isf(summary.p_values, 14).sum()
+    if mean_tolerance:
+        assert abs(total / (14 * n) - 1.0) < mean_tolerance, total / (14 * n)
+    else:
+        lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], 14 * n)
+        assert lo < total < hi, (total, lo, hi)
 
 
 def test_a_moved_camera_is_a_moved_camera():
     """5 draws, camera moved by 1 mm and 0.5 deg: camera_moved every time, the device
-    consistent (its p-values stay uniform), and the sentence says so."""
+    consistent: its p-values uniform, and its chi2 summed over the 5 independent draws within
+    the 99.9% interval of chi2(70), [37, 116] (the device block's covariance tripled gives
+    about 23, divided by 3 about 210), and the sentence says so."""
     _check_camera(study("camera", 5, seed=31))
     c = draw_pair(np.random.default_rng(32), "camera").comparison
     assert c.camera_moved and not c.target_moved and c.verdict == "consistent"
@@ -261,7 +286,7 @@ def test_a_moved_camera_is_a_moved_camera():
 
 @pytest.mark.slow
 def test_a_moved_camera_many_draws():
-    _check_camera(study("camera", 150, seed=33))
+    _check_camera(study("camera", 150, seed=33), mean_tolerance=0.1)
 
 
 def test_a_small_camera_move_is_seen_by_the_camera_block_only():
