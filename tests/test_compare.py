@@ -122,7 +122,8 @@ def _random_covariance(rng, n=26):
 
 def test_single_change_statistic_is_the_weighted_fit(rng):
     """w_k, the single-change size and its sigma against an explicit weighted LS fit of
-    "only parameter k changed" over the device block."""
+    "only parameter k changed" over the device block (whitened by S's Cholesky factor and
+    solved by lstsq, not the closed form the code uses)."""
     C_a, C_b = _random_covariance(rng), _random_covariance(rng)
     X, Y = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.2]), make_pose(np.eye(3), [0, 0, 0.01])
     pa = rng.normal(0, 1e-4, 14)
@@ -132,21 +133,23 @@ def test_single_change_statistic_is_the_weighted_fit(rng):
     c = compare(a, b)
     S = (C_a + C_b)[:14, :14]
     d = pb - pa
-    Si = np.linalg.inv(S)
+    # the fit, whitened by S's Cholesky factor and solved by least squares (numpy's lstsq):
+    # min_s |L^-1 (d - s e_k)|^2, its sigma from the whitened column, the chi2 it removes
+    L = np.linalg.cholesky(S)
+    wd = np.linalg.solve(L, d)
     names = list(a.parameter_names)
     for p in c.parameters:
         k = names.index(p.name)
-        size = Si[k] @ d / Si[k, k]
-        r = d - size * np.eye(14)[k]
-        reduction = d @ Si @ d - r @ Si @ r
+        col = np.linalg.solve(L, np.eye(14)[k])[:, None]
+        (size,), rss, _, _ = np.linalg.lstsq(col, wd, rcond=None)
         assert math.isclose(p.single_change, size, rel_tol=1e-6)
-        assert math.isclose(p.single_change_sigma, 1 / math.sqrt(Si[k, k]), rel_tol=1e-6)
-        assert math.isclose(p.w**2, reduction, rel_tol=1e-6)
+        assert math.isclose(p.single_change_sigma, 1 / np.linalg.norm(col), rel_tol=1e-6)
+        assert math.isclose(p.w**2, wd @ wd - rss[0], rel_tol=1e-6)
         assert math.isclose(p.z, d[k] / math.sqrt(S[k, k]), rel_tol=1e-9)
     assert [abs(p.z) for p in c.parameters] == sorted(
         (abs(p.z) for p in c.parameters), reverse=True
     )
-    assert math.isclose(c.tests["device"].chi2, d @ Si @ d, rel_tol=1e-6)
+    assert math.isclose(c.tests["device"].chi2, wd @ wd, rel_tol=1e-6)
 
 
 def test_model_level_draws_give_uniform_p_values(rng):
