@@ -1,8 +1,8 @@
 """Mutation testing of the statistical core: do the fast tests fail when the code is wrong?
 
 Run: ``python scripts/mutation.py [--module stats|variance|comparison|holdout ...]
-[--sample N] [--workers 2]``. Not a CI step: a full run of the four modules takes about an
-hour on 2 cores (the script prints its own throughput and the extrapolated total). It prints,
+[--sample N] [--workers 2]``. Not a CI step: it prints its throughput and the time a whole
+module would take (target: the four modules within an hour on 2 idle cores). It prints,
 per module, the mutation score and every surviving mutant, and classifies the survivors that
 are not test gaps (below).
 
@@ -29,7 +29,7 @@ fast tests that execute the mutated line in an unmutated baseline run (per-test 
 by ``coverage`` with one dynamic context per test; lines run while a module-scoped fixture is
 set up count for every test of that file, and lines run at import for every selected test).
 A mutant is *killed* when a test fails or errors (an import that breaks counts) or the run
-exceeds 3x its baseline time plus 20 s (*timeout*: an endless loop), *survives* otherwise;
+exceeds 5x its baseline time plus 30 s (*timeout*: an endless loop), *survives* otherwise;
 a line no selected test executes is *not covered* (a survivor). BLAS runs one thread.
 
 **Survivors that are not test gaps**, said in the output with their reason:
@@ -81,23 +81,51 @@ _START = (
     "only the number of steps changes"
 )
 #: Survivors no input can tell from the code (in result), from reading each survivor of the
-#: runs: (module, function, the first and the last line of a block, by how they start; "*":
-#: the whole function) -> why.
-EQUIVALENT: dict[tuple[str, str, str, str], str] = {
-    ("stats", "_t_expansion", "*", "*"): _START,
+#: runs: (module, function, the first and the last line of a block by how they start ("*":
+#: the whole function), the mutation ("*": any)) -> why.
+EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
+    ("stats", "_t_expansion", "*", "*", "*"): _START,
     # _quantiles' starting points (Wilson-Hilferty, Paulson, the large-d2 expansion)
-    ("stats", "_quantiles", "x = np.ones(d1.shape)", "x[large] = np.where(a == 1.0"): _START,
-    ("stats", "trigamma_inverse", "x = 0.5 + 1.0 / y", "x = 0.5 + 1.0 / y"): _START,
+    ("stats", "_quantiles", "x = np.ones(d1.shape)", "x[large] = np.where(a == 1.0", "*"): _START,
+    ("stats", "trigamma_inverse", "x = 0.5 + 1.0 / y", "x = 0.5 + 1.0 / y", "*"): _START,
+    ("stats", "_quantiles", "outside = ~settled", "np.where(lo_i > 0", "*"): (
+        "which step the bracketed search takes (Newton or its fallback where Newton would leave "
+        "the bracket, geometric bisection): "
+        "the search still converges to the same root"
+    ),
+    ("stats", "<module>", "LARGE_D2_START = ", "LARGE_D2_START = ", "*"): (
+        "which of the starting points Newton takes from (" + _START + ")"
+    ),
+    **{
+        ("stats", f, w, w, "8.0 -> 16.0"): (
+            "where the recurrence hands over to the asymptotic series: from 16 the series is as "
+            "accurate as from 8 (the recurrence is exact)"
+        )
+        for f, w in (
+            ("digamma", "while np.any(small := x < 8.0)"),
+            ("trigamma", "while np.any(small := x < 8.0)"),
+            ("_tetragamma", "while x < 8.0:"),
+        )
+    },
+    ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
+        "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
+    ),
 }
 
 
-def equivalent_lines(module: str, source: str) -> dict[int, str]:
-    """Line number -> why, for the blocks of :data:`EQUIVALENT` in a module's source."""
+def equivalent_lines(module: str, source: str) -> dict[int, list[tuple[str, str]]]:
+    """Line number -> [(mutation or "*", why)] for the blocks of :data:`EQUIVALENT`."""
     tree = ast.parse(source)
     lines = source.splitlines()
-    out = {}
-    for (mod, func, first, last), why in EQUIVALENT.items():
+    out: dict[int, list[tuple[str, str]]] = {}
+    for (mod, func, first, last, how), why in EQUIVALENT.items():
         if mod != module:
+            continue
+        if func == "<module>":
+            a = next(k for k, t in enumerate(lines, 1) if t.startswith(first))
+            b = next(k for k, t in enumerate(lines, 1) if k >= a and t.startswith(last))
+            for k in range(a, b + 1):
+                out.setdefault(k, []).append((how, why))
             continue
         for node in ast.walk(tree):
             if isinstance(node, ast.FunctionDef) and node.name == func:
@@ -106,13 +134,14 @@ def equivalent_lines(module: str, source: str) -> dict[int, str]:
                     body = range(node.lineno, node.end_lineno + 1)
                     a = next(k for k in body if lines[k - 1].strip().startswith(first))
                     b = next(k for k in body if k >= a and lines[k - 1].strip().startswith(last))
-                out.update({k: why for k in range(a, b + 1)})
+                for k in range(a, b + 1):
+                    out.setdefault(k, []).append((how, why))
     return out
 
 
-EQUIVALENT_LINES: dict[str, dict[int, str]] = {}
+EQUIVALENT_LINES: dict[str, dict[int, list[tuple[str, str]]]] = {}
 GUARD_MAGNITUDE = 1e-6
-TIMEOUT_FACTOR, TIMEOUT_EXTRA_S = 3.0, 20.0
+TIMEOUT_FACTOR, TIMEOUT_EXTRA_S = 5.0, 30.0
 
 
 # ---- mutants ------------------------------------------------------------------------------------
@@ -274,7 +303,8 @@ def classify(module: str, m: Mutant) -> str | None:
         if 0 < abs(v) < GUARD_MAGNITUDE:
             m.reason = "a tolerance or floor below 1e-6 doubled: results move by rounding only"
             return "guard"
-    why = EQUIVALENT_LINES.get(module, {}).get(m.lineno)
+    why = next((w for how, w in EQUIVALENT_LINES.get(module, {}).get(m.lineno, [])
+                if how in ("*", m.how)), None)  # fmt: skip
     if why:
         m.reason = why
         return "equivalent"
@@ -522,6 +552,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/spherical_calib_mutation"))
     ap.add_argument("--list", action="store_true", help="list the mutants and stop")
     ap.add_argument("--json", type=Path, help="write every mutant's outcome here")
+    ap.add_argument(
+        "--from-json",
+        type=Path,
+        help="print the report of an earlier run's --json (classified anew)",
+    )
     args = ap.parse_args(argv)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
@@ -537,10 +572,16 @@ def main(argv: list[str] | None = None) -> int:
     assert "spherical_calib" not in sys.modules
     args.cache.mkdir(parents=True, exist_ok=True)
     summary, dump = [], {}
+    earlier = json.loads(args.from_json.read_text()) if args.from_json else None
     for key in args.module or list(MODULES):
         source = (ROOT / MODULES[key][1]).read_text()
         EQUIVALENT_LINES[key] = equivalent_lines(key, source)
         every = mutants_of(source)
+        if earlier is not None:
+            if key in earlier:
+                done = [Mutant(**d) for d in earlier[key]]
+                summary.append(report(key, done, len(every), 0.0, args.workers))
+            continue
         chosen = every
         if args.lines:
             a, b = (int(x) for x in args.lines.split("-"))
