@@ -1,0 +1,86 @@
+"""validate()'s predictions where test_validation does not look (for scripts/mutation.py):
+the noise assumed for rows without sigmas, each row's chi2 and p-value against a closed form
+and scipy, and which rows count as fitted."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.stats as st
+
+from spherical_calib.api import calibrate
+from spherical_calib.exceptions import InputError
+from spherical_calib.io.observations import Observations
+from spherical_calib.simulation import random_device, simulate_observations
+from spherical_calib.validation import validate
+from spherical_calib.validation.holdout import fitted_overlap
+
+
+@pytest.fixture(scope="module")
+def device_and_rows():
+    rng = np.random.default_rng(41)
+    device = random_device(rng)
+    q = rng.uniform(-1, 1, (6, 2)) * np.radians(40.0)
+    obs, _ = simulate_observations(device, q, 20e-6, 1e-4, rng)
+    return device, obs
+
+
+def test_rows_without_sigmas_get_the_stated_default_noise_or_the_given_one(device_and_rows):
+    """A model without covariance or noise of its own (the simulated truth) predicts each row
+    with the row's own sigmas, else the given ones, else 20 µm and 1e-4 rad; chi2 is
+    r^T S^-1 r and its p-value chi2(6)'s (scipy), nothing estimated (nu inf)."""
+    device, obs = device_and_rows
+    bare = Observations.from_arrays(obs.q, obs.T_cam_target, np.r_[math.nan, 5e-6, [math.nan] * 4],
+                                    np.r_[math.nan, 3e-5, [math.nan] * 4])  # fmt: skip
+    for kwargs, (st_, sr_) in (({}, (20e-6, 1e-4)), ({"sigma_t": 7e-6, "sigma_r": 4e-5},
+                                                     (7e-6, 4e-5))):  # fmt: skip
+        v = validate(device, bare, **kwargs)
+        want = np.tile(np.diag([st_**2] * 3 + [sr_**2] * 3), (6, 1, 1))
+        want[1] = np.diag([5e-6**2] * 3 + [3e-5**2] * 3)  # the row's own sigmas
+        np.testing.assert_allclose(v.predicted_covariance, want, rtol=1e-12, atol=0)
+        r = v.residuals_after.r
+        chi2 = np.array([r[k] @ np.linalg.inv(want[k]) @ r[k] for k in range(6)])
+        np.testing.assert_allclose(v.chi2, chi2, rtol=1e-9)
+        assert np.all(np.isinf(v.chi2_dof))
+        np.testing.assert_allclose(v.p_value, st.chi2.sf(chi2, 6), rtol=1e-9)
+        np.testing.assert_allclose(v.chi2_equivalent, chi2 / 6, rtol=1e-12)
+        assert v.mean_chi2_per_dof == pytest.approx(np.mean(chi2) / 6, rel=1e-12)
+        rows = v.to_json_dict()["rows"]
+        assert [x["chi2"] for x in rows] == pytest.approx(list(chi2), rel=1e-9)
+        assert all(x["reference_dof"] == "inf" for x in rows)
+    # the truth on its own noisy rows: chi2 sums to chi2(36) (6 independent rows)
+    lo, hi = st.chi2.ppf([5e-4, 1 - 5e-4], 36)
+    assert lo < np.sum(validate(device, obs).chi2) < hi
+
+
+def test_fitted_rows_are_the_same_joints_and_the_same_picture(device_and_rows):
+    """Rows count as fitted when their joints match one the result was fitted to and, where
+    both have pictures, the picture too; fitted rows are refused unless in-sample, and then
+    named."""
+    device, _ = device_and_rows
+    rng = np.random.default_rng(42)
+    q = rng.uniform(-1, 1, (16, 2)) * np.radians(40.0)
+    obs, _ = simulate_observations(device, q, 20e-6, 1e-4, rng)
+    named = Observations.from_arrays(obs.q, obs.T_cam_target, obs.sigma_t, obs.sigma_r,
+                                     image=[f"img{k:02d}.png" for k in range(16)])  # fmt: skip
+    result = calibrate(named, "factor-graph", per_pose_error="none")
+    mixed = named.subset([3, 5])
+    other_q = Observations.from_arrays(obs.q[[3]] + 1e-3, obs.T_cam_target[[3]], 20e-6, 1e-4,
+                                       image=["img03.png"])  # fmt: skip
+    other_image = Observations.from_arrays(obs.q[[3]], obs.T_cam_target[[3]], 20e-6, 1e-4,
+                                           image=["elsewhere.png"])  # fmt: skip
+    assert list(fitted_overlap(result, mixed)) == [0, 1]
+    assert list(fitted_overlap(result, other_q)) == []
+    assert list(fitted_overlap(result, other_image)) == []
+    no_images = Observations.from_arrays(obs.q[[5]], obs.T_cam_target[[5]], 20e-6, 1e-4)
+    assert list(fitted_overlap(result, no_images)) == [0]
+    with pytest.raises(InputError, match=r"2 of 2 rows were fitted .*img03.png, img05.png"):
+        validate(result, mixed)
+    with pytest.raises(InputError, match=r"1 of 1 rows were fitted .*\(row 1\)"):
+        validate(result, no_images)
+    v = validate(result, mixed, in_sample=True)
+    assert v.label == "in-sample" and v.in_sample_rows == (0, 1)
+    assert v.to_json_dict()["in_sample_rows"] == [0, 1]
+    assert validate(result, other_image).label == "held-out"
