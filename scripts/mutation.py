@@ -80,6 +80,7 @@ _START = (
     "a Newton start: the iteration that follows converges to the same root (to 1e-13), "
     "only the number of steps changes"
 )
+_UNDEFINED_STEP = "step = np.where(np.isfinite(step)"
 #: Survivors no input can tell from the code (in result), from reading each survivor of the
 #: runs: (module, function, the first and the last line of a block by how they start ("*":
 #: the whole function), the mutation ("*": any)) -> why.
@@ -107,6 +108,10 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
             ("_tetragamma", "while x < 8.0:"),
         )
     },
+    ("stats", "_quantiles", _UNDEFINED_STEP, _UNDEFINED_STEP, "remove unary -"): (
+        "the direction of a step where Newton's is undefined (a tail beyond underflow): a step "
+        "that leaves the bracket is replaced by the bisection, which converges to the same root"
+    ),
     ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
         "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
     ),
