@@ -112,6 +112,13 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
         "the direction of a step where Newton's is undefined (a tail beyond underflow): a step "
         "that leaves the bracket is replaced by the bisection, which converges to the same root"
     ),
+    (
+        "holdout",
+        "residuals",
+        "return Residuals(r=r, mahalanobis2=",
+        "return Residuals(r=r,",
+        "remove unary -",
+    ): "rw is (N, 6): its sum over axis 1 is its sum over axis -1",
     ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
         "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
     ),

@@ -47,6 +47,8 @@ def test_rows_without_sigmas_get_the_stated_default_noise_or_the_given_one(devic
         np.testing.assert_allclose(v.p_value, st.chi2.sf(chi2, 6), rtol=1e-9)
         np.testing.assert_allclose(v.chi2_equivalent, chi2 / 6, rtol=1e-12)
         assert v.mean_chi2_per_dof == pytest.approx(np.mean(chi2) / 6, rel=1e-12)
+        # no per-pose error: the residuals' Mahalanobis norm is the same chi2
+        np.testing.assert_allclose(v.residuals_after.mahalanobis2, chi2, rtol=1e-9)
         rows = v.to_json_dict()["rows"]
         assert [x["chi2"] for x in rows] == pytest.approx(list(chi2), rel=1e-9)
         assert all(x["reference_dof"] == "inf" for x in rows)
@@ -84,3 +86,32 @@ def test_fitted_rows_are_the_same_joints_and_the_same_picture(device_and_rows):
     assert v.label == "in-sample" and v.in_sample_rows == (0, 1)
     assert v.to_json_dict()["in_sample_rows"] == [0, 1]
     assert validate(result, other_image).label == "held-out"
+    assert "IN-SAMPLE" in v.table() and "IN-SAMPLE" not in validate(result, other_image).table()
+
+
+def test_a_pictures_own_corner_variance_gives_its_posterior_dof():
+    """At the corner level with a finite prior dof nu0, a new picture's PnP covariance is
+    scaled by its moderated corner variance, whose relative variance is 2 / (nu_k + nu0): with
+    nothing else estimated and S that covariance alone, Satterthwaite's nu is nu_k + nu0."""
+    from types import SimpleNamespace
+
+    from spherical_calib.calibration.problem import as_mechanism
+    from spherical_calib.measurements import MeasurementNoise
+    from spherical_calib.validation.holdout import prediction_dof
+
+    mech = as_mechanism(None)
+    noise = MeasurementNoise("corners", s0_px=0.1, prior_dof=50.0)
+    model = SimpleNamespace(info={}, measurement_noise=noise, per_pose_error=None)
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 6, 6))
+    M = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(6)
+    own_dof = np.array([30.0, 94.0, 250.0])
+    nu = prediction_dof(model, mech, M, np.zeros((3, 6, 6)), np.zeros((3, 6, mech.n_params)), M,
+                        (np.ones(3), own_dof))  # fmt: skip
+    np.testing.assert_allclose(nu, own_dof + 50.0, rtol=1e-9)
+    # an infinite prior dof (one common variance) leaves nothing estimated: chi2(6)
+    flat = SimpleNamespace(info={}, measurement_noise=MeasurementNoise("corners", s0_px=0.1),
+                           per_pose_error=None)  # fmt: skip
+    nu = prediction_dof(flat, mech, M, np.zeros((3, 6, 6)), np.zeros((3, 6, mech.n_params)), M,
+                        (np.ones(3), own_dof))  # fmt: skip
+    assert np.all(np.isinf(nu))
