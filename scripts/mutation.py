@@ -67,10 +67,10 @@ MODULES = {
     "stats": ("spherical_calib.stats", "spherical_calib/stats.py",
               ["tests/test_noise_model.py", "tests/test_stats_mutants.py"]),
     "variance": ("spherical_calib.calibration.variance", "spherical_calib/calibration/variance.py",
-                 ["tests/test_noise_model.py", "tests/test_variance_mutants.py",
+                 ["tests/test_noise_model.py",
                   "tests/test_per_pose_error.py", "tests/test_validation.py"]),
     "comparison": ("spherical_calib.comparison", "spherical_calib/comparison.py",
-                   ["tests/test_compare.py", "tests/test_comparison_mutants.py"]),
+                   ["tests/test_compare.py"]),
     "holdout": ("spherical_calib.validation.holdout", "spherical_calib/validation/holdout.py",
                 ["tests/test_validation.py", "tests/test_crossval.py",
                  "tests/test_holdout_mutants.py"]),
@@ -119,6 +119,13 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
         "return Residuals(r=r,",
         "remove unary -",
     ): "rw is (N, 6): its sum over axis 1 is its sum over axis -1",
+    (
+        "holdout",
+        "validate",
+        "names = ([obs.image[k] for k in overlap[:4]]",
+        'more = f" and {overlap.size - 4} more"',
+        "*",
+    ): ("message: which fitted rows the refusal names (the first four, and how many more)"),
     ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
         "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
     ),
@@ -318,8 +325,8 @@ def classify(module: str, m: Mutant) -> str | None:
     why = next((w for how, w in EQUIVALENT_LINES.get(module, {}).get(m.lineno, [])
                 if how in ("*", m.how)), None)  # fmt: skip
     if why:
-        m.reason = why
-        return "equivalent"
+        m.reason = why.removeprefix("message: ")
+        return "message" if why.startswith("message: ") else "equivalent"
     return None
 
 
@@ -569,6 +576,9 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         help="print the report of an earlier run's --json (classified anew)",
     )
+    ap.add_argument("--survivors-of", type=Path,
+                    help="run only the survivors of an earlier run's --json again (after new "
+                    "tests), and report that run with their new outcome")  # fmt: skip
     args = ap.parse_args(argv)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
@@ -595,6 +605,16 @@ def main(argv: list[str] | None = None) -> int:
                 summary.append(report(key, done, len(every), 0.0, args.workers))
             continue
         chosen = every
+        again, done = None, []
+        if args.survivors_of:
+            earlier_run = json.loads(args.survivors_of.read_text()).get(key, [])
+            again = {(d["index"], d["how"]): d for d in earlier_run}
+            chosen = [m for m in every if (m.index, m.how) in again]
+            for m in chosen:
+                for f in ("status", "seconds", "tests_run"):
+                    setattr(m, f, again[m.index, m.how][f])
+            done = [m for m in chosen if m.status not in ("survived", "not covered")]
+            chosen = [m for m in chosen if m.status in ("survived", "not covered")]
         if args.lines:
             a, b = (int(x) for x in args.lines.split("-"))
             chosen = [m for m in chosen if a <= m.lineno <= b]
@@ -624,6 +644,7 @@ def main(argv: list[str] | None = None) -> int:
                       flush=True)  # fmt: skip
 
         run_mutants(key, chosen, plan, args.workers, log)
+        chosen = sorted(chosen + done, key=lambda m: m.index)
         summary.append(report(key, chosen, len(every), time.monotonic() - t0, args.workers))
         dump[key] = [m.__dict__ for m in chosen]
     if args.json:
