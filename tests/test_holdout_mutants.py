@@ -15,7 +15,11 @@ from spherical_calib.exceptions import InputError
 from spherical_calib.io.observations import Observations
 from spherical_calib.simulation import random_device, simulate_observations
 from spherical_calib.validation import validate
-from spherical_calib.validation.holdout import fitted_overlap
+from spherical_calib.validation.holdout import (
+    fitted_overlap,
+    measurement_covariance,
+    predicted_covariance,
+)
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +87,11 @@ def test_fitted_rows_are_the_same_joints_and_the_same_picture(device_and_rows):
     with pytest.raises(InputError, match=r"1 of 1 rows were fitted .*\(row 1\)"):
         validate(result, no_images)
     v = validate(result, mixed, in_sample=True)
+    # the prediction itself, with the result's own mechanism
+    r, S = predicted_covariance(result, mixed.joints, mixed.T_cam_target,
+                                measurement_covariance(result, mixed))  # fmt: skip
+    np.testing.assert_allclose(S, v.predicted_covariance, rtol=1e-12)
+    np.testing.assert_allclose(r, v.residuals_after.r, rtol=1e-12, atol=1e-18)
     assert v.label == "in-sample" and v.in_sample_rows == (0, 1)
     assert v.to_json_dict()["in_sample_rows"] == [0, 1]
     assert validate(result, other_image).label == "held-out"
@@ -115,3 +124,59 @@ def test_a_pictures_own_corner_variance_gives_its_posterior_dof():
     nu = prediction_dof(flat, mech, M, np.zeros((3, 6, 6)), np.zeros((3, 6, mech.n_params)), M,
                         (np.ones(3), own_dof))  # fmt: skip
     assert np.all(np.isinf(nu))
+
+
+def test_pointing_errors_in_arcmin_and_the_nominal_refit_from_three_rows(device_and_rows):
+    """The pointing figures are the angles in arcmin (60 per degree), their RMS and maximum;
+    three rows are enough to re-fit the nominal model's two poses ("before"), two are not."""
+    device, obs = device_and_rows
+    v = validate(device, obs.subset([0, 1, 2]))
+    assert v.has_pointing and v.residuals_before is not None
+    np.testing.assert_allclose(v.pointing_after_arcmin, np.degrees(v.pointing_after_rad) * 60.0,
+                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(v.pointing_before_arcmin,
+                               np.degrees(v.pointing_before_rad) * 60.0, rtol=1e-12)  # fmt: skip
+    j = v.to_json_dict()
+    before = np.degrees(v.pointing_before_rad) * 60.0
+    assert j["pointing_rms_arcmin"]["before"] == pytest.approx(np.sqrt(np.mean(before**2)))
+    assert j["pointing_max_arcmin"]["before"] == pytest.approx(np.max(before))
+    assert j["position_rms_um"]["before"] is not None
+    two = validate(device, obs.subset([0, 1]))
+    assert two.residuals_before is None and two.to_json_dict()["pointing_arcmin"]["before"] is None
+
+
+def test_a_corner_level_result_on_rows_without_their_corner_variance():
+    """Rows without their own corner variance (a CSV validated against a corner-level result):
+    nothing of the row's own is estimated, and with no components recorded nu is inf."""
+    from types import SimpleNamespace
+
+    from spherical_calib.calibration.problem import as_mechanism
+    from spherical_calib.measurements import MeasurementNoise
+    from spherical_calib.validation.holdout import prediction_dof
+
+    mech = as_mechanism(None)
+    model = SimpleNamespace(info={}, measurement_noise=MeasurementNoise("corners", s0_px=0.1,
+                            prior_dof=50.0), per_pose_error=None)  # fmt: skip
+    M = np.tile(np.eye(6), (2, 1, 1))
+    nu = prediction_dof(model, mech, M, np.zeros((2, 6, 6)), np.zeros((2, 6, mech.n_params)), M)
+    assert np.all(np.isinf(nu))
+
+
+def test_a_device_that_does_not_point_has_no_pointing_figures():
+    """The real positioner (a serial chain, not a pointing device): no pointing errors, and
+    none of the pointing keys in the JSON or lines in the table."""
+    from pathlib import Path
+
+    from spherical_calib.calibration import calibrate_rows
+    from spherical_calib.io.observations import read_observations
+    from spherical_calib.kinematics.mechanism import load_mechanism
+
+    data = Path(__file__).parent / "data" / "real_positioner"
+    mech = load_mechanism(data / "mechanism.toml")
+    obs = read_observations(data / "observations.csv", mech.joint_names)
+    fit = calibrate_rows(obs.subset(np.arange(80)), level="pose", mechanism=mech)
+    v = validate(fit, obs.subset(np.arange(80, 103)))
+    assert not v.has_pointing and v.pointing_after_rad.size == 0
+    j = v.to_json_dict()
+    assert not {"pointing_arcmin", "pointing_rms_arcmin", "pointing_max_arcmin"} & set(j)
+    assert "pointing" not in v.table().split("before: nominal")[0]
