@@ -126,6 +126,13 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
         'more = f" and {overlap.size - 4} more"',
         "*",
     ): ("message: which fitted rows the refusal names (the first four, and how many more)"),
+    (
+        "variance",
+        "_fitted_residual_covariance",
+        "P = st.WH.reshape(-1, n).T",
+        "P = st.WH.reshape(-1, n).T",
+        "1 -> 2",
+    ): ("reshape(-2, n) is reshape(-1, n): numpy takes a negative size as the one to infer"),
     ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
         "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
     ),
