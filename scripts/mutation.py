@@ -133,6 +133,16 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
         "P = st.WH.reshape(-1, n).T",
         "1 -> 2",
     ): ("reshape(-2, n) is reshape(-1, n): numpy takes a negative size as the one to infer"),
+    (
+        "comparison",
+        "workspace_difference",
+        "dR = T_b[:, :3, :3] @",
+        "dR = T_b[:, :3, :3] @",
+        "3 -> 4",
+    ): (
+        "a fourth row of T_b's or column of T_a^T's slice: dR's top-left 3 x 3, all so3_log "
+        "reads, is the same"
+    ),
     ("stats", "chi2_sf", "i = np.arange(kk // 2)", "i = np.arange(kk // 2)", "// -> /"): (
         "kk is even there: arange(kk / 2) has the same values as arange(kk // 2)"
     ),

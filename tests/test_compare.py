@@ -614,3 +614,32 @@ def test_series_api_checks_every_result(files):
         compare_series(models, order="sideways")
     s = compare_series(models)
     assert len(s.consecutive) == 2 and s.overall.b.label == "C.json"
+
+
+def test_workspace_differences_against_the_oracle_and_the_tolerance_band(rng):
+    """Two five-bars' platform rotation and position differences over the workspace grid
+    against the oracle's own kinematics (SPEC §1.3) and scipy's rotation angle of
+    R_b R_a^T; a tolerance's band is the largest difference -+ 2 sigma."""
+    import oracle
+    from scipy.spatial.transform import Rotation
+
+    C = _random_covariance(rng)
+    X, Y = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.2]), make_pose(np.eye(3), [0, 0, 0.01])
+    pa, pb = rng.normal(0, 3e-4, 14), rng.normal(0, 3e-4, 14)
+    a = validate_result(_five_bar_result(pa, C, X, Y), "a.json")
+    b = validate_result(_five_bar_result(pb, C, X, Y), "b.json")
+    c = compare(a, b, grid_points=16, tolerance_rad=1e-3)
+    ws = c.workspace
+    q = {x.name: x for x in ws.quantities}
+    Ta = np.array([oracle.platform_pose(g, pa) for g in ws.joints])
+    Tb = np.array([oracle.platform_pose(g, pb) for g in ws.joints])
+    angle = Rotation.from_matrix(Tb[:, :3, :3] @ np.swapaxes(Ta[:, :3, :3], -1, -2)).magnitude()
+    np.testing.assert_allclose(q["platform rotation"].difference, angle, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(q["platform position"].difference,
+                               np.linalg.norm(Tb[:, :3, 3] - Ta[:, :3, 3], axis=1),
+                               rtol=1e-6, atol=1e-12)  # fmt: skip
+    (tol,) = c.tolerances
+    p = q[tol.quantity]
+    assert tol.largest == pytest.approx(np.max(p.difference))
+    assert tol.largest_lower == pytest.approx(np.max(p.difference - 2 * p.sigma))
+    assert tol.largest_upper == pytest.approx(np.max(p.difference + 2 * p.sigma))
