@@ -13,15 +13,14 @@ import argparse
 from spherical_calib.exceptions import InputError
 
 
-def add_mechanism_options(group, geometry: bool = True) -> None:
+def add_mechanism_options(group) -> None:
     """``--mechanism FILE`` (any mechanism, SPEC §5), ``--geometry TOML`` (the five-bar's
     D-H table; at most one of the two) and ``--camera-on fixed|platform`` (SPEC §9.1)."""
     group.add_argument("--mechanism", metavar="FILE",
                        help="mechanism TOML (SPEC §5: five-bar, serial chain or known platform "
                        "poses, and its [rig]; default the built-in five-bar)")  # fmt: skip
-    if geometry:
-        group.add_argument("--geometry", metavar="TOML",
-                           help="the five-bar's nominal geometry (default built-in)")  # fmt: skip
+    group.add_argument("--geometry", metavar="TOML",
+                       help="the five-bar's nominal geometry (default built-in)")  # fmt: skip
     add_rig_option(group)
 
 
@@ -33,15 +32,14 @@ def add_rig_option(group) -> None:
                        "target); wins over the mechanism file's [rig]")  # fmt: skip
 
 
-def mechanism_from_args(args: argparse.Namespace, default=None):
+def mechanism_from_args(args: argparse.Namespace):
     """The mechanism of ``--mechanism`` / ``--geometry`` in the rig of ``--camera-on``.
 
     Args:
         args: The parsed arguments.
-        default: The device when neither file is given (None: the built-in five-bar).
 
     Returns:
-        The mechanism every layer takes (never None).
+        The mechanism every layer takes (the built-in five-bar when no file is given).
     """
     from spherical_calib.kinematics.geometry import load_geometry
     from spherical_calib.kinematics.mechanism import FiveBar, load_mechanism
@@ -57,6 +55,6 @@ def mechanism_from_args(args: argparse.Namespace, default=None):
     elif geometry:
         mech = FiveBar(load_geometry(geometry))
     else:
-        mech = default if default is not None else FiveBar()
+        mech = FiveBar()
     rig = getattr(args, "camera_on", None)
     return mech if rig is None else with_rig(mech, rig)

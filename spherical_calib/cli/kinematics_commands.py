@@ -129,7 +129,7 @@ def placement(args: argparse.Namespace, mechanism):
 def run(args: argparse.Namespace) -> int:
     from spherical_calib.io.joints import read_joint_columns
 
-    mechanism = mechanism_from_args(args) or FiveBar()
+    mechanism = mechanism_from_args(args)
     X, Y, errors, mechanism, where, obs = placement(args, mechanism)
     grid_given = [f for f, v in (("--grid", args.grid), ("--range-deg", args.range_deg))
                   if v is not None]  # fmt: skip
