@@ -19,7 +19,7 @@ mount within its stated sigmas (chi2/6 ~1), the pose level's NEES in 0.8–1.25,
 compensation of the camera axis >= 100x better than the nominal model.
 
 Run: ``python benchmarks/corner_level.py [--draws 30] [--cases clean,joint-noise,lens,robot]
-[--seed 1] [--noise-grey 8]``. Asserts nothing.
+[--seed 1] [--noise-grey 8] [--ideal-corners] [--refine-intrinsics]``. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -33,14 +33,18 @@ from spherical_calib.vision.render import RenderOptions
 
 
 def main(draws: int = 30, cases=CASES, seed: int = 1, workers: int = 2,
-         noise_grey: float | None = None, ideal_corners: bool = False) -> None:  # fmt: skip
+         noise_grey: float | None = None, ideal_corners: bool = False,
+         refine_intrinsics: bool = False) -> None:  # fmt: skip
     render = None if noise_grey is None else RenderOptions(noise_std=noise_grey)
     for case in cases:
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             s = corner_study(tmp, case=case, n_draws=draws, seed=seed, progress=True,
                              workers=workers, render=render,
-                             ideal_corners=ideal_corners)  # fmt: skip
+                             ideal_corners=ideal_corners,
+                             refine_intrinsics=refine_intrinsics)  # fmt: skip
+        if refine_intrinsics:
+            print("(the camera's 9 intrinsics estimated in the solve, with their prior)")
         if ideal_corners:
             print("(ideal corners: each detected corner replaced by its true projection plus "
                   "Gaussian noise of its picture's detector RMS)")  # fmt: skip
@@ -61,6 +65,9 @@ if __name__ == "__main__":
         help="the detections replaced by the true projections plus Gaussian noise of "
         "each picture's detector RMS (the model without the detector's own error)",
     )
+    ap.add_argument("--refine-intrinsics", action="store_true",
+                    help="estimate the camera's intrinsics in the solve (calibrate "
+                    "--refine-intrinsics)")  # fmt: skip
     a = ap.parse_args()
     main(a.draws, [c for c in a.cases.split(",") if c], a.seed, noise_grey=a.noise_grey,
-         ideal_corners=a.ideal_corners)  # fmt: skip
+         ideal_corners=a.ideal_corners, refine_intrinsics=a.refine_intrinsics)  # fmt: skip

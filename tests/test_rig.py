@@ -367,7 +367,8 @@ def test_the_camera_axis_and_its_sigma(rng):
 def test_the_commands_with_the_camera_on_the_platform(tmp_path, capsys):
     """simulate --camera-on platform renders the fixed board from the moving camera; calibrate
     DATASET --camera-on platform recovers the device within its sigmas (NEES of one device:
-    chi2(14) 99.9% is 2.51 per dof) and writes rig, T_M_cam and T_base_target; compensate
+    chi2(14) 99.9% is 2.51 per dof), writes rig, T_M_cam and T_base_target and warns that
+    the standoff's sigma (read back from the file) needs exact intrinsics; compensate
     points the camera's optical axis; export-geometry says the rig; a plain calibrate of the
     data names the rig to give (exit 2)."""
     from spherical_calib.cli.main import main
@@ -378,12 +379,19 @@ def test_the_commands_with_the_camera_on_the_platform(tmp_path, capsys):
     truth = json.loads((data / "truth.json").read_text())
     assert truth["rig"] == {"camera": "platform"} and "T_M_cam" in truth
     out = tmp_path / "r.json"
-    assert main(["calibrate", str(data), "--camera-on", "platform", "-o", str(out), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(data), "--camera-on", "platform", "-o", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["rig"] == {"camera": "platform"} and "T_base_target" in r
+    # the standoff's sigma, said with the warning that it holds for exact intrinsics only
+    order = r["covariance"]["order"]
+    k = order.index("T_M_cam.tz")
+    sigma_um = np.sqrt(np.array(r["covariance"]["matrix"])[k, k]) * 1e6
+    note = next(line for line in capsys.readouterr().out.splitlines() if "T_M_cam.tz" in line)
+    assert f"sigma {sigma_um:.2g} µm only if camera.json's intrinsics are exact" in note
+    assert "--refine-intrinsics" in note
     names = list(truth["error_parameters"])
     e = np.array([r["error_parameters"][n]["value"] - truth["error_parameters"][n] for n in names])
-    order = r["covariance"]["order"]
     idx = [order.index(n) for n in names]
     C = np.array(r["covariance"]["matrix"])[np.ix_(idx, idx)]
     assert e @ np.linalg.solve(C, e) / 14 < 2.51

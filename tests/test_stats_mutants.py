@@ -58,13 +58,19 @@ def test_chi2_survival_closed_forms_against_scipy(k):
 
 def test_polygamma_functions_at_both_ends():
     x = np.array([1e-3, 0.05, 0.5, 1.0, 7.9, 8.0, 8.1, 30.0, 1e4])
-    np.testing.assert_allclose(stats.digamma(x), sp.digamma(x), rtol=1e-11, atol=1e-11)
+    # digamma's stated accuracy: error below 1e-12 (the series at x >= 8 is 3e-13 off)
+    np.testing.assert_allclose(stats.digamma(x), sp.digamma(x), rtol=0, atol=1e-12)
     np.testing.assert_allclose(stats.trigamma(x), sp.polygamma(1, x), rtol=1e-9)
     for v in (0.2, 3.0, 7.5, 9.0, 50.0):
         assert stats._tetragamma(v) == pytest.approx(float(sp.polygamma(2, v)), rel=1e-8)
-    for y in (1e-8, 5e-7, 1e-3, 0.4, 1.0, 10.0, 1e3, 5e6, 2e7, 1e9):
+    # Newton's root to 1e-9 wherever it runs (a stop on the step's size relative to x, not
+    # absolute, matters where x is small); the closed forms beyond within their 2e-7
+    for y in (2e-6, 1e-3, 0.4, 1.0, 10.0, 1e3, 1e5, 1e6, 5e6, 9e6):
         x = stats.trigamma_inverse(y)
-        assert float(sp.polygamma(1, x)) == pytest.approx(y, rel=1e-5), y
+        assert float(sp.polygamma(1, x)) == pytest.approx(y, rel=1e-9), y
+    for y in (1e-8, 5e-7, 2e7, 1e9):
+        x = stats.trigamma_inverse(y)
+        assert float(sp.polygamma(1, x)) == pytest.approx(y, rel=2e-7), y
     for bad in (0.0, -1.0, math.nan):
         with pytest.raises(ValueError, match="y > 0"):
             stats.trigamma_inverse(bad)

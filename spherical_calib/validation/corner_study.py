@@ -261,6 +261,11 @@ def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
                         so3_log(est[:3, :3].T @ true_mount[:3, :3])])  # fmt: skip
     C = res.user_covariance[res.n_params : res.n_params + 6, res.n_params : res.n_params + 6]
     out["mount chi2/6"] = float(d @ np.linalg.solve(C, d) / 6)
+    if "intrinsics_sigma" in res.info:  # refined: how far the data, not the prior, set f
+        from spherical_calib.calibration.corners import INTRINSICS_PRIOR
+
+        prior_fx = INTRINSICS_PRIOR[0] * res.info["intrinsics"]["fx"]
+        out["fx sigma / its prior"] = float(res.info["intrinsics_sigma"]["fx"] / prior_fx)
     if res.mechanism.kind == "five-bar":
         from spherical_calib.compensation import pointing_study, workspace_directions
 
@@ -290,6 +295,7 @@ def corner_study(
     workers: int = 2,
     target=None,
     ideal_corners: bool = False,
+    refine_intrinsics: bool = False,
 ) -> CornerStudy:
     """Run the study of one case (module docstring); each draw's pictures are deleted once
     scored.
@@ -307,6 +313,9 @@ def corner_study(
             noise of its picture's own detector RMS (the same corners, noise and geometry,
             without the detector's coherent error): separates what the model and the solve
             do from what the detector does.
+        refine_intrinsics: Estimate the camera's 9 intrinsics in the solve (their prior
+            :data:`~spherical_calib.calibration.corners.INTRINSICS_PRIOR` about the true
+            camera), as a user whose camera is known only to its calibration's precision.
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
@@ -352,13 +361,15 @@ def corner_study(
             noise = rng.normal(0.0, 1.0, true_px.shape) * sig[corners.picture][:, None]
             corners = replace(corners, pixels=true_px + noise)
         problem = prepare(obs.subset(fit), mech, check_identifiability=False)
-        res = solve_corner_level(problem, corners.subset(fit), None)
+        res = solve_corner_level(problem, corners.subset(fit), None,
+                                 refine_intrinsics=refine_intrinsics)  # fmt: skip
         det_sigma.append(sig[fit])
         sel = np.flatnonzero(res.estimated) if mech.n_params else mech.n_params + np.arange(12)
         n_params = sel.size
         e = _estimation_error(res, device, sel)
         nees.append(float(e @ np.linalg.solve(res.covariance[np.ix_(sel, sel)], e)) / sel.size)
-        B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth)
+        B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth,
+                   refine_intrinsics)  # fmt: skip
         nse.append(float(e @ np.linalg.solve(B[np.ix_(sel, sel)], e)) / sel.size)
         false.append(len(res.outliers))
         tests = res.info.get("row_tests")
@@ -412,19 +423,24 @@ def _estimation_error(res, device, sel: np.ndarray) -> np.ndarray:
     return out[sel]
 
 
-def _bound(problem, corners, device, sigma_px, res, truth) -> np.ndarray:
+def _bound(problem, corners, device, sigma_px, res, truth,
+           refine_intrinsics: bool = False) -> np.ndarray:  # fmt: skip
     """The corner-level Cramér–Rao bound (P + 12 unknowns) at the truth: each picture's
-    corners with the detector's own noise and the true per-pose error."""
+    corners with the detector's own noise and the true per-pose error; with
+    ``refine_intrinsics`` the 9 intrinsics are unknowns too, with the solve's prior, and the
+    bound is the P + 12 unknowns' marginal."""
     from factors.corner_factor import corner_linearisation
+    from spherical_calib.calibration.corners import _intrinsics_prior
     from spherical_calib.kinematics.per_pose import PerPoseError
 
     mech = problem.mechanism
-    _, D_de, J, D_cb, D_mt, _ = corner_linearisation(
+    _, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
         mech, device.errors.vector, device.T_cam_base, device.T_M_target, corners.intrinsics,
         problem.q, corners.picture, corners.points_target, corners.pixels,
     )  # fmt: skip
     pic = corners.picture
-    A = np.concatenate([D_de @ J[pic], D_cb, D_mt], axis=-1)
+    A = np.concatenate([D_de @ J[pic], D_cb, D_mt] + ([D_k] if refine_intrinsics else []),
+                       axis=-1)  # fmt: skip
     joints = tuple(mech.joint_names) if mech.joint_parameter_index else ()
     truth_ppe = PerPoseError(
         joints, [truth.get(f"{j} reading", 0.0) for j in joints],
@@ -438,7 +454,10 @@ def _bound(problem, corners, device, sigma_px, res, truth) -> np.ndarray:
         Dk = D_de[m].reshape(-1, 6)
         V = sigma_px[k] ** 2 * np.eye(len(Ak)) + Dk @ S[k] @ Dk.T
         F += Ak.T @ np.linalg.solve(V, Ak)
-    free = np.concatenate([res.estimated, np.ones(12, bool)])
+    n = mech.n_params + 12
+    free = np.concatenate([res.estimated, np.ones(A.shape[-1] - mech.n_params, bool)])
+    if refine_intrinsics:
+        F[n:, n:] += np.diag(1.0 / _intrinsics_prior(corners.intrinsics) ** 2)
     out = np.zeros_like(F)
     out[np.ix_(free, free)] = np.linalg.inv(F[np.ix_(free, free)])
-    return out
+    return out[:n, :n]
