@@ -502,6 +502,86 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
         "which components enter nu: one whose covariance row is all 0 (not estimated) adds "
         "nothing to it (its terms are multiplied by those zeros)"
     ),
+    (
+        "variance",
+        "moderated_variances",
+        "for _ in range(max(rounds, 1)):",
+        "for _ in range(max(rounds, 1)):",
+        "1 -> 2",
+    ): (
+        "the floor under the number of rounds, 1 or 2, below the 10 its only caller "
+        "(calibration/corners.py) asks for"
+    ),
+    ("variance", "row_statistics", "elif sign < 0:", "elif sign < 0:", "0 -> 1"): (
+        "sign is -1 (fitted rows) or +1 (predictions): sign < 1 tells them apart as sign < 0 does"
+    ),
+    (
+        "variance",
+        "project_rows",
+        "ssr = np.maximum(np.sum(v * v, axis=-1)",
+        "ssr = np.maximum(np.sum(v * v, axis=-1)",
+        "remove unary -",
+    ): ("axis=1 of a 2-d array is its axis=-1: the same sums"),
+    (
+        "variance",
+        "moderated_variances",
+        "slope, centre = np.zeros(0), np.zeros(0)",
+        "slope, centre = np.zeros(0), np.zeros(0)",
+        "0 -> 1",
+    ): (
+        "the centre of no trend (the slope's own size is killed): trend_scale returns s0^2 "
+        "for every picture when there are no slopes, and the JSON has a centre only with a trend"
+    ),
+    ("comparison", "<module>", "GRID_POINTS = ", "GRID_POINTS = ", "225 -> 226"): (
+        "the default grid's size, at most: 15 x 15 points within 225 or 226 alike"
+    ),
+    **{
+        ("comparison", "compare_series", w, w, how): why
+        for w, how, why in (
+            (
+                "names = models[0].parameter_names",
+                "0 -> 1",
+                "the second result's parameter names: the same device's (checked), the same names",
+            ),
+            (
+                "np.asarray(models[0].mechanism.parameter_is_length",
+                "0 -> 1",
+                "the second result's units: the same mechanism's (checked), the same units",
+            ),
+            (
+                "for m, _ in items[1:]:",
+                "1 -> 2",
+                "the check skips the second result, which compare() then checks against the "
+                "first in the first consecutive pair: the same refusal",
+            ),
+            (
+                "check_same_device(items[0][0], m)",
+                "0 -> 1",
+                "every result checked against the second instead of the first: the same device "
+                "or a refusal alike (check_same_device is an equivalence)",
+            ),
+            (
+                "items = list(zip(models, labels, strict=True))",
+                "True -> False",
+                "zip's length check on lists of equal length (the labels are the models')",
+            ),
+            (
+                "for (x, lx), (y, ly) in zip(items[:-1], items[1:], strict=True)",
+                "True -> False",
+                "zip's length check on two lists of equal length by construction",
+            ),
+            (
+                "[np.nan if n in m.fixed else v for n, v in zip(names, m.parameters, strict=True)]",
+                "True -> False",
+                "zip's length check on a result's own names and values",
+            ),
+            (
+                "[np.nan if n in m.fixed else s for n, s in zip(names, m.sigma, strict=True)]",
+                "True -> False",
+                "zip's length check on a result's own names and sigmas",
+            ),
+        )
+    },
 }
 
 

@@ -610,7 +610,8 @@ class Comparison:
                 if not self.top.changed
                 else "the poses changed"
             )
-            return head + (" (" + " and ".join(moved) + ")" if moved else "") + "."
+            head += " (" + " and ".join(moved) + ")" if moved else ""
+            return head[0].upper() + head[1:] + "."
         if self.tests["device"].changed:
             names = ", ".join(p.name for p in self.parameters[:3])
             text = f"the device changed (largest z: {names})"

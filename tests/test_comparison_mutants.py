@@ -112,15 +112,25 @@ def test_the_rest_is_none_for_one_parameter_and_the_device_text_names_the_larges
     a, b, _ = _pair(rng, dparams=dp)
     c = compare(a, b)
     names = ", ".join(p.name for p in c.parameters[:3])
-    assert c.interpretation.startswith(f"The device changed (largest z: {names})")
+    assert c.interpretation == f"The device changed (largest z: {names})."
     assert c.parameters[0].name == "da2"
+    rest = c.single_change_rest()  # da2 alone changed, exactly: nothing is left
+    assert rest.n == 13 and rest.dof == 13
+    assert rest.chi2 == pytest.approx(0.0, abs=1e-6) and rest.p_value == pytest.approx(1.0)
     others = [n for n in a.parameter_names if n != "da2"]
     one = compare(_holding(a, others, "a1.json"), b)
     assert len(one.parameters) == 1 and one.single_change_rest() is None
+    assert one.tests["device"].dof == 1 and one.tests["device"].changed  # 1 dof can change
     table = one.table()
     assert all(f"{n}: not compared (held in A)" in table for n in others)
     both = compare(_holding(a, others, "a1.json"), _holding(b, others, "b1.json")).table()
     assert f"not compared (held in both): {', '.join(others)}" in both
+    every = list(a.parameter_names)
+    none = compare(_holding(a, every, "a2.json"), _holding(b, every, "b2.json"))
+    t = none.tests["device"]  # an empty block: nothing to test
+    assert (t.n, t.dof, t.chi2, t.p_value) == (0, 0, 0.0, 1.0)
+    assert none.interpretation == ("No device parameter is estimated in both; the poses are "
+                                   f"consistent at {100 * CONFIDENCE:g}%.")  # fmt: skip
 
 
 def _jacobian(q, p, h=1e-7):
@@ -143,9 +153,12 @@ def test_workspace_bands_and_tolerances_against_the_oracle():
     summaries are the arrays' own; the tolerance's JSON is in mm and arcmin."""
     rng = np.random.default_rng(53)
     a, b, (pa, pb, C_a, C_b, _, _) = _pair(rng)
-    c = compare(a, b, grid_points=20, tolerance_rad=math.radians(1 / 60), tolerance_m=1e-4)
+    for points, n in ((20, 4), (16, 4), (4, 2), (3, 2), (225, 15)):  # n x n, at least 2 x 2
+        assert len(compare(a, b, grid_points=points).workspace.joints) == n * n
+    c = compare(a, b, grid_points=16, tolerance_rad=math.radians(1 / 60), tolerance_m=1e-4)
     ws = c.workspace
-    assert len(ws.joints) == 16  # 4 x 4: the largest square grid within 20 points
+    table = c.table()
+    assert "platform rotation" in table and "platform position" in table
     q = {x.name: x for x in ws.quantities}
     assert not q["platform rotation"].is_length and q["platform position"].is_length
     S = (C_a + C_b)[:14, :14]
@@ -233,3 +246,72 @@ def test_two_files_in_time_order_and_the_tolerance_units(tmp_path):
         assert tol["platform position"].tolerance == pytest.approx(0.5e-3)
         angle = next(n for n in tol if n != "platform position")
         assert tol[angle].tolerance == pytest.approx(math.radians(2.0 / 60.0))
+
+
+def _known_poses(C, X, Y, source):
+    from spherical_calib.io.result_json import POSE_TANGENT_NAMES
+
+    return validate_result({
+        "method": "factor-graph", "converged": True, "iterations": 1,
+        "mechanism": {"type": "known-poses"}, "error_parameters": {},
+        "covariance": {"order": list(POSE_TANGENT_NAMES), "matrix": C.tolist()},
+        "T_cam_base": {"matrix": X.tolist()}, "T_M_target": {"matrix": Y.tolist()},
+        "residuals": {}, "outliers": [],
+    }, source)  # fmt: skip
+
+
+def test_known_poses_tolerances_judge_each_pose():
+    """A device without parameters has no workspace: the tolerances judge the two poses, each
+    pose's rotation (translation) difference (scipy) against its sigmas' root sum of squares;
+    a series with such a result among five-bars is refused, wherever it stands."""
+    from spherical_calib.exceptions import InputError
+
+    rng = np.random.default_rng(57)
+    scale = np.tile(np.r_[[5e-6] * 3, [5e-5] * 3], 2)
+    C_a, C_b = (np.diag((rng.uniform(0.5, 2.0, 12) * scale) ** 2) for _ in range(2))
+    X, Y = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.2]), make_pose(np.eye(3), [0, 0, 0.01])
+    Xb = X @ make_pose(so3_exp([2e-4, 0, -1e-4]), [1e-4, -2e-5, 0])
+    Yb = Y @ make_pose(so3_exp([0, 3e-4, 0]), [0, 0, 3e-5])
+    a, b = _known_poses(C_a, X, Y, "ka.json"), _known_poses(C_b, Xb, Yb, "kb.json")
+    c = compare(a, b, tolerance_rad=1e-3, tolerance_m=1e-4)
+    assert c.workspace is None
+    S = np.sqrt(np.diag(C_a + C_b))
+    d = [_body_difference(X, Xb), _body_difference(Y, Yb)]
+    tol = {t.quantity: t for t in c.tolerances}
+    assert set(tol) == {"pose rotation", "pose translation"}
+    for name, sl, value in (("pose rotation", slice(3, 6), 1e-3),
+                            ("pose translation", slice(0, 3), 1e-4)):  # fmt: skip
+        t = tol[name]
+        diff = np.array([np.linalg.norm(x[sl]) for x in d])
+        sig = np.array([np.linalg.norm(S[sl]), np.linalg.norm(S[6:][sl])])
+        assert t.tolerance == value and t.is_length == (name == "pose translation")
+        assert t.largest == pytest.approx(diff.max(), rel=1e-8)
+        assert t.largest_upper == pytest.approx(np.max(diff + 2 * sig), rel=1e-8)
+    five, other, _ = _pair(rng)
+    for models in ([five, other, a], [five, a, other]):
+        with pytest.raises(InputError):
+            compare_series(models, labels=["x", "y", "z"])
+
+
+def test_the_first_difference_of_two_mechanism_files_is_named():
+    """Where two results' mechanisms first differ (what a refusal of different devices
+    names): a nested key, a key only in one, a list's length or entry, a number beyond 1e-12
+    relative, a flag; nothing for equal ones or numbers within rounding."""
+    from spherical_calib.comparison import _first_difference
+
+    a = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.03, "revolute": True}]}}
+    same = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.03 * (1 + 1e-14),
+                                                       "revolute": True}]}}  # fmt: skip
+    assert _first_difference(a, same) is None
+    b = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.031, "revolute": True}]}}
+    assert _first_difference(a, b) == "mechanism.joint.0.a_m (0.03 against 0.031)"
+    c = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.03, "revolute": False}]}}
+    assert _first_difference(a, c) == "mechanism.joint.0.revolute (True against False)"
+    d = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.03, "revolute": True}] * 2}}
+    assert _first_difference(a, d) == "mechanism.joint (1 against 2 entries)"
+    e = {"mechanism": {"type": "serial", "joint": [{"a_m": 0.03, "revolute": True}]}, "x": 1}
+    assert _first_difference(a, e) == "x (only in B)"
+    assert _first_difference(e, a) == "x (only in A)"
+    assert (
+        _first_difference({"t": "serial"}, {"t": "five-bar"}) == "t ('serial' against 'five-bar')"
+    )

@@ -174,6 +174,12 @@ def test_selection_statistics_and_sizes_against_the_closed_form():
             assert tested.theta[0] == 0.0
             C = np.linalg.inv(_one_way_information(g, m, 0.0, tested.theta[1]))
             assert tested.covariance[0, 0] == pytest.approx(C[0, 0], rel=1e-5)
+    # a required component is never tested or reported, whatever the caller asks, and a
+    # component both tested and reported is tested: one test, at the family's whole size
+    for kw in ({"tested": np.array([True, True])}, {"reported": np.array([True, True])},
+               {"tested": np.array([True, True]), "reported": np.array([True, True])}):  # fmt: skip
+        fit = select(rows, np.array([1.0, 1.0]), 0.01, **kw)
+        assert math.isnan(fit.lrt[1]) and fit.test_size == 0.01
     # two optional components: each tested at 1% / 2
     _, rows = _one_way(np.random.default_rng(14), g, m, 0.5, 1.0)
     two = Rows(rows.v, rows.H, rows.V0, np.concatenate([rows.C, rows.C[1:] * 0.5]),
@@ -211,10 +217,10 @@ def _pictures(rng, n, nu0=20.0, s0sq=4e-4, slope=None, X=None):
 
 
 def test_corner_noise_prior_is_smyths_moment_estimate():
-    """No covariates, a trend in two covariates (from TREND_MIN_PICTURES pictures on), three
+    """No covariates, a trend in two covariates (from 10 pictures on, not from 9), three
     pictures (the fewest that estimate a spread) and the pooled case: the prior's scale, its
     dof, the posterior variances and each picture's F test against scipy."""
-    from spherical_calib.calibration.variance import TREND_MIN_PICTURES, moderated_variances
+    from spherical_calib.calibration.variance import moderated_variances
 
     rng = np.random.default_rng(21)
     s2, dof = _pictures(rng, 40)
@@ -227,12 +233,13 @@ def test_corner_noise_prior_is_smyths_moment_estimate():
     np.testing.assert_allclose(prior.posterior_var_px2, post, rtol=1e-6)
     np.testing.assert_allclose(prior.p_value, st.f.sf(s2 / s0sq, dof, nu0), rtol=1e-6)
 
-    n = TREND_MIN_PICTURES
+    n = 10  # the documented fewest pictures for a trend (two slopes, an intercept, a spread)
     X = rng.normal(size=(n, 2))
-    s2, dof = _pictures(rng, n, nu0=60.0, slope=np.array([0.5, -0.3]), X=X)
+    s2, dof = _pictures(rng, n, nu0=6.0, slope=np.array([0.5, -0.3]), X=X)
     prior = moderated_variances(s2, dof, covariates=X)
     s0sq, nu0, post = _smyth(s2, dof, X)
-    assert prior.trend.size == 2
+    assert prior.trend.size == 2 and math.isfinite(nu0)
+    assert prior.prior_dof == pytest.approx(nu0, rel=1e-6)
     np.testing.assert_allclose(prior.s0sq_px2, s0sq, rtol=1e-6)
     np.testing.assert_allclose(prior.posterior_var_px2, post, rtol=1e-6)
     fewer = moderated_variances(s2[:-1], dof[:-1], covariates=X[:-1])
@@ -254,6 +261,12 @@ def test_corner_noise_prior_leaves_out_the_picture_its_test_rejects():
     from spherical_calib.calibration.variance import moderated_variances
 
     rng = np.random.default_rng(22)
+    # four pictures pooled, one rejected: the level is the other three's (the fewest the
+    # prior is made of)
+    s2, dof = np.array([3e-4, 4e-4, 5e-4, 3e-2]), np.array([90.0, 90.0, 190.0, 90.0])
+    few = moderated_variances(s2, dof, pooled=True)
+    assert few.rejected.tolist() == [3]
+    assert few.s0_px**2 == pytest.approx(np.sum(dof[:3] * s2[:3]) / np.sum(dof[:3]), rel=1e-12)
     s2, dof = _pictures(rng, 30)
     s2[7] *= 30.0
     prior = moderated_variances(s2, dof)
@@ -288,7 +301,7 @@ def test_a_component_the_unknowns_absorb_has_no_information_in_any_units(scale):
                 np.zeros((g, g)), np.zeros(g))  # fmt: skip
     fit = reml(rows, scale**2 * np.array([0.0, 1.0]))
     msw = np.sum((y - y.mean(1, keepdims=True)) ** 2) / (g * (m - 1))
-    assert fit.theta[0] == 0.0
+    assert fit.theta[0] == 0.0 and not fit.active[0]  # held at 0, not estimated there
     assert fit.theta[1] == pytest.approx(msw, rel=1e-8)
     assert np.all(fit.covariance[0] == 0.0)
     assert fit.covariance[1, 1] == pytest.approx(2 * msw**2 / (g * (m - 1)), rel=1e-6)
@@ -302,7 +315,7 @@ def test_projected_rows_keep_the_orthogonal_part_exactly():
 
     rng = np.random.default_rng(31)
     N, m, d, n = 6, 8, 3, 2
-    v, H, B = rng.normal(size=(N, m)), rng.normal(size=(N, m, n)), rng.normal(size=(N, m, d))
+    v, H, B = 0.1 * rng.normal(size=(N, m)), rng.normal(size=(N, m, n)), rng.normal(size=(N, m, d))
     vr, Hr, R, ssr, HtH, Htv = project_rows(v, H, B)
     for k in range(N):
         P = B[k] @ np.linalg.pinv(B[k])  # the projector onto span B_k
@@ -370,10 +383,33 @@ def test_row_statistics_of_iid_rows_have_the_residual_dof():
         rs = row_statistics(rows, fit.theta, A, others=others, theta_rows=theta_rows,
                             theta_covariance=fit.covariance)  # fmt: skip
         np.testing.assert_allclose(rs.dof[0], N * m - n, rtol=0.15)
+    # each row's deletion estimate against the refit without it (one variance: the row's
+    # share of the residual dof and sum of squares)
+    loo1 = leave_one_out(rows, fit)[:, 0]
+    for k in (0, 7):
+        keep = np.arange(N) != k
+        exact = reml(Rows(v[:N][keep], H[:N][keep], np.zeros((N - 1, m, m)),
+                          np.broadcast_to(np.eye(m), (1, N - 1, m, m)), ("white",),
+                          np.array([True]), np.zeros((n, n)), np.zeros(n)),
+                     fit.theta).theta[0]  # fmt: skip
+        assert abs(loo1[k] - exact) < 0.5 * abs(fit.theta[0] - exact)
     known = row_statistics(rows, fit.theta, A, others=others)
     assert np.all(np.isinf(known.dof[0]))
-    # the statistic itself: a predicted row's is r^T (V + H N^-1 H^T)^-1 r
-    Ni = np.linalg.inv(np.einsum("kma,kmb->ab", H[:N], H[:N]) / fit.theta[0])
-    k = N + 2
-    Q = fit.theta[0] * np.eye(m) + H[k] @ Ni @ H[k].T
-    assert known.statistic[0][k] == pytest.approx(v[k] @ np.linalg.solve(Q, v[k]), rel=1e-9)
+    # the statistics themselves, r^T Q^-1 r: a predicted row's Q = V + h (h = H N^-1 H^T), a
+    # fitted row's V - h; with each fitted row's own (deletion) variance theta_k, the stacked
+    # residual (I - P) y with y's covariance theta_k I has covariance theta_k (I - P), P the
+    # fit's projection, so Q_k = (theta_k / theta) (theta I - h_k)
+    theta = fit.theta[0]
+    Ni = np.linalg.inv(np.einsum("kma,kmb->ab", H[:N], H[:N]) / theta)
+    h = H @ Ni @ np.swapaxes(H, -1, -2)
+    loo = leave_one_out(rows, fit)[:, 0]
+    deleted = row_statistics(rows, fit.theta, A, others=others, theta_rows=loo[:, None])
+    for k in (0, 7, N - 1):
+        Q = theta * np.eye(m) - h[k]
+        assert known.statistic[0][k] == pytest.approx(v[k] @ np.linalg.solve(Q, v[k]), rel=1e-9)
+        Qk = loo[k] / theta * Q
+        assert deleted.statistic[0][k] == pytest.approx(v[k] @ np.linalg.solve(Qk, v[k]),
+                                                        rel=1e-9)  # fmt: skip
+    for k in (N, N + 2):
+        Q = theta * np.eye(m) + h[k]
+        assert known.statistic[0][k] == pytest.approx(v[k] @ np.linalg.solve(Q, v[k]), rel=1e-9)
