@@ -582,6 +582,45 @@ EQUIVALENT: dict[tuple[str, str, str, str, str], str] = {
             ),
         )
     },
+    (
+        "comparison",
+        "pose_difference",
+        "return np.concatenate([D[:3, 3], so3_log(D[:3, :3])])",
+        "return np.concatenate([D[:3, 3], so3_log(D[:3, :3])])",
+        "3 -> 4",
+    ): (
+        "a fourth row or column of the rotation block handed to so3_log, which reads its "
+        "top-left 3 x 3 only (the translation slice's own mutant is killed)"
+    ),
+    **{
+        ("comparison", f, w, w, how): why
+        for f, w, how, why in (
+            (
+                "workspace_difference",
+                "np.linalg.norm(so3_log(dR), axis=-1),",
+                "remove unary -",
+                "axis=1 of a (G, 3) array is its axis=-1: the same norms",
+            ),
+            (
+                "workspace_difference",
+                "np.linalg.norm(T_b[:, :3, 3] - T_a[:, :3, 3], axis=-1),",
+                "remove unary -",
+                "axis=1 of a (G, 3) array is its axis=-1: the same norms",
+            ),
+            (
+                "_tolerances",
+                "sl = slice(3, 6) if rot else slice(0, 3)",
+                "6 -> 7",
+                "slice(3, 7) of a 6-vector is slice(3, 6): the same entries",
+            ),
+            (
+                "_first_difference",
+                "for i, (u, v) in enumerate(zip(x, y, strict=True)):",
+                "True -> False",
+                "zip's length check on lists whose lengths were compared just above",
+            ),
+        )
+    },
 }
 
 
