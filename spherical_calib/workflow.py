@@ -592,7 +592,7 @@ def run_demo(
 
 def demo_table(demo: DemoResult) -> str:
     """The demo's closing table: truth, both estimates, residuals, pointing before/after."""
-    from spherical_calib.report.text import parameter_table, per_pose_lines
+    from spherical_calib.report.text import parameter_table, per_pose_lines, standoff_note
 
     fg, fo = demo.factor_graph, demo.first_order
     lines = [
@@ -632,4 +632,5 @@ def demo_table(demo: DemoResult) -> str:
         f"corner RMS {demo.measurement['corner_rms_px']:.3f} px; "
         f"{demo.measurement['n_used']} of {demo.measurement['n_images']} pictures used",
     ]
-    return "\n".join(lines)
+    note = standoff_note(fg)
+    return "\n".join(lines + ([note] if note else []))

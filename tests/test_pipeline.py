@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -143,7 +144,21 @@ def test_demo_small(tmp_path):
     assert "true" in table and "first-order" in table and "pointing" in table
     v = data["validation"]
     assert v["pointing_rms_arcmin"]["after"] < v["pointing_rms_arcmin"]["before"]
+    assert "T_M_cam.tz" not in table  # the standoff's note is the camera-on-platform rig's
     shutil.rmtree(tmp_path / "demo")
+
+
+def test_demo_with_the_camera_on_the_platform_says_the_standoff_needs_exact_intrinsics(tmp_path):
+    """The simulated camera is exact, so the demo's standoff sigma is the corners' alone: the
+    table says so, with the sigma result.json states for T_M_cam.tz."""
+    demo = run_demo(tmp_path / "demo", grid=4, n_holdout=4, progress=False, log=lambda *a: None,
+                    camera_on="platform")  # fmt: skip
+    data = json.loads(demo.result_path.read_text())
+    order = data["covariance"]["order"]
+    k = order.index("T_M_cam.tz")
+    sigma_um = math.sqrt(data["covariance"]["matrix"][k][k]) * 1e6
+    note = demo_table(demo).splitlines()[-1]
+    assert note.startswith("note: T_M_cam.tz") and f"sigma {sigma_um:.2g} µm" in note
 
 
 @pytest.mark.parametrize("case", ["clean", "robot"])

@@ -8,8 +8,6 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from spherical_calib.cli.common import add_mechanism_options, mechanism_from_args
 from spherical_calib.exceptions import InputError
 from spherical_calib.kinematics.geometry import PARAMETER_NAMES
@@ -267,25 +265,10 @@ def run(args: argparse.Namespace) -> int:
         print(text, end="")
     elif not args.quiet:
         print(result_summary(result, images=obs.image))
-        note = _standoff_note(result, level, args.refine_intrinsics)
+        from spherical_calib.report.text import standoff_note
+
+        note = standoff_note(result, args.refine_intrinsics)
         if note:
             print(note)
         print(f"\nwrote {args.output}" + (f" and {args.report}" if args.report else ""))
     return 0
-
-
-def _standoff_note(result, level: str, refine_intrinsics: bool) -> str | None:
-    """With the camera on the platform, the camera's standoff along its own axis trades
-    against the focal length: from corners seen with exact intrinsics it is pinned to well
-    under a micrometre, below what any camera calibration supports (issue 26)."""
-    from spherical_calib.kinematics.rig import rig_of
-
-    if level != "corner" or refine_intrinsics or rig_of(result.mechanism) != "platform":
-        return None
-    i = result.n_params + 2  # T_M_cam's [dt; dr] in the camera frame: tz along the axis
-    sigma_um = float(np.sqrt(result.user_covariance[i, i])) * 1e6
-    return (
-        f"note: T_M_cam.tz, the camera's standoff along its axis, has sigma "
-        f"{sigma_um:.2g} µm only if camera.json's intrinsics are exact: it trades against "
-        f"the focal length. --refine-intrinsics counts the intrinsics' uncertainty."
-    )

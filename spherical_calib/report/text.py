@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from spherical_calib.kinematics.geometry import IS_LENGTH, PARAMETER_NAMES
-from spherical_calib.kinematics.rig import ALL_POSE_KEYS
+from spherical_calib.kinematics.rig import ALL_POSE_KEYS, rig_of
 from spherical_calib.report import view
 
 
@@ -225,3 +225,20 @@ def result_summary(result, title: str | None = None, images: Sequence[str] | Non
         lines.append("  outliers: none")
     lines.append(f"  outlier rule: {view.outlier_rule(data)}")
     return "\n".join(lines)
+
+
+def standoff_note(result, refine_intrinsics: bool = False) -> str | None:
+    """With the camera on the platform, the camera's standoff along its own axis trades
+    against the focal length: from corners seen with exact intrinsics it is pinned to well
+    under a micrometre, below what any camera calibration supports (issue 26). The note for a
+    corner-level result of that rig whose intrinsics were not refined; None otherwise."""
+    if (result.info.get("level") != "corner" or refine_intrinsics
+            or "intrinsics" in result.info or rig_of(result.mechanism) != "platform"):  # fmt: skip
+        return None
+    i = result.n_params + 2  # T_M_cam's [dt; dr] in the camera frame: tz along the axis
+    sigma_um = float(np.sqrt(result.user_covariance[i, i])) * 1e6
+    return (
+        f"note: T_M_cam.tz, the camera's standoff along its axis, has sigma "
+        f"{sigma_um:.2g} µm only if camera.json's intrinsics are exact: it trades against "
+        f"the focal length. --refine-intrinsics counts the intrinsics' uncertainty."
+    )
