@@ -35,24 +35,27 @@ from spherical_calib.calibration.variance import (
 )
 
 
-def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0):
-    """Rows of the one-way model y_kj = mu + a_k + e_kj, with mu the one unknown."""
+def _one_way(rng, n_groups, m, theta_a, theta_e, mean=3.0, scale=1.0):
+    """Rows of the one-way model y_kj = mu + a_k + e_kj, with mu the one unknown (the rows in
+    units ``scale`` times the model's; y is returned in the model's)."""
     y = mean + rng.normal(0, math.sqrt(theta_a), (n_groups, 1))
     y = y + rng.normal(0, math.sqrt(theta_e), (n_groups, m))
     C = np.stack([np.broadcast_to(np.ones((m, m)), (n_groups, m, m)),
                   np.broadcast_to(np.eye(m), (n_groups, m, m))])  # fmt: skip
-    return y, Rows(y, np.ones((n_groups, m, 1)), np.zeros((n_groups, m, m)), C, ("a", "e"),
-                   np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
+    return y, Rows(scale * y, scale * np.ones((n_groups, m, 1)), np.zeros((n_groups, m, m)), C,
+                   ("a", "e"), np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
 
 
-def test_a_component_the_unknowns_absorb_carries_no_information():
+@pytest.mark.parametrize("scale", [1.0, 1e-4, 1e3])
+def test_a_component_the_unknowns_absorb_carries_no_information(scale):
     # y_kj = mu_k + a_k + e_kj with each group's mean an unknown: the group effect a is
     # absorbed by them (P C_a P = 0), so REML holds it at 0 with no information, which rounding
     # can leave below 0; e keeps the closed-form REML variance 2 theta_e^2 / (g (m - 1)), and
-    # nothing of a's rounding reaches it.
+    # nothing of a's rounding reaches it. In any units (rad or µrad, m or mm): the rounding is
+    # judged against a's information before the unknowns take their share.
     rng = np.random.default_rng(8)
     g, m = 30, 4
-    y = rng.normal(0, 1, (g, 1)) + rng.normal(0, 1, (g, m))
+    y = scale * (rng.normal(0, 1, (g, 1)) + rng.normal(0, 1, (g, m)))
     H = np.zeros((g, m, g))
     H[np.arange(g), :, np.arange(g)] = 1.0
     C = np.stack([np.broadcast_to(np.ones((m, m)), (g, m, m)),
@@ -61,9 +64,10 @@ def test_a_component_the_unknowns_absorb_carries_no_information():
                 np.zeros((g, g)), np.zeros(g))  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        fit = reml(rows, np.array([0.0, 1.0]))
+        fit = reml(rows, scale**2 * np.array([0.0, 1.0]))
     te = np.sum((y - y.mean(axis=1, keepdims=True)) ** 2) / (g * (m - 1))
-    assert fit.theta[0] == 0.0 and fit.theta[1] == pytest.approx(te, rel=1e-8)
+    assert fit.theta[0] == 0.0 and not fit.active[0]  # held at 0, not estimated there
+    assert fit.theta[1] == pytest.approx(te, rel=1e-8)
     assert np.all(np.isfinite(fit.covariance)) and np.all(fit.covariance[0] == 0.0)
     assert fit.covariance[1, 1] == pytest.approx(2.0 * te**2 / (g * (m - 1)), rel=1e-6)
 

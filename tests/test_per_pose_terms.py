@@ -22,6 +22,7 @@ import math
 import numpy as np
 import pytest
 import scipy.stats as st
+from test_noise_model import _one_way, _predict_new_group
 
 from spherical_calib import stats
 from spherical_calib.calibration.variance import (
@@ -88,29 +89,6 @@ def test_a_present_term_is_supported_and_an_absent_one_held_at_zero_with_its_unc
     assert fit.covariance[1, 1] > 0
 
 
-def _predict_new_group(rng, rows, fit, theta_a):
-    """chi2 / m of a new group of the one-way model (true variances theta_a and 1) predicted
-    from the fitted ones, and its predicted covariance."""
-    g, m = rows.v.shape
-    one = np.ones((m, m))
-    ta, te = fit.theta
-    V = ta * one + te * np.eye(m)
-    Vi = np.linalg.inv(V)
-    info = g * np.sum(Vi)
-    mu = np.sum(Vi @ rows.v.T) / info
-    r = 3.0 + rng.normal(0, math.sqrt(theta_a)) + rng.normal(0, 1.0, m) - mu
-    S = V + one / info
-    return r @ np.linalg.solve(S, r) / m, S
-
-
-def _one_way(rng, g, m, theta_a):
-    y = 3.0 + rng.normal(0, math.sqrt(theta_a), (g, 1)) + rng.normal(0, 1.0, (g, m))
-    C = np.stack([np.broadcast_to(np.ones((m, m)), (g, m, m)),
-                  np.broadcast_to(np.eye(m), (g, m, m))])  # fmt: skip
-    return Rows(y, np.ones((g, m, 1)), np.zeros((g, m, m)), C, ("a", "e"),
-                np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
-
-
 @pytest.mark.slow
 def test_a_dropped_term_keeps_predictions_honest_with_its_uncertainty_counted():
     """Six groups with a group variance 0.3 (against 1 within): REML estimates it above 0 in
@@ -126,7 +104,7 @@ def test_a_dropped_term_keeps_predictions_honest_with_its_uncertainty_counted():
     dS = np.stack([one, np.eye(m)])[:, None]
     rule, removed = [], []
     for _ in range(reps):
-        rows = _one_way(rng, g, m, 0.3)
+        _, rows = _one_way(rng, g, m, 0.3, 1.0)
         fit = select(rows, np.array([0.3, 1.0]))
         dropped = not fit.active[0] and reml(rows, np.array([0.3, 1.0])).active[0]
         stat, S = _predict_new_group(rng, rows, fit, 0.3)

@@ -42,21 +42,11 @@ from spherical_calib.kinematics.scene import (
 )
 from spherical_calib.kinematics.serial import SerialChain
 from spherical_calib.simulation import Device, simulate_observations
+from spherical_calib.validation.corner_study import PAN_TILT_HEAD
 
 SIGMA_T, SIGMA_R = 2e-5, 1e-4
 
-PAN_TILT = {
-    "mechanism": {
-        "type": "serial",
-        "name": "pan-tilt head",
-        "joint": [
-            {"type": "revolute", "theta_deg": 0.0, "d_m": 0.05, "a_m": 0.0, "alpha_deg": 90.0,
-             "limits_deg": [-60.0, 60.0]},
-            {"type": "revolute", "theta_deg": 90.0, "d_m": 0.0, "a_m": 0.03, "alpha_deg": 90.0,
-             "limits_deg": [-45.0, 45.0]},
-        ],
-    }
-}  # fmt: skip
+PAN_TILT = {"mechanism": PAN_TILT_HEAD}  # the camera-on-platform study's pan-tilt head
 
 
 def _tangent(T_hat: np.ndarray, T: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import scipy.stats as st
+from test_noise_model import _one_way
 
 from spherical_calib.calibration.variance import (
     Rows,
@@ -74,17 +75,6 @@ def test_priors_as_extra_terms_are_pseudo_observations():
     np.testing.assert_array_equal(s1.active, s2.active)
 
 
-def _one_way(rng, g, m, theta_a, theta_e, scale=1.0):
-    """The balanced one-way model y_kj = mu + a_k + e_kj (mu the one unknown), in units
-    ``scale`` times the model's: components (a, e), e required."""
-    y = 3.0 + rng.normal(0, math.sqrt(theta_a), (g, 1)) + rng.normal(0, math.sqrt(theta_e), (g, m))
-    C = np.stack([np.broadcast_to(np.ones((m, m)), (g, m, m)),
-                  np.broadcast_to(np.eye(m), (g, m, m))])  # fmt: skip
-    rows = Rows(scale * y, scale * np.ones((g, m, 1)), np.zeros((g, m, m)), C, ("a", "e"),
-                np.array([False, True]), np.zeros((1, 1)), np.zeros(1))  # fmt: skip
-    return y, rows
-
-
 def _anova(y):
     g, m = y.shape
     msw = np.sum((y - y.mean(1, keepdims=True)) ** 2) / (g * (m - 1))
@@ -107,7 +97,7 @@ def test_reml_in_any_units_is_the_anova_estimate_with_its_information(scale):
     in those units and the covariance the inverse of the closed-form information, whether
     the group component starts at 0 (woken by its score) or not."""
     rng = np.random.default_rng(11)
-    y, rows = _one_way(rng, 30, 5, 1.5, 0.7, scale)
+    y, rows = _one_way(rng, 30, 5, 1.5, 0.7, scale=scale)
     msb, msw = _anova(y)
     want = scale**2 * np.array([(msb - msw) / 5, msw])
     C_want = np.linalg.inv(_one_way_information(30, 5, *want))
@@ -282,29 +272,6 @@ def test_corner_noise_prior_leaves_out_the_picture_its_test_rejects():
         with pytest.raises(ValueError, match="positive residual variance and dof"):
             moderated_variances(np.array(bad_s2), np.array(bad_dof))
     moderated_variances(np.array([1e-4, 2e-4, 3e-4]), np.array([1.0, 1.0, 2.0]))  # dof 1 is fine
-
-
-@pytest.mark.parametrize("scale", [1.0, 1e-4, 1e3])
-def test_a_component_the_unknowns_absorb_has_no_information_in_any_units(scale):
-    """Each group's mean an unknown absorbs the group effect (P C_a P = 0): in any units it
-    stays at 0 with no information (its score and information are rounding, judged against
-    its information before the unknowns take their share), and the noise keeps its
-    closed-form REML variance 2 theta_e^2 / (g (m - 1))."""
-    rng = np.random.default_rng(23)
-    g, m = 30, 4
-    y = scale * (rng.normal(0, 1, (g, 1)) + rng.normal(0, 1, (g, m)))
-    H = np.zeros((g, m, g))
-    H[np.arange(g), :, np.arange(g)] = 1.0
-    C = np.stack([np.broadcast_to(np.ones((m, m)), (g, m, m)),
-                  np.broadcast_to(np.eye(m), (g, m, m))])  # fmt: skip
-    rows = Rows(y, H, np.zeros((g, m, m)), C, ("a", "e"), np.array([False, True]),
-                np.zeros((g, g)), np.zeros(g))  # fmt: skip
-    fit = reml(rows, scale**2 * np.array([0.0, 1.0]))
-    msw = np.sum((y - y.mean(1, keepdims=True)) ** 2) / (g * (m - 1))
-    assert fit.theta[0] == 0.0 and not fit.active[0]  # held at 0, not estimated there
-    assert fit.theta[1] == pytest.approx(msw, rel=1e-8)
-    assert np.all(fit.covariance[0] == 0.0)
-    assert fit.covariance[1, 1] == pytest.approx(2 * msw**2 / (g * (m - 1)), rel=1e-6)
 
 
 def test_projected_rows_keep_the_orthogonal_part_exactly():

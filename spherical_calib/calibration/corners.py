@@ -198,7 +198,8 @@ def intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
     return np.array([k[n] for n in INTRINSIC_NAMES]) if k else corners.intrinsics
 
 
-def _intrinsics_prior(k0: np.ndarray) -> np.ndarray:
+def intrinsics_prior(k0: np.ndarray) -> np.ndarray:
+    """The refined intrinsics' prior std about camera.json's k0 (:data:`INTRINSICS_PRIOR`)."""
     return INTRINSICS_PRIOR * np.r_[abs(k0[0]), abs(k0[1]), np.ones(7)]
 
 
@@ -243,7 +244,7 @@ def corner_rows_linearisation(problem: Problem, corners: CornerData, result: Cal
         D[pic, 2 * slot + c] = D_de[:, c]
     info, grad, const = prior_terms(problem, errors[problem.free], n_unknowns)
     if refine_intrinsics:
-        w = 1.0 / _intrinsics_prior(corners.intrinsics) ** 2
+        w = 1.0 / intrinsics_prior(corners.intrinsics) ** 2
         d = k - corners.intrinsics
         sl = slice(n_unknowns - 9, n_unknowns)
         info[sl, sl] += np.diag(w)
@@ -501,7 +502,7 @@ def _fit(
     if refine_intrinsics:
         values.insert(keys.INTRINSICS, intrinsics_of(start, corners))
         graph.add(gtsam.PriorFactorVector(keys.INTRINSICS, k0, gtsam.noiseModel.Diagonal.Sigmas(
-            _intrinsics_prior(k0))))  # fmt: skip
+            intrinsics_prior(k0))))  # fmt: skip
     lm = run_lm(graph, values, max_iterations)
     t_solve = time.perf_counter()
     est = lm.estimate

@@ -267,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         print(result_summary(result, images=obs.image))
         from spherical_calib.report.text import standoff_note
 
-        note = standoff_note(result, args.refine_intrinsics)
+        note = standoff_note(result)
         if note:
             print(note)
         print(f"\nwrote {args.output}" + (f" and {args.report}" if args.report else ""))

@@ -227,13 +227,14 @@ def result_summary(result, title: str | None = None, images: Sequence[str] | Non
     return "\n".join(lines)
 
 
-def standoff_note(result, refine_intrinsics: bool = False) -> str | None:
+def standoff_note(result) -> str | None:
     """With the camera on the platform, the camera's standoff along its own axis trades
     against the focal length: from corners seen with exact intrinsics it is pinned to well
     under a micrometre, below what any camera calibration supports (issue 26). The note for a
-    corner-level result of that rig whose intrinsics were not refined; None otherwise."""
-    if (result.info.get("level") != "corner" or refine_intrinsics
-            or "intrinsics" in result.info or rig_of(result.mechanism) != "platform"):  # fmt: skip
+    corner-level result of that rig whose intrinsics were not refined (refined ones are in
+    its info); None otherwise."""
+    if (result.info.get("level") != "corner" or "intrinsics" in result.info
+            or rig_of(result.mechanism) != "platform"):  # fmt: skip
         return None
     i = result.n_params + 2  # T_M_cam's [dt; dr] in the camera frame: tz along the axis
     sigma_um = float(np.sqrt(result.user_covariance[i, i])) * 1e6

@@ -430,7 +430,7 @@ def _bound(problem, corners, device, sigma_px, res, truth,
     ``refine_intrinsics`` the 9 intrinsics are unknowns too, with the solve's prior, and the
     bound is the P + 12 unknowns' marginal."""
     from factors.corner_factor import corner_linearisation
-    from spherical_calib.calibration.corners import _intrinsics_prior
+    from spherical_calib.calibration.corners import intrinsics_prior
     from spherical_calib.kinematics.per_pose import PerPoseError
 
     mech = problem.mechanism
@@ -457,7 +457,7 @@ def _bound(problem, corners, device, sigma_px, res, truth,
     n = mech.n_params + 12
     free = np.concatenate([res.estimated, np.ones(A.shape[-1] - mech.n_params, bool)])
     if refine_intrinsics:
-        F[n:, n:] += np.diag(1.0 / _intrinsics_prior(corners.intrinsics) ** 2)
+        F[n:, n:] += np.diag(1.0 / intrinsics_prior(corners.intrinsics) ** 2)
     out = np.zeros_like(F)
     out[np.ix_(free, free)] = np.linalg.inv(F[np.ix_(free, free)])
     return out[:n, :n]
