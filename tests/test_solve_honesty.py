@@ -161,10 +161,13 @@ def _prior_graph(rng, rank_deficient=False):
 def test_covariance_without_gtsams_marginals_is_the_inverse_information(monkeypatch):
     """Where GTSAM's Marginals refuses a poorly conditioned system, the covariance comes from
     the dense information: on priors of known covariance (the closed form) it is that
-    covariance, in the package's [t; r] order; a pose the rows leave free is a
-    ConvergenceError naming it."""
+    covariance, in the package's [t; r] order, a further variable (the refined intrinsics)
+    after the poses; a pose the rows leave free is a ConvergenceError naming it. (The
+    intrinsics' marginal had no dense path: a camera-on-platform draw with refined intrinsics
+    stopped on GTSAM's refusal.)"""
     import gtsam
 
+    from factors import keys
     from spherical_calib.calibration import graph as graph_module
     from spherical_calib.exceptions import ConvergenceError
 
@@ -183,6 +186,21 @@ def test_covariance_without_gtsams_marginals_is_the_inverse_information(monkeypa
 
     monkeypatch.setattr(gtsam, "Marginals", refuse)
     np.testing.assert_allclose(graph_module.joint_covariance(graph, values, 0), want,
+                               rtol=1e-8, atol=1e-14)  # fmt: skip
+    monkeypatch.undo()
+    # a further variable (the refined intrinsics) follows the poses, in either path
+    L = rng.normal(size=(9, 9))
+    C_k = L @ L.T * 1e-2 + 1e-4 * np.eye(9)
+    values.insert(keys.INTRINSICS, rng.normal(size=9))
+    graph.add(gtsam.PriorFactorVector(keys.INTRINSICS, values.atVector(keys.INTRINSICS),
+                                      gtsam.noiseModel.Gaussian.Covariance(C_k)))  # fmt: skip
+    want_k = np.zeros((21, 21))
+    want_k[:12, :12], want_k[12:, 12:] = want, C_k
+    extra = ((keys.INTRINSICS, 9),)
+    np.testing.assert_allclose(graph_module.joint_covariance(graph, values, 0, extra), want_k,
+                               rtol=1e-8, atol=1e-14)  # fmt: skip
+    monkeypatch.setattr(gtsam, "Marginals", refuse)
+    np.testing.assert_allclose(graph_module.joint_covariance(graph, values, 0, extra), want_k,
                                rtol=1e-8, atol=1e-14)  # fmt: skip
     monkeypatch.undo()
     free_graph, free_values, _ = _prior_graph(rng, rank_deficient=True)

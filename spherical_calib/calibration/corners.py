@@ -506,7 +506,10 @@ def _fit(
     lm = run_lm(graph, values, max_iterations)
     t_solve = time.perf_counter()
     est = lm.estimate
-    cov = joint_covariance(graph, est, problem.n_free)
+    extra = ((keys.INTRINSICS, 9),) if refine_intrinsics else ()
+    cov = joint_covariance(graph, est, problem.n_free, extra)
+    n_unknowns = problem.n_free + 12
+    cov, kcov = cov[:n_unknowns, :n_unknowns], cov[n_unknowns:, n_unknowns:]
     X, Y = est.atPose3(keys.CAM_BASE).matrix(), est.atPose3(keys.M_TARGET).matrix()
     free = free_parameters(est, problem.n_free)
     kk = est.atVector(keys.INTRINSICS) if refine_intrinsics else k0
@@ -530,7 +533,6 @@ def _fit(
     }  # fmt: skip
     if refine_intrinsics:
         info["intrinsics"] = dict(zip(INTRINSIC_NAMES, kk.tolist(), strict=True))
-        kcov = gtsam.Marginals(graph, est).marginalCovariance(keys.INTRINSICS)
         info["intrinsics_sigma"] = dict(
             zip(INTRINSIC_NAMES, np.sqrt(np.diag(kcov)).tolist(), strict=True)
         )

@@ -142,23 +142,26 @@ def run_lm(
     return LMOutcome(est, iterations, cost_initial, cost_final, converged, reason, lam)
 
 
-def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int):
-    """Marginal covariance of (free parameters, T_cam_base, T_M_target), poses [dt; dr].
+def joint_covariance(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, n_free: int,
+                     extra: tuple[tuple[int, int], ...] = ()):  # fmt: skip
+    """Marginal covariance of (free parameters, T_cam_base, T_M_target), poses [dt; dr], then
+    the variables of ``extra`` ((key, dimension) pairs, e.g. the refined intrinsics) in its
+    order.
 
     GTSAM's Marginals (a sparse Cholesky factor) refuses an information matrix too poorly
-    conditioned for it (three pictures whose motions leave a pose nearly free); the inverse of
-    the dense information by its eigen-decomposition then gives the covariance, as wide as
-    those rows leave it, unless that matrix is singular to working precision."""
-    wanted = keys.unknown_keys(n_free)
+    conditioned for it (three pictures whose motions leave a pose nearly free; intrinsics
+    whose prior is eight orders weaker than the corners); the inverse of the dense
+    information by its eigen-decomposition then gives the covariance, as wide as those rows
+    leave it, unless that matrix is singular to working precision."""
+    wanted = keys.unknown_keys(n_free) + [k for k, _ in extra]
+    n_extra = sum(d for _, d in extra)
     try:
-        cov = (
-            gtsam.Marginals(graph, est)
-            .jointMarginalCovariance(gtsam.KeyVector(wanted))
-            .fullMatrix()
-        )
+        marginal = gtsam.Marginals(graph, est).jointMarginalCovariance(gtsam.KeyVector(wanted))
+        cov = np.block([[marginal.at(a, b) for b in wanted] for a in wanted])
     except RuntimeError as exc:
-        cov = _dense_marginal(graph, est, wanted, n_free + 12, exc)
-    order = np.concatenate([np.arange(n_free), n_free + FROM_GTSAM, n_free + 6 + FROM_GTSAM])
+        cov = _dense_marginal(graph, est, wanted, n_free + 12 + n_extra, exc)
+    order = np.concatenate([np.arange(n_free), n_free + FROM_GTSAM, n_free + 6 + FROM_GTSAM,
+                            n_free + 12 + np.arange(n_extra)])  # fmt: skip
     return cov[np.ix_(order, order)]
 
 
