@@ -13,9 +13,9 @@ calibrated at the corner level. Prints each case's table. Targets: NEES in 0.9�
 estimated per-pose error within its stated precision of the truth (z RMS about 1), <= 0.2
 false outliers per set, predictive chi2/6 of the held-out pictures in 0.8–1.25; clean: a
 per-pose term supported (its test, the solve's terms one family at 1%) in <= 5% of sets;
-joint-noise: each reading's term supported and within 1.96 stated precisions in >= 95%; with
-the camera on the platform also NSE <= 1.2 (efficiency against the corner-level bound), the
-mount within its stated sigmas (chi2/6 ~1), the pose level's NEES in 0.8–1.25, and
+joint-noise: each reading's term supported and the truth in its stated 95% interval in >=
+95%; with the camera on the platform also NSE <= 1.2 (efficiency against the corner-level
+bound), the mount within its stated sigmas (chi2/6 ~1), the pose level's NEES in 0.8–1.25, and
 compensation of the camera axis >= 100x better than the nominal model.
 
 Run: ``python benchmarks/corner_level.py [--draws 30] [--cases clean,joint-noise,lens,robot]

@@ -151,11 +151,12 @@ def test_clean_pose_level_sets_over_fifty_devices():
 @pytest.mark.slow
 def test_joint_noise_at_the_pose_level_is_found_within_its_stated_precision():
     """0.01° per joint at the pose level (64 poses, noise given): over 20 devices every joint
-    term is supported, and the truth lies within 1.96 stated precisions of the estimate in
-    >= 90% of the 40 (the benchmark's figure)."""
+    term is supported, and its stated 95% interval holds the truth in >= 95% of the 40 (the
+    issue's target; 39 of 40 here, 97.5% of 400 over 200 devices in the benchmark; the
+    symmetric sigma (1 -+ 1.96 p) held it in 95.3% of those, its misses the low estimates)."""
     s = pose_level_terms(20, math.radians(0.01), seed=0)
     assert np.all(s.joint_sigma > 0)
-    assert np.mean(s.found_within_precision()) >= 0.9
+    assert np.mean(s.found_within_precision()) >= 0.95
 
 
 def test_joint_noise_at_the_pose_level_is_found_small():
@@ -327,3 +328,34 @@ def test_the_report_shows_each_pictures_fit_beside_its_prediction():
     assert [row[0] for row in d["rows"]] == ["a", "b", "c"]
     assert d["fit_rms"] == f"{math.sqrt(76 / 500):.3f}" and d["predictive"] == "2.2"
     assert d["has_per_pose"]
+
+
+def test_a_terms_stated_interval_is_normal_on_the_log_scale(joint_noise_result):
+    """Each estimated sigma's 95% interval is sigma exp(-+z p), z scipy's normal 97.5%
+    quantile, p its relative precision (nlme's interval for a standard deviation): in
+    result.json, the summary's table, the description and the report; a term held at 0 has
+    none."""
+    from spherical_calib.report.html import build_report
+    from spherical_calib.report.text import result_summary
+
+    noisy, _ = joint_noise_result
+    ppe = noisy.per_pose_error
+    z = st.norm.ppf(0.975)
+    terms = {t["name"]: t for t in noisy.to_json_dict()["per_pose_error"]["terms"]}
+    for j in ("q1", "q5"):
+        s, p = terms[j]["sigma"], terms[j]["relative_precision"]
+        np.testing.assert_allclose(
+            terms[j]["interval_95"], [s * math.exp(-z * p), s * math.exp(z * p)], rtol=1e-12
+        )
+        lo, hi = (math.degrees(v) for v in terms[j]["interval_95"])  # 0.01°: in degrees
+        want = f"{lo:.3g}–{hi:.3g}°"
+        assert f"(95% {want}; LR" in ppe.describe()
+        line = next(ln for ln in result_summary(noisy).splitlines()
+                    if ln.strip().startswith(f"{j} reading"))  # fmt: skip
+        assert want in line
+        assert f"(95% {want})" in build_report(json.loads(json.dumps(noisy.to_json_dict())))
+    assert "interval_95" not in terms["platform rotation"]
+    assert ppe.interval("platform rotation") is None
+    lo50, hi50 = ppe.interval("q1", 0.5)
+    lo, hi = ppe.interval("q1")
+    assert lo < lo50 < ppe.joint_sigma[0] < hi50 < hi

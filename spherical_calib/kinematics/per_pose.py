@@ -24,6 +24,12 @@ statistic against the fit without it, referred to 1/2 chi2(0) + 1/2 chi2(1) (a v
 boundary), the solve's terms one family at 1%. A term the test does not support is reported as
 such, with its statistic and p-value, and held at 0 (its sigma 0); the prediction of a new
 pose carries Sigma_de beside the estimate's own uncertainty and the measurement's noise.
+
+Each estimated sigma is stated with its relative precision p (its standard deviation over
+itself, from the information) and its 95% interval sigma_hat exp(-+1.96 p): normal on the log
+scale, the usual interval for a standard deviation (Pinheiro & Bates 2000, nlme's
+``intervals``). A symmetric sigma_hat (1 -+ 1.96 p) misses low estimates: an estimate below
+the truth has the smaller stated spread.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 
@@ -135,7 +142,8 @@ class PerPoseError:
 
     def describe(self, joint_is_angle: Sequence[bool] | None = None) -> str:
         """In words, each term with its test, e.g. "per-pose error q1 reading 10.8 arcsec ±
-        12% (LR 48.2, p 3.1e-12); not supported at 1%: q5 reading (LR 1.21, p 0.14), ..."."""
+        12% (95% 8.55–13.6 arcsec; LR 48.2, p 3.1e-12); not supported at 1%: q5 reading (LR
+        1.21, p 0.14), ..."."""
         supported, rejected = [], []
         angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
         kinds = [(f"{n} reading", n, s, a) for n, s, a in
@@ -149,6 +157,9 @@ class PerPoseError:
             if s > 0:
                 if test is not None and not self.supported(name):
                     stat += f": not supported {self._verdict()}, kept"
+                bounds = self.interval(name)
+                ci = f"95% {format_interval(*bounds, is_angle)}" if bounds else ""
+                stat = "; ".join(x for x in (ci, stat) if x)
                 stat = f" ({stat})" if stat else ""
                 supported.append(f"{label} {format_sigma(s, is_angle)}{self._pm(name)}{stat}")
             elif test is not None:
@@ -158,6 +169,17 @@ class PerPoseError:
         if rejected:
             text += f"; not supported {self._verdict()}: " + ", ".join(rejected)
         return text
+
+    def interval(self, name: str, level: float = 0.95) -> tuple[float, float] | None:
+        """Term ``name``'s ``level`` interval for its sigma, normal on the log scale (module
+        docstring): sigma exp(-+z p), z the normal quantile (rad or m); None for a term without
+        an estimate or precision."""
+        s = dict(zip(self.names, self.sigmas, strict=True)).get(name, 0.0)
+        p = self.precision.get(name)
+        if not (s > 0 and p is not None and math.isfinite(p)):
+            return None
+        z = NormalDist().inv_cdf(0.5 + level / 2)
+        return float(s * math.exp(-z * p)), float(s * math.exp(z * p))
 
     def _pm(self, name: str) -> str:
         p = self.precision.get(name)
@@ -182,6 +204,9 @@ class PerPoseError:
             t["p_value"] = None if test is None else float(test[1])
             if t["name"] in self.precision:
                 t["relative_precision"] = float(self.precision[t["name"]])
+                bounds = self.interval(t["name"])
+                if bounds is not None:
+                    t["interval_95"] = list(bounds)
         out = {
             "description": self.describe(joint_is_angle),
             "model": "independent per pose: joint reading errors through the parameter each "
@@ -220,6 +245,19 @@ def _pct(size: float) -> str:
     return f"{100 * size:.3g}%" if math.isfinite(size) else "?"
 
 
+def format_interval(low: float, high: float, is_angle: bool) -> str:
+    """An interval of sigmas in the unit :func:`format_sigma` gives its upper end:
+    "8.7–13.4 arcsec", "0.0105–0.0131°", "0.41–0.62 mm" (rad or m in)."""
+    if is_angle:
+        deg = math.degrees(1.0)
+        if math.degrees(high) >= 0.01:
+            return f"{low * deg:.3g}–{high * deg:.3g}°"
+        return f"{low * deg * 3600:.3g}–{high * deg * 3600:.3g} arcsec"
+    if high >= 1e-4:
+        return f"{low * 1e3:.3g}–{high * 1e3:.3g} mm"
+    return f"{low * 1e6:.3g}–{high * 1e6:.3g} µm"
+
+
 def format_sigma(value: float, is_angle: bool) -> str:
     """A sigma in the unit its size reads best in: "0.0224°", "10.8 arcsec", "0.6 mm", "20 µm"
     (rad or m in; "0" for none)."""
@@ -231,4 +269,4 @@ def format_sigma(value: float, is_angle: bool) -> str:
     return f"{value * 1e3:.3g} mm" if value >= 1e-4 else f"{value * 1e6:.3g} µm"
 
 
-__all__ = ["PLATFORM_COMPONENTS", "PerPoseError", "format_sigma"]
+__all__ = ["PLATFORM_COMPONENTS", "PerPoseError", "format_interval", "format_sigma"]

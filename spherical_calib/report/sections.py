@@ -142,7 +142,7 @@ def build_summary(ctx: Context) -> dict:
 
 def _per_pose_terms(ppe: dict | None) -> dict | None:
     """Each tested per-pose term with its test (SPEC §11), or None without tested terms."""
-    from spherical_calib.kinematics.per_pose import format_sigma
+    from spherical_calib.kinematics.per_pose import format_interval, format_sigma
 
     terms = [t for t in (ppe or {}).get("terms") or [] if t.get("lr_statistic") is not None]
     if not terms:
@@ -158,9 +158,11 @@ def _per_pose_terms(ppe: dict | None) -> dict | None:
         else:
             verdict = {"text": f"not supported at {level}"
                        + (" (kept)" if sigma > 0 else " (held at 0)"), "cls": ""}  # fmt: skip
-        prec = t.get("relative_precision")
-        rows.append([name, format_sigma(sigma, t.get("unit") == "rad")
-                     + (f" ± {100 * to_float(prec):.0f}%" if prec is not None else ""),
+        prec, ci = t.get("relative_precision"), t.get("interval_95")
+        is_angle = t.get("unit") == "rad"
+        rows.append([name, format_sigma(sigma, is_angle)
+                     + (f" ± {100 * to_float(prec):.0f}%" if prec is not None else "")
+                     + (f" (95% {format_interval(*map(to_float, ci), is_angle)})" if ci else ""),
                      fmt(t["lr_statistic"], ".3g"), fmt(t["p_value"], ".2g"), verdict])  # fmt: skip
     return {"rows": rows, "rule": ppe.get("test") or ""}
 

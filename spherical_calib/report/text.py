@@ -118,9 +118,9 @@ def _pose_lines(data: Mapping) -> list[str]:
 
 def per_pose_lines(per_pose: Mapping | None) -> list[str]:
     """The per-pose error terms with their tests (result.json's ``per_pose_error``, SPEC §11):
-    a heading with the rule and one line a term: its sigma, LR statistic, p-value and verdict.
-    Empty without terms."""
-    from spherical_calib.kinematics.per_pose import format_sigma
+    a heading with the rule and one line a term: its sigma, its 95% interval (normal on the
+    log scale), LR statistic, p-value and verdict. Empty without terms."""
+    from spherical_calib.kinematics.per_pose import format_interval, format_sigma
 
     terms = (per_pose or {}).get("terms") or []
     if not terms:
@@ -132,16 +132,19 @@ def per_pose_lines(per_pose: Mapping | None) -> list[str]:
     if not tested:
         lines[0] = "  per-pose error terms: none in the model (not tested)"
         return lines
-    lines.append(f"    {'term':<24}{'sigma':>14}{'LR':>10}{'p-value':>10}  verdict")
+    lines.append(f"    {'term':<24}{'sigma':>14}{'95% interval':>24}{'LR':>10}{'p-value':>10}"
+                 f"  verdict")  # fmt: skip
     for t in tested:
         is_angle = t.get("unit") == "rad"
         sigma = view.to_float(t.get("sigma"))
+        ci = t.get("interval_95")
+        ci = format_interval(*map(view.to_float, ci), is_angle) if ci else "-"
         name = t["name"] if t.get("kind") != "joint reading" else f"{t['name']} reading"
         if t.get("supported"):
             verdict = f"supported at {level}"
         else:
             verdict = f"not supported at {level}" + (", kept" if sigma > 0 else ", held at 0")
-        lines.append(f"    {name:<24}{format_sigma(sigma, is_angle):>14}"
+        lines.append(f"    {name:<24}{format_sigma(sigma, is_angle):>14}{ci:>24}"
                      f"{view.to_float(t['lr_statistic']):>10.3g}"
                      f"{view.to_float(t['p_value']):>10.2g}  {verdict}")  # fmt: skip
     return lines

@@ -10,7 +10,7 @@ study records, per draw:
 - the reported sigmas of the 14 errors against the Cramér–Rao bound at the truth (the bound of
   the noise alone, without a per-pose error: on a clean device the honest answer);
 - each joint reading's estimated sigma and stated precision (with ``sigma_q`` > 0: the power,
-  and whether the truth lies within 1.96 stated precisions of the estimate);
+  and whether the truth lies in its stated 95% interval, normal on the log scale);
 - NEES / 14 of the errors under the reported covariance;
 - the held-out predictive chi2 / 6 of ``n_holdout`` new poses of the device (readings as
   noisy as the calibration's), raw and referred to F(6, nu) (its chi2(6) equivalent): 1 when
@@ -66,11 +66,12 @@ class TermStudy:
         return np.array([bool(s) for s in self.supported])
 
     def found_within_precision(self, z: float = 1.96) -> np.ndarray:
-        """(n, J) whether each joint term is supported and the truth lies within z stated
-        precisions of its estimate."""
+        """(n, J) whether each joint term is supported and the truth lies in its stated
+        interval, sigma_hat exp(-+z p) (1.96: the 95% one;
+        :meth:`~spherical_calib.kinematics.per_pose.PerPoseError.interval`)."""
         s, p = self.joint_sigma, self.joint_precision
-        with np.errstate(invalid="ignore"):
-            return (s > 0) & (np.abs(s - self.sigma_q) <= z * p * s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (s > 0) & (np.abs(np.log(s / self.sigma_q)) <= z * p)
 
     def summary(self) -> dict:
         ratio = self.sigma_ratio
