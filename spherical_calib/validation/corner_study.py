@@ -37,8 +37,9 @@ Scores per draw:
   own corner noise (its RMS against the true projections, per picture) and the true per-pose
   error: 1 for an efficient estimator;
 - the pictures named outliers (all are clean: the tests' size is 0.2% a picture);
-- each per-pose error term's estimate against the truth, in units of its stated precision
-  (z = (sigma_hat - sigma) / (sigma_hat * relative precision)), where the truth has the term;
+- each per-pose error term's estimate against the truth, in units of its stated precision on
+  the log scale (z = log(sigma_hat / sigma) / relative precision; |z| <= 1.96: the truth is in
+  the stated 95% interval), where the truth has the term;
 - the held-out pictures' mean predictive chi2 / 6 (:func:`~.holdout.validate`).
 """
 
@@ -139,8 +140,8 @@ class CornerStudy:
                 zz = z[np.isfinite(z)]
                 within = np.mean(np.isfinite(z) & (np.abs(np.nan_to_num(z)) <= 1.96))
                 text += (f"; truth {_show(term, self.truth[term])}: z mean {np.mean(zz):+.2f}, "
-                         f"RMS {np.sqrt(np.mean(zz**2)):.2f}; estimated within 1.96 stated "
-                         f"precisions in {100 * within:.0f}%")  # fmt: skip
+                         f"RMS {np.sqrt(np.mean(zz**2)):.2f}; truth in the stated 95% "
+                         f"interval in {100 * within:.0f}%")  # fmt: skip
             lines.append(text)
         for name, values in self.extras.items():
             v = np.asarray(values, float)
@@ -158,14 +159,21 @@ def _show(term: str, value: float) -> str:
     return f"{math.degrees(value) * 3600:.3g} arcsec"
 
 
-def _true_pixels(root: Path, corners, obs) -> np.ndarray:
-    """True projections of every detected corner, from truth.json (independent of the
-    detector)."""
+def _true_pixels(root: Path, corners, obs, intrinsics: np.ndarray) -> np.ndarray:
+    """True projections of every detected corner, from truth.json and the true
+    ``intrinsics`` (independent of the detector)."""
     truth = json.loads((root / "truth.json").read_text())
     T_by_image = {p["image"]: np.array(p["T_cam_target"]) for p in truth["pictures"]}
     T = np.stack([T_by_image[im] for im in obs.image])[corners.picture]
     p_cam = np.einsum("cij,cj->ci", T[:, :3, :3], corners.points_target) + T[:, :3, 3]
-    return pixel_from_camera_point(p_cam, corners.intrinsics)
+    return pixel_from_camera_point(p_cam, intrinsics)
+
+
+def _intrinsics(camera) -> np.ndarray:
+    """A camera's 9 intrinsics in the corner level's order (fx, fy, cx, cy, k1, k2, p1, p2,
+    k3)."""
+    K = camera.K
+    return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], camera.dist]
 
 
 def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
@@ -314,13 +322,18 @@ def corner_study(
             without the detector's coherent error): separates what the model and the solve
             do from what the detector does.
         refine_intrinsics: Estimate the camera's 9 intrinsics in the solve (their prior
-            :data:`~spherical_calib.calibration.corners.INTRINSICS_PRIOR` about the true
-            camera), as a user whose camera is known only to its calibration's precision.
+            :data:`~spherical_calib.calibration.corners.INTRINSICS_PRIOR` about camera.json's,
+            which is the renderer's true camera). The prior centred on the truth is more than
+            the solve is told: in the directions it decides, the stated sigmas are wider than
+            the errors (NEES below 1). A camera.json off by a draw of that prior is not a
+            usable test: its distortion (k1 +- 0.05) leaves 1–3 px of PnP misfit, and the
+            detector's IPPE ambiguity test then rejects a third of the pictures.
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
     from spherical_calib.io.detections import read_corner_data
     from spherical_calib.pipeline import detect_dataset
+    from spherical_calib.validation.crossval import free_pose_rows
     from spherical_calib.validation.holdout import validate
     from spherical_calib.workflow import simulate_dataset
 
@@ -353,7 +366,8 @@ def corner_study(
         index = {im: k for k, im in enumerate(_images(root))}
         rows = np.array([index[im] for im in obs.image])
         fit, hold = np.flatnonzero(rows < n_fit), np.flatnonzero(rows >= n_fit)
-        true_px = _true_pixels(root, corners, obs)
+        k_true = _intrinsics(camera)
+        true_px = _true_pixels(root, corners, obs, k_true)
         err = corners.pixels - true_px
         sig = np.sqrt(np.bincount(corners.picture, np.sum(err**2, axis=-1), corners.n_rows)
                       / (2 * corners.corners_per_picture()))  # fmt: skip
@@ -368,7 +382,7 @@ def corner_study(
         n_params = sel.size
         e = _estimation_error(res, device, sel)
         nees.append(float(e @ np.linalg.solve(res.covariance[np.ix_(sel, sel)], e)) / sel.size)
-        B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth,
+        B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth, k_true,
                    refine_intrinsics)  # fmt: skip
         nse.append(float(e @ np.linalg.solve(B[np.ix_(sel, sel)], e)) / sel.size)
         false.append(len(res.outliers))
@@ -377,9 +391,9 @@ def corner_study(
             for j, name in enumerate(t["name"] for t in tests["tests"]):
                 if tests["statistic"][k][j] > tests["threshold"][k][j]:
                     by_test[name] = by_test.get(name, 0) + 1
-        held = corners.subset(hold)
-        v = validate(res, obs.subset(hold), corner_variance=(held.pnp_ssr_px2 / held.pnp_dof,
-                                                             held.pnp_dof))  # fmt: skip
+        # the held-out poses at the result's camera (refined or camera.json's), as crossval
+        ho, variance = free_pose_rows(res, obs.subset(hold), corners.subset(hold))
+        v = validate(res, ho, corner_variance=variance)
         pred.append(v.mean_chi2_per_dof)
         if case.startswith("platform"):
             for name, value in _platform_scores(res, problem, device, rng).items():
@@ -391,7 +405,7 @@ def corner_study(
             p = ppe.precision.get(term, math.nan)
             s_true = truth.get(key)
             if s_true is not None:
-                z.setdefault(key, []).append((s_hat - s_true) / (s_hat * p) if s_hat > 0
+                z.setdefault(key, []).append(math.log(s_hat / s_true) / p if s_hat > 0
                                              else math.nan)  # fmt: skip
         shutil.rmtree(root, ignore_errors=True)
     return CornerStudy(
@@ -423,20 +437,20 @@ def _estimation_error(res, device, sel: np.ndarray) -> np.ndarray:
     return out[sel]
 
 
-def _bound(problem, corners, device, sigma_px, res, truth,
+def _bound(problem, corners, device, sigma_px, res, truth, k_true: np.ndarray,
            refine_intrinsics: bool = False) -> np.ndarray:  # fmt: skip
-    """The corner-level Cramér–Rao bound (P + 12 unknowns) at the truth: each picture's
-    corners with the detector's own noise and the true per-pose error; with
-    ``refine_intrinsics`` the 9 intrinsics are unknowns too, with the solve's prior, and the
-    bound is the P + 12 unknowns' marginal."""
+    """The corner-level Cramér–Rao bound (P + 12 unknowns) at the truth (the true intrinsics
+    ``k_true`` among it): each picture's corners with the detector's own noise and the true
+    per-pose error; with ``refine_intrinsics`` the 9 intrinsics are unknowns too, with the
+    solve's prior (about camera.json's), and the bound is the P + 12 unknowns' marginal."""
     from factors.corner_factor import corner_linearisation
     from spherical_calib.calibration.corners import intrinsics_prior
     from spherical_calib.kinematics.per_pose import PerPoseError
 
     mech = problem.mechanism
     _, D_de, J, D_cb, D_mt, D_k = corner_linearisation(
-        mech, device.errors.vector, device.T_cam_base, device.T_M_target, corners.intrinsics,
-        problem.q, corners.picture, corners.points_target, corners.pixels,
+        mech, device.errors.vector, device.T_cam_base, device.T_M_target, k_true, problem.q,
+        corners.picture, corners.points_target, corners.pixels,
     )  # fmt: skip
     pic = corners.picture
     A = np.concatenate([D_de @ J[pic], D_cb, D_mt] + ([D_k] if refine_intrinsics else []),

@@ -328,7 +328,7 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
                              **opts)  # fmt: skip
         ho, variance = obs.subset(held), None
         if corners is not None and res.info.get("level") == "corner":
-            ho, variance = _free_pose_rows(res, ho, corners.subset(held))
+            ho, variance = free_pose_rows(res, ho, corners.subset(held))
         return res, validate(res, ho, corner_variance=variance)
 
     try:
@@ -347,7 +347,7 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
     return out
 
 
-def _free_pose_rows(res, obs: Observations, corners: CornerData):
+def free_pose_rows(res, obs: Observations, corners: CornerData):
     """Held-out pictures' poses fitted to their corners at the fold's camera, with their
     covariance and own residual variance (:func:`~spherical_calib.calibration.corners
     .free_pose_fit`)."""
