@@ -178,8 +178,8 @@ class PerPoseError:
         p = self.precision.get(name)
         if not (s > 0 and p is not None and math.isfinite(p)):
             return None
-        z = NormalDist().inv_cdf(0.5 + level / 2)
-        return float(s * math.exp(-z * p)), float(s * math.exp(z * p))
+        low, high = sigma_interval(s, p, NormalDist().inv_cdf(0.5 + level / 2))
+        return float(low), float(high)
 
     def _pm(self, name: str) -> str:
         p = self.precision.get(name)
@@ -245,17 +245,27 @@ def _pct(size: float) -> str:
     return f"{100 * size:.3g}%" if math.isfinite(size) else "?"
 
 
+def sigma_interval(sigma, precision, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
+    """The interval of a sigma estimate of relative precision p, normal on the log scale
+    (module docstring): (sigma exp(-z p), sigma exp(z p)); z 1.96 for 95%. Arrays
+    broadcast."""
+    sigma, precision = np.asarray(sigma, float), np.asarray(precision, float)
+    return sigma * np.exp(-z * precision), sigma * np.exp(z * precision)
+
+
+def _unit(value: float, is_angle: bool) -> tuple[float, str]:
+    """(scale from rad or m, suffix) of the unit a sigma of this size reads best in."""
+    if is_angle:
+        deg = math.degrees(1.0)
+        return (deg, "°") if value * deg >= 0.01 else (deg * 3600, " arcsec")
+    return (1e3, " mm") if value >= 1e-4 else (1e6, " µm")
+
+
 def format_interval(low: float, high: float, is_angle: bool) -> str:
     """An interval of sigmas in the unit :func:`format_sigma` gives its upper end:
     "8.7–13.4 arcsec", "0.0105–0.0131°", "0.41–0.62 mm" (rad or m in)."""
-    if is_angle:
-        deg = math.degrees(1.0)
-        if math.degrees(high) >= 0.01:
-            return f"{low * deg:.3g}–{high * deg:.3g}°"
-        return f"{low * deg * 3600:.3g}–{high * deg * 3600:.3g} arcsec"
-    if high >= 1e-4:
-        return f"{low * 1e3:.3g}–{high * 1e3:.3g} mm"
-    return f"{low * 1e6:.3g}–{high * 1e6:.3g} µm"
+    scale, suffix = _unit(high, is_angle)
+    return f"{low * scale:.3g}–{high * scale:.3g}{suffix}"
 
 
 def format_sigma(value: float, is_angle: bool) -> str:
@@ -263,10 +273,14 @@ def format_sigma(value: float, is_angle: bool) -> str:
     (rad or m in; "0" for none)."""
     if value == 0:
         return "0"
-    if is_angle:
-        deg = math.degrees(value)
-        return f"{deg:.3g}°" if deg >= 0.01 else f"{deg * 3600:.3g} arcsec"
-    return f"{value * 1e3:.3g} mm" if value >= 1e-4 else f"{value * 1e6:.3g} µm"
+    scale, suffix = _unit(value, is_angle)
+    return f"{value * scale:.3g}{suffix}"
 
 
-__all__ = ["PLATFORM_COMPONENTS", "PerPoseError", "format_interval", "format_sigma"]
+__all__ = [
+    "PLATFORM_COMPONENTS",
+    "PerPoseError",
+    "format_interval",
+    "format_sigma",
+    "sigma_interval",
+]

@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factors.camera import pixel_from_camera_point
+from factors.camera import intrinsics_vector, pixel_from_camera_point
 
 CASES = ("clean", "joint-noise", "lens", "robot", "platform", "platform-pan-tilt")
 #: A pan-tilt head (SPEC §5.1 serial chain) for the ``platform-pan-tilt`` case.
@@ -167,13 +167,6 @@ def _true_pixels(root: Path, corners, obs, intrinsics: np.ndarray) -> np.ndarray
     T = np.stack([T_by_image[im] for im in obs.image])[corners.picture]
     p_cam = np.einsum("cij,cj->ci", T[:, :3, :3], corners.points_target) + T[:, :3, 3]
     return pixel_from_camera_point(p_cam, intrinsics)
-
-
-def _intrinsics(camera) -> np.ndarray:
-    """A camera's 9 intrinsics in the corner level's order (fx, fy, cx, cy, k1, k2, p1, p2,
-    k3)."""
-    K = camera.K
-    return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], camera.dist]
 
 
 def _scene(case: str, rng: np.random.Generator, grid: int, range_deg: float,
@@ -366,7 +359,7 @@ def corner_study(
         index = {im: k for k, im in enumerate(_images(root))}
         rows = np.array([index[im] for im in obs.image])
         fit, hold = np.flatnonzero(rows < n_fit), np.flatnonzero(rows >= n_fit)
-        k_true = _intrinsics(camera)
+        k_true = intrinsics_vector(camera.K, camera.dist)
         true_px = _true_pixels(root, corners, obs, k_true)
         err = corners.pixels - true_px
         sig = np.sqrt(np.bincount(corners.picture, np.sum(err**2, axis=-1), corners.n_rows)

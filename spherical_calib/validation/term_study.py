@@ -69,9 +69,12 @@ class TermStudy:
         """(n, J) whether each joint term is supported and the truth lies in its stated
         interval, sigma_hat exp(-+z p) (1.96: the 95% one;
         :meth:`~spherical_calib.kinematics.per_pose.PerPoseError.interval`)."""
-        s, p = self.joint_sigma, self.joint_precision
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return (s > 0) & (np.abs(np.log(s / self.sigma_q)) <= z * p)
+        from spherical_calib.kinematics.per_pose import sigma_interval
+
+        s = self.joint_sigma
+        low, high = sigma_interval(s, self.joint_precision, z)
+        with np.errstate(invalid="ignore"):
+            return (s > 0) & (low <= self.sigma_q) & (self.sigma_q <= high)
 
     def summary(self) -> dict:
         ratio = self.sigma_ratio
