@@ -171,7 +171,19 @@ def test_corner_level_noise_model_is_honest_small(tmp_path, case):
     0.2% of clean pictures: at most one of these 100 or 64."""
     from spherical_calib.validation.corner_study import corner_study
 
-    s = corner_study(tmp_path, case=case, n_draws=4, grid=5, n_robot=12, n_holdout=10, seed=2)
+    seen = []
+
+    def on_fit(problem, corners, result, true_px):
+        # each draw's fitted pictures, their corners and true projections, as the fit saw them
+        assert corners.n_rows == len(problem.observations) and result.converged
+        seen.append(float(np.sqrt(np.mean((corners.pixels - true_px) ** 2))))
+
+    s = corner_study(tmp_path, case=case, n_draws=4, grid=5, n_robot=12, n_holdout=10, seed=2,
+                     on_fit=on_fit)  # fmt: skip
+    # the hook's true projections are the ones the study's detector noise is measured against
+    assert len(seen) == 4 and 0.002 < np.mean(seen) < 0.05
+    np.testing.assert_allclose(np.mean(seen), np.sqrt(np.mean(s.detector_sigma_px**2)),
+                               rtol=0.2)  # fmt: skip
     se = np.sqrt(2 / (s.n_params * 4))
     assert 1.0 - 3 * se <= np.mean(s.nees) <= 1.0 + 3 * se
     assert np.mean(s.nse) <= 1.2 + 3 * se

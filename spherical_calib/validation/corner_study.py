@@ -147,6 +147,16 @@ class CornerStudy:
             v = np.asarray(values, float)
             lines.append(f"  {name}  {np.mean(v):.3f} (median {np.median(v):.3f}, range "
                          f"{np.min(v):.3g}–{np.max(v):.3g})")  # fmt: skip
+        gain = self.extras.get("compensation gain (RMS before/after)")
+        if gain is not None and len(gain):
+            # the smallest gains: a device built close to nominal leaves little to correct
+            worst = np.argsort(np.asarray(gain, float))[:3]
+            before = np.asarray(self.extras["pointing RMS nominal, arcsec"], float)
+            after = np.asarray(self.extras["pointing RMS calibrated, arcsec"], float)
+            lines.append("  smallest gains: " + "; ".join(
+                f"{gain[i]:.0f}x ({before[i]:.3g} -> {after[i]:.2g} arcsec)" for i in worst)
+                + f"; calibrated pointing RMS over all devices median {np.median(after):.2g}, "
+                f"largest {np.max(after):.2g} arcsec")  # fmt: skip
         lines.append("targets: NEES in 0.9–1.1, the per-pose error within its stated precision "
                      "(z RMS ~1), <= 0.2 false outliers per set, predictive chi2/6 in "
                      "0.8–1.25")  # fmt: skip
@@ -268,7 +278,12 @@ def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
         prior_fx = INTRINSICS_PRIOR[0] * res.info["intrinsics"]["fx"]
         out["fx sigma / its prior"] = float(res.info["intrinsics_sigma"]["fx"] / prior_fx)
     if res.mechanism.kind == "five-bar":
-        from spherical_calib.compensation import pointing_study, workspace_directions
+        from spherical_calib.compensation import (
+            compensate,
+            pointing_sigma,
+            pointing_study,
+            workspace_directions,
+        )
 
         half = math.degrees(float(np.max(np.abs(problem.q))))
         wanted = workspace_directions(rng, 50, half)
@@ -276,7 +291,16 @@ def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
             wanted, res.calibrated_geometry, device.geometry.with_errors(device.errors.vector),
             model_axis_M=res.pointed_axis_M, true_axis_M=device.pointed_axis_M,
         )  # fmt: skip
-        out["compensation gain (RMS before/after)"] = float(study.summary()["ratio_rms"])
+        q = compensate(wanted, res.calibrated_geometry, axis_M=res.pointed_axis_M).q
+        sigma = pointing_sigma(q, res.calibrated_geometry, res.covariance, res.T_cam_base)
+        # the camera axis's true error after compensation against its stated RMS (the mount's
+        # uncertainty counted): 1 when what compensate states is honest
+        out["pointing error^2 / its stated sigma^2"] = float(np.mean((study.after_rad / sigma)
+                                                                     ** 2))  # fmt: skip
+        summary = study.summary()
+        out["compensation gain (RMS before/after)"] = float(summary["ratio_rms"])
+        out["pointing RMS nominal, arcsec"] = 60.0 * float(summary["before_arcmin"]["rms"])
+        out["pointing RMS calibrated, arcsec"] = 60.0 * float(summary["after_arcmin"]["rms"])
     return out
 
 
@@ -297,6 +321,7 @@ def corner_study(
     target=None,
     ideal_corners: bool = False,
     refine_intrinsics: bool = False,
+    on_fit=None,
 ) -> CornerStudy:
     """Run the study of one case (module docstring); each draw's pictures are deleted once
     scored.
@@ -321,6 +346,9 @@ def corner_study(
             the errors (NEES below 1). A camera.json off by a draw of that prior is not a
             usable test: its distortion (k1 +- 0.05) leaves 1–3 px of PnP misfit, and the
             detector's IPPE ambiguity test then rejects a third of the pictures.
+        on_fit: Called with (problem, corners, result, true pixels) of each draw's
+            calibration (its fitted pictures' corners and their true projections), for
+            studies of the detector's errors beside the fit (``benchmarks/pose_directions.py``).
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
@@ -371,6 +399,9 @@ def corner_study(
         res = solve_corner_level(problem, corners.subset(fit), None,
                                  refine_intrinsics=refine_intrinsics)  # fmt: skip
         det_sigma.append(sig[fit])
+        if on_fit is not None:
+            sub = corners.subset(fit)
+            on_fit(problem, sub, res, _true_pixels(root, sub, obs.subset(fit), k_true))
         sel = np.flatnonzero(res.estimated) if mech.n_params else mech.n_params + np.arange(12)
         n_params = sel.size
         e = _estimation_error(res, device, sel)
