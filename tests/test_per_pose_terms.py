@@ -165,7 +165,7 @@ def test_joint_noise_at_the_pose_level_is_found_small():
     at chi2/6 within 4 SE (0.27 for 48 rows) of 1."""
     s = pose_level_terms(3, math.radians(0.01), seed=2)
     assert np.all(s.joint_sigma > 0)
-    assert np.all(s.found_within_precision(3.0)), (np.degrees(s.joint_sigma), s.joint_precision)
+    assert np.all(s.found_within_precision(0.9973)), (np.degrees(s.joint_sigma), s.joint_precision)
     assert abs(np.mean(s.holdout_equivalent) - 1.0) < 0.27, np.mean(s.holdout_equivalent)
 
 
@@ -330,9 +330,10 @@ def test_the_report_shows_each_pictures_fit_beside_its_prediction():
     assert d["has_per_pose"]
 
 
-def test_a_terms_stated_interval_is_normal_on_the_log_scale(joint_noise_result):
-    """Each estimated sigma's 95% interval is sigma exp(-+z p), z scipy's normal 97.5%
-    quantile, p its relative precision (nlme's interval for a standard deviation): in
+def test_a_terms_stated_interval_is_satterthwaites(joint_noise_result):
+    """Each estimated sigma's 95% interval is Satterthwaite's: sigma sqrt(nu / chi2_nu(0.975))
+    .. sigma sqrt(nu / chi2_nu(0.025)), nu = 1 / (2 p^2), p its relative precision, the
+    quantiles scipy's (the package's cube-root approximation within 0.2% at these nu): in
     result.json, the summary's table, the description and the report; a term held at 0 has
     none."""
     from spherical_calib.report.html import build_report
@@ -340,13 +341,13 @@ def test_a_terms_stated_interval_is_normal_on_the_log_scale(joint_noise_result):
 
     noisy, _ = joint_noise_result
     ppe = noisy.per_pose_error
-    z = st.norm.ppf(0.975)
     terms = {t["name"]: t for t in noisy.to_json_dict()["per_pose_error"]["terms"]}
     for j in ("q1", "q5"):
         s, p = terms[j]["sigma"], terms[j]["relative_precision"]
-        np.testing.assert_allclose(
-            terms[j]["interval_95"], [s * math.exp(-z * p), s * math.exp(z * p)], rtol=1e-12
-        )
+        nu = 1 / (2 * p**2)
+        assert nu > 12
+        exact = [s * math.sqrt(nu / st.chi2.ppf(q, nu)) for q in (0.975, 0.025)]
+        np.testing.assert_allclose(terms[j]["interval_95"], exact, rtol=2e-3)
         lo, hi = (math.degrees(v) for v in terms[j]["interval_95"])  # 0.01°: in degrees
         want = f"{lo:.3g}–{hi:.3g}°"
         assert f"(95% {want}; LR" in ppe.describe()

@@ -38,8 +38,8 @@ Scores per draw:
   error: 1 for an efficient estimator;
 - the pictures named outliers (all are clean: the tests' size is 0.2% a picture);
 - each per-pose error term's estimate against the truth, in units of its stated precision on
-  the log scale (z = log(sigma_hat / sigma) / relative precision; |z| <= 1.96: the truth is in
-  the stated 95% interval), where the truth has the term;
+  the log scale (z = log(sigma_hat / sigma) / relative precision), and whether the truth is in
+  the term's stated 95% interval, where the truth has the term;
 - the held-out pictures' mean predictive chi2 / 6 (:func:`~.holdout.validate`).
 """
 
@@ -83,6 +83,9 @@ class CornerStudy:
         predictive: (D,) mean chi2 / 6 of the held-out pictures.
         per_pose_z: term -> (D,) z of the estimate against the truth (NaN where not found).
         per_pose_found: term -> (D,) whether the term's test supports it (found in the data).
+        per_pose_within: term -> (D,) whether the truth lies in the term's stated 95% interval
+            (:meth:`~spherical_calib.kinematics.per_pose.PerPoseError.interval`; False where
+            not found).
         detector_sigma_px: Every calibration picture's RMS corner error against the truth, px
             (all draws).
         n_pictures: Calibration pictures per draw. n_holdout: held-out pictures per draw.
@@ -106,6 +109,7 @@ class CornerStudy:
     truth: dict = field(default_factory=dict)
     false_by_test: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
+    per_pose_within: dict = field(default_factory=dict)
 
     def table(self) -> str:
         d = len(self.nees)
@@ -138,7 +142,7 @@ class CornerStudy:
             text = f"  per-pose {term}: supported in {100 * found:.0f}% of draws"
             if term in self.truth and z is not None and np.any(np.isfinite(z)):
                 zz = z[np.isfinite(z)]
-                within = np.mean(np.isfinite(z) & (np.abs(np.nan_to_num(z)) <= 1.96))
+                within = np.mean(self.per_pose_within[term])
                 text += (f"; truth {_show(term, self.truth[term])}: z mean {np.mean(zz):+.2f}, "
                          f"RMS {np.sqrt(np.mean(zz**2)):.2f}; truth in the stated 95% "
                          f"interval in {100 * within:.0f}%")  # fmt: skip
@@ -366,6 +370,7 @@ def corner_study(
     truth: dict = {}
     by_test: dict[str, int] = {}
     extras: dict[str, list] = {}
+    inside: dict[str, list] = {}
     n_fit = n_params = 0
     draws = range(n_draws)
     if progress:
@@ -431,12 +436,16 @@ def corner_study(
             if s_true is not None:
                 z.setdefault(key, []).append(math.log(s_hat / s_true) / p if s_hat > 0
                                              else math.nan)  # fmt: skip
+                bounds = ppe.interval(term) if ppe.supported(term) else None
+                inside.setdefault(key, []).append(bounds is not None
+                                                  and bounds[0] <= s_true <= bounds[1])  # fmt: skip
         shutil.rmtree(root, ignore_errors=True)
     return CornerStudy(
         case, n_params, np.array(nees), np.array(nse), np.array(false), np.array(pred),
         {k: np.array(v) for k, v in z.items()}, {k: np.array(v) for k, v in found.items()},
         np.concatenate(det_sigma), n_fit, n_holdout, truth, by_test,
         {k: np.array(v) for k, v in extras.items()},
+        {k: np.array(v) for k, v in inside.items()},
     )  # fmt: skip
 
 

@@ -65,14 +65,14 @@ class TermStudy:
         """Whether the draw reports some term as supported (n,)."""
         return np.array([bool(s) for s in self.supported])
 
-    def found_within_precision(self, z: float = 1.96) -> np.ndarray:
+    def found_within_precision(self, level: float = 0.95) -> np.ndarray:
         """(n, J) whether each joint term is supported and the truth lies in its stated
-        interval, sigma_hat exp(-+z p) (1.96: the 95% one;
-        :meth:`~spherical_calib.kinematics.per_pose.PerPoseError.interval`)."""
+        ``level`` interval (:func:`~spherical_calib.kinematics.per_pose.sigma_interval`, as
+        :meth:`~spherical_calib.kinematics.per_pose.PerPoseError.interval` states it)."""
         from spherical_calib.kinematics.per_pose import sigma_interval
 
         s = self.joint_sigma
-        low, high = sigma_interval(s, self.joint_precision, z)
+        low, high = sigma_interval(s, self.joint_precision, level)
         with np.errstate(invalid="ignore"):
             return (s > 0) & (low <= self.sigma_q) & (self.sigma_q <= high)
 
