@@ -148,7 +148,7 @@ class PerPoseError:
 
     def describe(self, joint_is_angle: Sequence[bool] | None = None) -> str:
         """In words, each term with its test, e.g. "per-pose error q1 reading 10.8 arcsec ±
-        12% (95% 8.54–13.7 arcsec; LR 48.2, p 3.1e-12); not supported at 1%: q5 reading (LR
+        12% (95% 8.75–14.1 arcsec; LR 48.2, p 3.1e-12); not supported at 1%: q5 reading (LR
         1.21, p 0.14), ..."."""
         supported, rejected = [], []
         angle = [True] * len(self.joint_names) if joint_is_angle is None else list(joint_is_angle)
