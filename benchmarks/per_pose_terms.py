@@ -7,7 +7,7 @@ poses; clean devices (``--clean`` sets), and devices whose joint readings carry
 what they can resolve). Prints one table row per case: sets with a supported term, the sigmas
 of the 14 errors against the Cramér–Rao bound (median, largest), NEES/14, the held-out
 predictive chi2/6 raw and referred to F(6, nu), and for the joint noise the share of joint
-terms supported and of those whose stated 95% interval (log scale) holds the truth.
+terms supported and of those whose stated 95% interval (Satterthwaite's) holds the truth.
 
 Targets: clean, a supported term in <= 2% of sets (1% nominal), sigma/bound median <= 1.03
 and largest <= 1.10; 0.01° per joint, >= 95% estimated within their stated precision. The
@@ -51,8 +51,7 @@ def main(clean: int = 60, power: int = 20, power_deg=(0.01, 0.003), seed: int = 
     print(
         "sig/CRB: the 14 errors' reported sigmas over the bound of the noise alone (the clean "
         "device's truth); chi2/6: the held-out poses' (1 when honest), equiv: referred to "
-        "F(6, nu); within: supported, the truth in its stated 95% interval (normal on the log "
-        "scale)"
+        "F(6, nu); within: supported, the truth in its stated 95% interval (Satterthwaite's)"
     )
 
 

@@ -118,8 +118,9 @@ def _pose_lines(data: Mapping) -> list[str]:
 
 def per_pose_lines(per_pose: Mapping | None) -> list[str]:
     """The per-pose error terms with their tests (result.json's ``per_pose_error``, SPEC §11):
-    a heading with the rule and one line a term: its sigma, its 95% interval (normal on the
-    log scale), LR statistic, p-value and verdict. Empty without terms."""
+    a heading with the rule and one line a term: its sigma, its 95% interval (Satterthwaite's,
+    :func:`~spherical_calib.kinematics.per_pose.sigma_interval`), LR statistic, p-value and
+    verdict. Empty without terms."""
     from spherical_calib.kinematics.per_pose import format_interval, format_sigma
 
     terms = (per_pose or {}).get("terms") or []

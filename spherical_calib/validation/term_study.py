@@ -10,7 +10,7 @@ study records, per draw:
 - the reported sigmas of the 14 errors against the Cramér–Rao bound at the truth (the bound of
   the noise alone, without a per-pose error: on a clean device the honest answer);
 - each joint reading's estimated sigma and stated precision (with ``sigma_q`` > 0: the power,
-  and whether the truth lies in its stated 95% interval, normal on the log scale);
+  and whether the truth lies in its stated 95% interval, Satterthwaite's);
 - NEES / 14 of the errors under the reported covariance;
 - the held-out predictive chi2 / 6 of ``n_holdout`` new poses of the device (readings as
   noisy as the calibration's), raw and referred to F(6, nu) (its chi2(6) equivalent): 1 when
