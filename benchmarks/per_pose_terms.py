@@ -13,7 +13,10 @@ Targets: clean, a supported term in <= 2% of sets (1% nominal), sigma/bound medi
 and largest <= 1.10; 0.01° per joint, >= 95% estimated within their stated precision. The
 corner level's figures: ``benchmarks/corner_level.py --cases clean,joint-noise``.
 
-Run: ``python benchmarks/per_pose_terms.py [--clean 60] [--power 20] [--power-deg 0.01,0.003]``.
+Run: ``python benchmarks/per_pose_terms.py [--clean 60] [--power 20] [--power-deg 0.01,0.003]
+[--seed 0] [--sigma-t 2e-5] [--sigma-r 1e-4] [--grid 8]``; the intervals' coverage at small
+pose noise: ``--clean 0 --power 300 --power-deg 0.003 --sigma-t 2e-6 --sigma-r 2e-6 --grid 7
+--seed S``.
 Asserts nothing.
 """
 
@@ -23,10 +26,11 @@ import argparse
 import math
 import time
 
-from spherical_calib.validation.term_study import pose_level_terms
+from spherical_calib.validation.term_study import SIGMA_R, SIGMA_T, pose_level_terms
 
 
-def main(clean: int = 60, power: int = 20, power_deg=(0.01, 0.003), seed: int = 0) -> None:
+def main(clean: int = 60, power: int = 20, power_deg=(0.01, 0.003), seed: int = 0,
+         sigma_t: float = SIGMA_T, sigma_r: float = SIGMA_R, grid: int = 8) -> None:  # fmt: skip
     head = (f"{'case':<16}{'sets':>5}{'supported':>10}{'sig/CRB med':>12}{'max':>7}"
             f"{'NEES/14':>9}{'chi2/6':>8}{'equiv':>7}{'joint found':>12}{'within':>8}"
             f"{'prec med':>9}{'s':>6}")  # fmt: skip
@@ -35,7 +39,8 @@ def main(clean: int = 60, power: int = 20, power_deg=(0.01, 0.003), seed: int = 
         if n <= 0:
             continue
         t0 = time.perf_counter()
-        s = pose_level_terms(n, math.radians(deg), seed=seed)
+        s = pose_level_terms(n, math.radians(deg), seed=seed, sigma_t=sigma_t, sigma_r=sigma_r,
+                             grid=grid)  # fmt: skip
         m = s.summary()
         name = "clean" if deg == 0 else f"{deg:g}° per joint"
         joint = f"{'—':>12}{'—':>8}{'—':>9}"
@@ -61,5 +66,9 @@ if __name__ == "__main__":
     ap.add_argument("--power", type=int, default=20)
     ap.add_argument("--power-deg", default="0.01,0.003")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sigma-t", type=float, default=SIGMA_T, help="pose noise, m")
+    ap.add_argument("--sigma-r", type=float, default=SIGMA_R, help="pose noise, rad")
+    ap.add_argument("--grid", type=int, default=8, help="grid x grid calibration poses")
     a = ap.parse_args()
-    main(a.clean, a.power, tuple(float(x) for x in a.power_deg.split(",") if x), a.seed)
+    main(a.clean, a.power, tuple(float(x) for x in a.power_deg.split(",") if x), a.seed,
+         a.sigma_t, a.sigma_r, a.grid)
