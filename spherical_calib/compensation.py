@@ -292,6 +292,7 @@ class PointingStudy:
         model_residual_rad: What the calibrated model predicts for the compensated commands
             (the solver's residual), rad. Shape (N,).
         iterations: Gauss–Newton iterations per direction. Shape (N,).
+        q: The compensated commands, rad. Shape (N, 2).
     """
 
     directions: np.ndarray
@@ -299,6 +300,7 @@ class PointingStudy:
     after_rad: np.ndarray
     model_residual_rad: np.ndarray
     iterations: np.ndarray
+    q: np.ndarray | None = None
 
     @staticmethod
     def _stats(x: np.ndarray) -> dict[str, float]:
@@ -371,4 +373,5 @@ def pointing_study(
         after_rad=angle_between(u_after, d),
         model_residual_rad=comp.residual_rad,
         iterations=comp.iterations,
+        q=comp.q,
     )

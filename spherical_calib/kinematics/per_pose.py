@@ -261,12 +261,8 @@ def sigma_interval(sigma, precision, level: float = 0.95) -> tuple[np.ndarray, n
         nu = 1.0 / (2.0 * p**2)
         a, b = 1.0 - 2.0 / (9.0 * nu), np.sqrt(2.0 / (9.0 * nu))
         upper_q = nu * (a + z * b) ** 3  # chi2_nu's (1 + level) / 2 quantile
-        base = a - z * b
-        lower_q = np.where(base > 0, nu * np.maximum(base, 0.0) ** 3, 0.0)
-        low = sigma * np.sqrt(nu / upper_q)
-        high = np.where(lower_q > 0, sigma * np.sqrt(nu / np.where(lower_q > 0, lower_q, 1.0)),
-                        np.inf)  # fmt: skip
-    return low, high
+        lower_q = nu * np.maximum(a - z * b, 0.0) ** 3  # 0 where the approximation gives none
+        return sigma * np.sqrt(nu / upper_q), sigma * np.sqrt(nu / lower_q)
 
 
 def _unit(value: float, is_angle: bool) -> tuple[float, str]:

@@ -283,7 +283,6 @@ def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
         out["fx sigma / its prior"] = float(res.info["intrinsics_sigma"]["fx"] / prior_fx)
     if res.mechanism.kind == "five-bar":
         from spherical_calib.compensation import (
-            compensate,
             pointing_sigma,
             pointing_study,
             workspace_directions,
@@ -295,8 +294,7 @@ def _platform_scores(res, problem, device, rng: np.random.Generator) -> dict:
             wanted, res.calibrated_geometry, device.geometry.with_errors(device.errors.vector),
             model_axis_M=res.pointed_axis_M, true_axis_M=device.pointed_axis_M,
         )  # fmt: skip
-        q = compensate(wanted, res.calibrated_geometry, axis_M=res.pointed_axis_M).q
-        sigma = pointing_sigma(q, res.calibrated_geometry, res.covariance, res.T_cam_base)
+        sigma = pointing_sigma(study.q, res.calibrated_geometry, res.covariance, res.T_cam_base)
         # the camera axis's true error after compensation against its stated RMS (the mount's
         # uncertainty counted): 1 when what compensate states is honest
         out["pointing error^2 / its stated sigma^2"] = float(np.mean((study.after_rad / sigma)
@@ -401,17 +399,17 @@ def corner_study(
             noise = rng.normal(0.0, 1.0, true_px.shape) * sig[corners.picture][:, None]
             corners = replace(corners, pixels=true_px + noise)
         problem = prepare(obs.subset(fit), mech, check_identifiability=False)
-        res = solve_corner_level(problem, corners.subset(fit), None,
+        fitted = corners.subset(fit)
+        res = solve_corner_level(problem, fitted, None,
                                  refine_intrinsics=refine_intrinsics)  # fmt: skip
         det_sigma.append(sig[fit])
         if on_fit is not None:
-            sub = corners.subset(fit)
-            on_fit(problem, sub, res, _true_pixels(root, sub, obs.subset(fit), k_true))
+            on_fit(problem, fitted, res, _true_pixels(root, fitted, obs.subset(fit), k_true))
         sel = np.flatnonzero(res.estimated) if mech.n_params else mech.n_params + np.arange(12)
         n_params = sel.size
         e = _estimation_error(res, device, sel)
         nees.append(float(e @ np.linalg.solve(res.covariance[np.ix_(sel, sel)], e)) / sel.size)
-        B = _bound(problem, corners.subset(fit), device, sig[fit], res, truth, k_true,
+        B = _bound(problem, fitted, device, sig[fit], res, truth, k_true,
                    refine_intrinsics)  # fmt: skip
         nse.append(float(e @ np.linalg.solve(B[np.ix_(sel, sel)], e)) / sel.size)
         false.append(len(res.outliers))
