@@ -19,7 +19,8 @@ bound), the mount within its stated sigmas (chi2/6 ~1), the pose level's NEES in
 compensation of the camera axis >= 100x better than the nominal model.
 
 Run: ``python benchmarks/corner_level.py [--draws 30] [--cases clean,joint-noise,lens,robot]
-[--seed 1] [--noise-grey 8] [--ideal-corners] [--refine-intrinsics]``. Asserts nothing.
+[--seed 1] [--noise-grey 8] [--ideal-corners] [--refine-intrinsics] [--no-perspective]``
+(the last: the detector without its perspective pass, the former refinement). Asserts nothing.
 """
 
 from __future__ import annotations
@@ -29,20 +30,25 @@ import tempfile
 import time
 
 from spherical_calib.validation.corner_study import CASES, corner_study
+from spherical_calib.vision.detect import DetectionOptions
 from spherical_calib.vision.render import RenderOptions
 
 
 def main(draws: int = 30, cases=CASES, seed: int = 1, workers: int = 2,
          noise_grey: float | None = None, ideal_corners: bool = False,
-         refine_intrinsics: bool = False) -> None:  # fmt: skip
+         refine_intrinsics: bool = False, perspective: bool = True) -> None:  # fmt: skip
     render = None if noise_grey is None else RenderOptions(noise_std=noise_grey)
+    detection = DetectionOptions(perspective=perspective)
     for case in cases:
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             s = corner_study(tmp, case=case, n_draws=draws, seed=seed, progress=True,
                              workers=workers, render=render,
                              ideal_corners=ideal_corners,
-                             refine_intrinsics=refine_intrinsics)  # fmt: skip
+                             refine_intrinsics=refine_intrinsics,
+                             detection=detection)  # fmt: skip
+        if not perspective:
+            print("(the detector without its perspective pass: the former refinement)")
         if refine_intrinsics:
             print("(the camera's 9 intrinsics estimated in the solve, with their prior)")
         if ideal_corners:
@@ -68,6 +74,12 @@ if __name__ == "__main__":
     ap.add_argument("--refine-intrinsics", action="store_true",
                     help="estimate the camera's intrinsics in the solve (calibrate "
                     "--refine-intrinsics)")  # fmt: skip
+    ap.add_argument(
+        "--no-perspective",
+        action="store_true",
+        help="the detector without its perspective pass (the former refinement)",
+    )
     a = ap.parse_args()
     main(a.draws, [c for c in a.cases.split(",") if c], a.seed, noise_grey=a.noise_grey,
-         ideal_corners=a.ideal_corners, refine_intrinsics=a.refine_intrinsics)  # fmt: skip
+         ideal_corners=a.ideal_corners, refine_intrinsics=a.refine_intrinsics,
+         perspective=not a.no_perspective)  # fmt: skip

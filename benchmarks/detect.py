@@ -6,8 +6,8 @@ into a temporary DATASET, then times, on the same pictures:
 
 - ``detect_dataset`` (reading, detection, symmetric refinement, IPPE + LM, covariance, and
   writing observations.csv + detections.json) with 2 workers (threads, then processes) and 1,
-  and with 1 worker and the former bilinear interpolation in the refinement (the cost of the
-  cardinal spline);
+  and with 1 worker without the second, perspective pass of the refinement (its cost) and
+  with the former bilinear interpolation in the refinement (the cost of the cardinal spline);
 - a plain OpenCV loop in one process: ``imread`` (grayscale), ``CharucoDetector.detectBoard``,
   ``matchImagePoints``, ``solvePnPGeneric(SOLVEPNP_IPPE)``, ``solvePnPRefineLM``.
 
@@ -103,6 +103,10 @@ def main(pictures: int = 60, seed: int = 0) -> None:
             ("detect, 2 workers (threads)", {"workers": 2, "backend": "thread"}),
             ("detect, 2 workers (processes)", {"workers": 2, "backend": "process"}),
             ("detect, 1 worker", {"workers": 1}),
+            (
+                "detect, 1 worker, no perspective pass",
+                {"workers": 1, "options": DetectionOptions(perspective=False)},
+            ),
             (
                 "detect, 1 worker, bilinear",
                 {"workers": 1, "options": DetectionOptions(interpolation="bilinear")},

@@ -70,5 +70,12 @@ if __name__ == "__main__":
     ap.add_argument("--sigma-r", type=float, default=SIGMA_R, help="pose noise, rad")
     ap.add_argument("--grid", type=int, default=8, help="grid x grid calibration poses")
     a = ap.parse_args()
-    main(a.clean, a.power, tuple(float(x) for x in a.power_deg.split(",") if x), a.seed,
-         a.sigma_t, a.sigma_r, a.grid)
+    main(
+        a.clean,
+        a.power,
+        tuple(float(x) for x in a.power_deg.split(",") if x),
+        a.seed,
+        a.sigma_t,
+        a.sigma_r,
+        a.grid,
+    )

@@ -14,8 +14,14 @@ error that follows the pose is what the kinematic fit absorbs. It moves the esti
 the residuals, so no variance component estimated from the residuals (the noise model's
 coherent corner error) can see it.
 
+What it found (issues 26, 27): the shift was 1.4-2 times its share and a third of it followed
+the pose, from the symmetric refinement's assumption that a corner's surroundings are
+point-symmetric in the picture, which a tilted board's marker borders are not; the detector's
+perspective pass (``DetectionOptions.perspective``, :mod:`spherical_calib.vision.corners`)
+removed it. ``--no-perspective`` runs the detector without that pass, for the before.
+
 Run: ``python benchmarks/pose_directions.py [--draws 10] [--cases clean,platform] [--seed 1]
-[--ideal-corners]`` (the control: independent errors of each picture's RMS).
+[--ideal-corners] [--no-perspective]`` (the control: independent errors of each picture's RMS).
 Prints a table; asserts nothing.
 """
 
@@ -30,6 +36,7 @@ import numpy as np
 
 from spherical_calib.calibration.corners import corner_rows_linearisation
 from spherical_calib.validation.corner_study import corner_study
+from spherical_calib.vision.detect import DetectionOptions
 
 
 def _quadratic_r2(q: np.ndarray, y: np.ndarray) -> float:
@@ -81,13 +88,16 @@ class Directions:
 
 
 def main(draws: int = 10, cases=("clean", "platform"), seed: int = 1,
-         ideal_corners: bool = False) -> None:  # fmt: skip
+         ideal_corners: bool = False, perspective: bool = True) -> None:  # fmt: skip
+    detection = DetectionOptions(perspective=perspective)
     for case in cases:
         t0 = time.perf_counter()
         collect = Directions()
         with tempfile.TemporaryDirectory() as tmp:
             corner_study(tmp, case=case, n_draws=draws, seed=seed, on_fit=collect,
-                         ideal_corners=ideal_corners)  # fmt: skip
+                         ideal_corners=ideal_corners, detection=detection)  # fmt: skip
+        if not perspective:
+            print("(the detector without its perspective pass: the former refinement)")
         if ideal_corners:
             print("(ideal corners: the true projections plus independent Gaussian noise of each "
                   "picture's detector RMS: the control)")  # fmt: skip
@@ -101,5 +111,6 @@ if __name__ == "__main__":
     ap.add_argument("--cases", default="clean,platform")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--ideal-corners", action="store_true")
+    ap.add_argument("--no-perspective", action="store_true")
     a = ap.parse_args()
-    main(a.draws, tuple(a.cases.split(",")), a.seed, a.ideal_corners)
+    main(a.draws, tuple(a.cases.split(",")), a.seed, a.ideal_corners, not a.no_perspective)

@@ -161,14 +161,16 @@ def test_demo_with_the_camera_on_the_platform_says_the_standoff_needs_exact_intr
     assert note.startswith("note: T_M_cam.tz") and f"sigma {sigma_um:.2g} µm" in note
 
 
-@pytest.mark.parametrize("case", ["clean", "robot"])
+@pytest.mark.parametrize("case", ["clean", "robot", "platform"])
 def test_corner_level_noise_model_is_honest_small(tmp_path, case):
     """Issue 13's study at a small size (benchmarks/corner_level.py runs >= 30 devices a case):
     four independent devices and placements. The mean of D draws of NEES/n (n = 14 for the
     five-bar, 12 pose unknowns for the robot) has a standard error of about sqrt(2 / (n D))
     (0.19 and 0.20) when honest, the mean of D draws of the held-out chi2/6 (10 pictures a
     draw) about sqrt(2 / (60 D)) = 0.09; the bounds are 3 standard errors. The tests name
-    0.2% of clean pictures: at most one of these 100 or 64."""
+    0.2% of clean pictures: at most one of these 100 or 64. With the camera on the five-bar,
+    the mount against its stated covariance too (chi2/6, SE 0.29 over 4 draws): the
+    detector's perspective pass is what brings it near 1 (without it, 4.3 over 100 draws)."""
     from spherical_calib.validation.corner_study import corner_study
 
     seen = []
@@ -190,6 +192,9 @@ def test_corner_level_noise_model_is_honest_small(tmp_path, case):
     assert 1.0 - 0.27 <= np.mean(s.predictive) <= 1.0 + 0.27
     assert np.sum(s.false_outliers) <= 1
     assert 0.002 < np.mean(s.detector_sigma_px) < 0.05
+    if case == "platform":
+        mount = s.extras["mount chi2/6"]
+        assert np.all(np.isfinite(mount)) and np.mean(mount) <= 1.0 + 3 * np.sqrt(2 / 24), mount
     if case == "robot":  # 2 mm and 0.2 deg per pose: found every time, within its precision
         for term, z in s.per_pose_z.items():
             assert np.all(s.per_pose_found[term]) and np.all(np.abs(z) < 3.5), (term, z)

@@ -243,7 +243,7 @@ def test_a_programming_error_stops_the_run(tmp_path, monkeypatch):
     def broken(self, gray):
         raise TypeError("a bug, not a bad picture")
 
-    monkeypatch.setattr(CornerFinder, "find", broken)
+    monkeypatch.setattr(CornerFinder, "find_windows", broken)
     with pytest.raises(TypeError, match="a bug"):
         Detector(TARGET, CAMERA).detect(np.zeros((1024, 1280), np.uint8))
     for workers in (1, 2):
@@ -259,7 +259,7 @@ def test_opencv_errors_and_degenerate_detections_are_rejections(rendered, monkey
         raise cv2.error("OpenCV(5.1.0) detect.cpp:1: error: (-215:Assertion failed) x")
 
     with monkeypatch.context() as m:
-        m.setattr(CornerFinder, "find", cv_failure)
+        m.setattr(CornerFinder, "find_windows", cv_failure)
         d = Detector(TARGET, CAMERA).detect(image, "a.png")
     assert not d.ok and d.reason.startswith("OpenCV error: OpenCV(5.1.0) detect.cpp:1")
 

@@ -324,6 +324,7 @@ def corner_study(
     ideal_corners: bool = False,
     refine_intrinsics: bool = False,
     on_fit=None,
+    detection=None,
 ) -> CornerStudy:
     """Run the study of one case (module docstring); each draw's pictures are deleted once
     scored.
@@ -351,6 +352,8 @@ def corner_study(
         on_fit: Called with (problem, corners, result, true pixels) of each draw's
             calibration (its fitted pictures' corners and their true projections), for
             studies of the detector's errors beside the fit (``benchmarks/pose_directions.py``).
+        detection: :class:`~spherical_calib.vision.detect.DetectionOptions` of the detector
+            (None: the defaults).
     """
     from spherical_calib.calibration import prepare
     from spherical_calib.calibration.corners import solve_corner_level
@@ -384,7 +387,8 @@ def corner_study(
                          seed=seed * 100_000 + d, render=render, progress=False,
                          workers=workers)  # fmt: skip
         mech = device.model
-        det = detect_dataset(root, workers=workers, progress=False, joint_names=mech.joint_names)
+        det = detect_dataset(root, workers=workers, progress=False, joint_names=mech.joint_names,
+                             options=detection)  # fmt: skip
         obs = det.observations
         corners = read_corner_data(root, obs)
         index = {im: k for k, im in enumerate(_images(root))}

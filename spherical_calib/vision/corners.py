@@ -29,6 +29,20 @@ lens' blur lets through. ``"bilinear"`` keeps the former interpolant
 The radius r is set per corner from the distance d to the nearest detected marker corner (the
 marker corner next to the chessboard corner, at gap * sqrt(2) on the board): the symmetric
 zone reaches the marker's inner cells at (gap + cell) * sqrt(2), i.e. d (1 + cell / gap).
+
+**Perspective.** Point symmetry about the corner in the picture holds only where the board's
+map to the picture is affine. The two edges through the corner stay straight lines through it
+under any projection, but the features farther out (a ChArUco marker's black border, a
+chessboard's next squares, an AprilGrid tag's border) are mapped by the perspective (and the
+lens) to places that are no longer point-symmetric: the board's reflection about the corner,
+seen in the picture, is ``P(q + j) = q - j + Q(j)`` with ``Q`` quadratic in the offset j to
+leading order (``Q(j) = B[A^-1 j, A^-1 j]`` for the map's Jacobian A and second derivative B at
+the corner). Left out, Q moves the corner along the tilt: ~0.001 px for the default board at
+40 degrees, the same for every corner of the picture, and so a smooth function of the pose
+that a kinematic fit absorbs (``benchmarks/pose_directions.py``). Given Q (from a pose: see
+:func:`reflection_quadratics`; the detector computes it after its first PnP and refines
+again), the criterion compares ``I(q + j)`` with ``I(q - j + Q(j))``, to first order in Q
+``I(q - j) + grad I(q - j) . Q(j)``: the gradient at the reflected point is already computed.
 """
 
 from __future__ import annotations
@@ -124,6 +138,7 @@ def refine_corners_symmetric(
     max_iterations: int = 12,
     tol_px: float = 1e-4,
     interpolation: str = "spline",
+    reflection: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine corners to the centre of point symmetry of the picture (see the module doc).
 
@@ -136,6 +151,10 @@ def refine_corners_symmetric(
         interpolation: ``"spline"`` (cardinal cubic spline) or ``"bilinear"`` (the former
             interpolant, biased by up to ~0.013 px for edges along the pixel rows; see the
             module doc).
+        reflection: The board's point reflection about each corner in the picture, as the
+            quadratic Q(j) = (a jx^2 + b jx jy + c jy^2) per image axis by which it departs
+            from j -> -j (:func:`reflection_quadratics`); None: point symmetry in the picture
+            (exact for an affine view). Shape (M, 2, 3): [corner, axis, (a, b, c)], per px.
 
     Returns:
         (refined, ok): refined corners, shape (M, 2), and whether each converged (last step
@@ -157,6 +176,11 @@ def refine_corners_symmetric(
     rho = np.hypot(jx, jy)
     taper = np.clip(1.0 - (rho[None] / radius[:, None, None]) ** 2, 0.0, None)
     flip = (slice(None), slice(None, None, -1), slice(None, None, -1))
+    quad = None
+    if reflection is not None:
+        coef = np.asarray(reflection, dtype=np.float64).reshape(m, 2, 3)
+        monomials = np.stack([jx * jx, jx * jy, jy * jy]).astype(np.float64)  # (3, 2R+1, 2R+1)
+        quad = np.einsum("mak,kyx->mayx", coef, monomials)  # Q(j): (M, 2, 2R+1, 2R+1)
     window = np.lib.stride_tricks.sliding_window_view
     conditioned = np.ones(m, dtype=bool)
     last_step = np.full(m, np.inf)
@@ -183,6 +207,8 @@ def refine_corners_symmetric(
         gy = both[:, 1, :, :, 0].transpose(0, 2, 1)  # dI/dy at q + j
         weight = taper * (valid & valid[flip])
         r = value - value[flip]
+        if quad is not None:  # compare with I(q - j + Q(j)), to first order in Q
+            r -= gx[flip] * quad[:, 0] + gy[flip] * quad[:, 1]
         Jx = gx - gx[flip]
         Jy = gy - gy[flip]
         wJx, wJy = weight * Jx, weight * Jy
@@ -207,3 +233,47 @@ def refine_corners_symmetric(
     ok = conditioned & (last_step < 1e-2) & (moved < np.maximum(1.0, 0.3 * radius))
     q[~ok] = start[~ok]
     return q, ok
+
+
+def reflection_quadratics(
+    camera, T_cam_target: np.ndarray, p_target: np.ndarray, step_px: float = 4.0
+) -> np.ndarray:
+    """The board's point reflection about each of its points, seen in the picture through a
+    pose and a camera: the quadratic Q of ``P(q + j) = q - j + Q(j)`` (module doc), for the
+    ``reflection`` of :func:`refine_corners_symmetric`.
+
+    ``P`` is computed exactly (the pixel back-projected onto the board's plane, reflected about
+    the point on the board, projected again, lens included) at offsets of ``step_px`` along x,
+    y and the diagonal, and its even part fitted by the three coefficients per axis (the odd,
+    cubic part cancels between j and -j).
+
+    Args:
+        camera: A :class:`~spherical_calib.vision.camera.Camera` (``pixel_from_camera_point``,
+            ``normalized_from_pixel``).
+        T_cam_target: The board's pose in the camera. Shape (4, 4).
+        p_target: The points in {T} (on the board's plane, z constant in {T}), m. Shape (M, 3).
+        step_px: The offsets' length, px.
+
+    Returns:
+        (a, b, c) per point and image axis, per px: Q(j) = a jx^2 + b jx jy + c jy^2.
+        Shape (M, 2, 3).
+    """
+    T = np.asarray(T_cam_target, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    p = np.asarray(p_target, dtype=np.float64).reshape(-1, 3)
+    p_cam = p @ R.T + t
+    q = camera.pixel_from_camera_point(p_cam)  # (M, 2)
+    s = float(step_px)
+    steps = s * np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    offsets = np.concatenate([steps, -steps])  # (6, 2)
+    x = q[:, None, :] + offsets[None]  # (M, 6, 2)
+    ray = np.concatenate([camera.normalized_from_pixel(x), np.ones(x.shape[:-1] + (1,))], -1)
+    normal = R[:, 2]  # the board's plane through each point, in {C}
+    X = ray * ((p_cam @ normal)[:, None] / (ray @ normal))[..., None]  # (M, 6, 3) on it
+    mirrored = 2.0 * p[:, None, :] - (X - t) @ R  # reflected about the point, in {T}
+    back = camera.pixel_from_camera_point(mirrored @ R.T + t)  # P(q + j)
+    Q = back - q[:, None, :] + offsets[None]  # (M, 6, 2)
+    even = 0.5 * (Q[:, :3] + Q[:, 3:]) / (s * s)  # Q(j) / s^2 at (1, 0), (0, 1), (1, 1)
+    a, c = even[:, 0], even[:, 1]
+    b = even[:, 2] - a - c
+    return np.stack([a, b, c], axis=-1)  # (M, 2, 3)

@@ -56,6 +56,7 @@ from spherical_calib.vision.camera import Camera, pixel_from_camera_point
 from spherical_calib.vision.corners import (
     INTERPOLATIONS,
     refine_corners_symmetric,
+    reflection_quadratics,
     symmetric_radius,
 )
 from spherical_calib.vision.target import CharucoTarget, PlanarTarget, TargetNotFound
@@ -91,6 +92,12 @@ class DetectionOptions:
             aligned with the pixel rows; see :mod:`spherical_calib.vision.corners`).
         fast_threshold_window: Try the marker search with this single threshold window first
             (px; None: always OpenCV's full sweep). See :class:`CornerFinder`.
+        perspective: With the symmetric refinement, refine the corners a second time after the
+            first PnP, comparing the picture with the board's point reflection about each corner
+            as that pose and the lens show it (:func:`~spherical_calib.vision.corners.\
+reflection_quadratics`), then solve again; False: point symmetry in the picture, which a
+            tilted board's features beyond the corner break (a coherent ~0.001 px at 40 degrees;
+            see :mod:`spherical_calib.vision.corners`).
         outlier_sigmas, outlier_min_px: After a first PnP, corners whose reprojection error
             exceeds max(outlier_min_px, outlier_sigmas x the robust residual sigma) are dropped
             (kept in ``Detection.outlier_ids``) and the pose solved again, provided at least
@@ -109,6 +116,7 @@ class DetectionOptions:
     refinement: str = "symmetric"
     interpolation: str = "spline"
     fast_threshold_window: int | None = 13
+    perspective: bool = True
     outlier_sigmas: float = 6.0
     outlier_min_px: float = 1.0
 
@@ -265,7 +273,8 @@ class Detector:
                 pose information matrix (:meth:`detect` turns both into rejections).
         """
         opts = self.options
-        corners, ids, n_markers = self._finder.find(gray)
+        found = self._finder.find_windows(gray) if hasattr(self._finder, "find_windows") else None
+        corners, ids, n_markers, radius = found or (*self._finder.find(gray), None)
         base = Detection(
             name, STATUS_REJECTED, corner_ids=ids, corners_px=corners, n_markers=n_markers
         )
@@ -288,6 +297,15 @@ class Detector:
             base = replace(base, outlier_ids=ids[outliers], corner_ids=ids[~outliers],
                            corners_px=corners[~outliers])  # fmt: skip
             ids, corners, p_target = ids[~outliers], corners[~outliers], p_target[~outliers]
+            radius = None if radius is None else radius[~outliers]
+            solutions = self._pnp(p_target, corners)
+            if isinstance(solutions, str):
+                return replace(base, reason=solutions)
+        if radius is not None and opts.perspective and opts.refinement == "symmetric":
+            reflection = reflection_quadratics(self.camera, solutions[0][0], p_target)
+            corners, _ = refine_corners_symmetric(gray, corners, radius, reflection=reflection,
+                                                  interpolation=opts.interpolation)  # fmt: skip
+            base = replace(base, corners_px=corners)
             solutions = self._pnp(p_target, corners)
             if isinstance(solutions, str):
                 return replace(base, reason=solutions)
@@ -520,6 +538,11 @@ class CornerFinder:
             (corners, ids, n_markers): corners sorted by id, px, shape (M, 2); ids, shape (M,);
             the number of markers found.
         """
+        return self.find_windows(gray)[:3]
+
+    def find_windows(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, Any]:
+        """:meth:`find`, and the symmetric refinement's window radius per corner (px, shape
+        (M,); None without that refinement), for the detector's second, perspective pass."""
         found = None
         if self._fast is not None:
             found = detect_charuco_corners(self._fast, gray)
@@ -528,13 +551,14 @@ class CornerFinder:
             if found is None or len(full[1]) > len(found[1]):
                 found = full
         corners, ids, marker_xy, marker_ids = found
+        radius = None
         if self.options.refinement == "symmetric" and len(ids):
             zone = _symmetric_zone(self.target)
             radius = symmetric_radius(corners, marker_xy.reshape(-1, 2), zone)
             corners, _ = refine_corners_symmetric(
                 gray, corners, radius, interpolation=self.options.interpolation
             )
-        return corners, ids, len(marker_ids)
+        return corners, ids, len(marker_ids), radius
 
 
 @functools.lru_cache(maxsize=16)

@@ -16,7 +16,7 @@ it; ``refinement="opencv"`` keeps OpenCV's own sub-pixel positions.
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -82,7 +82,13 @@ class ChessboardFinder:
         self.pattern = (target.inner_x, target.inner_y)
 
     def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        """Corners of an 8-bit grayscale picture (all of them or none).
+        """Corners of an 8-bit grayscale picture (all of them or none); see :meth:`find_windows`."""
+        return self.find_windows(gray)[:3]
+
+    def find_windows(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, Any]:
+        """Corners of an 8-bit grayscale picture (all of them or none), and the symmetric
+        refinement's window radius per corner (px, shape (M,); None without that refinement:
+        the detector's second, perspective pass uses the same windows).
 
         A grid is kept only if it is one: no two corners closer than half the median spacing
         and, with the symmetric refinement, every corner's refinement converged (SB has been
@@ -90,8 +96,8 @@ class ChessboardFinder:
         picture is tried, then nothing is returned.
 
         Returns:
-            (corners, ids, n_grids): corners in OpenCV's order (= id), px, shape (M, 2); ids,
-            shape (M,); 1 if the grid was found, else 0 (and no corners).
+            (corners, ids, n_grids, radius): corners in OpenCV's order (= id), px, shape
+            (M, 2); ids, shape (M,); 1 if the grid was found, else 0 (and no corners).
         """
         symmetric = self.options.refinement == "symmetric"
         h, w = gray.shape
@@ -109,6 +115,7 @@ class ChessboardFinder:
                 continue
             spacing = self._spacing(corners)
             ok = np.ones(len(corners), dtype=bool)
+            radius = None
             if symmetric:
                 radius = np.minimum(symmetric_radius_px(spacing), CHESSBOARD_MAX_RADIUS_PX)
                 corners, ok = refine_corners_symmetric(
@@ -117,8 +124,8 @@ class ChessboardFinder:
             gaps = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
             np.fill_diagonal(gaps, np.inf)
             if ok.all() and gaps.min() > 0.5 * np.median(spacing):
-                return corners, np.arange(len(corners)), 1
-        return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
+                return corners, np.arange(len(corners)), 1, radius
+        return np.zeros((0, 2)), np.zeros(0, dtype=int), 0, None
 
     def _spacing(self, corners: np.ndarray) -> np.ndarray:
         """Each corner's distance to its nearest grid neighbour (along a row or a column), px.
@@ -228,29 +235,36 @@ class AprilGridFinder:
             self._detector.setDetectorParameters(params)
 
     def find(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        """Tag corners of an 8-bit grayscale picture.
+        """Tag corners of an 8-bit grayscale picture; see :meth:`find_windows`."""
+        return self.find_windows(gray)[:3]
+
+    def find_windows(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, Any]:
+        """Tag corners of an 8-bit grayscale picture, and the symmetric refinement's window
+        radius per point (px, shape (M,); None without that refinement).
 
         Returns:
-            (points, ids, n_tags): points sorted by id (4 t + j, Kalibr's corner j of tag t),
-            px, shape (M, 2); ids, shape (M,); the number of the grid's tags found.
+            (points, ids, n_tags, radius): points sorted by id (4 t + j, Kalibr's corner j of
+            tag t), px, shape (M, 2); ids, shape (M,); the number of the grid's tags found.
         """
         from spherical_calib.vision.aprilgrid import KALIBR_FROM_OPENCV
 
         tag_ids, xy = detect_tags(self._detector, gray, self.target.n_tags)
         if len(tag_ids) == 0:
-            return np.zeros((0, 2)), np.zeros(0, dtype=int), 0
+            return np.zeros((0, 2)), np.zeros(0, dtype=int), 0, None
         sides = np.linalg.norm(xy - np.roll(xy, 1, axis=1), axis=-1)  # side k-1 -> k
         shorter = np.minimum(sides, np.roll(sides, -1, axis=1))  # both sides at corner k
         zone = (symmetric_zone_fraction(self.target) * shorter).ravel()
         points = saddle_points(gray, xy.reshape(-1, 2), zone)
         ids = (4 * tag_ids[:, None] + KALIBR_FROM_OPENCV[None, :]).ravel()
+        radius = None
         if self.options.refinement == "symmetric":
+            radius = symmetric_radius_px(zone)
             points, ok = refine_corners_symmetric(
-                gray, points, symmetric_radius_px(zone), interpolation=self.options.interpolation
+                gray, points, radius, interpolation=self.options.interpolation
             )
-            points, ids = points[ok], ids[ok]  # a corner whose refinement failed is dropped
+            points, ids, radius = points[ok], ids[ok], radius[ok]  # a failed corner is dropped
         order = np.argsort(ids, kind="stable")
-        return points[order], ids[order], len(tag_ids)
+        return points[order], ids[order], len(tag_ids), None if radius is None else radius[order]
 
 
 def symmetric_zone_fraction(target: AprilGridTarget) -> float:
