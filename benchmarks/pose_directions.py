@@ -14,6 +14,12 @@ error that follows the pose is what the kinematic fit absorbs. It moves the esti
 the residuals, so no variance component estimated from the residuals (the noise model's
 coherent corner error) can see it.
 
+Last, per draw, the parameters' first-order error from these corner errors, e^T B^-1 e / n
+with B the bound at each picture's own RMS (1 on average for independent errors): as detected,
+and with each picture's errors multiplied by a random sign, which keeps each picture's own
+structure and removes what the pictures share. Errors that neighbouring pictures share, in
+directions the unknown poses take up, make the first smaller than the second.
+
 What it found (issues 26, 27): the shift was 1.4-2 times its share and a third of it followed
 the pose, from the symmetric refinement's assumption that a corner's surroundings are
 point-symmetric in the picture, which a tilted board's marker borders are not; the detector's
@@ -52,6 +58,8 @@ class Directions:
         self.u: list[np.ndarray] = []  # per picture: shift x, shift y, 4 others (in s)
         self.within: list[float] = []
         self.r2: list[np.ndarray] = []  # per draw: R^2 of each of the 6 on the readings
+        self.nees: list[tuple[float, float, float]] = []  # per draw: detected, flipped, iid
+        self.rng = np.random.default_rng(0)
 
     def __call__(self, problem, corners, result, true_px) -> None:
         lin = corner_rows_linearisation(problem, corners, result, False)
@@ -71,6 +79,34 @@ class Directions:
         draw = np.array(draw)
         self.u.extend(draw)
         self.r2.append([_quadratic_r2(problem.q, draw[:, j]) for j in range(6)])
+        self.nees.append(self._linear_nees(problem, corners, true_px, lin, m))
+
+    def _linear_nees(self, problem, corners, true_px, lin, m, n_flips: int = 40):
+        """The parameters' first-order error from the detector's errors, e^T B^-1 e / n with
+        B the bound at each picture's own RMS: as detected; with each picture's errors
+        multiplied by a random sign (which keeps every picture's own structure and removes
+        what pictures share); and for independent errors of each picture's RMS (1 on average).
+        """
+        N, width = lin.H.shape[:2]
+        E = np.zeros((N, width))
+        for k in range(N):
+            sel = corners.picture == k
+            E[k, : 2 * m[k]] = (corners.pixels[sel] - true_px[sel]).reshape(-1)
+        s2 = np.sum(E**2, axis=1) / (2 * m)
+        w = 1.0 / s2
+        info = np.einsum("k,kwi,kwj->ij", w, lin.H, lin.H) + lin.extra[0]
+        nf = problem.n_free
+        B_inv = np.linalg.inv(np.linalg.inv(info)[:nf, :nf])
+
+        def score(errors: np.ndarray) -> float:
+            d = np.linalg.solve(info, np.einsum("k,kwi,kw->i", w, lin.H, errors))[:nf]
+            return float(d @ B_inv @ d / nf)
+
+        mask = np.arange(width)[None] < 2 * m[:, None]
+        flips = [score(E * self.rng.choice([-1.0, 1.0], size=(N, 1))) for _ in range(n_flips)]
+        iid = [score(self.rng.normal(size=E.shape) * np.sqrt(s2)[:, None] * mask)
+               for _ in range(n_flips)]  # fmt: skip
+        return score(E), float(np.mean(flips)), float(np.mean(iid))
 
     def table(self, case: str) -> str:
         u, r2 = np.array(self.u), np.array(self.r2)
@@ -84,6 +120,15 @@ class Directions:
         for j, name in enumerate(names):
             lines.append(f"  {name:<8} {np.mean(u[:, j] ** 2):6.3f}   R^2 {np.mean(r2[:, j]):.2f}")
         lines.append(f"  within-pose residual {np.mean(self.within):6.3f}")
+        nees = np.array(self.nees)
+        d = len(nees)
+        se = np.std(nees[:, 0], ddof=1) / math.sqrt(d) if d > 1 else math.nan
+        lines.append(
+            f"  the parameters' first-order error, e^T B^-1 e / n (B the bound at each picture's "
+            f"RMS): as detected {np.mean(nees[:, 0]):.3f} (SE {se:.3f}), each picture's sign "
+            f"flipped at random {np.mean(nees[:, 1]):.3f}, independent errors "
+            f"{np.mean(nees[:, 2]):.3f}"
+        )
         return "\n".join(lines)
 
 

@@ -16,8 +16,8 @@ import pytest
 
 from spherical_calib.kinematics.lie import make_pose, so3_exp
 from spherical_calib.vision.camera import default_camera
-from spherical_calib.vision.corners import reflection_quadratics
-from spherical_calib.vision.detect import DetectionOptions, Detector
+from spherical_calib.vision.corners import refine_corners_symmetric, reflection_quadratics
+from spherical_calib.vision.detect import PERSPECTIVE_TOL_PX, DetectionOptions, Detector
 from spherical_calib.vision.render import render_target
 from spherical_calib.vision.target import CharucoTarget
 
@@ -110,3 +110,25 @@ def test_a_tilted_boards_coherent_corner_error_is_removed(tilt_errors):
     plain, perspective = tilt_errors[0], tilt_errors[1]
     assert plain.mean() > 6e-4 and np.all(plain > 3e-4)
     assert abs(perspective.mean()) < 2e-4  # -0.5e-4 here; the scatter's SE is 1e-4
+
+
+def test_the_perspective_pass_stops_at_its_own_solution():
+    """The pass starts a few 0.001 px from its solution and stops at a step below
+    PERSPECTIVE_TOL_PX, after one Gauss-Newton step for most corners: it lands within 1e-4 px
+    of the same pass iterated to 1e-9 px (2e-5 px on rendered pictures), on a board tilted by
+    50 degrees with picture noise."""
+    T = tilted(50.0, 30.0, 7.0, (2.0, -3.0))
+    gray = render_target(T, TARGET, CAMERA, noise_std=2.0, rng=np.random.default_rng(3))
+    assert gray.ndim == 2
+    finder = TARGET.finder(DetectionOptions())
+    first, ids, _, radius = finder.find_windows(gray)
+    reflection = reflection_quadratics(CAMERA, T, TARGET.chessboard_corners[ids])
+    solved, ok_solved = refine_corners_symmetric(
+        gray, first, radius, reflection=reflection, tol_px=1e-9, max_iterations=50
+    )
+    stopped, ok = refine_corners_symmetric(
+        gray, first, radius, reflection=reflection, tol_px=PERSPECTIVE_TOL_PX
+    )
+    assert ok.all() and ok_solved.all() and len(ids) > 20
+    assert np.max(np.abs(solved - first)) > 1e-3  # the pass moves the corners
+    assert np.max(np.abs(stopped - solved)) < 1e-4

@@ -65,6 +65,14 @@ STATUS_OK = "ok"
 STATUS_REJECTED = "rejected"
 
 
+#: The perspective pass stops a corner when its last Gauss-Newton step is below this (px). It
+#: starts at the first pass's corner, a few 0.001 px from its own solution, where the method
+#: converges quadratically: a step of s px leaves an error of order s^2 / (1 px), and on
+#: rendered pictures the pass then lands within 2e-5 px of its solution iterated to 1e-7 px,
+#: after one step for most corners, at about half the cost of iterating to 1e-4 px.
+PERSPECTIVE_TOL_PX = 5e-3
+
+
 @dataclass(frozen=True)
 class DetectionOptions:
     """Detection settings and rejection thresholds.
@@ -304,6 +312,7 @@ class Detector:
         if radius is not None and opts.perspective and opts.refinement == "symmetric":
             reflection = reflection_quadratics(self.camera, solutions[0][0], p_target)
             corners, _ = refine_corners_symmetric(gray, corners, radius, reflection=reflection,
+                                                  tol_px=PERSPECTIVE_TOL_PX,
                                                   interpolation=opts.interpolation)  # fmt: skip
             base = replace(base, corners_px=corners)
             solutions = self._pnp(p_target, corners)
