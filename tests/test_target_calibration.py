@@ -81,7 +81,7 @@ def test_calibration_from_each_type_is_honest_small(kind, tmp_path):
 @pytest.mark.parametrize("kind", list(TARGETS))
 def test_calibration_from_each_type_is_honest(kind, tmp_path):
     """Twelve independent devices and placements a type (benchmarks/targets.py --draws 0
-    --nees-draws 12 --seed 5 prints the same figures: AprilGrid 0.907, chessboard 0.708, the
+    --nees-draws 12 --seed 5 prints the same figures: AprilGrid 0.953, chessboard 0.719, the
     chessboard conservative and below issue 27's 0.8, see finders.CHESSBOARD_MAX_RADIUS_PX):
     the mean NEES/14 within 3 standard errors (0.11) of 1."""
     mean, se = _nees(kind, n_draws=12, grid=4, tmp_path=tmp_path)
