@@ -225,3 +225,59 @@ def test_a_fold_whose_calibration_does_not_converge_is_flagged(monkeypatch):
     card = [c for c in build_summary(cv)["cards"] if c["k"] == "fits converged"]
     assert card and card[0]["v"] == "15 of 16" and card[0]["cls"] == "warn"
     assert sum(r[-1] != "yes" for r in build_folds(cv)["rows"]) == 1
+
+
+def test_a_free_poses_derivative_by_the_intrinsics_is_its_numerical_one():
+    """FreePoses.d_intrinsics (the normal equations moved with the intrinsics) against
+    central differences of the fit itself, every intrinsic, three pictures of a 6 x 5 grid
+    seen through a distorting lens (exact pixels: the Gauss-Newton derivative is then exact)."""
+    from factors.camera import pixel_from_camera_point
+    from spherical_calib.calibration.corners import free_pose_fit
+    from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
+    from spherical_calib.measurements import CornerData
+
+    k = np.array([900.0, 905.0, 640.0, 500.0, -0.12, 0.05, 4e-4, -3e-4, 0.01])
+    gx, gy = np.meshgrid(np.arange(6) * 0.02, np.arange(5) * 0.02)
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    poses = [make_pose(so3_exp(np.array(w)), np.array(t)) for w, t in (
+        ([0.3, -0.2, 0.1], [-0.05, -0.04, 0.45]), ([-0.25, 0.35, -0.2], [0.0, -0.06, 0.5]),
+        ([0.1, 0.4, 0.6], [-0.08, 0.01, 0.4]))]  # fmt: skip
+    pixels = [pixel_from_camera_point(grid @ T[:3, :3].T + T[:3, 3], k) for T in poses]
+    corners = CornerData(
+        picture=np.repeat(np.arange(3), len(grid)), points_target=np.tile(grid, (3, 1)),
+        pixels=np.concatenate(pixels), intrinsics=k, image_size=(1280, 1024),
+        pnp_ssr_px2=np.full(3, np.nan), n_rows=3,
+    )  # fmt: skip
+    start = np.array([T @ make_pose(so3_exp(np.full(3, 0.01)), np.full(3, 0.002)) for T in poses])
+    fit = free_pose_fit(corners, start)
+    assert np.allclose(fit.T_cam_target, poses, atol=1e-10)
+    step = np.array([0.01, 0.01, 0.01, 0.01, 1e-5, 1e-5, 1e-6, 1e-6, 1e-5])
+    numeric = np.zeros((3, 6, 9))
+    for j in range(9):
+        moved = []
+        for sign in (1.0, -1.0):
+            kj = k.copy()
+            kj[j] += sign * step[j]
+            moved.append(free_pose_fit(CornerData(**{**corners.__dict__, "intrinsics": kj}),
+                                       fit.T_cam_target).T_cam_target)  # fmt: skip
+        plus, minus = moved
+        numeric[:, :3, j] = (plus[:, :3, 3] - minus[:, :3, 3]) / (2 * step[j])
+        dR = plus[:, :3, :3] @ np.swapaxes(minus[:, :3, :3], -1, -2)
+        numeric[:, 3:, j] = so3_log(dR) / (2 * step[j])
+    scale = np.max(np.abs(numeric), axis=(0, 1))
+    assert np.all(np.abs(fit.d_intrinsics - numeric) <= 1e-5 * scale + 1e-12), np.max(
+        np.abs(fit.d_intrinsics - numeric) / scale
+    )
+
+
+def test_held_out_pictures_at_refined_intrinsics_are_predicted_honestly(tmp_path):
+    """A held-out picture posed at the fold's refined intrinsics shares their error with the
+    fitted mount: without counting that share its predictive chi2/6 read 0.49 over 100
+    rendered devices with the camera on the platform, now 0.978 (benchmarks/corner_level.py
+    --cases platform --draws 100 --refine-intrinsics). Three devices, 10 held-out pictures
+    each (0.93 here; 0.49 without the share): the SE of the mean is about 0.075, the bounds
+    about 3 of them."""
+    from spherical_calib.validation.corner_study import corner_study
+
+    study = corner_study(tmp_path, case="platform", n_draws=3, seed=4, refine_intrinsics=True)
+    assert 0.65 <= float(np.mean(study.predictive)) <= 1.3, study.predictive

@@ -88,13 +88,15 @@ def test_compensate_with_saved_model_points_the_true_device(saved_model):
 def test_real_charuco_hand_eye_cross_validated():
     """Real photographs, robot flange poses, intrinsics refined in the known-poses solve,
     left out one picture at a time (the fewest, three, a hand-eye calibration can use). The
-    gates are 1.5x the figures achieved (mean 2.49 mm, 0.251 deg, predictive chi2/6 1.89, and
-    referred to F(6, nu) 0.92, the folds 1.18, 1.16, 0.36, 0.97: the gate is two-sided; the fit
-    residual of all four 0.81 px), and the lens's barrel distortion is found (k1 < 0, as a
-    15-photo camera calibration gives: -0.137 +- 0.012). The data set's own project asks for
-    7 mm and 1.5 deg. Three pictures leave the per-pose error with few dof (nu 1.1-8.6), so a
-    held-out chi2/6 is F(6, nu), whose mean exceeds 1 (without one at nu = 1.1); its chi2
-    equivalent is what issue 13's 0.7-1.5 applies to here. (With the robot's per-pose error
+    gates are 1.5x the figures achieved (mean 2.49 mm, 0.251 deg, predictive chi2/6 6.86, and
+    referred to F(6, nu) 1.165: the gate is two-sided; the fit residual of all four 0.81 px),
+    and the lens's barrel distortion is found (k1 < 0, as a 15-photo camera calibration gives:
+    -0.137 +- 0.012). The data set's own project asks for 7 mm and 1.5 deg. Three pictures
+    leave the per-pose error with few dof (nu 0.6-5.3), so a held-out chi2/6 is F(6, nu), whose
+    mean exceeds 1 (without one below nu = 1); its chi2 equivalent is what issue 13's 0.7-1.5
+    applies to here. The held-out pictures are posed at the fold's refined intrinsics and share
+    their error with the fit, which the prediction counts once (before it counted none of the
+    share: chi2/6 1.89, nu 1.1-8.6, equivalent 0.92). (With the robot's per-pose error
     kept only where a likelihood-ratio test supported it, three pictures never did, and the
     folds' figures were 3.83 mm, 0.265 deg and chi2/6 2.88; with a variance REML put at 0
     counted as known to be 0, a fold's chi2/6 of 4.4 was referred to nu = 498, and the
@@ -103,8 +105,8 @@ def test_real_charuco_hand_eye_cross_validated():
     assert out["n_folds"] == 4
     assert out["mean_position_mm"] <= 1.5 * 2.49
     assert out["mean_rotation_deg"] <= 1.5 * 0.251
-    assert out["chi2_per_dof"] <= 1.5 * 1.89
-    assert 0.92 / 1.5 <= out["chi2_equivalent_per_dof"] <= 1.5 * 0.92
+    assert out["chi2_per_dof"] <= 1.5 * 6.86
+    assert 1.165 / 1.5 <= out["chi2_equivalent_per_dof"] <= 1.5 * 1.165
     assert out["fit_cost_per_residual_px"] <= 1.5 * 0.81
     assert "platform translation" in out["per_pose_error"]
     assert -0.2 < out["k1"] < -0.05

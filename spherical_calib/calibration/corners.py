@@ -154,12 +154,16 @@ class FreePoses:
             the observation noise convention), from each picture's own residual (N, 6, 6).
         variance_px2: Each picture's residual variance per coordinate, SSR / (2 M - 6) (N,).
         dof: 2 M - 6 (N,).
+        d_intrinsics: Each pose's derivative [dt; dr] by the intrinsics it was fitted at, in
+            :data:`INTRINSIC_NAMES` order (N, 6, 9): a pose solved at refined intrinsics
+            carries their error, which the calibration's poses share.
     """
 
     T_cam_target: np.ndarray
     covariance: np.ndarray
     variance_px2: np.ndarray
     dof: np.ndarray
+    d_intrinsics: np.ndarray
 
 
 def free_pose_fit(corners: CornerData, T_start: np.ndarray, iterations: int = 20) -> FreePoses:
@@ -185,10 +189,18 @@ def free_pose_fit(corners: CornerData, T_start: np.ndarray, iterations: int = 20
         if np.max(np.abs(step)) < 1e-13:
             break
     q = np.einsum("cij,cj->ci", T[pic, :3, :3], corners.points_target)
-    r = pixel_from_camera_point(q + T[pic, :3, 3], corners.intrinsics) - corners.pixels
+    uv, D_p, D_k = pixel_from_camera_point(q + T[pic, :3, 3], corners.intrinsics, True)
+    r = uv - corners.pixels
+    G = np.concatenate([D_p, -D_p @ skew(q)], axis=-1)
+    GtG = np.zeros((N, 6, 6))
+    GtK = np.zeros((N, 6, 9))
+    np.add.at(GtG, pic, np.einsum("cma,cmb->cab", G, G))
+    np.add.at(GtK, pic, np.einsum("cma,cmk->cak", G, D_k))
     dof = (2 * corners.corners_per_picture() - 6).astype(float)
     s2 = np.bincount(pic, np.sum(r * r, axis=-1), N) / dof
-    return FreePoses(T, s2[:, None, None] * np.linalg.inv(GtG), s2, dof)
+    # The normal equations sum_c G_c^T r_c(a, k) = 0 moved with k (Gauss-Newton, to first order).
+    d_k = -np.linalg.solve(GtG, GtK)
+    return FreePoses(T, s2[:, None, None] * np.linalg.inv(GtG), s2, dof, d_k)
 
 
 def intrinsics_of(result: CalibrationResult, corners: CornerData) -> np.ndarray:
@@ -509,7 +521,8 @@ def _fit(
     extra = ((keys.INTRINSICS, 9),) if refine_intrinsics else ()
     cov = joint_covariance(graph, est, problem.n_free, extra)
     n_unknowns = problem.n_free + 12
-    cov, kcov = cov[:n_unknowns, :n_unknowns], cov[n_unknowns:, n_unknowns:]
+    cov, kcov, ucov = (cov[:n_unknowns, :n_unknowns], cov[n_unknowns:, n_unknowns:],
+                       cov[:n_unknowns, n_unknowns:])  # fmt: skip
     X, Y = est.atPose3(keys.CAM_BASE).matrix(), est.atPose3(keys.M_TARGET).matrix()
     free = free_parameters(est, problem.n_free)
     kk = est.atVector(keys.INTRINSICS) if refine_intrinsics else k0
@@ -554,4 +567,5 @@ def _fit(
         n_unknowns_extra=9 if refine_intrinsics else 0,
         rows_used=rows,
         info=info,
+        intrinsics_covariance=(kcov, ucov) if refine_intrinsics else None,
     )

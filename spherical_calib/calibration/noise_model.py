@@ -751,7 +751,15 @@ def _corrected(result, correction: np.ndarray):
     idx = np.concatenate([np.flatnonzero(result.estimated), P + np.arange(12)])
     cov = result.covariance.copy()
     cov[np.ix_(idx, idx)] += correction[: idx.size, : idx.size]
-    return dataclasses.replace(result, covariance=0.5 * (cov + cov.T))
+    shared = result.intrinsics_covariance
+    if shared is not None:  # the refined intrinsics are the rows' last 9 unknowns
+        n = idx.size
+        C_kk = shared[0] + correction[n : n + 9, n : n + 9]
+        C_uk = shared[1].copy()
+        C_uk[idx] += correction[:n, n : n + 9]
+        shared = (0.5 * (C_kk + C_kk.T), C_uk)
+    return dataclasses.replace(result, covariance=0.5 * (cov + cov.T),
+                               intrinsics_covariance=shared)  # fmt: skip
 
 
 __all__ = [

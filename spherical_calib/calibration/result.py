@@ -118,6 +118,11 @@ class CalibrationResult:
         per_pose_error: The device's per-pose error the noise model estimated
             (:mod:`spherical_calib.kinematics.per_pose`); none for a solve without it.
         measurement_noise: The measurement noise as it applies to a new row.
+        intrinsics_covariance: With the intrinsics refined in the solve, (C_kk, C_uk): their
+            covariance (9, 9) and their cross-covariance with the P + 12 unknowns (P+12, 9),
+            in :attr:`covariance`'s tangents (held parameters zero rows), for predictions of
+            poses solved at the refined intrinsics, which share their error. In memory only;
+            None otherwise.
     """
 
     method: str
@@ -141,6 +146,7 @@ class CalibrationResult:
     convergence: str = ""
     per_pose_error: PerPoseError = field(default_factory=PerPoseError)
     measurement_noise: MeasurementNoise = field(default_factory=lambda: MeasurementNoise("rows"))
+    intrinsics_covariance: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -363,11 +369,24 @@ def with_tests(result: CalibrationResult, tests, rows_fitted) -> CalibrationResu
 
 def embed(free: np.ndarray, cov_free: np.ndarray) -> np.ndarray:
     """(P+12)^2 covariance with zero rows/columns for the held parameters."""
-    free = np.asarray(free, dtype=bool)
-    idx = np.concatenate([np.flatnonzero(free), free.size + np.arange(12)])
-    out = np.zeros((free.size + 12, free.size + 12))
+    n = np.asarray(free).size + 12
+    out = np.zeros((n, n))
+    idx = _unknown_index(free)
     out[np.ix_(idx, idx)] = cov_free
     return out
+
+
+def embed_rows(free: np.ndarray, rows_free: np.ndarray) -> np.ndarray:
+    """(P+12, m) rows over the unknowns from (P_free + 12, m), zero for the held parameters."""
+    out = np.zeros((np.asarray(free).size + 12, rows_free.shape[1]))
+    out[_unknown_index(free)] = rows_free
+    return out
+
+
+def _unknown_index(free: np.ndarray) -> np.ndarray:
+    """Where the free parameters and the 12 pose tangents sit among the P + 12 unknowns."""
+    free = np.asarray(free, dtype=bool)
+    return np.concatenate([np.flatnonzero(free), free.size + np.arange(12)])
 
 
 def build_result(
@@ -389,6 +408,7 @@ def build_result(
     n_unknowns_extra: int = 0,
     rows_used: np.ndarray | None = None,
     info: dict | None = None,
+    intrinsics_covariance: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> CalibrationResult:
     """The one place a :class:`CalibrationResult` is assembled.
 
@@ -408,6 +428,8 @@ def build_result(
         n_unknowns_extra: Unknowns beyond parameters and poses (e.g. refined intrinsics).
         rows_used: The rows the estimate was fitted to (default all); chi2/dof counts these.
         info: Method-specific extras.
+        intrinsics_covariance: Refined intrinsics' (C_kk (9, 9), C_uk (P_free + 12, 9)) over
+            the free unknowns (:attr:`CalibrationResult.intrinsics_covariance`).
     """
     errors = problem.full_errors(np.asarray(free_params, float))
     before = problem.residuals(problem.start_errors(), problem.T_cam_base0, problem.T_M_target0)
@@ -454,4 +476,8 @@ def build_result(
         mechanism=problem.mechanism,
         fixed_reasons=dict(problem.fixed_reasons),
         convergence=convergence,
-    )
+        intrinsics_covariance=None
+        if intrinsics_covariance is None
+        else (np.asarray(intrinsics_covariance[0], float),
+              embed_rows(problem.free, np.asarray(intrinsics_covariance[1], float))),
+    )  # fmt: skip

@@ -423,8 +423,8 @@ def corner_study(
                 if tests["statistic"][k][j] > tests["threshold"][k][j]:
                     by_test[name] = by_test.get(name, 0) + 1
         # the held-out poses at the result's camera (refined or camera.json's), as crossval
-        ho, variance = free_pose_rows(res, obs.subset(hold), corners.subset(hold))
-        v = validate(res, ho, corner_variance=variance)
+        ho, variance, d_k = free_pose_rows(res, obs.subset(hold), corners.subset(hold))
+        v = validate(res, ho, corner_variance=variance, intrinsics_jacobian=d_k)
         pred.append(v.mean_chi2_per_dof)
         if case.startswith("platform"):
             for name, value in _platform_scores(res, problem, device, rng).items():

@@ -326,10 +326,10 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
     def fit_and_predict(opts):
         res = calibrate_rows(obs.subset(fit), None if corners is None else corners.subset(fit),
                              **opts)  # fmt: skip
-        ho, variance = obs.subset(held), None
+        ho, variance, d_k = obs.subset(held), None, None
         if corners is not None and res.info.get("level") == "corner":
-            ho, variance = free_pose_rows(res, ho, corners.subset(held))
-        return res, validate(res, ho, corner_variance=variance)
+            ho, variance, d_k = free_pose_rows(res, ho, corners.subset(held))
+        return res, validate(res, ho, corner_variance=variance, intrinsics_jacobian=d_k)
 
     try:
         res, v = fit_and_predict(options)
@@ -350,13 +350,16 @@ def _fold_job(obs: Observations, corners: CornerData | None, fit: np.ndarray, he
 def free_pose_rows(res, obs: Observations, corners: CornerData):
     """Held-out pictures' poses fitted to their corners at the fold's camera, with their
     covariance and own residual variance (:func:`~spherical_calib.calibration.corners
-    .free_pose_fit`)."""
+    .free_pose_fit`), and, where that camera is the fold's refined intrinsics, each pose's
+    derivative by them (N, 6, 9; else None): ``(rows, (variance, dof), d_intrinsics)``, the
+    arguments of :func:`~spherical_calib.validation.holdout.validate`."""
     from spherical_calib.calibration.corners import free_pose_fit, intrinsics_of
 
     fit = free_pose_fit(replace(corners, intrinsics=intrinsics_of(res, corners)),
                         obs.T_cam_target)  # fmt: skip
     held = replace(obs, T_cam_target=fit.T_cam_target, covariance=fit.covariance)
-    return held, (fit.variance_px2, fit.dof)
+    refined = getattr(res, "intrinsics_covariance", None) is not None
+    return held, (fit.variance_px2, fit.dof), fit.d_intrinsics if refined else None
 
 
 def cross_validate_rows(

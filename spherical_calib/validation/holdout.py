@@ -350,9 +350,11 @@ def predicted_covariance(
     return r, S
 
 
-def _prediction(model, joints, T_meas, measurement, mech):
+def _prediction(model, joints, T_meas, measurement, mech, d_intrinsics=None):
     """(r, S, D, J) of :func:`predicted_covariance`, with the residual's derivative D by the
-    platform error (N, 6, 6) and the parameter Jacobians J (N, 6, P)."""
+    platform error (N, 6, 6) and the parameter Jacobians J (N, 6, P). ``d_intrinsics``: the
+    measured poses' derivative by the intrinsics they were solved at (N, 6, 9), when those are
+    the result's refined ones: their error, shared with the estimate, then enters S."""
     errors = _parameters(model)
     X = np.asarray(model.T_cam_base, float)
     Y = np.asarray(model.T_M_target, float)
@@ -365,6 +367,14 @@ def _prediction(model, joints, T_meas, measurement, mech):
     ppe = _per_pose(model)
     S_de = ppe.covariance_de(J, mech.joint_parameter_index if ppe.joint_names else ())
     S = H @ C @ np.swapaxes(H, -1, -2) + D @ S_de @ np.swapaxes(D, -1, -2) + measurement
+    shared = getattr(model, "intrinsics_covariance", None)
+    if d_intrinsics is not None and shared is not None:
+        # r moves by H du - G dk (the measured pose by G dk): Cov adds G Ckk G^T - H Cuk G^T
+        # - G Cuk^T H^T, the intrinsics' error counted once where prediction and pose share it.
+        C_kk, C_uk = shared
+        G = np.asarray(d_intrinsics, float)
+        cross = H @ C_uk @ np.swapaxes(G, -1, -2)
+        S = S + G @ C_kk @ np.swapaxes(G, -1, -2) - cross - np.swapaxes(cross, -1, -2)
     return r, S, D, J
 
 
@@ -484,6 +494,7 @@ def validate(
     sigma_r: float | None = None,
     in_sample: bool = False,
     corner_variance: tuple[np.ndarray, np.ndarray] | None = None,
+    intrinsics_jacobian: np.ndarray | None = None,
 ) -> ValidationResult:
     """Residuals and pointing errors of a calibration on observations it was not fitted to.
 
@@ -500,6 +511,11 @@ def validate(
         in_sample: Accept rows the model was fitted to (then labelled in-sample).
         corner_variance: Each row's own corner residual variance (px^2) and its dof, to apply
             the result's corner noise model to the rows' PnP covariances.
+        intrinsics_jacobian: When the rows' poses were solved at the result's refined
+            intrinsics (:func:`~spherical_calib.validation.crossval.free_pose_rows`), each
+            pose's derivative by them (N, 6, 9): the poses then share the intrinsics' error
+            with the estimate, and the prediction's covariance counts it once (the result's
+            :attr:`~spherical_calib.calibration.result.CalibrationResult.intrinsics_covariance`).
 
     Returns:
         A :class:`ValidationResult`.
@@ -534,7 +550,7 @@ def validate(
     T_nominal = checked_platform_poses(obs, mech, min_rows=1)
     T_model = checked_platform_poses(obs, mech, errors, min_rows=1)
     meas = measurement_covariance(model, obs, sigma_t, sigma_r, corner_variance)
-    residual, S, D, J = _prediction(model, obs.joints, A, meas, mech)
+    residual, S, D, J = _prediction(model, obs.joints, A, meas, mech, intrinsics_jacobian)
     chi2 = np.einsum("ni,ni->n", residual, np.linalg.solve(S, residual[..., None])[..., 0])
     chi2_dof = prediction_dof(model, mech, S, D, J, meas, corner_variance)
     # The nominal baseline's weights: the measurement noise plus the per-pose error at nominal.
