@@ -281,3 +281,56 @@ def test_held_out_pictures_at_refined_intrinsics_are_predicted_honestly(tmp_path
 
     study = corner_study(tmp_path, case="platform", n_draws=3, seed=4, refine_intrinsics=True)
     assert 0.65 <= float(np.mean(study.predictive)) <= 1.3, study.predictive
+
+
+def test_the_refined_intrinsics_share_survives_result_json_and_validate_uses_it(tmp_path):
+    """With the camera on the platform (whose mount tangent result.json names as T_M_cam's):
+    calibrate --refine-intrinsics writes the intrinsics' covariance and cross-covariance, they
+    read back to the result's own (chain tangents), and validate of the DATASET, its poses
+    re-solved at the refined camera, predicts every picture as the in-memory result does with
+    crossval's held-out poses (free_pose_rows): the same chi2 to 2% (the detector's PnP and the
+    corners' own fit differ slightly), where without the share the mean is 0.73 of it; the
+    validate command prints the same figure."""
+    from spherical_calib.api import calibrate_dataset
+    from spherical_calib.cli.main import main
+    from spherical_calib.io.detections import read_corner_data
+    from spherical_calib.io.result_json import read_result
+    from spherical_calib.validation.crossval import free_pose_rows
+    from spherical_calib.validation.sources import read_validation_input
+
+    data = tmp_path / "d"
+    assert main(["simulate", str(data), "--camera-on", "platform", "--grid", "4", "--seed",
+                 "5", "-q"]) == 0  # fmt: skip
+    assert main(["detect", str(data), "-q"]) == 0
+    out = tmp_path / "r.json"
+    assert main(["calibrate", str(data), "--camera-on", "platform", "--refine-intrinsics",
+                 "-o", str(out), "-q"]) == 0  # fmt: skip
+    saved = json.loads(out.read_text())
+    assert saved["intrinsics_covariance"]["cross_order"] == saved["covariance"]["order"]
+    assert any(n.startswith("T_M_cam.") for n in saved["covariance"]["order"])
+    model = read_result(out)
+    res = calibrate_dataset(data, refine_intrinsics=True, mechanism=model.mechanism)
+    C_kk, C_uk = res.intrinsics_covariance
+    np.testing.assert_allclose(model.intrinsics_covariance[0], C_kk, rtol=1e-6,
+                               atol=1e-9 * np.abs(C_kk).max())  # fmt: skip
+    np.testing.assert_allclose(model.intrinsics_covariance[1], C_uk, rtol=1e-6,
+                               atol=1e-9 * np.abs(C_uk).max())  # fmt: skip
+    data_in = read_validation_input(model, data)
+    assert data_in.intrinsics_jacobian.shape == (len(data_in.observations), 6, 9)
+    from_file = validate(model, data_in.observations, in_sample=True,
+                         corner_variance=data_in.corner_variance,
+                         intrinsics_jacobian=data_in.intrinsics_jacobian)  # fmt: skip
+    obs = read_observations(data / "observations.csv", model.mechanism.joint_names)
+    rows, variance, d_k = free_pose_rows(res, obs, read_corner_data(data, obs))
+    in_memory = validate(res, rows, in_sample=True, corner_variance=variance,
+                         intrinsics_jacobian=d_k)  # fmt: skip
+    np.testing.assert_allclose(from_file.chi2, in_memory.chi2, rtol=0.02)
+    without = validate(model, data_in.observations, in_sample=True,
+                       corner_variance=data_in.corner_variance)  # fmt: skip
+    assert np.mean(without.chi2) < 0.9 * np.mean(from_file.chi2)  # the share matters here
+    report = tmp_path / "v.json"
+    assert main(["validate", "--model", str(out), str(data), "--in-sample", "-o", str(report),
+                 "-q"]) == 0  # fmt: skip
+    printed = json.loads(report.read_text())
+    rows_chi2 = [row["chi2"] for row in printed["rows"]]
+    np.testing.assert_allclose(rows_chi2, from_file.chi2, rtol=1e-9)

@@ -27,6 +27,7 @@ from spherical_calib.kinematics.rig import (
     pose_keys,
     pose_tangent_names,
     rig_of,
+    rows_to_user,
     user_poses,
 )
 from spherical_calib.measurements import MeasurementNoise
@@ -121,8 +122,8 @@ class CalibrationResult:
         intrinsics_covariance: With the intrinsics refined in the solve, (C_kk, C_uk): their
             covariance (9, 9) and their cross-covariance with the P + 12 unknowns (P+12, 9),
             in :attr:`covariance`'s tangents (held parameters zero rows), for predictions of
-            poses solved at the refined intrinsics, which share their error. In memory only;
-            None otherwise.
+            poses solved at the refined intrinsics, which share their error (result.json's
+            ``intrinsics_covariance``, its rows over ``covariance.order``); None otherwise.
     """
 
     method: str
@@ -299,6 +300,14 @@ class CalibrationResult:
             "fitted_rows": self.fitted_rows(),
             "info": self.info,
         }
+        if self.intrinsics_covariance is not None:
+            C_kk, C_uk = self.intrinsics_covariance
+            out["intrinsics_covariance"] = {
+                "names": list(self.info["intrinsics"]),
+                "matrix": C_kk.tolist(),
+                "cross_order": out["covariance"]["order"],
+                "cross": rows_to_user(self.mechanism, C_uk, self.T_cam_base)[keep].tolist(),
+            }
         if self.geometry is not None:
             out["nominal_geometry"] = self.geometry.to_toml_dict()
             out["calibrated_geometry"] = self.calibrated_geometry.to_toml_dict()

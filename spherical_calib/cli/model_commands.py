@@ -326,6 +326,7 @@ def run_validate(args: argparse.Namespace) -> int:
     result = validate(
         model, data_in.observations, sigma_t=args.sigma_t, sigma_r=args.sigma_r,
         in_sample=args.in_sample, corner_variance=data_in.corner_variance,
+        intrinsics_jacobian=data_in.intrinsics_jacobian,
     )  # fmt: skip
     data = result.to_json_dict()
     data["model"] = os.fspath(args.model)

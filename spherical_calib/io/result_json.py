@@ -51,6 +51,7 @@ from spherical_calib.kinematics.rig import (
     pose_keys,
     pose_tangent_names,
     rig_of,
+    rows_to_user,
     user_poses,
     with_rig,
 )
@@ -149,6 +150,10 @@ class CalibratedModel:
         measurement_noise: The measurement noise as it applies to a new row.
         fitted_rows: The rows it was fitted to (SPEC §7: image and joint values each), or
             None when the result does not record them.
+        intrinsics_covariance: With refined intrinsics, their covariance and cross-covariance
+            with the unknowns over :attr:`covariance_names` (the chain's tangents), as
+            :attr:`~spherical_calib.calibration.result.CalibrationResult.intrinsics_covariance`;
+            None otherwise.
     """
 
     mechanism: Mechanism
@@ -163,6 +168,7 @@ class CalibratedModel:
     per_pose_error: PerPoseError = field(default_factory=PerPoseError)
     measurement_noise: MeasurementNoise = field(default_factory=lambda: MeasurementNoise("rows"))
     fitted_rows: tuple[dict, ...] | None = None
+    intrinsics_covariance: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
@@ -433,6 +439,37 @@ def _covariance(data: Mapping, names: tuple[str, ...], fixed: tuple[str, ...], s
     return full
 
 
+def _intrinsics_covariance(data: Mapping, names: tuple[str, ...], source: str,
+                           pose_names: tuple[str, ...]):  # fmt: skip
+    """(C_kk (9, 9), C_uk (P+12, 9) over the user's tangents) of a result that refined the
+    intrinsics, None for one that did not (:attr:`~spherical_calib.calibration.result.\
+CalibrationResult.intrinsics_covariance`)."""
+    if data.get("intrinsics_covariance") is None:
+        return None
+    block = _mapping(data, "intrinsics_covariance", source)
+    for key in ("names", "matrix", "cross_order", "cross"):
+        if key not in block:
+            raise InputError(f"intrinsics_covariance lacks '{key}'", source)
+    k_names = block["names"]
+    if not isinstance(k_names, list) or len(k_names) != 9:
+        raise InputError(f"intrinsics_covariance.names must list the 9 intrinsics, got "
+                         f"{_show(k_names)}", source)  # fmt: skip
+    C_kk = _matrix(block["matrix"], "intrinsics_covariance.matrix", source)
+    validate_covariance(C_kk, [str(n) for n in k_names], source, "intrinsics_covariance.matrix")
+    order = block["cross_order"]
+    if order != data["covariance"]["order"]:
+        raise InputError("intrinsics_covariance.cross_order must be covariance.order", source)
+    cross = _matrix(block["cross"], "intrinsics_covariance.cross", source)
+    if cross.shape != (len(order), 9):
+        raise InputError(f"intrinsics_covariance.cross must be {len(order)} x 9 (covariance."
+                         f"order by the intrinsics), got {cross.shape[0]} x {cross.shape[1]}",
+                         source)  # fmt: skip
+    canonical = names + tuple(pose_names)
+    full = np.zeros((len(canonical), 9))
+    full[[canonical.index(n) for n in order]] = cross
+    return C_kk, full
+
+
 def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
     """Check a parsed result.json fully (see the module docstring) and return its model.
 
@@ -473,6 +510,9 @@ def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
     X, Y = chain_poses(mechanism, A, B)
     user = _covariance(data, names, fixed, source, pose_tangent_names(mechanism))
     covariance = covariance_to_user(mechanism, user, A)  # the user's tangents back to the chain's
+    shared = _intrinsics_covariance(data, names, source, pose_tangent_names(mechanism))
+    if shared is not None:
+        shared = (shared[0], rows_to_user(mechanism, shared[1], A))
     per_pose, measurement, fitted = _noise_and_rows(data, mechanism, source)
     return CalibratedModel(
         mechanism=mechanism,
@@ -487,6 +527,7 @@ def validate_result(data: Mapping, source: str = "<result>") -> CalibratedModel:
         per_pose_error=per_pose,
         measurement_noise=measurement,
         fitted_rows=fitted,
+        intrinsics_covariance=shared,
     )
 
 

@@ -140,10 +140,15 @@ def user_tangent_map(mechanism, X: np.ndarray) -> np.ndarray:
 def covariance_to_user(mechanism, covariance: np.ndarray, X: np.ndarray) -> np.ndarray:
     """A (P+12)^2 covariance over the chain's unknowns as the rig names them (and back: the
     same map at the user's pose, X's inverse, undoes it)."""
-    P = covariance.shape[0] - 12
-    L = np.eye(P + 12)
-    L[P:, P:] = user_tangent_map(mechanism, X)
-    return L @ covariance @ L.T
+    return rows_to_user(mechanism, rows_to_user(mechanism, covariance, X).T, X)
+
+
+def rows_to_user(mechanism, rows: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Rows (P+12, m) over the chain's unknowns, e.g. a cross-covariance, as the rig names them
+    (and back, as :func:`covariance_to_user`)."""
+    out = np.array(rows, dtype=float)
+    out[-12:] = user_tangent_map(mechanism, X) @ out[-12:]
+    return out
 
 
 def pointed_axis_M(mechanism, X: np.ndarray) -> np.ndarray | None:

@@ -29,11 +29,15 @@ class ValidationInput:
         corner_variance: (each picture's own corner residual variance px^2 (N,), its dof
             (N,)), or None for an observations.csv.
         note: What was done to read them (e.g. poses re-solved with the refined camera).
+        intrinsics_jacobian: Poses re-solved with the result's refined camera: each pose's
+            derivative by those intrinsics (N, 6, 9), which the prediction needs to count
+            their error once (``validate``'s argument); else None.
     """
 
     observations: Observations
     corner_variance: tuple[np.ndarray, np.ndarray] | None
     note: str = ""
+    intrinsics_jacobian: np.ndarray | None = None
 
 
 def _refined_camera(model, dataset: Path):
@@ -64,9 +68,12 @@ def read_validation_input(model, source: str | os.PathLike) -> ValidationInput:
         from spherical_calib.pipeline import detect_dataset
 
         det = detect_dataset(path, progress=False, write=False, joint_names=joints, camera=camera)
+        d_k = None
+        if getattr(model, "intrinsics_covariance", None) is not None:
+            d_k = _pose_intrinsics_jacobian(det, camera)
         return ValidationInput(det.observations, det.corner_variance(),
                                "the result refined the intrinsics: the pictures' poses are "
-                               "re-solved with its camera")  # fmt: skip
+                               "re-solved with its camera", d_k)  # fmt: skip
     csv_path = path / "observations.csv"
     if not csv_path.exists():
         raise InputError("DATASET has no observations.csv; run 'spherical-calib detect' first",
@@ -81,3 +88,24 @@ def read_validation_input(model, source: str | os.PathLike) -> ValidationInput:
         s2 = corners.pnp_ssr_px2 / corners.pnp_dof
     ok = np.all(np.isfinite(s2) & (s2 > 0))
     return ValidationInput(obs, (s2, corners.pnp_dof.astype(float)) if ok else None)
+
+
+def _pose_intrinsics_jacobian(det, camera) -> np.ndarray:
+    """Each usable picture's pose derivative by the camera's intrinsics (N, 6, 9), at its
+    detected pose (:attr:`~spherical_calib.calibration.corners.FreePoses.d_intrinsics`)."""
+    from factors.camera import intrinsics_vector
+    from spherical_calib.calibration.corners import free_pose_fit
+    from spherical_calib.measurements import CornerData
+
+    ok = [d for d, use in zip(det.detections, det.usable(), strict=True) if use]
+    target = det.dataset.target
+    corners = CornerData(
+        picture=np.concatenate([np.full(len(d.corner_ids), k) for k, d in enumerate(ok)]),
+        points_target=np.concatenate([target.points_of(d.corner_ids) for d in ok]),
+        pixels=np.concatenate([np.asarray(d.corners_px, float).reshape(-1, 2) for d in ok]),
+        intrinsics=intrinsics_vector(camera.K, camera.dist),
+        image_size=(int(camera.width), int(camera.height)),
+        pnp_ssr_px2=np.full(len(ok), np.nan),
+        n_rows=len(ok),
+    )
+    return free_pose_fit(corners, det.observations.T_cam_target).d_intrinsics
