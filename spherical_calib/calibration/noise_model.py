@@ -745,15 +745,15 @@ def with_noise_info(result, settled: Settled, terms: Terms, extra: dict | None =
 
 
 def _corrected(result, correction: np.ndarray):
-    """The result with ``correction`` (over the free parameters and the two poses first)
-    added to its covariance."""
+    """The result with ``correction`` (over the free parameters and the two poses first, the
+    refined intrinsics last) added to its covariance and to the intrinsics' blocks."""
     P = result.n_params
     idx = np.concatenate([np.flatnonzero(result.estimated), P + np.arange(12)])
     cov = result.covariance.copy()
     cov[np.ix_(idx, idx)] += correction[: idx.size, : idx.size]
     shared = result.intrinsics_covariance
-    if shared is not None:  # the refined intrinsics are the rows' last 9 unknowns
-        n = idx.size
+    n = idx.size
+    if shared is not None and correction.shape[0] >= n + 9:  # the refined intrinsics: last 9
         C_kk = shared[0] + correction[n : n + 9, n : n + 9]
         C_uk = shared[1].copy()
         C_uk[idx] += correction[:n, n : n + 9]

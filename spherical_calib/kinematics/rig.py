@@ -140,7 +140,10 @@ def user_tangent_map(mechanism, X: np.ndarray) -> np.ndarray:
 def covariance_to_user(mechanism, covariance: np.ndarray, X: np.ndarray) -> np.ndarray:
     """A (P+12)^2 covariance over the chain's unknowns as the rig names them (and back: the
     same map at the user's pose, X's inverse, undoes it)."""
-    return rows_to_user(mechanism, rows_to_user(mechanism, covariance, X).T, X)
+    P = covariance.shape[0] - 12
+    L = np.eye(P + 12)
+    L[P:, P:] = user_tangent_map(mechanism, X)
+    return L @ covariance @ L.T
 
 
 def rows_to_user(mechanism, rows: np.ndarray, X: np.ndarray) -> np.ndarray:
