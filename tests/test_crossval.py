@@ -231,6 +231,8 @@ def test_a_free_poses_derivative_by_the_intrinsics_is_its_numerical_one():
     """FreePoses.d_intrinsics (the normal equations moved with the intrinsics) against
     central differences of the fit itself, every intrinsic, three pictures of a 6 x 5 grid
     seen through a distorting lens (exact pixels: the Gauss-Newton derivative is then exact)."""
+    from dataclasses import replace
+
     from factors.camera import pixel_from_camera_point
     from spherical_calib.calibration.corners import free_pose_fit
     from spherical_calib.kinematics.lie import make_pose, so3_exp, so3_log
@@ -258,7 +260,7 @@ def test_a_free_poses_derivative_by_the_intrinsics_is_its_numerical_one():
         for sign in (1.0, -1.0):
             kj = k.copy()
             kj[j] += sign * step[j]
-            moved.append(free_pose_fit(CornerData(**{**corners.__dict__, "intrinsics": kj}),
+            moved.append(free_pose_fit(replace(corners, intrinsics=kj),
                                        fit.T_cam_target).T_cam_target)  # fmt: skip
         plus, minus = moved
         numeric[:, :3, j] = (plus[:, :3, 3] - minus[:, :3, 3]) / (2 * step[j])
