@@ -388,6 +388,14 @@ def _mutate(data: dict, case: str) -> dict:
         d["measurement_noise"] = {"kind": "estimated", "sigma_t_m": 1e-5}
     elif case == "fitted rows without joints":
         d["fitted_rows"] = [{"image": "a.png"}]
+    elif case in ("intrinsics cross of the wrong shape", "intrinsics cross in another order"):
+        order = d["covariance"]["order"]
+        d["intrinsics_covariance"] = {
+            "names": ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"],
+            "matrix": (1e-6 * np.eye(9)).tolist(),
+            "cross_order": order if "shape" in case else order[::-1],
+            "cross": [[0.0] * 9] * (3 if "shape" in case else len(order)),
+        }
     else:
         raise AssertionError(case)
     return d
@@ -415,6 +423,8 @@ MALFORMED = {
     "unknown measurement kind": "unknown measurement noise kind 'guessed'",
     "measurement lacks its sigma": "measurement_noise is malformed ('sigma_r_rad')",
     "fitted rows without joints": "fitted_rows must list rows with the mechanism's joint values",
+    "intrinsics cross of the wrong shape": "intrinsics_covariance.cross must be 24 x 9",
+    "intrinsics cross in another order": "intrinsics_covariance.cross_order must be covariance",
 }
 
 
